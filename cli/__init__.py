@@ -1,0 +1,1 @@
+"""The ``mapstore`` command line: thin click commands over the library."""

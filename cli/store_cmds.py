@@ -1,0 +1,93 @@
+"""Commands that look after the store itself: init, info, log, diff, export."""
+
+import json
+import sys
+
+import click
+
+from mapstore import diff as diff_mod
+from mapstore.export import export as export_layer
+from mapstore.store import Store
+
+from .options import store_arg
+
+
+@click.command()
+@store_arg
+def init(store):
+    """Create a new, empty store (an OGC GeoPackage) at MAP.gpkg."""
+    with Store.create(store) as s:
+        click.echo(f"created {s.path} (version {s.head()}, {len(s.layers())} layers)")
+
+
+@click.command()
+@store_arg
+@click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
+def info(store, as_json):
+    """Show the store's layers, feature counts and current version."""
+    with Store.open(store) as s:
+        summary = s.summary()
+    if as_json:
+        click.echo(json.dumps(summary, indent=1))
+        return
+    click.echo(f"{summary['path']}: version {summary['version']} ({summary['last_command']}, {summary['last_time']})")
+    click.echo(f"schema: {', '.join(summary['schema'])}")
+    for l in summary["layers"]:
+        geom = l["geometry"] or "table"
+        click.echo(f"  {l['name']:<24} {geom:<8} {l['count']:>9}  {l['description']}")
+
+
+@click.command()
+@store_arg
+@click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
+def log(store, as_json):
+    """List the store's versions, newest first."""
+    with Store.open(store) as s:
+        versions = s.versions()
+    if as_json:
+        click.echo(json.dumps(versions, indent=1))
+        return
+    for v in reversed(versions):
+        params = " ".join(f"{k}={val}" for k, val in v["params"].items())
+        click.echo(f"{v['id']:>4}  {v['created_utc']}  {v['command']}  {params}".rstrip())
+
+
+@click.command()
+@store_arg
+@click.option("--since", required=True, help="A version number (0: since the store was created) or an ISO date.")
+@click.option("--until", default=None, help="Compare against this version instead of the current one.")
+@click.option("--layer", default=None, help="Only this layer.")
+@click.option("--format", "fmt", type=click.Choice(["text", "json", "geojson"]), default="text", show_default=True)
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write to a file instead of stdout.")
+def diff(store, since, until, layer, fmt, output):
+    """List what was added, removed and modified since a version or date."""
+    with Store.open(store) as s:
+        since_id, until_id, diffs = diff_mod.diff(s, since, layer=layer, until=until)
+    if fmt == "text":
+        text = diff_mod.to_text(since_id, until_id, diffs)
+    elif fmt == "json":
+        text = diff_mod.dumps(diff_mod.to_json(since_id, until_id, diffs))
+    else:
+        text = diff_mod.dumps(diff_mod.to_geojson(since_id, until_id, diffs))
+    if output:
+        with open(output, "w", encoding="utf-8") as f:
+            f.write(text + "\n")
+    else:
+        sys.stdout.write(text + "\n")
+
+
+@click.command()
+@store_arg
+@click.option("--layer", required=True, help="The layer to export, e.g. semantic_signs.")
+@click.option("--format", "fmt", type=click.Choice(["geojson"]), default="geojson", show_default=True)
+@click.option("--at", default=None, help="Export the layer as it was at this version or date.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output file.")
+@click.option("--overwrite", is_flag=True, help="Replace the output file if it exists.")
+def export(store, layer, fmt, at, output, overwrite):
+    """Write a layer as RFC 7946 GeoJSON (lon, lat, stable feature ids)."""
+    with Store.open(store) as s:
+        n = export_layer(s, layer, output, fmt=fmt, at=at, overwrite=overwrite)
+    click.echo(f"wrote {n} features of {layer} to {output}", err=True)
+
+
+COMMANDS = [init, info, log, diff, export]

@@ -1,0 +1,74 @@
+"""Errors of mapstore: plain exceptions with an exit code.
+
+The library raises these; the CLI turns each into one line on stderr and exits
+with its code. They subclass a builtin as well, so callers that do not know
+mapstore can still catch them sensibly (as rasterio does).
+"""
+
+# Exit codes, one table so scripts can rely on them.
+EXIT_USAGE = 2
+EXIT_NOT_FOUND = 3
+EXIT_BAD_STORE = 4
+EXIT_STORE_TOO_NEW = 5
+EXIT_LOCKED = 6
+EXIT_READ_ONLY = 7
+EXIT_BAD_INPUT = 8
+EXIT_STAGE_FAILED = 9
+EXIT_INTERRUPTED = 130
+
+
+class MapstoreError(Exception):
+    """Base of every error mapstore reports to a user."""
+
+    exit_code = 1
+
+
+class StoreNotFound(MapstoreError, FileNotFoundError):
+    exit_code = EXIT_NOT_FOUND
+
+
+class StoreExists(MapstoreError, FileExistsError):
+    exit_code = EXIT_USAGE
+
+
+class NotAGeoPackage(MapstoreError, ValueError):
+    exit_code = EXIT_BAD_STORE
+
+
+class NotAMapstore(MapstoreError, ValueError):
+    exit_code = EXIT_BAD_STORE
+
+
+class StoreTooNew(MapstoreError, RuntimeError):
+    exit_code = EXIT_STORE_TOO_NEW
+
+
+class StoreLocked(MapstoreError, TimeoutError):
+    exit_code = EXIT_LOCKED
+
+
+class ReadOnlyStore(MapstoreError, PermissionError):
+    exit_code = EXIT_READ_ONLY
+
+
+class NoSuchLayer(MapstoreError, KeyError):
+    exit_code = EXIT_NOT_FOUND
+
+    def __str__(self):  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class NoSuchVersion(MapstoreError, LookupError):
+    exit_code = EXIT_NOT_FOUND
+
+
+class BadInput(MapstoreError, ValueError):
+    """A user's file or argument that mapstore cannot use."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class StageFailed(MapstoreError, RuntimeError):
+    """A stage ran but could not produce a usable result (too few frames, ...)."""
+
+    exit_code = EXIT_STAGE_FAILED
