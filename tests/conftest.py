@@ -1,0 +1,72 @@
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from shapely.geometry import Point
+
+from mapstore.cli.main import cli
+from mapstore.store import Store
+
+HERE = Path(__file__).parent
+REPO = HERE.parent
+SHARED = REPO.parent / "shared"
+REALDATA = SHARED / "realdata"
+VALIDATE_GPKG = Path("/usr/lib/python3/dist-packages/osgeo_utils/samples/validate_gpkg.py")
+SYSTEM_PYTHON = "/usr/bin/python3"
+
+
+def need(condition, what):
+    """Skip when a real client is missing on a developer's machine; fail in CI, which installs it."""
+    if condition:
+        return
+    if os.environ.get("CI"):
+        pytest.fail(f"{what} is missing in CI: scripts/system-deps.sh should have installed it")
+    pytest.skip(f"{what} not installed (run: sudo bash scripts/system-deps.sh)")
+
+
+def need_realdata():
+    need(REALDATA.exists(), f"the shared real data folder {REALDATA}")
+
+
+@pytest.fixture
+def store_path(tmp_path):
+    p = tmp_path / "map.gpkg"
+    Store.create(p).close()
+    return p
+
+
+@pytest.fixture
+def run_cli():
+    """Invoke the mapstore CLI in-process; returns the click Result."""
+    runner = CliRunner()
+
+    def run(*args, input=None):
+        return runner.invoke(cli, [str(a) for a in args], input=input, catch_exceptions=False)
+
+    return run
+
+
+def mapstore_exe():
+    exe = Path(sys.executable).parent / "mapstore"
+    return str(exe) if exe.exists() else shutil.which("mapstore")
+
+
+def run_subprocess(*args, env=None, **kw):
+    e = dict(os.environ)
+    e.update(env or {})
+    return subprocess.run([mapstore_exe(), *map(str, args)], capture_output=True, text=True, env=e, **kw)
+
+
+def sign(i, cls="regulatory--stop--g1", lon=13.4, lat=52.5):
+    return dict(sign_class=cls, confidence=0.5 + i / 1000, evidence_count=i,
+                geometry=Point(lon + i * 1e-4, lat + (i % 7) * 1e-4, 40.0 + i % 3))
+
+
+def file_digest(path):
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

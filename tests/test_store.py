@@ -1,0 +1,201 @@
+"""The store: a real GeoPackage, versioned layers, migrations, and the store commands."""
+
+import json
+import sqlite3
+
+import pytest
+from shapely.geometry import Point
+
+from mapstore import gpkg
+from mapstore.errors import NoSuchLayer, NoSuchVersion, StoreTooNew
+from mapstore.store import Store, migrations
+
+from conftest import sign
+
+
+def test_init_is_a_geopackage_by_the_book(store_path):
+    con = sqlite3.connect(store_path)
+    assert con.execute("PRAGMA application_id").fetchone()[0] == 0x47504B47
+    assert con.execute("PRAGMA user_version").fetchone()[0] >= 10300
+    tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    assert {"gpkg_spatial_ref_sys", "gpkg_contents", "gpkg_geometry_columns", "gpkg_extensions"} <= tables
+    contents = {r[0]: r[1] for r in con.execute("SELECT table_name, data_type FROM gpkg_contents")}
+    for name in ["geometric_cameras", "geometric_points", "semantic_signs", "temporary_signs",
+                 "realtime_observations", "changes", "frames", "realtime_detections", "cautionary_areas"]:
+        assert contents[name] == "features"
+        assert contents[name + "_current"] == "features"
+        assert f"rtree_{name}_geom" in tables
+        ext = con.execute("SELECT extension_name FROM gpkg_extensions WHERE table_name=?", (name,)).fetchall()
+        assert ext == [("gpkg_rtree_index",)]
+    assert contents["drives"] == "attributes" and contents["versions"] == "attributes"
+    srs = {r[0] for r in con.execute("SELECT srs_id FROM gpkg_geometry_columns")}
+    assert srs == {4326}
+    assert con.execute("SELECT id, command, parent FROM versions").fetchall() == [(0, "init", None)]
+
+
+def test_versions_read_back_any_past_state(store_path):
+    s = Store.open(store_path, write=True)
+    with s.stage("one", {"a": 1}) as w:
+        ids = w.add("semantic_signs", [sign(i) for i in range(5)])
+    with s.stage("two") as w:
+        w.remove("semantic_signs", ids[:2])
+        w.update("semantic_signs", [dict(sign(9, cls="regulatory--yield--g1"), feature_id=ids[2])])
+    assert s.head() == 2
+    assert [v["parent"] for v in s.versions()] == [None, 0, 1]
+    assert s.count("semantic_signs", at=0) == 0
+    assert sorted(s.read("semantic_signs", at=1)["feature_id"]) == ids
+    now = s.read("semantic_signs")
+    assert sorted(now["feature_id"]) == ids[2:]
+    assert now.set_index("feature_id").loc[ids[2], "sign_class"] == "regulatory--yield--g1"
+    assert s.read("semantic_signs", at=1).set_index("feature_id").loc[ids[2], "sign_class"] == "regulatory--stop--g1"
+    d = s.diff(1)["semantic_signs"]
+    assert [r["feature_id"] for r in d.removed] == ids[:2]
+    assert [(o["feature_id"], n["sign_class"]) for o, n in d.modified] == [(ids[2], "regulatory--yield--g1")]
+    assert d.added == []
+    assert len(s.diff(2)["semantic_signs"]) == 0
+    s.close()
+
+
+def test_failed_stage_leaves_previous_version(store_path):
+    s = Store.open(store_path, write=True)
+    with s.stage("ok") as w:
+        w.add("semantic_signs", [sign(1)])
+    with pytest.raises(ZeroDivisionError):
+        with s.stage("boom") as w:
+            w.add("semantic_signs", [sign(i) for i in range(100)])
+            1 / 0
+    assert s.head() == 1 and s.count("semantic_signs") == 1
+    assert [v["command"] for v in s.versions()] == ["init", "ok"]
+    s.close()
+
+
+def test_rtree_rows_equal_features(store_path):
+    s = Store.open(store_path, write=True)
+    with s.stage("a") as w:
+        ids = w.add("semantic_signs", [sign(i) for i in range(50)])
+    with s.stage("b") as w:
+        w.update("semantic_signs", [dict(sign(i, lon=14.0), feature_id=f) for i, f in enumerate(ids[:10])])
+    s.close()
+    con = sqlite3.connect(store_path)
+    n_rows = con.execute("SELECT count(*) FROM semantic_signs").fetchone()[0]
+    assert n_rows == 60
+    assert con.execute("SELECT count(*) FROM rtree_semantic_signs_geom").fetchone()[0] == n_rows
+    # the index answers a bounding-box query like GDAL would ask it
+    hits = con.execute(
+        "SELECT count(*) FROM rtree_semantic_signs_geom WHERE minx >= 13.9 AND maxx <= 14.1"
+    ).fetchone()[0]
+    assert hits == 10
+
+
+def test_geometry_encoding_round_trips():
+    geoms = [Point(1.5, -2.25, 3.0), Point(-179.9, 89.9, -10.0), None]
+    blobs = gpkg.encode(geoms, z=True)
+    assert blobs[2] is None and blobs[0][:2] == b"GP"
+    back = gpkg.decode(blobs)
+    assert back[0].equals_exact(geoms[0], 0) and back[0].has_z and back[1].z == -10.0 and back[2] is None
+
+
+def test_identifiers_are_checked(store_path):
+    s = Store.open(store_path)
+    with pytest.raises(NoSuchLayer, match="no layer"):
+        s.read("semantic_signs; DROP TABLE versions")
+    with pytest.raises(ValueError):
+        gpkg.check_identifier("x'); --")
+    with pytest.raises(NoSuchVersion):
+        s.read("semantic_signs", at=7)
+    s.close()
+
+
+def _store_with_migrations(path, n):
+    """A store as an older mapstore with only the first n migrations would have made it."""
+    import mapstore.store as st
+
+    all_m = migrations()
+    orig = st.migrations
+    st.migrations = lambda: all_m[:n]
+    try:
+        Store.create(path).close()
+    finally:
+        st.migrations = orig
+
+
+def test_older_store_is_upgraded(tmp_path):
+    p = tmp_path / "old.gpkg"
+    _store_with_migrations(p, 1)
+    con = sqlite3.connect(p)
+    assert con.execute("SELECT count(*) FROM sqlite_master WHERE name='realtime_detections'").fetchone()[0] == 0
+    con.close()
+    with Store.open(p, write=True) as s:
+        assert "realtime_detections" in s.layers()
+        with s.stage("after-upgrade") as w:
+            w.add("realtime_detections", [dict(drive="d", sign_class="regulatory--stop--g1", geometry=Point(1, 2, 3))])
+    con = sqlite3.connect(p)
+    names = [r[0] for r in con.execute("SELECT name FROM mapstore_migrations ORDER BY name")]
+    assert names == [n for n, _ in migrations()]
+
+
+def test_newer_store_is_refused(store_path, run_cli):
+    con = sqlite3.connect(store_path)
+    con.execute("INSERT INTO mapstore_migrations VALUES ('9999_from_the_future', '2030-01-01T00:00:00Z')")
+    con.commit()
+    con.close()
+    with pytest.raises(StoreTooNew, match="newer mapstore"):
+        Store.open(store_path)
+    r = run_cli("info", store_path)
+    assert r.exit_code == 5
+    assert "written by a newer mapstore (schema 9999_from_the_future); upgrade mapstore to read it" in r.output
+
+
+def test_cli_log_diff_export(store_path, run_cli, tmp_path):
+    with Store.open(store_path, write=True) as s:
+        with s.stage("one", {"td": 3.0}) as w:
+            ids = w.add("semantic_signs", [sign(i) for i in range(3)])
+        with s.stage("two") as w:
+            w.remove("semantic_signs", ids[:1])
+    r = run_cli("log", store_path)
+    assert r.exit_code == 0
+    lines = r.output.splitlines()
+    assert [l.split()[0] for l in lines] == ["2", "1", "0"] and "one  td=3.0" in lines[1]
+    r = run_cli("diff", store_path, "--since", "1")
+    assert r.exit_code == 0
+    assert r.output.splitlines() == [
+        "changes from version 1 to 2",
+        "semantic_signs: 0 added, 1 removed, 0 modified",
+        "  - 1 sign_class=regulatory--stop--g1 (13.400000, 52.500000)",
+    ]
+    r = run_cli("diff", store_path, "--since", "0", "--format", "json", "--layer", "semantic_signs")
+    doc = json.loads(r.output)
+    assert doc["since"] == 0 and doc["until"] == 2
+    assert [f["id"] for f in doc["layers"]["semantic_signs"]["added"]] == [2, 3]
+    r = run_cli("diff", store_path, "--since", "1", "--format", "geojson")
+    assert json.loads(r.output)["features"][0]["id"] == "semantic_signs:feature:1:D"
+    out = tmp_path / "signs.geojson"
+    r = run_cli("export", store_path, "--layer", "semantic_signs", "--at", "1", "-o", out)
+    assert r.exit_code == 0
+    doc = json.loads(out.read_text())
+    assert doc["type"] == "FeatureCollection"
+    assert doc["features"][0] == {
+        "type": "Feature",
+        "id": 1,
+        "geometry": {"type": "Point", "coordinates": [13.4, 52.5, 40.0]},
+        "properties": {"sign_class": "regulatory--stop--g1", "color": None, "date_detected": None,
+                       "confidence": 0.5, "evidence_count": 0, "n_points": None, "n_images": None,
+                       "source": None},
+    }
+    assert len(doc["features"]) == 3
+    r = run_cli("export", store_path, "--layer", "semantic_signs", "-o", out)
+    assert r.exit_code == 2 and "exists; pass --overwrite" in r.output
+    r = run_cli("info", store_path)
+    assert "semantic_signs" in r.output and "version 2" in r.output
+
+
+def test_diff_since_date(store_path, run_cli):
+    with Store.open(store_path, write=True) as s:
+        with s.stage("one") as w:
+            w.add("semantic_signs", [sign(1)])
+    r = run_cli("diff", store_path, "--since", "2000-01-01", "--format", "json")
+    assert json.loads(r.output)["since"] == 0
+    r = run_cli("diff", store_path, "--since", "2999-01-01T00:00:00Z", "--format", "json")
+    assert json.loads(r.output)["since"] == 1 and json.loads(r.output)["layers"] == {}
+    r = run_cli("diff", store_path, "--since", "yesterday")
+    assert r.exit_code == 8 and "neither a version number nor an ISO date" in r.output
