@@ -207,4 +207,8 @@ def connect(path, readonly=False, timeout=30.0):
     else:
         conn = sqlite3.connect(str(path), timeout=timeout, isolation_level=None)
     register_functions(conn)
+    # A stage's transaction can be large; a bigger page cache keeps SQLite from
+    # spilling dirty pages (and taking the exclusive lock) before COMMIT, so
+    # readers keep reading the previous version while a stage writes.
+    conn.execute("PRAGMA cache_size = -262144")
     return conn

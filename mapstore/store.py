@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import shapely
 
 from . import gpkg
 from .errors import (
@@ -37,6 +38,7 @@ from .errors import (
 )
 
 VERSION_COLUMNS = ("fid", "feature_id", "v_added", "v_removed")
+_BULK_ROWS = 2000  # from this many rows a write fills the R-tree directly
 _LOCK_TIMEOUT_ENV = "MAPSTORE_LOCK_TIMEOUT"
 
 
@@ -249,7 +251,8 @@ class Store:
                 continue
             t = gpkg.check_identifier(table)
             conn.execute(f"CREATE INDEX idx_{t}_v_added ON {t}(v_added)")
-            conn.execute(f"CREATE INDEX idx_{t}_v_removed ON {t}(v_removed)")
+            # partial: current rows (most of them) cost nothing here; diffs ask for v_removed > v
+            conn.execute(f"CREATE INDEX idx_{t}_v_removed ON {t}(v_removed) WHERE v_removed IS NOT NULL")
             conn.execute(f"CREATE INDEX idx_{t}_feature_id ON {t}(feature_id)")
             conn.execute(f"CREATE VIEW {t}_current AS SELECT * FROM {t} WHERE v_removed IS NULL")
             row = conn.execute(
@@ -586,16 +589,49 @@ class Writer:
             raise ValueError("feature_ids must have one id a row")
         cols = [c for c in lay.columns if c in df.columns]
         values = [_column_values(df[c]) for c in cols]
-        names = ["feature_id", "v_added"] + cols
+        start = self._conn.execute(f"SELECT coalesce(max(fid), 0) FROM {lay.name}").fetchone()[0] + 1
+        fids = range(start, start + n)
+        names = ["fid", "feature_id", "v_added"] + cols
+        geoms = None
         if lay.geometry:
-            geoms = df["geometry"].to_numpy(dtype=object) if "geometry" in df.columns else [None] * n
+            geoms = df["geometry"].to_numpy(dtype=object) if "geometry" in df.columns else np.full(n, None, dtype=object)
             values.append(gpkg.encode(geoms, z=lay.has_z))
             names.append(lay.geometry)
-        rows = zip(feature_ids, [self.version] * n, *values)
+        rows = zip(fids, feature_ids, [self.version] * n, *values)
         placeholders = ", ".join("?" * len(names))
-        self._conn.executemany(f"INSERT INTO {lay.name} ({', '.join(names)}) VALUES ({placeholders})", rows)
+        insert = f"INSERT INTO {lay.name} ({', '.join(names)}) VALUES ({placeholders})"
+        if lay.geometry and n >= _BULK_ROWS:
+            self._bulk_insert(lay, insert, rows, fids, geoms)
+        else:
+            self._conn.executemany(insert, rows)
         self.touched.add(lay.name)
         return [int(f) for f in feature_ids]
+
+    def _bulk_insert(self, lay, insert, rows, fids, geoms):
+        """Insert many rows, filling the R-tree directly instead of through its trigger.
+
+        The spec's insert trigger calls back into Python four times a row; for
+        large writes we drop it, insert the index rows from the envelopes we
+        already have, and recreate it, all inside this stage's transaction, so
+        the index is exactly what the trigger would have written.
+        """
+        trigger = f"rtree_{lay.name}_{lay.geometry}_insert"
+        sql = self._conn.execute(
+            "SELECT sql FROM sqlite_master WHERE type = 'trigger' AND name = ?", (trigger,)
+        ).fetchone()[0]
+        self._conn.execute(f"DROP TRIGGER {trigger}")
+        self._conn.executemany(insert, rows)
+        present = np.array([g is not None for g in geoms], dtype=bool)
+        if present.any():
+            b = shapely.bounds(np.asarray(geoms, dtype=object)[present])
+            keep = ~np.isnan(b[:, 0])  # empty geometries are not indexed
+            ids = np.asarray(fids)[present][keep]
+            b = b[keep]
+            self._conn.executemany(
+                f"INSERT INTO rtree_{lay.name}_{lay.geometry} VALUES (?, ?, ?, ?, ?)",
+                zip(ids.tolist(), b[:, 0].tolist(), b[:, 2].tolist(), b[:, 1].tolist(), b[:, 3].tolist()),
+            )
+        self._conn.execute(sql)
 
     def remove(self, layer, feature_ids):
         """Mark current features as removed in this version. Returns how many were removed."""
@@ -640,6 +676,11 @@ def _as_frame(data):
 
 def _column_values(series):
     """Plain Python values for sqlite3 (numpy scalars and NaN become int/float/None)."""
+    kind = series.dtype.kind
+    if kind in "iub":
+        return series.to_numpy().tolist()
+    if kind == "f":
+        return [None if v != v else v for v in series.to_numpy().tolist()]
     arr = series.to_numpy(dtype=object)
     out = []
     for v in arr:

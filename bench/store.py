@@ -1,0 +1,82 @@
+"""Store throughput against GDAL, side by side in one run.
+
+    python bench/store.py [--n 1000000] [--changes 1000]
+
+Writes N point features with a few attributes into a store layer and, with
+GDAL (pyogrio) into a plain GeoPackage; reads both back; then times
+`diff --since` after a stage that changes `--changes` features. Prints
+features/s and the ratio mapstore/GDAL for each (this machine is noisy:
+compare the ratios, not the absolute times).
+"""
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import geopandas as gpd
+import numpy as np
+import pyogrio
+
+from mapstore.store import Store
+
+
+def features(n, seed=0):
+    rng = np.random.default_rng(seed)
+    lon = 13.0 + rng.random(n) * 0.5
+    lat = 52.0 + rng.random(n) * 0.5
+    h = 30 + rng.random(n) * 10
+    classes = np.array(["regulatory--stop--g1", "regulatory--yield--g1", "warning--roadworks--g1"])
+    return gpd.GeoDataFrame(
+        {"sign_class": classes[rng.integers(0, 3, n)], "confidence": rng.random(n),
+         "evidence_count": rng.integers(1, 50, n)},
+        geometry=gpd.points_from_xy(lon, lat, h), crs="EPSG:4326")
+
+
+def timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t, out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=1_000_000)
+    ap.add_argument("--changes", type=int, default=1000)
+    args = ap.parse_args()
+    n = args.n
+    gdf = features(n)
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        store = Store.create(d / "bench.gpkg")
+
+        def write_ours():
+            with store.stage("bench-write") as w:
+                w.add("semantic_signs", gdf)
+
+        t_ours_w, _ = timed(write_ours)
+        t_gdal_w, _ = timed(lambda: pyogrio.write_dataframe(gdf, d / "gdal.gpkg", layer="signs", driver="GPKG"))
+        t_ours_r, ours = timed(lambda: store.read("semantic_signs"))
+        t_gdal_r, theirs = timed(lambda: pyogrio.read_dataframe(d / "gdal.gpkg", layer="signs"))
+        assert len(ours) == len(theirs) == n
+
+        ids = np.random.default_rng(1).choice(ours["feature_id"].to_numpy(), args.changes, replace=False)
+        changed = ours.set_index("feature_id").loc[ids].reset_index()
+        changed["confidence"] = 1.0
+        since = store.head()
+        with store.stage("bench-edit") as w:
+            w.update("semantic_signs", changed)
+        t_diff, diffs = timed(lambda: store.diff(since, layers=["semantic_signs"]))
+        assert len(diffs["semantic_signs"].modified) == args.changes
+        store.close()
+
+    print(f"store benchmark, {n:,} point features, {args.changes:,} changes")
+    print(f"{'':<28}{'mapstore':>14}{'GDAL':>14}{'ratio':>10}")
+    print(f"{'write (features/s)':<28}{n / t_ours_w:>14,.0f}{n / t_gdal_w:>14,.0f}{t_ours_w / t_gdal_w:>9.2f}x")
+    print(f"{'read (features/s)':<28}{n / t_ours_r:>14,.0f}{n / t_gdal_r:>14,.0f}{t_ours_r / t_gdal_r:>9.2f}x")
+    print(f"{'diff --since (s)':<28}{t_diff:>14.3f}")
+    print("ratio = mapstore time / GDAL time (lower is better; the aim is within 2x on writes)")
+
+
+if __name__ == "__main__":
+    main()
