@@ -42,10 +42,12 @@ def cli(verbose, quiet):
 
 
 def _register():
-    from . import store_cmds
+    from . import ingest_cmd, store_cmds, synth_cmd
 
     for cmd in store_cmds.COMMANDS:
         cli.add_command(cmd)
+    cli.add_command(synth_cmd.synth)
+    cli.add_command(ingest_cmd.ingest)
 
 
 _register()

@@ -1,0 +1,36 @@
+"""mapstore ingest: a dashcam video or image folder, with its GPS, into the store."""
+
+from pathlib import Path
+
+import click
+
+from mapstore import ingest as ingest_mod
+from mapstore.store import Store
+
+from .options import store_arg
+from .progress import progress_bar
+
+
+@click.command()
+@store_arg
+@click.argument("source", type=click.Path(path_type=Path))
+@click.option("--gps", type=click.Path(path_type=Path), default=None,
+              help="GPS track: GPX, NMEA 0183 or CSV. Optional for GoPro video (GPMF) and images with EXIF GPS.")
+@click.option("--drive", required=True, help="Name of the drive (letters, digits, - _ .).")
+@click.option("--vehicle", required=True, help="Vehicle id.")
+@click.option("--fps", default=10.0, show_default=True, type=float, help="Frame rate to keep from the video.")
+@click.option("--gps-offset", default=0.0, show_default=True, type=float, help="Seconds added to the track's clock.")
+@click.option("--start-time", default=None, help="UTC start of the video (ISO 8601) when the file has none.")
+@click.option("--camera", default=None, help="Camera id (several cameras of one vehicle).")
+@click.option("--replace", is_flag=True, help="Replace a drive of the same name.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+def ingest(store, source, gps, drive, vehicle, fps, gps_offset, start_time, camera, replace, quiet):
+    """Ingest SOURCE (a video file or a folder of images) as drive NAME."""
+    with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
+        r = ingest_mod.run(s, source, drive, vehicle, gps=gps, fps=fps, gps_offset=gps_offset, start_time=start_time,
+                           replace=replace, camera=camera, progress=cb)
+        v = s.head()
+    for w in r["warnings"]:
+        click.echo(f"Warning: {w}", err=True)
+    click.echo(f"ingested drive {r['drive']}: {r['frames']} frames ({r['dropped']} dropped), start "
+               f"{r['start_time']} from the {r['start_time_from']}, GPS {r['gps_source']}; version {v}")

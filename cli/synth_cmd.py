@@ -1,0 +1,28 @@
+"""mapstore synth: write a synthetic street world with known truth."""
+
+from pathlib import Path
+
+import click
+
+from mapstore.synth import synth as synth_world
+
+from .progress import progress_bar
+
+
+@click.command()
+@click.argument("outdir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed of the world.")
+@click.option("--length-m", default=300.0, show_default=True, type=float, help="Approximate route length (metres).")
+@click.option("--days", default=2, show_default=True, type=int, help="Number of days (drives) to render.")
+@click.option("--width", default=1280, show_default=True, type=int)
+@click.option("--height", default=720, show_default=True, type=int)
+@click.option("--fps", default=10, show_default=True, type=int, help="Video frame rate.")
+@click.option("--overwrite", is_flag=True, help="Write into a non-empty folder.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+def synth(outdir, seed, length_m, days, width, height, fps, overwrite, quiet):
+    """Write a synthetic world to OUTDIR: day videos, GPX/NMEA tracks and the truth."""
+    with progress_bar(quiet) as cb:
+        world = synth_world(outdir, seed=seed, length_m=length_m, days=days, width=width, height=height,
+                            fps=fps, progress=cb, overwrite=overwrite)
+    frames = ", ".join(f"{k}: {v['frames']} frames" for k, v in world["cameras"].items())
+    click.echo(f"wrote {outdir}: route {world['route_length_m']:.0f} m, {frames}")
