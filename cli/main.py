@@ -42,12 +42,13 @@ def cli(verbose, quiet):
 
 
 def _register():
-    from . import ingest_cmd, store_cmds, synth_cmd
+    from . import demo_cmd, ingest_cmd, store_cmds, synth_cmd
 
     for cmd in store_cmds.COMMANDS:
         cli.add_command(cmd)
     cli.add_command(synth_cmd.synth)
     cli.add_command(ingest_cmd.ingest)
+    cli.add_command(demo_cmd.demo)
 
 
 _register()

@@ -536,7 +536,7 @@ def place_signs(rng, xy, s, n_signs):
     t = _tangent(xy)
     nrm = np.stack([t[:, 1], -t[:, 0]], -1)
     curv = np.abs(np.gradient(np.unwrap(np.arctan2(t[:, 1], t[:, 0]))))
-    straight = np.convolve(curv < 1e-3, np.ones(31), mode="same") >= 31
+    straight = np.convolve(curv < 1e-3, np.ones(21), mode="same") >= 21
     route = LineString(xy)
     usable = [k for k in range(len(xy)) if straight[k] and 8 < s[k] < s[-1] - 25]
     chosen = []
@@ -544,7 +544,7 @@ def place_signs(rng, xy, s, n_signs):
         pos = xy[k] + nrm[k] * SIGN_OFFSET
         if shapely.distance(Point(pos), route) < SIGN_OFFSET - 0.3:
             continue  # too near another road (the overlap or the junction)
-        if all(np.linalg.norm(pos - np.array([c["e"], c["n"]])) > 12 for c in chosen):
+        if all(np.linalg.norm(pos - np.array([c["e"], c["n"]])) > 10 for c in chosen):
             chosen.append(dict(e=float(pos[0]), n=float(pos[1]), k=int(k), facing=(float(-t[k][0]), float(-t[k][1]))))
         if len(chosen) >= n_signs:
             break
@@ -589,17 +589,19 @@ def make_changes(rng, signs, xy, s):
     nrm = np.stack([t[:, 1], -t[:, 0]], -1)
     route = LineString(xy)
 
-    def free_spot(min_from, exclude_xy=()):
+    turn = np.abs(np.gradient(np.unwrap(np.arctan2(t[:, 1], t[:, 0]))))
+    straight = np.convolve(turn < 1e-3, np.ones(21), mode="same") >= 21
+
+    def free_spot(min_from, exclude_xy=(), spread=CHANGE_RADIUS * 1.25):
+        """A straight roadside spot at least ``min_from`` from every sign and ``spread`` from other changes."""
         for k in rng.permutation(len(xy)):
-            if not (10 < s[k] < s[-1] - 25):
-                continue
-            if abs(np.gradient(np.unwrap(np.arctan2(t[:, 1], t[:, 0])))[max(0, k - 15):k + 15]).max() > 1e-3:
+            if not (10 < s[k] < s[-1] - 25) or not straight[k]:
                 continue
             pos = xy[k] + nrm[k] * SIGN_OFFSET
             if shapely.distance(Point(pos), route) < SIGN_OFFSET - 0.3:
                 continue
             if all(np.hypot(pos[0] - c["e"], pos[1] - c["n"]) > min_from for c in by_id.values()) and \
-                    all(np.hypot(pos[0] - q[0], pos[1] - q[1]) > CHANGE_RADIUS * 1.5 for q in exclude_xy):
+                    all(np.hypot(pos[0] - q[0], pos[1] - q[1]) > spread for q in exclude_xy):
                 return k, pos
         return None, None
 
@@ -905,4 +907,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     lon, lat, _ = frame.to_wgs84(xy[:, 0], xy[:, 1], 0.0)
     world["route_wgs84"] = [[round(float(a), 7), round(float(b), 7)] for a, b in zip(lon[::10], lat[::10])]
     (outdir / "world.json").write_text(json.dumps(world, indent=1))
+    from .plots import plot_world
+
+    plot_world(outdir, outdir / "world.png")
     return world

@@ -82,9 +82,8 @@ class Track:
         lo = np.clip(idx - 1, 0, len(self.t) - 1)
         hi = np.clip(idx, 0, len(self.t) - 1)
         gap = self.t[hi] - self.t[lo]
-        valid = inside & (gap <= MAX_GAP_S)
-        if len(self.t) == 1:
-            valid = np.isclose(times, self.t[0])
+        at_fix = np.abs(self.t[hi] - times) < 1e-6  # a fix at exactly this time (images with their own GPS)
+        valid = inside & ((gap <= MAX_GAP_S) | at_fix)
         ei, ni, ui = (np.interp(times, self.t, v) for v in (e, n, u))
         lon, lat, hh = frame.to_wgs84(ei, ni, ui)
         if np.isnan(self.h).all():
@@ -277,7 +276,10 @@ def parse_time(value, what="time"):
         return t.replace(tzinfo=UTC) if t.tzinfo is None else t.astimezone(UTC)
     if x > 1e11:  # milliseconds
         x /= 1000.0
-    return dt.datetime.fromtimestamp(x, UTC)
+    try:
+        return dt.datetime.fromtimestamp(x, UTC)
+    except (OverflowError, OSError, ValueError):
+        raise BadInput(f"{what} {value!r} is out of range") from None
 
 
 def read_csv(path):
@@ -288,7 +290,14 @@ def read_csv(path):
         dialect = csv.Sniffer().sniff(text[:4096], delimiters=",;\t")
     except csv.Error:
         dialect = csv.excel
-    reader = csv.DictReader(io.StringIO(text), dialect=dialect)
+    reader = csv.DictReader(io.StringIO(text, newline=""), dialect=dialect)
+    try:
+        return _csv_rows(path, reader)
+    except csv.Error as e:
+        raise BadInput(f"{path.name}: not a readable CSV file ({e})") from None
+
+
+def _csv_rows(path, reader):
     header = {(h or "").strip().lower(): h for h in (reader.fieldnames or [])}
     cols = {}
     for key, names in _CSV_COLUMNS.items():

@@ -1,0 +1,25 @@
+"""mapstore demo: the whole job on the bundled sample world."""
+
+from pathlib import Path
+
+import click
+
+from mapstore.pipeline import run_demo
+
+from .progress import progress_bar
+
+
+@click.command()
+@click.argument("outdir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--world", type=click.Path(file_okay=False, path_type=Path), default=Path("sample_data/world"),
+              show_default=True, help="A world written by mapstore synth.")
+@click.option("--overwrite", is_flag=True, help="Replace OUTDIR's contents.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+def demo(outdir, world, overwrite, quiet):
+    """Run every pipeline stage on WORLD into OUTDIR (a store, exports and pictures)."""
+    with progress_bar(quiet) as cb:
+        out = run_demo(outdir, world, overwrite=overwrite, progress=cb, say=click.echo)
+    click.echo(f"store: {out['store']}  versions: " + ", ".join(f"{i} {c}" for i, c in out["versions"]))
+    for l in out["summary"]["layers"]:
+        if l["count"]:
+            click.echo(f"  {l['name']}: {l['count']}")

@@ -1,0 +1,57 @@
+"""The whole job on one world, stage after stage, as ``mapstore demo`` runs it.
+
+The stages are listed in order in ``STAGES``; each calls one library
+function. Stages that later issues add (reconstruct, detect, build-map,
+observe, detect-changes, promote, evaluate) plug in here.
+"""
+
+import shutil
+from pathlib import Path
+
+from . import ingest
+from .diff import diff, dumps, to_geojson, to_text
+from .errors import BadInput, StoreExists
+from .export import export
+from .store import Store
+
+NOT_YET = ["reconstruct", "detect", "build-map", "train localizer", "observe", "detect-changes", "promote", "evaluate"]
+
+
+def _ingest(store, world, day, progress):
+    d = world / f"day{day}"
+    track = d / ("track.gpx" if day == 1 else "track.nmea")
+    return ingest.run(store, d / "video.mp4", f"day{day}", f"vehicle-{day}", gps=track, progress=progress)
+
+
+def run_demo(outdir, world, overwrite=False, progress=None, say=None):
+    """Run every stage that exists on ``world`` into ``outdir``; returns a dict of what was made."""
+    outdir, world = Path(outdir), Path(world)
+    say = say or (lambda msg: None)
+    if not (world / "world.json").exists():
+        raise BadInput(f"{world} is not a mapstore world (no world.json); generate one with: mapstore synth {world}")
+    if outdir.exists() and any(outdir.iterdir()):
+        if not overwrite:
+            raise StoreExists(f"{outdir} is not empty; pass --overwrite to replace it")
+        shutil.rmtree(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    path = outdir / "map.gpkg"
+    out = {"store": str(path)}
+    with Store.create(path) as store:
+        say(f"init: created {path}")
+        for day in (1, 2):
+            if not (world / f"day{day}" / "video.mp4").exists():
+                continue
+            r = _ingest(store, world, day, progress)
+            say(f"ingest day{day}: {r['frames']} frames, start {r['start_time']} ({r['start_time_from']}), "
+                f"GPS {r['gps_source']}")
+        since, until, diffs = diff(store, 0)
+        (outdir / "diff_since_0.txt").write_text(to_text(since, until, diffs, limit=5) + "\n")
+        (outdir / "diff_since_0.geojson").write_text(dumps(to_geojson(since, until, diffs)))
+        n = export(store, "frames", outdir / "frames.geojson")
+        say(f"export: {n} frames to {outdir / 'frames.geojson'}")
+        out["versions"] = [(v["id"], v["command"]) for v in store.versions()]
+        out["summary"] = store.summary()
+    if (world / "world.png").exists():
+        shutil.copy(world / "world.png", outdir / "world.png")
+    say("not yet in the pipeline (open issues): " + ", ".join(NOT_YET))
+    return out

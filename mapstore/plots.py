@@ -1,0 +1,67 @@
+"""Pictures where people would rather look: maps of worlds, drives and signs (matplotlib, Agg)."""
+
+import csv
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .geo import LocalFrame  # noqa: E402
+
+_COLORS = {"red": "#d62728", "blue": "#1f57b4", "yellow": "#e6b800", "white": "#7f7f7f"}
+_CHANGE_MARKERS = {"added": ("P", "#2ca02c"), "removed": ("X", "#d62728"), "replaced": ("D", "#9467bd"),
+                   "moved": ("*", "#ff7f0e")}
+
+
+def plot_world(world_dir, png):
+    """A top view of a synthetic world: both days' routes, day 1's signs, and the changes of day 2."""
+    world_dir = Path(world_dir)
+    world = json.loads((world_dir / "world.json").read_text())
+    o = world["origin"]
+    frame = LocalFrame(o["lon0"], o["lat0"], o["h0"])
+    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    for day, style in ((1, "-"), (2, "--")):
+        p = world_dir / "truth" / f"poses_day{day}.csv"
+        if not p.exists():
+            continue
+        with open(p) as f:
+            rows = list(csv.DictReader(f))
+        e, n, _ = frame.to_local([float(r["lon"]) for r in rows], [float(r["lat"]) for r in rows], 0.0)
+        ax.plot(e, n, style, color="#555555", lw=1.2, label=f"day {day} drive ({len(rows)} frames)")
+        ax.annotate("start", (e[0], n[0]), fontsize=8)
+    signs = json.loads((world_dir / "truth" / "signs_day1.geojson").read_text())["features"]
+    for f in signs:
+        lon, lat = f["geometry"]["coordinates"][:2]
+        e, n, _ = frame.to_local(lon, lat, 0.0)
+        c = _COLORS.get(f["properties"].get("color"), "k")
+        ax.scatter(e, n, s=40, color=c, edgecolor="k", zorder=3)
+        ax.annotate(f["properties"]["sign_class"].split("--")[1], (e, n), fontsize=6, xytext=(3, 3),
+                    textcoords="offset points")
+    ch_path = world_dir / "truth" / "changes.geojson"
+    changes = json.loads(ch_path.read_text())["features"] if ch_path.exists() else []
+    seen = set()
+    for f in changes:
+        p = f["properties"]
+        lon, lat = f["geometry"]["coordinates"][:2]
+        e, n, _ = frame.to_local(lon, lat, 0.0)
+        m, c = _CHANGE_MARKERS[p["change_type"]]
+        ax.scatter(e, n, s=160, marker=m, color=c, zorder=4, alpha=0.85,
+                   label=None if p["change_type"] in seen else f"day 2: {p['change_type']}")
+        seen.add(p["change_type"])
+        if "from_lon" in p:
+            fe, fn, _ = frame.to_local(p["from_lon"], p["from_lat"], 0.0)
+            ax.annotate("", (e, n), (fe, fn), arrowprops=dict(arrowstyle="->", color=c))
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(f"synthetic world, seed {world['seed']}: {len(signs)} signs on day 1, {len(changes)} changes")
+    ax.legend(loc="upper right", fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+    return png

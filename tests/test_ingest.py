@@ -1,0 +1,201 @@
+"""Ingest of video and image drives with their GPS, and the synthetic world it is measured on."""
+
+import csv
+import datetime as dt
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapstore import ingest
+from mapstore.errors import BadInput, StoreExists
+from mapstore.geo import distance_m
+from mapstore.store import Store
+from mapstore.synth import synth
+
+from conftest import REALDATA, mapstore_exe, need_realdata
+
+DATA = Path(__file__).parent / "data"
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory):
+    out = tmp_path_factory.mktemp("world") / "w"
+    synth(out, seed=3, length_m=100, days=2, width=320, height=180, fps=10)
+    return out
+
+
+def _poses(world, day):
+    with open(world / "truth" / f"poses_day{day}.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_synth_layout_and_truth(tiny_world):
+    w = tiny_world
+    for rel in ["day1/video.mp4", "day1/track.gpx", "day1/track.nmea", "day2/video.mp4", "day2/track.gpx",
+                "day2/track.nmea", "truth/signs_day1.geojson", "truth/signs_day2.geojson", "truth/changes.geojson",
+                "truth/poses_day1.csv", "truth/poses_day2.csv", "world.json"]:
+        assert (w / rel).is_file(), rel
+    world = json.loads((w / "world.json").read_text())
+    assert world["seed"] == 3 and set(world["cameras"]) == {"day1", "day2"}
+    assert world["cameras"]["day1"]["fx"] != world["cameras"]["day2"]["fx"]  # intrinsics differ by day
+    rows = _poses(w, 1)
+    assert list(rows[0]) == ["time", "lat", "lon", "height", "qw", "qx", "qy", "qz"]
+    assert len(rows) == world["cameras"]["day1"]["frames"]
+    q = np.array([[float(r[k]) for k in ("qw", "qx", "qy", "qz")] for r in rows])
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-6)
+    signs = json.loads((w / "truth" / "signs_day1.geojson").read_text())["features"]
+    assert len(signs) >= 4 and all(f["properties"]["sign_class"].count("--") >= 2 for f in signs)
+    changes = json.loads((w / "truth" / "changes.geojson").read_text())["features"]
+    for f in changes:
+        p = f["properties"]
+        assert p["change_type"] in ("added", "removed", "replaced", "moved")
+        if p["change_type"] == "replaced":
+            assert p["old_class"] != p["sign_class"]
+        if p["change_type"] == "moved":
+            g = f["geometry"]["coordinates"]
+            assert distance_m(p["from_lon"], p["from_lat"], g[0], g[1]) > world["change_radius_m"]
+
+
+@pytest.mark.parametrize("track", ["track.gpx", "track.nmea"])
+def test_synth_drive_ingests_with_true_times_and_gps_within_noise(tiny_world, tmp_path, track):
+    store = Store.create(tmp_path / "m.gpkg")
+    r = ingest.run(store, tiny_world / "day1" / "video.mp4", "day1", "car-1", gps=tiny_world / "day1" / track)
+    assert r["start_time_from"] == "container creation time"
+    truth = _poses(tiny_world, 1)
+    frames = store.read("frames")
+    assert r["frames"] == len(frames) == len(truth) and r["dropped"] == 0
+    assert list(frames["time"]) == [row["time"] for row in truth]  # the same frame, the same time
+    err = distance_m(frames.geometry.x.to_numpy(), frames.geometry.y.to_numpy(),
+                     np.array([float(t["lon"]) for t in truth]), np.array([float(t["lat"]) for t in truth]))
+    gps = json.loads((tiny_world / "world.json").read_text())["gps"]
+    limit = gps["noise_m"] + gps["bias_m"]
+    assert np.median(err) < limit and np.percentile(err, 95) < 2.5 * limit, (np.median(err), err.max())
+    imgs = sorted((tmp_path / "m_frames" / "day1").iterdir())
+    assert len(imgs) == len(frames) and frames["image"].iloc[0] == "m_frames/day1/000000.jpg"
+    d = store.read("drives")
+    assert d["vehicle"].tolist() == ["car-1"] and d["width"].tolist() == [320]
+    store.close()
+
+
+def test_same_drive_twice_is_refused_unless_replaced(tiny_world, tmp_path):
+    store = Store.create(tmp_path / "m.gpkg")
+    args = (tiny_world / "day2" / "video.mp4", "d2", "car-2")
+    ingest.run(store, *args, gps=tiny_world / "day2" / "track.gpx", fps=5)
+    with pytest.raises(StoreExists, match="already in m.gpkg; pass --replace"):
+        ingest.run(store, *args, gps=tiny_world / "day2" / "track.gpx")
+    n5 = store.count("frames")
+    ingest.run(store, *args, gps=tiny_world / "day2" / "track.gpx", fps=10, replace=True)
+    assert store.count("frames") == 2 * n5 or abs(store.count("frames") - 2 * n5) <= 1
+    assert store.count("drives") == 1 and store.head() == 2
+    assert len(list((tmp_path / "m_frames" / "d2").iterdir())) == store.count("frames")
+    assert not [p for p in (tmp_path / "m_frames").iterdir() if p.name.startswith(".")]
+    store.close()
+
+
+def test_track_covering_part_or_none_of_the_video(tiny_world, tmp_path):
+    store = Store.create(tmp_path / "m.gpkg")
+    video = tiny_world / "day1" / "video.mp4"
+    n = len(_poses(tiny_world, 1))
+    with pytest.raises(BadInput, match="covers none of the .* frames.*--gps-offset"):
+        ingest.run(store, video, "d", "v", gps=tiny_world / "day1" / "track.gpx", gps_offset=3600)
+    assert store.head() == 0 and not (tmp_path / "m_frames" / "d").exists()
+    r = ingest.run(store, video, "d", "v", gps=tiny_world / "day1" / "track.gpx", gps_offset=n / 20)
+    assert 0 < r["frames"] < n and r["dropped"] == n - r["frames"]
+    assert any("dropped" in w for w in r["warnings"])
+    store.close()
+
+
+def test_cli_bad_inputs_say_what_to_do(tiny_world, tmp_path, run_cli):
+    s = tmp_path / "m.gpkg"
+    run_cli("init", s)
+    (tmp_path / "broken.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + os.urandom(2000))
+    r = run_cli("ingest", s, tmp_path / "broken.mp4", "--gps", tiny_world / "day1" / "track.gpx", "--drive", "a",
+                "--vehicle", "v", "--start-time", "2026-05-04T08:00:00Z", "-q")
+    assert r.exit_code == 8 and "broken.mp4: OpenCV cannot open this video" in r.output
+    r = run_cli("ingest", s, tiny_world / "day1" / "video.mp4", "--gps", DATA / "phone_export.csv", "--drive", "a",
+                "--vehicle", "v", "-q")
+    assert r.exit_code == 8 and "covers none of the" in r.output
+    (tmp_path / "notes.txt").write_text("just some notes\n")
+    r = run_cli("ingest", s, tiny_world / "day1" / "video.mp4", "--gps", tmp_path / "notes.txt", "--drive", "a",
+                "--vehicle", "v", "-q")
+    assert r.exit_code == 8 and "unknown GPS track format" in r.output
+    r = run_cli("ingest", s, tiny_world / "day1" / "video.mp4", "--drive", "a", "--vehicle", "v", "-q")
+    assert r.exit_code == 8 and "carries no GPS of its own; pass --gps" in r.output
+    r = run_cli("ingest", s, tiny_world / "day1" / "video.mp4", "--gps", tiny_world / "day1" / "track.gpx",
+                "--drive", "../evil", "--vehicle", "v", "-q")
+    assert r.exit_code == 8 and "drive name" in r.output
+    r = run_cli("ingest", s, tiny_world / "world.json", "--drive", "a", "--vehicle", "v", "-q")
+    assert r.exit_code == 8 and "unknown source format" in r.output
+    with Store.open(s) as st:
+        assert st.head() == 0
+    assert not (tmp_path / "m_frames").exists() or not any((tmp_path / "m_frames").iterdir())
+
+
+def test_truncated_video_ingests_what_it_has(tiny_world, tmp_path):
+    data = (tiny_world / "day1" / "video.mp4").read_bytes()
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(data[: len(data) // 2])
+    store = Store.create(tmp_path / "m.gpkg")
+    try:
+        r = ingest.run(store, cut, "cut", "v", gps=tiny_world / "day1" / "track.gpx", start_time="2026-05-04T08:00:00Z")
+    except BadInput as e:  # a container cut before its index cannot be opened at all
+        assert "cut.mp4" in str(e)
+        assert store.head() == 0
+    else:
+        assert r["frames"] > 0
+    store.close()
+
+
+def test_gopro_video_with_embedded_gps(tmp_path):
+    need_realdata()
+    store = Store.create(tmp_path / "m.gpkg")
+    r = ingest.run(store, REALDATA / "gopro_gpmf" / "max-heromode.mp4", "gopro", "cam", fps=10)
+    assert r["start_time_from"] == "embedded GPS time (GoPro GPSU)" and r["gps_source"].startswith("gpmf:")
+    assert r["source_fps"] == pytest.approx(29.97, abs=0.01)
+    assert 100 <= r["frames"] <= 106
+    f = store.read("frames")
+    assert f.geometry.y.between(33.12, 33.13).all()
+    assert (np.diff(f["frame_index"]) == 1).all()
+    store.close()
+
+
+def test_image_folders_with_exif_gps(tmp_path):
+    need_realdata()
+    store = Store.create(tmp_path / "m.gpkg")
+    lund = REALDATA / "opensfm_lund" / "images"
+    with pytest.raises(BadInput, match="no UTC capture time in EXIF; pass --start-time"):
+        ingest.run(store, lund, "lund", "phone")
+    r = ingest.run(store, lund, "lund", "phone", start_time="2020-01-01T10:00:00Z", fps=1)
+    assert r["frames"] == 29 and r["gps_source"] == "exif:images"
+    sony = tmp_path / "sony"
+    sony.mkdir()
+    for n in ("DSC00001.JPG", "DSC00497.JPG"):
+        shutil.copy(REALDATA / "mapillary_tools_samples" / n, sony / n)
+    r = ingest.run(store, sony, "sony", "action-cam")
+    assert r["frames"] == 2 and r["start_time"] == "2018-06-08T20:24:11.000Z" and r["start_time_from"] == "EXIF GPS time"
+    store.close()
+
+
+def test_sigkill_mid_ingest_leaves_previous_version(tiny_world, tmp_path):
+    s = tmp_path / "m.gpkg"
+    Store.create(s).close()
+    p = subprocess.Popen([mapstore_exe(), "ingest", str(s), str(tiny_world / "day1" / "video.mp4"), "--gps",
+                          str(tiny_world / "day1" / "track.gpx"), "--drive", "d1", "--vehicle", "v", "-q"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while not any((tmp_path / "m_frames").glob(".d1.ingest-*/*.jpg")):
+        assert p.poll() is None and time.time() < deadline, p.stderr.read() if p.poll() is not None else "timeout"
+        time.sleep(0.01)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    with Store.open(s, write=True) as st:
+        assert st.head() == 0 and st.count("frames") == 0
+    assert not (tmp_path / "m_frames" / "d1").exists()
