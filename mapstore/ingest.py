@@ -15,6 +15,7 @@ import re
 import shutil
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 from shapely.geometry import Point
@@ -45,15 +46,13 @@ def video_start_time(path, track_hint=None):
     if track_hint is not None and getattr(track_hint, "video_start", None) is not None:
         return track_hint.video_start, "embedded GPS time (GoPro GPSU)"
     try:
-        import av
-
         with av.open(str(path)) as c:
             ct = c.metadata.get("creation_time")
         if ct:
             t = dt.datetime.fromisoformat(ct.replace("Z", "+00:00"))
             if t.year > 1971:
                 return (t if t.tzinfo else t.replace(tzinfo=dt.timezone.utc)), "container creation time"
-    except Exception as e:  # a container PyAV cannot read: fall through to the file name
+    except (av.error.FFmpegError, ValueError, OSError) as e:  # unreadable container: try the file name
         log.debug("no creation time from %s: %s", path, e)
     m = _NAME_TIME.search(Path(path).stem)
     if m:

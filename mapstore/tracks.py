@@ -399,10 +399,8 @@ def read_exif(path):
 
 def read_gpmf(path):
     """GPS embedded in a GoPro video (GPMF GPS5 samples, timed by GPSU), or None if it has none."""
-    try:
-        from py_gpmf_parser import gopro_telemetry_extractor as gte
-    except ImportError:  # pragma: no cover - a dependency
-        return None
+    from py_gpmf_parser import gopro_telemetry_extractor as gte
+
     pg = gte.pgfp
     try:
         handle = pg.OpenMP4Source(str(path), pg.MOV_GPMF_TRAK_TYPE, pg.MOV_GPMF_TRAK_SUBTYPE, 0)
