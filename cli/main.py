@@ -42,12 +42,17 @@ def cli(verbose, quiet):
 
 
 def _register():
-    from . import demo_cmd, ingest_cmd, store_cmds, synth_cmd
+    from . import demo_cmd, ingest_cmd, perception_cmd, reconstruct_cmd, store_cmds, synth_cmd
 
     for cmd in store_cmds.COMMANDS:
         cli.add_command(cmd)
     cli.add_command(synth_cmd.synth)
     cli.add_command(ingest_cmd.ingest)
+    cli.add_command(reconstruct_cmd.reconstruct)
+    cli.add_command(reconstruct_cmd.export_colmap)
+    cli.add_command(perception_cmd.train)
+    cli.add_command(perception_cmd.eval_)
+    cli.add_command(perception_cmd.detect)
     cli.add_command(demo_cmd.demo)
 
 

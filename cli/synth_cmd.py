@@ -17,12 +17,14 @@ from .progress import progress_bar
 @click.option("--width", default=1280, show_default=True, type=int)
 @click.option("--height", default=720, show_default=True, type=int)
 @click.option("--fps", default=10, show_default=True, type=int, help="Video frame rate.")
+@click.option("--labels-every", default=5, show_default=True, type=int,
+              help="Write every N-th frame's semantic class map to truth/labels_dayN/ (0: none).")
 @click.option("--overwrite", is_flag=True, help="Write into a non-empty folder.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
-def synth(outdir, seed, length_m, days, width, height, fps, overwrite, quiet):
+def synth(outdir, seed, length_m, days, width, height, fps, labels_every, overwrite, quiet):
     """Write a synthetic world to OUTDIR: day videos, GPX/NMEA tracks and the truth."""
     with progress_bar(quiet) as cb:
         world = synth_world(outdir, seed=seed, length_m=length_m, days=days, width=width, height=height,
-                            fps=fps, progress=cb, overwrite=overwrite)
+                            fps=fps, progress=cb, overwrite=overwrite, labels_every=labels_every)
     frames = ", ".join(f"{k}: {v['frames']} frames" for k, v in world["cameras"].items())
     click.echo(f"wrote {outdir}: route {world['route_length_m']:.0f} m, {frames}")

@@ -25,6 +25,8 @@ def diff(store, since, layer=None, until=None):
 def _clean(v):
     if isinstance(v, float) and math.isnan(v):
         return None
+    if isinstance(v, (bytes, bytearray, memoryview)):
+        return {"bytes": len(v)}  # model blobs: their size, not their contents
     return v
 
 

@@ -8,13 +8,13 @@ observe, detect-changes, promote, evaluate) plug in here.
 import shutil
 from pathlib import Path
 
-from . import ingest
+from . import ingest, reconstruct
 from .diff import diff, dumps, to_geojson, to_text
 from .errors import BadInput, StoreExists
 from .export import export
 from .store import Store
 
-NOT_YET = ["reconstruct", "detect", "build-map", "train localizer", "observe", "detect-changes", "promote", "evaluate"]
+NOT_YET = ["detect", "build-map", "train localizer", "observe", "detect-changes", "promote", "evaluate"]
 
 
 def _ingest(store, world, day, progress):
@@ -23,8 +23,11 @@ def _ingest(store, world, day, progress):
     return ingest.run(store, d / "video.mp4", f"day{day}", f"vehicle-{day}", gps=track, progress=progress)
 
 
-def run_demo(outdir, world, overwrite=False, progress=None, say=None):
-    """Run every stage that exists on ``world`` into ``outdir``; returns a dict of what was made."""
+def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstructing=True, evaluate=True):
+    """Run every stage that exists on ``world`` into ``outdir``; returns a dict of what was made.
+
+    ``evaluate`` compares with the world's truth (synthetic worlds only), after the stages ran.
+    """
     outdir, world = Path(outdir), Path(world)
     say = say or (lambda msg: None)
     if not (world / "world.json").exists():
@@ -44,6 +47,17 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None):
             r = _ingest(store, world, day, progress)
             say(f"ingest day{day}: {r['frames']} frames, start {r['start_time']} ({r['start_time_from']}), "
                 f"GPS {r['gps_source']}")
+        if reconstructing:
+            r = reconstruct.run(store, ["day1"], truth=world if evaluate else None, progress=progress)
+            g = r["georegistration"]
+            say(f"reconstruct day1: {r['frames_registered']}/{r['frames_total']} reference frames, "
+                f"{r['points']} points, {r['mean_reprojection_error_px']:.2f} px, focal "
+                f"{r['focal']['day1'].get('refined_focal_px', 0):.0f} px ({r['focal']['day1']['method']}), "
+                f"geo-registration median {g['residual_median_m']:.2f} m")
+            if evaluate and r.get("truth", {}).get("matched"):
+                say(f"evaluate: camera position error median {r['truth']['position_error_median_m']:.2f} m, "
+                    f"90th percentile {r['truth']['position_error_p90_m']:.2f} m")
+            out["reconstruct"] = r
         since, until, diffs = diff(store, 0)
         (outdir / "diff_since_0.txt").write_text(to_text(since, until, diffs, limit=5) + "\n")
         (outdir / "diff_since_0.geojson").write_text(dumps(to_geojson(since, until, diffs)))

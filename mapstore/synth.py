@@ -38,6 +38,10 @@ SIGN_OFFSET = 4.3
 FACADE_OFFSET = 9.5
 CHANGE_RADIUS = 20.0  # the paper's R; a moved sign moves further than this
 
+# semantic classes of the rendered label maps (and of the segmenter)
+SEG_CLASSES = ["other", "road", "sky", "building", "vegetation", "pole", "traffic-sign", "vehicle"]
+_KIND_CLASS = {"facade": 3, "fence": 0, "tree": 4, "pole": 5, "sign": 6, "signback": 0, "vehicle": 7}
+
 
 # --- the street network ------------------------------------------------------------
 
@@ -179,7 +183,7 @@ def solid_texture(color, w=8, h=64):
 
 
 def ground_texture(rng, xy, bounds, ppm):
-    """Top-down orthophoto of the ground: asphalt roads with markings, pavements, grass."""
+    """Top-down orthophoto of the ground (asphalt roads with markings, pavements, grass) and its labels."""
     x0, y0, x1, y1 = bounds
     w, h = int((x1 - x0) * ppm), int((y1 - y0) * ppm)
 
@@ -221,7 +225,10 @@ def ground_texture(rng, xy, bounds, ppm):
             ax = (int(rng.uniform(0.2, 0.8) * ppm), int(rng.uniform(0.1, 0.5) * ppm))
             shade = float(rng.uniform(30, 110))
             cv2.ellipse(img, tuple(int(v) for v in p), ax, float(rng.uniform(0, 180)), 0, 360, (shade,) * 3, -1)
-    return np.clip(img, 0, 255).astype(np.uint8)
+    labels = np.full((h, w), SEG_CLASSES.index("vegetation"), np.uint8)
+    labels[pave > 0] = SEG_CLASSES.index("other")
+    labels[road > 0] = SEG_CLASSES.index("road")
+    return np.clip(img, 0, 255).astype(np.uint8), labels
 
 
 # --- scene objects ---------------------------------------------------------------------
@@ -255,6 +262,7 @@ class Scene:
     pyramids: list = field(default_factory=list)
     quads: list = field(default_factory=list)
     ground: np.ndarray | None = None
+    ground_labels: np.ndarray | None = None
     ground_bounds: tuple = (0, 0, 0, 0)
     ground_ppm: float = 10.0
 
@@ -320,6 +328,37 @@ def build_static_scene(rng, xy, s):
                 continue
             scene.quads += pole_quads(c, 5.5, 0.12, pole_tex)
     return scene
+
+
+def car_texture(rng):
+    """A car's side: body colour, a window band and two dark wheels."""
+    w, h = 96, 36
+    body = np.array(rng.choice([(30, 30, 160), (160, 160, 160), (40, 40, 40), (180, 120, 40), (220, 220, 220)]), np.uint8)
+    img = np.zeros((h, w, 3), np.uint8)
+    img[:] = body
+    img[4:16, 14:82] = (70, 60, 50)
+    cv2.line(img, (48, 4), (48, 16), tuple(int(c) for c in body), 2)
+    for x in (22, 74):
+        cv2.circle(img, (x, 32), 8, (20, 20, 20), -1)
+    img = np.clip(img.astype(np.float32) + rng.normal(0, 6, img.shape), 0, 255).astype(np.uint8)
+    return np.dstack([img, np.full((h, w), 255, np.uint8)])
+
+
+def car_quads(scene, rng, c, d):
+    """A parked car: a 4.2 x 1.8 x 1.5 m box along direction d centred at ground point c."""
+    d = d / np.linalg.norm(d)
+    n = np.array([d[1], -d[0]])
+    L, W, H = 4.2, 1.8, 1.5
+    side = scene.add_texture(car_texture(rng))
+    roof = scene.add_texture(solid_texture((90, 90, 90), 16, 16))
+    a, b = c - d * L / 2, c + d * L / 2
+    quads = [vertical_quad(a + n * W / 2, b + n * W / 2, 0.0, H, side, "vehicle"),
+             vertical_quad(b - n * W / 2, a - n * W / 2, 0.0, H, side, "vehicle"),
+             vertical_quad(b + n * W / 2, b - n * W / 2, 0.0, H, roof, "vehicle"),
+             vertical_quad(a - n * W / 2, a + n * W / 2, 0.0, H, roof, "vehicle")]
+    p0 = np.array([*(a + n * W / 2), H])
+    quads.append(Quad(p0, np.array([*(d * L), 0.0]), np.array([*(-n * W), 0.0]), roof, "vehicle"))
+    return quads
 
 
 def _strip(scene, seg, z0, z1, tex, kind, flip):
@@ -402,10 +441,12 @@ class Renderer:
         uu, vv = np.meshgrid(np.arange(width), np.arange(height))
         self._pix = np.stack([uu, vv, np.ones_like(uu)], -1).reshape(-1, 3).astype(np.float64)
 
-    def render(self, R, C, sky_top=(235, 200, 160), sky_bottom=(250, 235, 215), extra=()):
+    def render(self, R, C, sky_top=(235, 200, 160), sky_bottom=(250, 235, 215), extra=(), labels=False):
+        """The image (float32 BGR) seen from pose (R, C); with ``labels`` also its class map (uint8)."""
         img = np.empty((self.h, self.w, 3), np.float32)
         v = np.linspace(0, 1, self.h)[:, None, None]
         img[:] = np.array(sky_top) * (1 - v) + np.array(sky_bottom) * v
+        self._lab = np.full((self.h, self.w), SEG_CLASSES.index("sky"), np.uint8) if labels else None
         self._ground(img, R, C)
         quads = list(self.scene.quads) + list(extra)
         centres = np.array([q.centre for q in quads])
@@ -417,7 +458,7 @@ class Renderer:
         for i in np.argsort(-d):
             if keep[i]:
                 self._quad(img, quads[i], R, C)
-        return img
+        return (img, self._lab) if labels else img
 
     def _ground(self, img, R, C):
         x0, y0, x1, y1 = self.scene.ground_bounds
@@ -443,6 +484,10 @@ class Renderer:
         far = dist > 25
         out = np.where(far[..., None], half, warped).astype(np.float32)
         img[mask] = out[mask]
+        if self._lab is not None and self.scene.ground_labels is not None:
+            lab = cv2.warpPerspective(self.scene.ground_labels, H, (self.w, self.h), flags=cv2.INTER_NEAREST,
+                                      borderMode=cv2.BORDER_CONSTANT, borderValue=SEG_CLASSES.index("vegetation"))
+            self._lab[mask] = lab[mask]
 
     def _quad(self, img, q, R, C, near=0.3):
         P = np.array([q.p0, q.p0 + q.ea, q.p0 + q.ea + q.eb, q.p0 + q.eb])
@@ -486,6 +531,8 @@ class Renderer:
         roi = img[y0:y1, x0:x1]
         roi *= (1 - a[..., None])
         roi += warped[..., :3].astype(np.float32) * a[..., None]
+        if self._lab is not None:
+            self._lab[y0:y1, x0:x1][a > 0.5] = _KIND_CLASS.get(q.kind, 0)
 
 
 def _clip_near(Xc, near):
@@ -615,7 +662,8 @@ def make_changes(rng, signs, xy, s):
                             from_e=c["e"], from_n=c["n"]))
         c.update(e=float(pos[0]), n=float(pos[1]), k=int(k), facing=(float(-t[k][0]), float(-t[k][1])))
     for _ in range(2):
-        k, pos = free_spot(12, exclude_xy=[(ch["e"], ch["n"]) for ch in changes])
+        spots = [(ch["e"], ch["n"]) for ch in changes] + [(ch["from_e"], ch["from_n"]) for ch in changes if "from_e" in ch]
+        k, pos = free_spot(12, exclude_xy=spots)
         if k is None:
             continue
         cls = str(rng.choice(SIGN_CLASSES))
@@ -796,10 +844,12 @@ def _open_video(path, width, height, fps, start):
 
 
 def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10, progress=None,
-          overwrite=False):
+          overwrite=False, labels_every=5):
     """Write a synthetic world to ``outdir`` (layout in the module docstring). Returns world.json's dict.
 
-    ``progress(step, done, total)`` is called as frames are rendered.
+    ``progress(step, done, total)`` is called as frames are rendered. Every
+    ``labels_every``-th frame's class map (``SEG_CLASSES``, quarter resolution,
+    PNG) goes to ``truth/labels_dayN/`` (0: none).
     """
     import av
 
@@ -820,7 +870,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     pad = 40.0
     bounds = (xy[:, 0].min() - pad, xy[:, 1].min() - pad, xy[:, 0].max() + pad, xy[:, 1].max() + pad)
     scene.ground_ppm = 20.0
-    scene.ground = ground_texture(rng, xy, bounds, scene.ground_ppm)
+    scene.ground, scene.ground_labels = ground_texture(rng, xy, bounds, scene.ground_ppm)
     scene.ground_bounds = bounds
     n_signs = max(6, int(s[-1] / 18))
     signs_by_day = {1: place_signs(rng, xy, s, n_signs)}
@@ -833,7 +883,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     back_tex = scene.add_texture(solid_texture((140, 140, 140), 16, 16))
     pole_tex = scene.add_texture(solid_texture((150, 150, 150)))
     (outdir / "truth").mkdir(parents=True, exist_ok=True)
-    world = dict(seed=seed, length_m=length_m, route_length_m=float(s[-1]), days=days, fps=fps,
+    world = dict(seed=seed, length_m=length_m, seg_classes=SEG_CLASSES, labels_every=labels_every, route_length_m=float(s[-1]), days=days, fps=fps,
                  width=width, height=height, origin=frame.as_dict(),
                  quaternion_convention="camera-to-local-ENU; camera x right, y down, z forward",
                  gps=dict(rate_hz=1, noise_m=1.5, bias_m=1.5, vertical_noise_m=2.0),
@@ -868,8 +918,16 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
         poses_rows = []
         noise_rng = np.random.default_rng(seed * 100 + cfg.day)
         try:
+            lab_dir = outdir / "truth" / f"labels_day{cfg.day}"
+            if labels_every:
+                lab_dir.mkdir(parents=True, exist_ok=True)
             for i, (t, Ci, Ri) in enumerate(zip(times, C, Rs)):
-                img = renderer.render(Ri, Ci, extra=extra)
+                want = bool(labels_every) and i % labels_every == 0
+                img = renderer.render(Ri, Ci, extra=extra, labels=want)
+                if want:
+                    img, lab = img
+                    small = cv2.resize(lab, (width // 4, height // 4), interpolation=cv2.INTER_NEAREST)
+                    cv2.imwrite(str(lab_dir / f"{i:06d}.png"), small)
                 img = img * cfg.brightness * np.array(cfg.tint) + noise_rng.normal(0, 2.5, img.shape)
                 frame_img = np.clip(img, 0, 255).astype(np.uint8)
                 for p in stream.encode(av.VideoFrame.from_ndarray(frame_img, format="bgr24")):

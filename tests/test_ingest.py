@@ -62,6 +62,16 @@ def test_synth_layout_and_truth(tiny_world):
         if p["change_type"] == "moved":
             g = f["geometry"]["coordinates"]
             assert distance_m(p["from_lon"], p["from_lat"], g[0], g[1]) > world["change_radius_m"]
+    # an added or moved-to sign stands clear of every other change, so each event has one reading
+    spots = [(f["geometry"]["coordinates"][:2], f["properties"]) for f in changes]
+    spots += [((f["properties"]["from_lon"], f["properties"]["from_lat"]), f["properties"]) for f in changes
+              if "from_lon" in f["properties"]]
+    for (a, pa) in spots:
+        if pa["change_type"] != "added":
+            continue
+        for (b, pb) in spots:
+            if pb is not pa:
+                assert distance_m(a[0], a[1], b[0], b[1]) > world["change_radius_m"]
 
 
 @pytest.mark.parametrize("track", ["track.gpx", "track.nmea"])

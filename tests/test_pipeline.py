@@ -13,7 +13,9 @@ from conftest import REPO
 
 
 def test_demo_on_sample_world(tmp_path):
-    out = run_demo(tmp_path / "demo", REPO / "sample_data" / "world")
+    # the reconstruction of the sample world is measured by bench/reconstruct.py and `make demo`;
+    # here the pipeline's plumbing on the real sample data
+    out = run_demo(tmp_path / "demo", REPO / "sample_data" / "world", reconstructing=False)
     assert [c for _, c in out["versions"]] == ["init", "ingest", "ingest"]
     with Store.open(out["store"]) as s:
         drives = s.read("drives")
@@ -23,7 +25,7 @@ def test_demo_on_sample_world(tmp_path):
     assert len(geo["features"]) == s_count(out)
     assert (tmp_path / "demo" / "world.png").stat().st_size > 10_000
     with pytest.raises(Exception, match="not empty; pass --overwrite"):
-        run_demo(tmp_path / "demo", REPO / "sample_data" / "world")
+        run_demo(tmp_path / "demo", REPO / "sample_data" / "world", reconstructing=False)
 
 
 def s_count(out):

@@ -1,0 +1,63 @@
+"""mapstore reconstruct and export-colmap: the geometric layer."""
+
+from pathlib import Path
+
+import click
+
+from mapstore import reconstruct as rec_mod
+from mapstore.store import Store
+
+from .options import store_arg
+from .progress import progress_bar
+
+
+@click.command()
+@store_arg
+@click.option("--drive", "drives", multiple=True, required=True, help="Drive(s) to reconstruct into one model.")
+@click.option("--matching", type=click.Choice(rec_mod.MATCHING), default="sequential", show_default=True,
+              help="Image pairs to match: video order, GPS neighbours (spatial, custom), all pairs, or a vocabulary tree.")
+@click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True, help="COLMAP camera model.")
+@click.option("--focal-px", type=float, default=None, help="Focal length hint in pixels (else EXIF, else estimated).")
+@click.option("--max-features", type=int, default=4096, show_default=True, help="SIFT features per image.")
+@click.option("--refine-distortion", is_flag=True, help="Refine lens distortion (calibrated-looking cameras only).")
+@click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental", show_default=True)
+@click.option("--min-baseline-m", type=float, default=1.0, show_default=True,
+              help="Keep reference frames at least this far apart (0: every frame).")
+@click.option("--truth", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="A synthetic world's folder: report the camera position error against its true poses.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+def reconstruct(store, drives, matching, camera_model, focal_px, max_features, refine_distortion, mapper,
+                min_baseline_m, truth, quiet):
+    """Reconstruct drives with COLMAP, geo-register to WGS84, write the geometric layer."""
+    with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
+        r = rec_mod.run(s, list(drives), matching=matching, camera_model=camera_model, focal_px=focal_px,
+                        max_features=max_features, refine_distortion=refine_distortion, mapper=mapper, truth=truth,
+                        progress=cb, min_baseline_m=min_baseline_m)
+        v = s.head()
+    for w in r["warnings"]:
+        click.echo(f"Warning: {w}", err=True)
+    g = r["georegistration"]
+    click.echo(f"registered {r['frames_registered']}/{r['frames_total']} reference frames (of {r['frames_ingested']} "
+               f"ingested), {r['points']} points, "
+               f"mean reprojection error {r['mean_reprojection_error_px']:.2f} px")
+    for d, h in r["focal"].items():
+        click.echo(f"focal of {d}: {h.get('refined_focal_px', h['focal_px']):.1f} px (start {h['focal_px']:.1f} px "
+                   f"from the {h['method']})")
+    click.echo(f"geo-registration residual: median {g['residual_median_m']:.2f} m, 90th percentile "
+               f"{g['residual_p90_m']:.2f} m ({g['inliers']} inliers)")
+    if "truth" in r and r["truth"].get("matched"):
+        t = r["truth"]
+        click.echo(f"camera position error against truth: median {t['position_error_median_m']:.2f} m, "
+                   f"90th percentile {t['position_error_p90_m']:.2f} m ({t['matched']} cameras)")
+    click.echo(f"version {v}")
+
+
+@click.command("export-colmap")
+@store_arg
+@click.argument("outdir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--format", "fmt", type=click.Choice(["text", "binary"]), default="text", show_default=True)
+def export_colmap(store, outdir, fmt):
+    """Write the store's COLMAP model (local ENU frame) to OUTDIR as a COLMAP model."""
+    with Store.open(store) as s:
+        n_img, n_pts = rec_mod.export_colmap(s, outdir, fmt)
+    click.echo(f"wrote a COLMAP {fmt} model with {n_img} images and {n_pts} points to {outdir}")

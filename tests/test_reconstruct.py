@@ -1,0 +1,147 @@
+"""The geometric layer: a real pycolmap reconstruction of a synthetic drive, geo-registered."""
+
+import json
+import sqlite3
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from mapstore import ingest, reconstruct
+from mapstore.errors import BadInput, StageFailed
+from mapstore.store import Store
+from mapstore.synth import synth
+
+from conftest import REALDATA, need_realdata
+
+
+@pytest.fixture(scope="module")
+def small_world(tmp_path_factory):
+    out = tmp_path_factory.mktemp("w640") / "w"
+    synth(out, seed=5, length_m=160, days=2, width=640, height=360, fps=10, labels_every=0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def reconstructed(small_world, tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    s = Store.create(d / "m.gpkg")
+    ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx")
+    report = reconstruct.run(s, ["day1"], truth=small_world)
+    s.close()
+    return d / "m.gpkg", report
+
+
+def test_reconstruction_registers_and_georegisters(reconstructed, small_world):
+    path, r = reconstructed
+    assert r["frames_registered"] >= 0.95 * r["frames_total"]
+    assert r["mean_reprojection_error_px"] < 1.0
+    true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
+    f = r["focal"]["day1"]
+    assert f["method"].startswith("field-of-view sweep")
+    assert abs(f["refined_focal_px"] - true_f) / true_f < 0.03, (f, true_f)
+    g = r["georegistration"]
+    assert g["residual_median_m"] < 3.0 and g["residual_p90_m"] < 5.0
+    assert r["truth"]["matched"] == r["frames_registered"]
+    assert r["truth"]["position_error_median_m"] < 3.0  # 1.5 m GPS noise plus a 1.5 m slow bias
+
+
+def test_geometric_layer_in_the_store(reconstructed):
+    path, r = reconstructed
+    with Store.open(path) as s:
+        assert [v["command"] for v in s.versions()] == ["init", "ingest", "reconstruct"]
+        cams = s.read("geometric_cameras")
+        pts = s.read("geometric_points")
+        assert len(cams) == r["frames_registered"] and len(pts) == r["points"]
+        assert cams["frame_time"].str.endswith("Z").all() and (cams["drive"] == "day1").all()
+        assert cams.geometry.has_z.all() and pts.geometry.has_z.all()
+        # the points lie around the cameras (a street, not a junk model)
+        assert (pts.geometry.y.between(cams.geometry.y.min() - 0.001, cams.geometry.y.max() + 0.001)).mean() > 0.9
+        refs = s.read("reference_features")
+        assert len(refs) == len(cams)
+        kp = reconstruct.npy_load(refs["keypoints"].iloc[0])
+        desc = reconstruct.npy_load(refs["descriptors"].iloc[0])
+        ids = reconstruct.npy_load(refs["point3d_ids"].iloc[0])
+        assert kp.shape[1] == 2 and desc.shape == (len(kp), 128) and desc.dtype == np.uint8 and len(ids) == len(kp)
+        assert set(ids) <= set(pts["feature_id"])
+        model = s.read("geometric_models")
+        assert len(model) == 1 and json.loads(model["drives"].iloc[0]) == ["day1"]
+    con = sqlite3.connect(path)
+    assert con.execute("SELECT count(*) FROM rtree_geometric_points_geom").fetchone()[0] == len(pts)
+
+
+def test_export_colmap_model(reconstructed, tmp_path, run_cli):
+    path, r = reconstructed
+    res = run_cli("export-colmap", path, tmp_path / "txt")
+    assert res.exit_code == 0, res.output
+    assert {"cameras.txt", "images.txt", "points3D.txt"} <= {p.name for p in (tmp_path / "txt").iterdir()}
+    back = pycolmap.Reconstruction(str(tmp_path / "txt"))
+    assert back.num_reg_images() == r["frames_registered"] and back.num_points3D() == r["points"]
+    # the exported model is in the local ENU frame: cameras a metre or two above the ground plane of the GPS
+    with Store.open(path) as s:
+        cams = s.read("geometric_cameras")
+    c = np.array([im.projection_center() for im in back.images.values()])
+    assert np.allclose(np.sort(c[:, 0]), np.sort(cams["local_x"].to_numpy()), atol=1e-6)
+
+
+def test_spatial_matching_with_a_focal_hint(small_world, tmp_path):
+    s = Store.create(tmp_path / "m.gpkg")
+    ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.nmea", fps=5)
+    true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
+    r = reconstruct.run(s, ["day1"], matching="spatial", focal_px=true_f * 1.05)
+    assert r["focal"]["day1"]["method"] == "hint (--focal-px)"
+    assert r["frames_registered"] >= 0.9 * r["frames_total"]
+    assert abs(r["focal"]["day1"]["refined_focal_px"] - true_f) / true_f < 0.03
+    s.close()
+
+
+def test_bad_inputs(small_world, tmp_path, run_cli):
+    p = tmp_path / "m.gpkg"
+    run_cli("init", p)
+    r = run_cli("reconstruct", p, "--drive", "nope", "-q")
+    assert r.exit_code == 8 and "no drive nope in m.gpkg (drives: none); ingest it first" in r.output
+    with Store.open(p, write=True) as s:
+        ingest.run(s, small_world / "day1" / "video.mp4", "short", "v1", gps=small_world / "day1" / "track.gpx", fps=0.25)
+    r = run_cli("reconstruct", p, "--drive", "short", "-q")
+    assert r.exit_code == 9 and "too few to reconstruct" in r.output
+    r = run_cli("reconstruct", p, "--drive", "short", "--matching", "vocabtree", "-q")
+    assert r.exit_code in (8, 9)
+    with Store.open(p) as s:
+        assert s.head() == 1 and s.count("geometric_cameras") == 0
+
+
+def test_frames_that_do_not_overlap(tmp_path):
+    import cv2
+
+    folder = tmp_path / "noise"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(12):
+        cv2.imwrite(str(folder / f"{i:03d}.jpg"), (rng.random((240, 320, 3)) * 255).astype(np.uint8))
+    track = tmp_path / "t.csv"
+    track.write_text("time,lat,lon\n" + "".join(f"2024-05-01T08:00:{i:02d}Z,52.5,{13.4 + i * 1e-4}\n" for i in range(20)))
+    s = Store.create(tmp_path / "m.gpkg")
+    ingest.run(s, folder, "noise", "v", gps=track, start_time="2024-05-01T08:00:00Z", fps=1)
+    with pytest.raises(StageFailed, match="too little texture or overlap|do not overlap"):
+        reconstruct.run(s, ["noise"])
+    assert s.head() == 1
+    s.close()
+
+
+def test_two_drives_with_different_cameras_into_one_model(small_world, tmp_path):
+    s = Store.create(tmp_path / "m.gpkg")
+    for day in (1, 2):
+        ingest.run(s, small_world / f"day{day}" / "video.mp4", f"day{day}", f"v{day}",
+                   gps=small_world / f"day{day}" / "track.gpx", fps=5)
+    world = json.loads((small_world / "world.json").read_text())
+    r = reconstruct.run(s, ["day1", "day2"], matching="custom", truth=small_world)
+    assert r["frames_registered"] >= 0.9 * r["frames_total"]
+    for day in (1, 2):
+        true_f = world["cameras"][f"day{day}"]["fx"]
+        assert abs(r["focal"][f"day{day}"]["refined_focal_px"] - true_f) / true_f < 0.05
+    cams = s.read("geometric_cameras")
+    assert set(cams["drive"]) == {"day1", "day2"} and cams.groupby("drive")["focal_px"].nunique().max() == 1
+    assert r["truth"]["position_error_median_m"] < 3.0
+    s.close()
