@@ -29,10 +29,15 @@ def _train_cmd(kind):
                   help="Weights path without suffix (default: the package's default model).")
     @click.option("--epochs", type=int, default=None)
     @click.option("--seed", type=int, default=0, show_default=True)
+    @click.option("--coco", multiple=True, type=click.Path(dir_okay=False, path_type=Path),
+                  help="Detector only: a COCO detection file of real images with Mapillary class names.")
+    @click.option("--mtsd", multiple=True, type=click.Path(file_okay=False, path_type=Path),
+                  help="Detector only: a folder in the Mapillary Traffic Sign Dataset layout.")
     @click.option("-q", "--quiet", is_flag=True)
-    def cmd(work, worlds, output, epochs, seed, quiet):
+    def cmd(work, worlds, output, epochs, seed, coco, mtsd, quiet):
         with progress_bar(quiet) as cb:
-            card, out = perception.train(kind, work, out=output, epochs=epochs, worlds=worlds, progress=cb, seed=seed)
+            card, out = perception.train(kind, work, out=output, epochs=epochs, worlds=worlds, progress=cb, seed=seed,
+                                         coco=coco, mtsd=mtsd)
         click.echo(f"trained the {kind} on {card['training'].get('frames', card['training'].get('samples'))} "
                    f"samples; weights in {out.with_suffix('.safetensors')}")
 

@@ -432,8 +432,9 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
             boxes = {}
             for b in json.loads(bp.read_text()):
                 boxes.setdefault(b["frame"], []).append(b["box"])
-            day_frames = _video_frames(Path(w) / bp.stem.split("_")[-1] / "video.mp4", every=9)
-            hard += proposal_negatives(day_frames, {j: boxes.get(j * 9, []) for j in range(len(day_frames))})
+            # every third frame: red cars, facades and shop signs are what the proposals wrongly find
+            day_frames = _video_frames(Path(w) / bp.stem.split("_")[-1] / "video.mp4", every=3)
+            hard += proposal_negatives(day_frames, {j: boxes.get(j * 3, []) for j in range(len(day_frames))})
     if hard:
         x = np.concatenate([x, np.stack(hard)])
         y = np.concatenate([y, np.full(len(hard), len(SIGN_CLASSES), np.int64)])
@@ -564,14 +565,28 @@ def training_worlds(workdir, seeds=TRAINING_SEEDS, length_m=200, progress=None):
     return out
 
 
-def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed=0):
-    """``mapstore train detector|segmenter``: train on training worlds, save safetensors + card; returns the card."""
+def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed=0, coco=(), mtsd=()):
+    """``mapstore train detector|segmenter``: train on training worlds, save safetensors + card; returns the card.
+
+    ``coco`` (COCO json files) and ``mtsd`` (MTSD-layout folders) add real annotated crops to the detector.
+    """
     worlds = [Path(w) for w in worlds] if worlds else training_worlds(workdir, progress=progress)
     out = Path(out) if out else MODELS_DIR / kind
     if kind == "segmenter":
         net, card = train_segmenter(worlds, epochs=epochs or 12, seed=seed, progress=progress)
     elif kind == "detector":
-        net, card = train_detector(worlds, epochs=epochs or 10, seed=seed, progress=progress)
+        extra_x, extra_n, skipped = [], [], 0
+        for c in coco:
+            x, n, k = crops_from_coco(c)
+            extra_x.append(x), extra_n.extend(n)
+            skipped += k
+        for m in mtsd:
+            x, n, k = crops_from_mtsd(m)
+            extra_x.append(x), extra_n.extend(n)
+            skipped += k
+        extra = (np.concatenate(extra_x), extra_n) if extra_x else None
+        net, card = train_detector(worlds, epochs=epochs or 14, seed=seed, progress=progress, extra=extra)
+        card["training"]["real_skipped_labels"] = skipped
     else:
         raise BadInput(f"unknown model {kind!r}; train detector or segmenter")
     save_model(net, out, card)
@@ -601,3 +616,68 @@ def evaluate(kind, worlds, weights=None, record=False):
         card["evaluation"] = results
         card_path.write_text(json.dumps(card, indent=1, default=str))
     return results
+
+
+# --- real annotated data ----------------------------------------------------------------------------
+
+def _crops_from(image_path, boxes, cache):
+    img = cache.get(image_path)
+    if img is None:
+        img = cv2.imread(str(image_path))
+        if img is None:
+            raise BadInput(f"cannot read annotated image {image_path}")
+        cache.clear()
+        cache[image_path] = img
+    return [_crop(img, b) for b in boxes]
+
+
+def crops_from_coco(json_path, images_dir=None):
+    """Classifier crops from a COCO detection file whose category names are Mapillary sign classes.
+
+    Returns (crops, class names, skipped): annotations of other categories are skipped and counted.
+    """
+    json_path = Path(json_path)
+    try:
+        doc = json.loads(json_path.read_text())
+        cats = {c["id"]: c["name"] for c in doc["categories"]}
+        images = {im["id"]: im["file_name"] for im in doc["images"]}
+        anns = doc["annotations"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise BadInput(f"{json_path.name}: not a COCO detection file ({e})") from None
+    root = Path(images_dir) if images_dir else json_path.parent
+    crops, names, skipped, cache = [], [], 0, {}
+    for a in sorted(anns, key=lambda a: a["image_id"]):
+        name = cats.get(a.get("category_id"))
+        if name not in SIGN_CLASSES:
+            skipped += 1
+            continue
+        x, y, w, h = a["bbox"]
+        crops += _crops_from(root / images[a["image_id"]], [(x, y, x + w, y + h)], cache)
+        names.append(name)
+    return np.array(crops).reshape(-1, CROP, CROP, 3), names, skipped
+
+
+def crops_from_mtsd(root):
+    """Classifier crops from a folder in the Mapillary Traffic Sign Dataset layout.
+
+    ``root/annotations/KEY.json`` (``objects`` with ``label`` and ``bbox`` xmin/ymin/xmax/ymax)
+    and ``root/images/KEY.jpg``. Labels outside the sign classes are skipped and counted.
+    """
+    root = Path(root)
+    ann_dir = root / "annotations"
+    if not ann_dir.is_dir():
+        raise BadInput(f"{root}: no annotations/ folder; the MTSD layout is annotations/KEY.json and images/KEY.jpg")
+    crops, names, skipped, cache = [], [], 0, {}
+    for p in sorted(ann_dir.glob("*.json")):
+        try:
+            objs = json.loads(p.read_text())["objects"]
+        except (ValueError, KeyError) as e:
+            raise BadInput(f"{p.name}: not an MTSD annotation ({e})") from None
+        for o in objs:
+            if o.get("label") not in SIGN_CLASSES:
+                skipped += 1
+                continue
+            b = o["bbox"]
+            crops += _crops_from(root / "images" / f"{p.stem}.jpg", [(b["xmin"], b["ymin"], b["xmax"], b["ymax"])], cache)
+            names.append(o["label"])
+    return np.array(crops).reshape(-1, CROP, CROP, 3), names, skipped

@@ -8,13 +8,13 @@ observe, detect-changes, promote, evaluate) plug in here.
 import shutil
 from pathlib import Path
 
-from . import ingest, reconstruct
+from . import detect, ingest, reconstruct
 from .diff import diff, dumps, to_geojson, to_text
 from .errors import BadInput, StoreExists
 from .export import export
 from .store import Store
 
-NOT_YET = ["detect", "build-map", "train localizer", "observe", "detect-changes", "promote", "evaluate"]
+NOT_YET = ["build-map", "train localizer", "observe", "detect-changes", "promote", "evaluate"]
 
 
 def _ingest(store, world, day, progress):
@@ -58,6 +58,10 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstruc
                 say(f"evaluate: camera position error median {r['truth']['position_error_median_m']:.2f} m, "
                     f"90th percentile {r['truth']['position_error_p90_m']:.2f} m")
             out["reconstruct"] = r
+            d = detect.run(store, "day1", progress=progress)
+            say(f"detect day1: {d['detections']} sign detections in {d['frames']} frames, "
+                f"{len(d['per_class'])} classes")
+            out["detect"] = d
         since, until, diffs = diff(store, 0)
         (outdir / "diff_since_0.txt").write_text(to_text(since, until, diffs, limit=5) + "\n")
         (outdir / "diff_since_0.geojson").write_text(dumps(to_geojson(since, until, diffs)))

@@ -655,7 +655,8 @@ def make_changes(rng, signs, xy, s):
     next_id = max(c["id"] for c in signs) + 1 if signs else 1
     for sid in moved:
         c = by_id[sid]
-        k, pos = free_spot(12, exclude_xy=[(c["e"], c["n"])])
+        k, pos = free_spot(6, exclude_xy=[(c["e"], c["n"])] + [(ch["e"], ch["n"]) for ch in changes],
+                           spread=CHANGE_RADIUS + 2)
         if k is None:
             continue
         changes.append(dict(change_type="moved", sign_class=c["sign_class"], e=float(pos[0]), n=float(pos[1]), z=c["z"],
@@ -663,7 +664,7 @@ def make_changes(rng, signs, xy, s):
         c.update(e=float(pos[0]), n=float(pos[1]), k=int(k), facing=(float(-t[k][0]), float(-t[k][1])))
     for _ in range(2):
         spots = [(ch["e"], ch["n"]) for ch in changes] + [(ch["from_e"], ch["from_n"]) for ch in changes if "from_e" in ch]
-        k, pos = free_spot(12, exclude_xy=spots)
+        k, pos = free_spot(6, exclude_xy=spots, spread=CHANGE_RADIUS + 2)
         if k is None:
             continue
         cls = str(rng.choice(SIGN_CLASSES))

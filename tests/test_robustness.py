@@ -18,8 +18,9 @@ from conftest import HERE, VALIDATE_GPKG, file_digest, need, run_subprocess, sig
 WRITER = HERE / "helpers" / "slow_writer.py"
 
 
-def _start_writer(store, n, marker, pause=0.0):
-    p = subprocess.Popen([sys.executable, str(WRITER), str(store), str(n), str(marker), str(pause)],
+def _start_writer(store, n, marker, pause=0.0, release=None):
+    args = [str(store), str(n), str(marker), str(pause)] + ([str(release)] if release else [])
+    p = subprocess.Popen([sys.executable, str(WRITER), *args],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 60
     while not marker.exists():
@@ -56,7 +57,8 @@ def test_sigkill_mid_write_leaves_previous_version(store_path, tmp_path, delay):
 
 def test_second_writer_waits_then_fails_clearly_and_reading_works(store_path, tmp_path):
     marker = tmp_path / "marker"
-    p = _start_writer(store_path, 5_000, marker, pause=0.5)  # holds the write lock ~3 s
+    release = tmp_path / "release"
+    p = _start_writer(store_path, 5_000, marker, pause=0.0, release=release)  # holds the lock until released
     try:
         # reading while another process writes sees the previous version
         r = run_subprocess("info", store_path, "--json")
@@ -79,6 +81,7 @@ def test_second_writer_waits_then_fails_clearly_and_reading_works(store_path, tm
         assert "is being written by another process (waited 0.5 s); run the command again" in r.stdout
         assert waited < 20
     finally:
+        release.write_text("go")
         p.wait(timeout=60)
     assert p.returncode == 0, p.stderr.read().decode()
     with Store.open(store_path) as s:

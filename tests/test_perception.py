@@ -1,0 +1,157 @@
+"""Sign perception: the shipped models load safely, detect and segment held-out synthetic frames."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mapstore import detect, perception
+from mapstore.errors import BadInput
+from mapstore.signs import SIGN_CLASSES
+from mapstore.synth import SEG_CLASSES, synth
+
+MODELS = perception.MODELS_DIR
+
+
+@pytest.fixture(scope="module")
+def heldout_world(tmp_path_factory):
+    out = tmp_path_factory.mktemp("heldout") / "w"
+    synth(out, seed=77, length_m=150, days=1, width=640, height=360, fps=10, labels_every=4)
+    return out
+
+
+def test_default_weights_are_small_safetensors_with_cards():
+    total = 0
+    for name in ("detector", "segmenter"):
+        st = MODELS / f"{name}.safetensors"
+        assert st.exists(), f"{st} missing: run mapstore train {name}"
+        total += st.stat().st_size
+        card = json.loads((MODELS / f"{name}.json").read_text())
+        assert card["training"]["seed"] == 0 and "evaluation" in card
+    assert total <= 25 * 2**20
+
+
+def test_corrupt_or_foreign_weights_are_clear_errors(tmp_path):
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\x80\x04not a safetensors file")
+    with pytest.raises(BadInput, match="not a readable safetensors file"):
+        perception.Segmenter(bad)
+    from safetensors.torch import save_file
+
+    save_file({"x": torch.zeros(3)}, str(tmp_path / "foreign.safetensors"))
+    with pytest.raises(BadInput, match="does not hold weights of a SegNet"):
+        perception.Segmenter(tmp_path / "foreign")
+    with pytest.raises(BadInput, match="no model weights"):
+        perception.Detector(tmp_path / "missing")
+
+
+def test_segmenter_on_heldout_frames(heldout_world):
+    r = perception.eval_segmenter(perception.Segmenter().net, [heldout_world])
+    assert r["frames"] > 20
+    assert r["iou"]["road"] > 0.8 and r["iou"]["sky"] > 0.8 and r["iou"]["building"] > 0.6
+    assert r["mean_iou"] > 0.5
+
+
+def test_detector_on_heldout_frames(heldout_world):
+    r = perception.eval_detector(perception.Detector(), heldout_world, day=1, segmenter=perception.Segmenter())
+    assert r["mAP"] > 0.5, r
+    found = sum(v["detected"] for v in r["per_class"].values())
+    right = sum(round(v["recall"] * v["true"]) for v in r["per_class"].values() if v["recall"] is not None)
+    assert found and right / found > 0.6, (right, found)
+
+
+def test_average_precision_by_hand():
+    truths = {0: [(0, 0, 10, 10)], 1: [(0, 0, 10, 10)]}
+    dets = [(0, 0.9, (0, 0, 10, 10)), (1, 0.8, (50, 50, 60, 60)), (1, 0.7, (1, 1, 10, 10))]
+    ap, tp, n = perception.average_precision(dets, truths, 0.4)
+    # precision 1 at recall 0.5, then 2/3 at recall 1
+    assert (tp, n) == (2, 2) and ap == pytest.approx(0.5 * 1 + 0.5 * (2 / 3))
+
+
+def test_probability_maps_pack_compactly():
+    rng = np.random.default_rng(0)
+    p = rng.dirichlet(np.ones(len(SEG_CLASSES)), (90, 160)).transpose(2, 0, 1)
+    blob = detect.pack_probs(p)
+    back = detect.unpack_probs(blob)
+    assert back.shape == p.shape and np.abs(back - p).max() <= 1 / 255 + 1e-6
+
+
+def test_detect_stage_writes_one_version(heldout_world, tmp_path):
+    from mapstore import ingest
+    from mapstore.store import Store
+
+    s = Store.create(tmp_path / "m.gpkg")
+    ingest.run(s, heldout_world / "day1" / "video.mp4", "d", "v", gps=heldout_world / "day1" / "track.gpx", fps=2)
+    r = detect.run(s, "d")
+    assert s.head() == 2 and s.count("frame_segmentations") == r["frames"]
+    assert s.count("frame_detections") == r["detections"] > 0
+    dets = s.read("frame_detections")
+    assert set(dets["sign_class"]) <= set(SIGN_CLASSES) and (dets["score"] >= 0.4).all()
+    seg = s.read("frame_segmentations")
+    assert detect.unpack_probs(seg["probs"].iloc[0]).shape == (len(SEG_CLASSES), 90, 160)
+    s.close()
+
+
+def _annotated_images(tmp_path, n=2):
+    """Images with signs pasted at known boxes, as a user's annotated data would have them."""
+    import cv2
+
+    from mapstore.signs import draw_sign
+
+    rng = np.random.default_rng(1)
+    out = []
+    for i in range(n):
+        img = (rng.random((240, 320, 3)) * 80 + 80).astype(np.uint8)
+        boxes = []
+        for j, cls in enumerate(["regulatory--stop--g1", "regulatory--yield--g1"]):
+            s = draw_sign(cls, 48)
+            x, y = 30 + 120 * j, 60 + 20 * i
+            a = s[..., 3:] / 255.0
+            img[y:y + 48, x:x + 48] = (s[..., :3] * a + img[y:y + 48, x:x + 48] * (1 - a)).astype(np.uint8)
+            boxes.append((cls, x, y, 48, 48))
+        boxes.append(("warning--slippery-road-surface--g1", 250, 150, 30, 30))  # not one of the classes
+        p = tmp_path / f"img{i}.jpg"
+        cv2.imwrite(str(p), img)
+        out.append((p, boxes))
+    return out
+
+
+def test_coco_and_mtsd_annotations_become_training_crops(tmp_path):
+    imgs = _annotated_images(tmp_path)
+    names = sorted({b[0] for _, bs in imgs for b in bs})
+    coco = {"images": [{"id": i, "file_name": p.name} for i, (p, _) in enumerate(imgs)],
+            "categories": [{"id": k, "name": n} for k, n in enumerate(names)],
+            "annotations": [{"id": 10 * i + j, "image_id": i, "category_id": names.index(b[0]), "bbox": list(b[1:])}
+                            for i, (_, bs) in enumerate(imgs) for j, b in enumerate(bs)]}
+    (tmp_path / "ann.json").write_text(json.dumps(coco))
+    crops, labels, skipped = perception.crops_from_coco(tmp_path / "ann.json")
+    assert crops.shape == (4, 32, 32, 3) and skipped == 2
+    assert labels.count("regulatory--stop--g1") == 2
+    mtsd = tmp_path / "mtsd"
+    (mtsd / "annotations").mkdir(parents=True)
+    (mtsd / "images").mkdir()
+    for i, (p, bs) in enumerate(imgs):
+        (mtsd / "images" / f"k{i}.jpg").write_bytes(p.read_bytes())
+        objs = [{"label": b[0], "bbox": {"xmin": b[1], "ymin": b[2], "xmax": b[1] + b[3], "ymax": b[2] + b[4]}}
+                for b in bs]
+        (mtsd / "annotations" / f"k{i}.json").write_text(json.dumps({"width": 320, "height": 240, "objects": objs}))
+    c2, l2, s2 = perception.crops_from_mtsd(mtsd)
+    assert c2.shape == crops.shape and sorted(l2) == sorted(labels) and s2 == 2
+    with pytest.raises(BadInput, match="not a COCO detection file"):
+        (tmp_path / "bad.json").write_text("{}")
+        perception.crops_from_coco(tmp_path / "bad.json")
+    with pytest.raises(BadInput, match="no annotations/ folder"):
+        perception.crops_from_mtsd(tmp_path)
+
+
+def test_training_with_real_crops_runs(heldout_world, tmp_path):
+    imgs = _annotated_images(tmp_path, n=1)
+    crops = np.stack([perception._crop(__import__("cv2").imread(str(imgs[0][0])), (b[1], b[2], b[1] + b[3], b[2] + b[4]))
+                      for b in imgs[0][1][:2]])
+    net, card = perception.train_detector([heldout_world], epochs=1, n_per_class=4,
+                                          extra=(crops, [b[0] for b in imgs[0][1][:2]]))
+    assert card["training"]["real_samples"] == 2
+    out = net(perception.to_tensor(crops))
+    assert out.shape == (2, len(perception.DET_CLASSES)) and torch.isfinite(out).all()
