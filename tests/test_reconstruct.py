@@ -145,3 +145,13 @@ def test_two_drives_with_different_cameras_into_one_model(small_world, tmp_path)
     assert set(cams["drive"]) == {"day1", "day2"} and cams.groupby("drive")["focal_px"].nunique().max() == 1
     assert r["truth"]["position_error_median_m"] < 3.0
     s.close()
+
+
+def test_global_mapper(small_world, tmp_path):
+    s = Store.create(tmp_path / "m.gpkg")
+    ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx", fps=5)
+    true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
+    r = reconstruct.run(s, ["day1"], mapper="global", focal_px=true_f, truth=small_world)
+    assert r["mapper"] == "global" and r["frames_registered"] >= 0.9 * r["frames_total"]
+    assert r["mean_reprojection_error_px"] < 1.0 and r["truth"]["position_error_median_m"] < 3.0
+    s.close()
