@@ -75,7 +75,8 @@ for _k in ("detector", "segmenter"):
 @click.command()
 @click.argument("store", type=click.Path(dir_okay=False, path_type=Path), metavar="MAP.gpkg")
 @click.option("--drive", required=True)
-@click.option("--detector", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Detector weights.")
+@click.option("--detector", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Detector: .safetensors weights of mapstore's, or a user's .onnx model (layout in the README).")
 @click.option("--segmenter", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Segmenter weights.")
 @click.option("--every", type=int, default=1, show_default=True, help="Every N-th frame.")
 @click.option("-q", "--quiet", is_flag=True)

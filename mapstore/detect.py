@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from .errors import BadInput
-from .perception import Detector, Segmenter
+from .perception import Detector, OnnxDetector, Segmenter, load_detector
 from .reconstruct import npy_bytes, npy_load
 from .synth import SEG_CLASSES
 
@@ -34,7 +34,7 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
         raise BadInput(f"no drive {drive!r} in {store.path.name}; ingest it first")
     frames = frames.sort_values("frame_index").iloc[::max(1, every)]
     seg = segmenter if isinstance(segmenter, Segmenter) else Segmenter(segmenter)
-    det = detector if isinstance(detector, Detector) else Detector(detector)
+    det = detector if isinstance(detector, (Detector, OnnxDetector)) else load_detector(detector)
     det_rows, seg_rows = [], []
     counts = {}
     rows = list(frames.itertuples())

@@ -351,7 +351,7 @@ def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
     for k, cls in enumerate(SIGN_CLASSES):
         for _ in range(n_per_class):
             bg = bg_list[rng.integers(len(bg_list))]
-            size = int(rng.integers(10, 70))
+            size = int(np.clip(rng.lognormal(np.log(22), 0.5), 9, 80))  # mostly small: signs are far more often
             H, W = bg.shape[:2]
             y, x = int(rng.integers(0, H - size - 1)), int(rng.integers(0, W - size - 1))
             pad = int(size * rng.uniform(0.05, 0.3))
@@ -585,7 +585,8 @@ def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed
             extra_x.append(x), extra_n.extend(n)
             skipped += k
         extra = (np.concatenate(extra_x), extra_n) if extra_x else None
-        net, card = train_detector(worlds, epochs=epochs or 14, seed=seed, progress=progress, extra=extra)
+        net, card = train_detector(worlds, epochs=epochs or 16, seed=seed, progress=progress, extra=extra,
+                                   n_per_class=240)
         card["training"]["real_skipped_labels"] = skipped
     else:
         raise BadInput(f"unknown model {kind!r}; train detector or segmenter")
@@ -603,7 +604,7 @@ def evaluate(kind, worlds, weights=None, record=False):
         path = Path(weights) if weights else MODELS_DIR / "segmenter"
     elif kind == "detector":
         seg = Segmenter() if (MODELS_DIR / "segmenter.safetensors").exists() else None
-        det = Detector(weights)
+        det = load_detector(weights)
         for w in worlds:
             results[str(w)] = eval_detector(det, w, day=2 if (Path(w) / "truth" / "boxes_day2.json").exists() else 1,
                                             segmenter=seg)
@@ -681,3 +682,54 @@ def crops_from_mtsd(root):
             crops += _crops_from(root / "images" / f"{p.stem}.jpg", [(b["xmin"], b["ymin"], b["xmax"], b["ymax"])], cache)
             names.append(o["label"])
     return np.array(crops).reshape(-1, CROP, CROP, 3), names, skipped
+
+
+# --- detectors users bring ----------------------------------------------------------------------------
+
+class OnnxDetector:
+    """A user's detector as an ONNX model, so a detector trained on real imagery plugs in without code.
+
+    Layout: one input, float32 (1, 3, H, W), RGB in [0, 1], at the frame's size;
+    three outputs in this order: boxes float32 (N, 4) as x0, y0, x1, y1 in frame
+    pixels, scores float32 (N,), labels int64 (N,) indexing the class list of the
+    JSON file beside the model (``MODEL.json``: ``{"classes": [...]}``, Mapillary
+    names; default: the paper's 24 classes in ``SIGN_CLASSES`` order). ONNX is a
+    graph, not code: loading it runs nothing of the file's author.
+    """
+
+    def __init__(self, path, threshold=SCORE_THRESHOLD):
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.exists():
+            raise BadInput(f"no detector model at {path}")
+        try:
+            self.session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types for malformed files
+            raise BadInput(f"{path.name} is not a readable ONNX model ({str(e).splitlines()[0][:160]})") from None
+        ins, outs = self.session.get_inputs(), self.session.get_outputs()
+        if len(ins) != 1 or len(outs) < 3:
+            raise BadInput(f"{path.name}: expected 1 input and 3 outputs (boxes, scores, labels), found "
+                           f"{len(ins)} and {len(outs)}")
+        self.input = ins[0].name
+        card = path.with_suffix(".json")
+        self.classes = json.loads(card.read_text()).get("classes", SIGN_CLASSES) if card.exists() else SIGN_CLASSES
+        self.threshold = threshold
+        self.card = dict(model=f"onnx:{path.name}", classes=self.classes)
+
+    def detect(self, frame_bgr, sign_prob=None):
+        x = to_tensor([frame_bgr]).numpy()
+        boxes, scores, labels = self.session.run(None, {self.input: x})[:3]
+        out = []
+        for b, s, k in zip(np.asarray(boxes).reshape(-1, 4), np.asarray(scores).ravel(), np.asarray(labels).ravel()):
+            k = int(k)
+            if s >= self.threshold and 0 <= k < len(self.classes):
+                out.append(Detection(tuple(float(v) for v in b), self.classes[k], float(s)))
+        return out
+
+
+def load_detector(weights=None):
+    """The default detector, a retrained one (``.safetensors``), or a user's ONNX model (``.onnx``)."""
+    if weights is not None and str(weights).endswith(".onnx"):
+        return OnnxDetector(weights)
+    return Detector(weights)

@@ -155,3 +155,48 @@ def test_training_with_real_crops_runs(heldout_world, tmp_path):
     assert card["training"]["real_samples"] == 2
     out = net(perception.to_tensor(crops))
     assert out.shape == (2, len(perception.DET_CLASSES)) and torch.isfinite(out).all()
+
+
+def _onnx_detector(path, boxes, scores, labels, classes=None):
+    """A user's ONNX detector following the documented layout (a fixed answer, whatever the frame)."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    nodes = [helper.make_node("Shape", ["image"], ["shape"])]  # uses its input, as any detector does
+    outs = []
+    for name, arr in (("boxes", np.asarray(boxes, np.float32).reshape(-1, 4)), ("scores", np.asarray(scores, np.float32)),
+                      ("labels", np.asarray(labels, np.int64))):
+        nodes.append(helper.make_node("Constant", [], [name], value=numpy_helper.from_array(arr, name + "_v")))
+        outs.append(helper.make_tensor_value_info(name, TensorProto.INT64 if name == "labels" else TensorProto.FLOAT, None))
+    outs.append(helper.make_tensor_value_info("shape", TensorProto.INT64, None))
+    graph = helper.make_graph(nodes, "user_detector",
+                              [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, None, None])], outs)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    if classes:
+        path.with_suffix(".json").write_text(json.dumps({"classes": classes}))
+
+
+def test_user_onnx_detector_plugs_in(tmp_path, heldout_world):
+    p = tmp_path / "theirs.onnx"
+    _onnx_detector(p, [[10, 20, 50, 60], [100, 100, 120, 130]], [0.9, 0.2], [1, 0],
+                   classes=["regulatory--stop--g1", "regulatory--yield--g1"])
+    det = perception.load_detector(p)
+    import cv2
+
+    frame = np.zeros((360, 640, 3), np.uint8)
+    out = det.detect(frame)
+    assert [(d.sign_class, d.box) for d in out] == [("regulatory--yield--g1", (10.0, 20.0, 50.0, 60.0))]
+    # and through the stage, as a user would pass it with --detector
+    from mapstore import ingest
+    from mapstore.store import Store
+
+    s = Store.create(tmp_path / "m.gpkg")
+    ingest.run(s, heldout_world / "day1" / "video.mp4", "d", "v", gps=heldout_world / "day1" / "track.gpx", fps=1)
+    r = detect.run(s, "d", detector=p)
+    assert r["detections"] == r["frames"] and set(s.read("frame_detections")["sign_class"]) == {"regulatory--yield--g1"}
+    s.close()
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(BadInput, match="not a readable ONNX model"):
+        perception.load_detector(tmp_path / "junk.onnx")
