@@ -38,6 +38,7 @@ MODELS_DIR = Path(__file__).parent / "models"
 SEG_INPUT = (320, 180)  # width, height the segmenter sees
 CROP = 32  # detector classifier input size
 SCORE_THRESHOLD = 0.4  # the paper's detection threshold
+SIGN_PROB_PROPOSAL = 0.3  # segmenter sign probability that makes a region a candidate
 BACKGROUND = "background"
 DET_CLASSES = SIGN_CLASSES + [BACKGROUND]
 
@@ -261,7 +262,7 @@ def propose(frame_bgr, sign_prob=None, scale=0.5, min_px=6, max_px=260):
     hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
     masks = _colour_masks(hsv)
     if sign_prob is not None:
-        m = cv2.resize((sign_prob > 0.3).astype(np.uint8), (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
+        m = cv2.resize((sign_prob > SIGN_PROB_PROPOSAL).astype(np.uint8), (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
         masks.append(m.astype(bool))
     boxes = []
     H, W = frame_bgr.shape[:2]
@@ -351,7 +352,7 @@ def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
     for k, cls in enumerate(SIGN_CLASSES):
         for _ in range(n_per_class):
             bg = bg_list[rng.integers(len(bg_list))]
-            size = int(np.clip(rng.lognormal(np.log(22), 0.5), 9, 80))  # mostly small: signs are far more often
+            size = int(rng.integers(10, 70))
             H, W = bg.shape[:2]
             y, x = int(rng.integers(0, H - size - 1)), int(rng.integers(0, W - size - 1))
             pad = int(size * rng.uniform(0.05, 0.3))
@@ -585,8 +586,7 @@ def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed
             extra_x.append(x), extra_n.extend(n)
             skipped += k
         extra = (np.concatenate(extra_x), extra_n) if extra_x else None
-        net, card = train_detector(worlds, epochs=epochs or 16, seed=seed, progress=progress, extra=extra,
-                                   n_per_class=240)
+        net, card = train_detector(worlds, epochs=epochs or 14, seed=seed, progress=progress, extra=extra)
         card["training"]["real_skipped_labels"] = skipped
     else:
         raise BadInput(f"unknown model {kind!r}; train detector or segmenter")
