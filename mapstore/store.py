@@ -136,8 +136,9 @@ class Store:
         tmp = path.with_name(f".{path.name}.init-{os.getpid()}")
         try:
             conn = gpkg.connect(tmp, timeout=cls.lock_timeout())
-            conn.execute(f"PRAGMA application_id = {gpkg.GPKG_APPLICATION_ID}")
-            conn.execute(f"PRAGMA user_version = {gpkg.GPKG_USER_VERSION}")
+            # PRAGMA takes no bound parameters: gpkg.GPKG_APPLICATION_ID ("GPKG") and GPKG_USER_VERSION
+            conn.execute("PRAGMA application_id = 1196444487")
+            conn.execute("PRAGMA user_version = 10300")
             store = cls(tmp, conn, True)
             conn.execute("BEGIN IMMEDIATE")
             conn.execute(
