@@ -12,6 +12,7 @@ from . import detect, ingest, reconstruct
 from .diff import diff, dumps, to_geojson, to_text
 from .errors import BadInput, StoreExists
 from .export import export
+from .plots import plot_geometric
 from .store import Store
 
 NOT_YET = ["build-map", "train localizer", "observe", "detect-changes", "promote", "evaluate"]
@@ -58,6 +59,8 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstruc
                 say(f"evaluate: camera position error median {r['truth']['position_error_median_m']:.2f} m, "
                     f"90th percentile {r['truth']['position_error_p90_m']:.2f} m")
             out["reconstruct"] = r
+            plot_geometric(store, outdir / "geometric.png", truth_dir=world if evaluate else None)
+            say(f"picture: {outdir / 'geometric.png'}")
             d = detect.run(store, "day1", progress=progress)
             say(f"detect day1: {d['detections']} sign detections in {d['frames']} frames, "
                 f"{len(d['per_class'])} classes")

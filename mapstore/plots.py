@@ -65,3 +65,43 @@ def plot_world(world_dir, png):
     fig.savefig(png)
     plt.close(fig)
     return png
+
+
+def plot_geometric(store, png, truth_dir=None):
+    """Top view of the geometric layer: sparse points, reference cameras, the frames' GPS and (synthetic worlds) the true path."""
+    cams = store.read("geometric_cameras")
+    pts = store.read("geometric_points")
+    frames = store.read("frames")
+    if not len(cams):
+        raise ValueError("the store has no geometric layer yet")
+    frame = LocalFrame(float(cams.geometry.x.mean()), float(cams.geometry.y.mean()), 0.0)
+    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    if len(pts):
+        e, n, _ = frame.to_local(pts.geometry.x.to_numpy(), pts.geometry.y.to_numpy(), 0.0)
+        rgb = np.stack([pts["color_r"], pts["color_g"], pts["color_b"]], -1).astype(float) / 255
+        ax.scatter(e, n, s=0.3, c=rgb, alpha=0.6, linewidths=0, label=f"sparse points ({len(pts)})")
+    f = frames[frames["drive"].isin(set(cams["drive"]))]
+    e, n, _ = frame.to_local(f.geometry.x.to_numpy(), f.geometry.y.to_numpy(), 0.0)
+    ax.plot(e, n, ".", color="#ff7f0e", ms=2, label="frames' GPS")
+    e, n, _ = frame.to_local(cams.geometry.x.to_numpy(), cams.geometry.y.to_numpy(), 0.0)
+    ax.plot(e, n, "-", color="#1f57b4", lw=1.5, label=f"reconstructed cameras ({len(cams)})")
+    # frame the street, not the few far points a sparse model always has
+    pad = 30.0
+    ax.set_xlim(e.min() - pad, e.max() + pad)
+    ax.set_ylim(n.min() - pad, n.max() + pad)
+    if truth_dir is not None:
+        for p in sorted(Path(truth_dir).glob("truth/poses_day*.csv"))[:1]:
+            with open(p) as fh:
+                rows = list(csv.DictReader(fh))
+            te, tn, _ = frame.to_local([float(r["lon"]) for r in rows], [float(r["lat"]) for r in rows], 0.0)
+            ax.plot(te, tn, "--", color="k", lw=0.8, label="true path (evaluation only)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title("geometric layer: SfM model geo-registered to WGS84")
+    ax.legend(loc="upper right", fontsize=7, markerscale=4)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+    return png

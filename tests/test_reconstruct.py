@@ -72,6 +72,18 @@ def test_geometric_layer_in_the_store(reconstructed):
     assert con.execute("SELECT count(*) FROM rtree_geometric_points_geom").fetchone()[0] == len(pts)
 
 
+def test_picture_of_the_geometric_layer(reconstructed, small_world, tmp_path):
+    from PIL import Image
+
+    from mapstore.plots import plot_geometric
+
+    path, _ = reconstructed
+    with Store.open(path) as s:
+        plot_geometric(s, tmp_path / "g.png", truth_dir=small_world)
+    img = np.asarray(Image.open(tmp_path / "g.png").convert("RGB"))
+    assert img.shape[0] > 500 and (img.sum(axis=2) < 600).mean() > 0.005  # points and tracks drawn
+
+
 def test_export_colmap_model(reconstructed, tmp_path, run_cli):
     path, r = reconstructed
     res = run_cli("export-colmap", path, tmp_path / "txt")
