@@ -35,6 +35,15 @@ def check_identifier(name):
     return name
 
 
+def ddl(template, **identifiers):
+    """SQL text for a statement whose table and column names are ``identifiers``, each checked first.
+
+    SQLite binds values, not names; this is the one place where names enter SQL
+    text, and only names that pass :func:`check_identifier`.
+    """
+    return template.format(**{k: check_identifier(v) for k, v in identifiers.items()})
+
+
 def read_header(path):
     """Return (is_sqlite, application_id, user_version) read from the file's first 100 bytes.
 
@@ -182,11 +191,12 @@ def create_rtree(conn, table, column, id_column="fid"):
     Created when the table is created, before any bulk write, so that every
     feature mapstore writes is indexed by the same triggers GDAL would use.
     """
-    t, c, i = (check_identifier(x) for x in (table, column, id_column))
-    conn.execute(f"CREATE VIRTUAL TABLE rtree_{t}_{c} USING rtree(id, minx, maxx, miny, maxy)")
-    for stmt in _RTREE_TRIGGERS.format(t=t, c=c, i=i).split("END;"):
+    names = dict(t=table, c=column, i=id_column)
+    conn.execute(ddl("CREATE VIRTUAL TABLE rtree_{t}_{c} USING rtree(id, minx, maxx, miny, maxy)", **names))
+    for stmt in ddl(_RTREE_TRIGGERS, **names).split("END;"):
         if stmt.strip():
             conn.execute(stmt + "END;")
+    t, c = check_identifier(table), check_identifier(column)
     conn.execute(
         "INSERT INTO gpkg_extensions (table_name, column_name, extension_name, definition, scope)"
         " VALUES (?, ?, 'gpkg_rtree_index', 'http://www.geopackage.org/spec120/#extension_rtree',"

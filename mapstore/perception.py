@@ -181,30 +181,22 @@ def _augment_frames(rng, x):
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
-def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None):
-    """Train the segmenter on labelled synthetic worlds; returns (model, card)."""
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    x, y = seg_training_data(worlds)
-    net = SegNet()
-    opt = torch.optim.AdamW(net.parameters(), lr=3e-3, weight_decay=1e-4)
+def _fit(net, x, y, epochs, batch, lr, rng, batch_fn, loss_fn, progress=None):
+    """Train ``net`` on arrays (x, y): AdamW with a one-cycle schedule, shuffled minibatches.
+
+    ``batch_fn(xb, yb)`` turns a minibatch into tensors (augmentation goes there), ``loss_fn(out, target)``.
+    """
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * math.ceil(len(x) / batch)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=steps)
-    freq = np.bincount(y.ravel(), minlength=len(SEG_CLASSES)).astype(np.float64) + 1
-    weight = torch.tensor((freq.sum() / freq) ** 0.5, dtype=torch.float32)
-    weight = weight / weight.mean()
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
     net.train()
     step = 0
-    for ep in range(epochs):
+    for _ in range(epochs):
         order = rng.permutation(len(x))
         for i in range(0, len(x), batch):
             b = order[i:i + batch]
-            xb = _augment_frames(rng, x[b])
-            flip = rng.random() < 0.5
-            xt, yt = to_tensor(xb), torch.from_numpy(y[b])
-            if flip:  # a mirrored street is still a street (sign faces are not mirrored classes here)
-                xt, yt = torch.flip(xt, [3]), torch.flip(yt, [2])
-            loss = F.cross_entropy(net(xt), yt, weight=weight)
+            xt, yt = batch_fn(x[b], y[b])
+            loss = loss_fn(net(xt), yt)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -213,6 +205,26 @@ def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None
             if progress:
                 progress("train", step, steps)
     net.eval()
+    return net
+
+
+def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None):
+    """Train the segmenter on labelled synthetic worlds; returns (model, card)."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    x, y = seg_training_data(worlds)
+    freq = np.bincount(y.ravel(), minlength=len(SEG_CLASSES)).astype(np.float64) + 1
+    weight = torch.tensor((freq.sum() / freq) ** 0.5, dtype=torch.float32)
+    weight = weight / weight.mean()
+
+    def batch_fn(xb, yb):
+        xt, yt = to_tensor(_augment_frames(rng, xb)), torch.from_numpy(yb)
+        if rng.random() < 0.5:  # a mirrored street is still a street (sign faces are not mirrored classes here)
+            xt, yt = torch.flip(xt, [3]), torch.flip(yt, [2])
+        return xt, yt
+
+    net = _fit(SegNet(), x, y, epochs, batch, 3e-3, rng, batch_fn, lambda out, t: F.cross_entropy(out, t, weight=weight),
+               progress)
     card = dict(model="SegNet", classes=SEG_CLASSES, input_size=SEG_INPUT, output_size=(SEG_INPUT[0] // 2, SEG_INPUT[1] // 2),
                 training=dict(worlds=[str(w) for w in worlds], frames=len(x), epochs=epochs, batch=batch, seed=seed,
                               loss="class-weighted cross-entropy", optimizer="AdamW + one-cycle 3e-3"))
@@ -443,26 +455,9 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
         ex, names = extra
         ey = np.array([DET_CLASSES.index(n) for n in names], np.int64)
         x, y = np.concatenate([x, ex]), np.concatenate([y, ey])
-    net = SignNet()
-    opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
-    steps = epochs * math.ceil(len(x) / batch)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=2e-3, total_steps=steps)
-    net.train()
-    step = 0
-    for ep in range(epochs):
-        order = rng.permutation(len(x))
-        for i in range(0, len(x), batch):
-            b = order[i:i + batch]
-            xb = _augment_frames(rng, x[b])
-            loss = F.cross_entropy(net(to_tensor(xb)), torch.from_numpy(y[b]), label_smoothing=0.05)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            step += 1
-            if progress:
-                progress("train", step, steps)
-    net.eval()
+    net = _fit(SignNet(), x, y, epochs, batch, 2e-3, rng,
+               lambda xb, yb: (to_tensor(_augment_frames(rng, xb)), torch.from_numpy(yb)),
+               lambda out, t: F.cross_entropy(out, t, label_smoothing=0.05), progress)
     card = dict(model="SignNet + colour/segment proposals", classes=DET_CLASSES, crop=CROP, threshold=SCORE_THRESHOLD,
                 training=dict(worlds=[str(w) for w in worlds], samples=len(x), hard_negatives=len(hard),
                               real_samples=0 if extra is None else len(extra[0]), epochs=epochs, batch=batch,

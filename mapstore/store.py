@@ -251,11 +251,11 @@ class Store:
             if table in before:
                 continue
             t = gpkg.check_identifier(table)
-            conn.execute(f"CREATE INDEX idx_{t}_v_added ON {t}(v_added)")
+            conn.execute(gpkg.ddl("CREATE INDEX idx_{t}_v_added ON {t}(v_added)", t=t))
             # partial: current rows (most of them) cost nothing here; diffs ask for v_removed > v
-            conn.execute(f"CREATE INDEX idx_{t}_v_removed ON {t}(v_removed) WHERE v_removed IS NOT NULL")
-            conn.execute(f"CREATE INDEX idx_{t}_feature_id ON {t}(feature_id)")
-            conn.execute(f"CREATE VIEW {t}_current AS SELECT * FROM {t} WHERE v_removed IS NULL")
+            conn.execute(gpkg.ddl("CREATE INDEX idx_{t}_v_removed ON {t}(v_removed) WHERE v_removed IS NOT NULL", t=t))
+            conn.execute(gpkg.ddl("CREATE INDEX idx_{t}_feature_id ON {t}(feature_id)", t=t))
+            conn.execute(gpkg.ddl("CREATE VIEW {t}_current AS SELECT * FROM {t} WHERE v_removed IS NULL", t=t))
             row = conn.execute(
                 "SELECT data_type, srs_id FROM gpkg_contents WHERE table_name = ?", (t,)
             ).fetchone()
@@ -305,7 +305,7 @@ class Store:
                 " ORDER BY l.rowid"
             ).fetchall()
             for name, group, desc, gcol, gtype, z in rows:
-                info = self._conn.execute(f"PRAGMA table_info({gpkg.check_identifier(name)})").fetchall()
+                info = self._conn.execute(gpkg.ddl("PRAGMA table_info({t})", t=name)).fetchall()
                 cols = [r[1] for r in info if r[1] not in VERSION_COLUMNS and r[1] != gcol]
                 types = {r[1]: (r[2] or "").upper() for r in info}
                 layers[name] = Layer(name, group, desc, cols, types, gcol, gtype, bool(z))
@@ -397,12 +397,16 @@ class Store:
         """Number of features of a layer at a version (current by default)."""
         lay = self.layer(layer)
         where, args = self._alive(at)
-        return self._conn.execute(f"SELECT count(*) FROM {lay.name} WHERE {where}", args).fetchone()[0]
+        sql = gpkg.ddl("SELECT count(*) FROM {t} WHERE ", t=lay.name) + where  # where: mapstore's own condition
+        return self._conn.execute(sql, args).fetchone()[0]
 
     def _select(self, lay, where, args, with_version=False):
         cols = ["feature_id"] + (["fid", "v_added", "v_removed"] if with_version else []) + lay.columns
         sel = ", ".join(cols + ([lay.geometry] if lay.geometry else []))
-        cur = self._conn.execute(f"SELECT {sel} FROM {lay.name} WHERE {where} ORDER BY feature_id", args)
+        for c in cols:
+            gpkg.check_identifier(c)
+        sql = "SELECT " + sel + gpkg.ddl(" FROM {t} WHERE ", t=lay.name) + where + " ORDER BY feature_id"
+        cur = self._conn.execute(sql, args)
         return cols, cur.fetchall()
 
     def _frame(self, lay, cols, rows):
@@ -541,7 +545,7 @@ class Store:
         names = (lay.name, lay.current_view)
         if lay.geometry:
             t = f"rtree_{lay.name}_{lay.geometry}"
-            ext = self._conn.execute(f"SELECT min(minx), min(miny), max(maxx), max(maxy) FROM {t}").fetchone()
+            ext = self._conn.execute(gpkg.ddl("SELECT min(minx), min(miny), max(maxx), max(maxy) FROM {t}", t=t)).fetchone()
             for n in names:
                 self._conn.execute(
                     "UPDATE gpkg_contents SET last_change = ?, min_x = ?, min_y = ?, max_x = ?, max_y = ?"
@@ -564,7 +568,7 @@ class Writer:
         self._conn = store._conn
 
     def _next_ids(self, lay, n):
-        start = self._conn.execute(f"SELECT coalesce(max(feature_id), 0) FROM {lay.name}").fetchone()[0] + 1
+        start = self._conn.execute(gpkg.ddl("SELECT coalesce(max(feature_id), 0) FROM {t}", t=lay.name)).fetchone()[0] + 1
         return list(range(start, start + n))
 
     def add(self, layer, data, feature_ids=None):
@@ -590,7 +594,7 @@ class Writer:
             raise ValueError("feature_ids must have one id a row")
         cols = [c for c in lay.columns if c in df.columns]
         values = [_column_values(df[c]) for c in cols]
-        start = self._conn.execute(f"SELECT coalesce(max(fid), 0) FROM {lay.name}").fetchone()[0] + 1
+        start = self._conn.execute(gpkg.ddl("SELECT coalesce(max(fid), 0) FROM {t}", t=lay.name)).fetchone()[0] + 1
         fids = range(start, start + n)
         names = ["fid", "feature_id", "v_added"] + cols
         geoms = None
@@ -620,7 +624,7 @@ class Writer:
         sql = self._conn.execute(
             "SELECT sql FROM sqlite_master WHERE type = 'trigger' AND name = ?", (trigger,)
         ).fetchone()[0]
-        self._conn.execute(f"DROP TRIGGER {trigger}")
+        self._conn.execute(gpkg.ddl("DROP TRIGGER {n}", n=trigger))
         self._conn.executemany(insert, rows)
         present = np.array([g is not None for g in geoms], dtype=bool)
         if present.any():

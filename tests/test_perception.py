@@ -200,3 +200,10 @@ def test_user_onnx_detector_plugs_in(tmp_path, heldout_world):
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
     with pytest.raises(BadInput, match="not a readable ONNX model"):
         perception.load_detector(tmp_path / "junk.onnx")
+
+
+def test_segmenter_training_runs(heldout_world):
+    net, card = perception.train_segmenter([heldout_world], epochs=1, batch=8)
+    assert card["training"]["frames"] > 20 and not net.training
+    r = perception.eval_segmenter(net, [heldout_world])
+    assert 0.0 <= r["mean_iou"] <= 1.0
