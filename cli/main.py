@@ -42,7 +42,7 @@ def cli(verbose, quiet):
 
 
 def _register():
-    from . import demo_cmd, ingest_cmd, perception_cmd, reconstruct_cmd, store_cmds, synth_cmd
+    from . import demo_cmd, ingest_cmd, map_cmds, perception_cmd, reconstruct_cmd, store_cmds, synth_cmd
 
     for cmd in store_cmds.COMMANDS:
         cli.add_command(cmd)
@@ -53,6 +53,7 @@ def _register():
     cli.add_command(perception_cmd.train)
     cli.add_command(perception_cmd.eval_)
     cli.add_command(perception_cmd.detect)
+    cli.add_command(map_cmds.build_map)
     cli.add_command(demo_cmd.demo)
 
 

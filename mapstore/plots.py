@@ -105,3 +105,71 @@ def plot_geometric(store, png, truth_dir=None):
     fig.savefig(png)
     plt.close(fig)
     return png
+
+
+_SEG_COLORS = {"road": "#bbbbbb", "building": "#c49c94", "vegetation": "#98df8a", "sky": "#aec7e8",
+               "pole": "#222222", "traffic-sign": "#ff00ff", "vehicle": "#17becf", "other": "#dddddd"}
+
+
+def plot_signs(store, png, truth=None, at=None, title=None, changes=True):
+    """Top view of the semantic layer: labelled points, the map's signs, (optionally) the truth and the changes.
+
+    ``truth``: a synthetic world's folder or a GeoJSON of true signs, drawn
+    as rings for comparison (evaluation only).
+    """
+    from .semantic import truth_signs
+
+    signs = store.read("semantic_signs", at=at)
+    cams = store.read("geometric_cameras", at=at)
+    if not len(cams):
+        raise ValueError("the store has no geometric layer yet")
+    frame = LocalFrame(float(cams.geometry.x.mean()), float(cams.geometry.y.mean()), 0.0)
+    fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
+    pts = store.read("geometric_points", at=at)
+    if len(pts):
+        e, n, _ = frame.to_local(pts.geometry.x.to_numpy(), pts.geometry.y.to_numpy(), 0.0)
+        cls = pts["semantic_class"].fillna("other").to_numpy()
+        for c, col in _SEG_COLORS.items():
+            m = cls == c
+            if m.any():
+                ax.scatter(e[m], n[m], s=0.4 if c != "traffic-sign" else 2, color=col, linewidths=0,
+                           alpha=0.7, label=f"points: {c} ({int(m.sum())})")
+    e, n, _ = frame.to_local(cams.geometry.x.to_numpy(), cams.geometry.y.to_numpy(), 0.0)
+    ax.plot(e, n, "-", color="#1f57b4", lw=1.0, alpha=0.6, label="reference cameras")
+    pad = 30.0
+    ax.set_xlim(e.min() - pad, e.max() + pad)
+    ax.set_ylim(n.min() - pad, n.max() + pad)
+    if truth is not None:
+        tr = truth_signs(truth, sorted(set(cams["drive"])))
+        te, tn, _ = frame.to_local([t["lon"] for t in tr], [t["lat"] for t in tr], 0.0)
+        ax.scatter(te, tn, s=140, facecolors="none", edgecolors="k", linewidths=1.2, zorder=3,
+                   label=f"true signs ({len(tr)}, evaluation only)")
+    if len(signs):
+        se, sn, _ = frame.to_local(signs.geometry.x.to_numpy(), signs.geometry.y.to_numpy(), 0.0)
+        ax.scatter(se, sn, s=45, c=[_COLORS.get(c, "k") for c in signs["color"]], edgecolor="k", zorder=4,
+                   label=f"map signs ({len(signs)})")
+        for x, y, c in zip(se, sn, signs["sign_class"]):
+            ax.annotate(c.split("--")[1], (x, y), fontsize=6, xytext=(4, 4), textcoords="offset points")
+    if changes:
+        ch = store.read("changes", at=at)
+        seen = set()
+        for r in ch.itertuples():
+            x, y, _ = frame.to_local(r.geometry.x, r.geometry.y, 0.0)
+            m, c = _CHANGE_MARKERS.get(r.change_type, ("o", "k"))
+            lab = f"change: {r.change_type} ({r.status})"
+            ax.scatter(x, y, s=220, marker=m, color=c, alpha=0.8 if r.status != "rejected" else 0.25, zorder=5,
+                       label=None if lab in seen else lab)
+            seen.add(lab)
+            if r.from_lon is not None and not (isinstance(r.from_lon, float) and np.isnan(r.from_lon)):
+                fx, fy, _ = frame.to_local(r.from_lon, r.from_lat, 0.0)
+                ax.annotate("", (x, y), (fx, fy), arrowprops=dict(arrowstyle="->", color=c))
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(title or f"semantic layer: {len(signs)} signs")
+    ax.legend(loc="upper right", fontsize=6, markerscale=2)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+    return png

@@ -576,20 +576,26 @@ def _jsonable(o):
     return o
 
 
-def export_colmap(store, outdir, fmt="text"):
-    """Write the stored COLMAP model (in the local ENU frame) as a COLMAP text or binary model."""
+def load_model(store):
+    """The stored COLMAP model (local ENU frame), its :class:`LocalFrame` and its row."""
     rows = store.read("geometric_models")
     if not len(rows):
         raise BadInput(f"{store.path.name} has no geometric model yet; run mapstore reconstruct first")
     r = rows.iloc[-1]
-    outdir = Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         for name, col in (("cameras", "cameras_bin"), ("images", "images_bin"), ("points3D", "points3d_bin"),
                           ("frames", "frames_bin"), ("rigs", "rigs_bin")):
             if r[col] is not None:
                 (Path(tmp) / f"{name}.bin").write_bytes(r[col])
         rec = pycolmap.Reconstruction(tmp)
+    return rec, LocalFrame(float(r["origin_lon"]), float(r["origin_lat"]), float(r["origin_h"])), r
+
+
+def export_colmap(store, outdir, fmt="text"):
+    """Write the stored COLMAP model (in the local ENU frame) as a COLMAP text or binary model."""
+    rec, _, r = load_model(store)
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
     if fmt == "text":
         rec.write_text(str(outdir))
     elif fmt == "binary":

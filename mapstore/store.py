@@ -445,6 +445,28 @@ class Store:
         cols, rows = self._select(lay, cond, args)
         return [self._row_dict(lay, cols, r) for r in rows]
 
+    def stream(self, layer, columns, where=None, args=(), batch=64):
+        """Yield tuples of ``columns`` of a layer's current features, a few rows at a time.
+
+        For layers of large blobs (probability maps) that must not be held in
+        memory all at once. ``where`` is a condition written by mapstore code.
+        """
+        lay = self.layer(layer)
+        for c in columns:
+            if c not in lay.columns and c != "feature_id":
+                raise ValueError(f"layer {lay.name} has no column {c}")
+        cond, cargs = self._alive(None)
+        if where:
+            cond = f"({cond}) AND ({where})"
+        sql = "SELECT " + ", ".join(gpkg.check_identifier(c) for c in columns) + \
+            gpkg.ddl(" FROM {t} WHERE ", t=lay.name) + cond + " ORDER BY feature_id"
+        cur = self._conn.execute(sql, tuple(cargs) + tuple(args))
+        while True:
+            rows = cur.fetchmany(batch)
+            if not rows:
+                return
+            yield from rows
+
     def _check_version(self, at):
         if not isinstance(at, (int, np.integer)) or at < 0 or at > self.head():
             raise NoSuchVersion(f"no version {at} in {self.path.name}; versions are 0 to {self.head()}")

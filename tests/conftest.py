@@ -70,3 +70,48 @@ def file_digest(path):
     import hashlib
 
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# One small two-day world, reconstructed once for the whole session: the
+# geometric, semantic, real-time and change tests build on it.
+@pytest.fixture(scope="session")
+def small_world(tmp_path_factory):
+    from mapstore.synth import synth
+
+    out = tmp_path_factory.mktemp("w640") / "w"
+    synth(out, seed=5, length_m=160, days=2, width=640, height=360, fps=10, labels_every=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def reconstructed(small_world, tmp_path_factory):
+    from mapstore import ingest, reconstruct
+
+    d = tmp_path_factory.mktemp("rec")
+    s = Store.create(d / "m.gpkg")
+    ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx")
+    report = reconstruct.run(s, ["day1"], truth=small_world)
+    s.close()
+    return d / "m.gpkg", report
+
+
+def copy_store(path, dst_dir):
+    """A store and its frames folder, copied (stages under test must not change a shared store)."""
+    dst_dir.mkdir(parents=True, exist_ok=True)
+    shutil.copy(path, dst_dir / path.name)
+    frames = path.parent / f"{path.stem}_frames"
+    if frames.exists():
+        shutil.copytree(frames, dst_dir / frames.name)
+    return dst_dir / path.name
+
+
+@pytest.fixture(scope="session")
+def mapped(reconstructed, small_world, tmp_path_factory):
+    """The small world's store after detect and build-map on day 1 (a copy, shared read-only)."""
+    from mapstore import detect, semantic
+
+    path = copy_store(reconstructed[0], tmp_path_factory.mktemp("mapped"))
+    with Store.open(path, write=True) as s:
+        detect.run(s, "day1")
+        report = semantic.run(s, truth=small_world)
+    return path, report

@@ -17,23 +17,6 @@ from mapstore.synth import synth
 from conftest import REALDATA, need_realdata
 
 
-@pytest.fixture(scope="module")
-def small_world(tmp_path_factory):
-    out = tmp_path_factory.mktemp("w640") / "w"
-    synth(out, seed=5, length_m=160, days=2, width=640, height=360, fps=10, labels_every=0)
-    return out
-
-
-@pytest.fixture(scope="module")
-def reconstructed(small_world, tmp_path_factory):
-    d = tmp_path_factory.mktemp("rec")
-    s = Store.create(d / "m.gpkg")
-    ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx")
-    report = reconstruct.run(s, ["day1"], truth=small_world)
-    s.close()
-    return d / "m.gpkg", report
-
-
 def test_reconstruction_registers_and_georegisters(reconstructed, small_world):
     path, r = reconstructed
     assert r["frames_registered"] >= 0.95 * r["frames_total"]

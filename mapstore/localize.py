@@ -1,0 +1,95 @@
+"""Signs seen in several frames: tracking detections and triangulating their box centres.
+
+Used twice: by build-map for a sign that the detector sees well but whose
+face gave SfM no labelled points (a plain disc has little texture), and by
+observe as the second localization method beside the 3D localization network.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pycolmap
+
+
+@dataclass
+class Track:
+    """Detections of one sign in consecutive frames (same class, boxes that follow each other)."""
+
+    sign_class: str
+    items: list = field(default_factory=list)   # dicts with frame_index, box, score (and anything else)
+
+    @property
+    def last(self):
+        return self.items[-1]
+
+
+def _centre(box):
+    return np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
+
+
+def _size(box):
+    return max(box[2] - box[0], box[3] - box[1])
+
+
+def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0):
+    """Group detections into tracks: greedy association in frame order.
+
+    ``dets``: dicts with ``frame_index``, ``sign_class``, ``box`` (x0, y0, x1, y1).
+    A detection joins the track of its class whose last box (at most
+    ``max_gap`` frames back) is nearest, if its centre moved less than
+    ``reach`` box sizes plus ``min_px`` (boxes of near signs move fast).
+    """
+    tracks, open_ = [], []
+    for f in sorted({d["frame_index"] for d in dets}):
+        here = [d for d in dets if d["frame_index"] == f]
+        open_ = [t for t in open_ if f - t.last["frame_index"] <= max_gap]
+        cands = []
+        for i, d in enumerate(here):
+            for j, t in enumerate(open_):
+                if t.sign_class != d["sign_class"] or t.last["frame_index"] == f:
+                    continue
+                dist = np.linalg.norm(_centre(d["box"]) - _centre(t.last["box"]))
+                if dist < reach * max(_size(d["box"]), _size(t.last["box"])) + min_px:
+                    cands.append((dist, i, j))
+        used_d, used_t = set(), set()
+        for dist, i, j in sorted(cands):
+            if i in used_d or j in used_t:
+                continue
+            open_[j].items.append(here[i])
+            used_d.add(i)
+            used_t.add(j)
+        for i, d in enumerate(here):
+            if i not in used_d:
+                t = Track(d["sign_class"], [d])
+                tracks.append(t)
+                open_.append(t)
+    return tracks
+
+
+def triangulate(points2d, cams_from_world, cameras, max_error_deg=2.0):
+    """Robust multi-view triangulation (pycolmap's LO-RANSAC). Returns (xyz, inlier mask) or None."""
+    if len(points2d) < 2:
+        return None
+    opts = pycolmap.EstimateTriangulationOptions()
+    opts.ransac.max_error = np.deg2rad(max_error_deg)
+    opts.min_tri_angle = np.deg2rad(1.0)
+    opts.ransac.random_seed = 0
+    r = pycolmap.estimate_triangulation(np.asarray(points2d, float), list(cams_from_world), list(cameras), opts)
+    if r is None:
+        return None
+    xyz = np.asarray(r["xyz"], float).ravel()
+    return xyz, np.asarray(r["inliers"], bool).ravel()
+
+
+def triangulation_error(xyz, centres, inliers, pixel_sigma=2.0, focal=1000.0):
+    """Expected error (m) of a triangulated point: depth uncertainty from the views' baseline.
+
+    With the views spread along a baseline b at range z, a pixel error s at
+    focal f gives a depth error of about z^2 s / (f b).
+    """
+    C = np.asarray(centres)[np.asarray(inliers, bool)]
+    if len(C) < 2:
+        return float("inf")
+    z = float(np.median(np.linalg.norm(C - xyz, axis=1)))
+    b = float(np.linalg.norm(C.max(axis=0) - C.min(axis=0)))
+    return z * z * pixel_sigma / (focal * max(b, 1e-3))

@@ -1,0 +1,85 @@
+"""The semantic layer: labelled points, the T_D clustering rule, and signs against the world's truth."""
+
+import numpy as np
+import pytest
+
+from mapstore import semantic
+from mapstore.errors import BadInput
+from mapstore.localize import track_detections
+from mapstore.store import Store
+
+from conftest import copy_store
+
+
+def test_kmeans_takes_the_smallest_k_with_every_radius_under_td():
+    rng = np.random.default_rng(0)
+    a = rng.normal([0, 0, 2], 0.3, (40, 3))
+    b = rng.normal([5, 0, 2], 0.3, (40, 3))
+    labels, centres = semantic.kmeans_td(np.vstack([a, b]), td=3.0)
+    assert len(centres) == 2
+    assert sorted(np.round(centres[:, 0]).tolist()) == [0.0, 5.0]
+    # the same two signs with a T_D wider than their distance merge into one, as the paper reports
+    _, centres = semantic.kmeans_td(np.vstack([a, b]), td=6.0)
+    assert len(centres) == 1
+    r = np.linalg.norm(np.vstack([a, b]) - centres[0], axis=1).max()
+    assert r < 6.0
+
+
+def test_tracks_follow_boxes_of_one_class():
+    dets = []
+    for f in range(6):  # two signs of one type, side by side, both growing as the car nears
+        dets.append(dict(frame_index=f, sign_class="s", box=(100 + 5 * f, 100, 120 + 6 * f, 120 + f)))
+        dets.append(dict(frame_index=f, sign_class="s", box=(400 + 9 * f, 100, 420 + 10 * f, 120 + f)))
+    dets.append(dict(frame_index=2, sign_class="t", box=(100, 100, 120, 120)))
+    tracks = track_detections(dets)
+    assert sorted(len(t.items) for t in tracks) == [1, 6, 6]
+    assert {t.sign_class for t in tracks} == {"s", "t"}
+
+
+def test_build_map_finds_the_signs_of_the_world(mapped):
+    path, r = mapped
+    t = r["truth"]
+    assert t["recall"] >= 0.9, t
+    assert t["false"] <= 1, t
+    # the geo-registration inherits the GPS's slow bias (about 1.5 m); the signs' relative geometry is tighter
+    assert t["error_median_m"] < 3.0, t
+    with Store.open(path) as s:
+        signs = s.read("semantic_signs")
+        temp = s.read("temporary_signs")
+        pts = s.read("geometric_points")
+        assert [v["command"] for v in s.versions()][-1] == "build-map"
+    assert len(signs) == r["signs"] == len(temp)
+    assert set(temp["status"]) == {"confirmed"}
+    assert sorted(temp["semantic_feature_id"]) == sorted(signs["feature_id"])
+    assert signs.geometry.has_z.all() and signs["date_detected"].notna().all()
+    assert set(signs["method"]) <= {"points", "triangulated"}
+    assert (signs.loc[signs["method"] == "points", "n_points"] >= 3).all()
+    # every point is labelled, and the points of signs carry their type
+    assert pts["semantic_class"].notna().all()
+    assert set(pts["semantic_class"]) >= {"road", "building", "traffic-sign"}
+    assert pts["sign_class"].dropna().isin(set(signs["sign_class"])).all()
+
+
+def test_build_map_cli_writes_a_picture_and_one_version(mapped, small_world, tmp_path, run_cli):
+    path = copy_store(mapped[0], tmp_path / "s")
+    with Store.open(path) as s:
+        head = s.head()
+    png = tmp_path / "signs.png"
+    r = run_cli("build-map", str(path), "--truth", str(small_world), "--png", str(png), "-q")
+    assert r.exit_code == 0, r.output
+    assert "signs found" in r.output and png.stat().st_size > 20_000
+    with Store.open(path) as s:
+        assert s.head() == head + 1
+    r = run_cli("build-map", str(path), "--td", "0")
+    assert r.exit_code == 2 and "--td" in r.output and "Traceback" not in r.output
+
+
+def test_build_map_needs_a_model_and_segmentation(store_path, reconstructed, tmp_path):
+    with Store.open(store_path, write=True) as s, pytest.raises(BadInput, match="reconstruct"):
+        semantic.run(s)
+    path = copy_store(reconstructed[0], tmp_path / "r")
+    with Store.open(path, write=True) as s:
+        head = s.head()
+        with pytest.raises(BadInput, match="mapstore detect"):
+            semantic.run(s)
+        assert s.head() == head
