@@ -27,10 +27,10 @@ def echo_truth(t, what):
 
 @click.command("build-map")
 @store_arg
-@click.option("--td", type=float, default=3.0, show_default=True,
+@click.option("--td", type=click.FloatRange(min=0, min_open=True), default=3.0, show_default=True,
               help="T_D: the largest cluster radius (m) of the points of one sign.")
-@click.option("--min-points", type=int, default=3, show_default=True, help="Fewest sign points for a sign.")
-@click.option("--min-images", type=int, default=2, show_default=True, help="Fewest images that saw a sign.")
+@click.option("--min-points", type=click.IntRange(min=1), default=3, show_default=True, help="Fewest sign points for a sign.")
+@click.option("--min-images", type=click.IntRange(min=1), default=2, show_default=True, help="Fewest images that saw a sign.")
 @click.option("--truth", type=click.Path(exists=True, path_type=Path), default=None,
               help="A synthetic world's folder or a GeoJSON of true signs: report found/true and the error.")
 @click.option("--png", type=click.Path(dir_okay=False, path_type=Path), default=None,
