@@ -54,6 +54,9 @@ def _register():
     cli.add_command(perception_cmd.eval_)
     cli.add_command(perception_cmd.detect)
     cli.add_command(map_cmds.build_map)
+    cli.add_command(map_cmds.observe)
+    perception_cmd.train.add_command(map_cmds.train_localizer)
+    perception_cmd.eval_.add_command(map_cmds.eval_localizer)
     cli.add_command(demo_cmd.demo)
 
 

@@ -53,3 +53,86 @@ def build_map(store, td, min_points, min_images, truth, png, force, quiet):
     if png:
         click.echo(f"picture: {png}")
     click.echo(f"version {v}")
+
+
+@click.command("localizer")
+@store_arg
+@click.option("--epochs", type=click.IntRange(min=1), default=20, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+def train_localizer(store, epochs, seed, quiet):
+    """Train the 3D localization network on the store's geometric layer (weights stored in the store)."""
+    from mapstore import localizer
+
+    with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
+        card = localizer.run_train(s, epochs=epochs, seed=seed, progress=cb)
+        v = s.head()
+    t = card["training"]
+    click.echo(f"trained the localizer on {t['images']} reference images ({t['held_out']} held out), {epochs} epochs")
+    echo_localizer_table(card["evaluation"])
+    click.echo(f"version {v}")
+
+
+def echo_localizer_table(rows):
+    click.echo(f"{'range':>10} {'points':>7} {'depth abs':>10} {'rel':>6} {'height abs':>11} {'rel':>6} "
+               f"{'lateral abs':>12} {'rel':>6}")
+    for r in rows:
+        if not r["n"]:
+            click.echo(f"{r['range']:>10} {0:>7}")
+            continue
+        click.echo(f"{r['range']:>10} {r['n']:>7} {r['depth_abs_m']:>9.2f}m {r['depth_rel']:>6.1%} "
+                   f"{r['height_abs_m']:>10.2f}m {r['height_rel']:>6.1%} {r['lateral_abs_m']:>11.2f}m "
+                   f"{r['lateral_rel']:>6.1%}")
+
+
+@click.command("localizer")
+@store_arg
+def eval_localizer(store):
+    """Print the localizer's error table (held-out reference images of the store)."""
+    from mapstore import localizer
+
+    with Store.open(store) as s:
+        net, card = localizer.load(s)
+        x, y, m, names = localizer.training_set(s)
+        _, te = localizer.split(names)
+        rows = localizer.evaluate(net, x[te], y[te], m[te])
+    click.echo(f"held-out reference images: {len(te)} (every 5th, not used in training)")
+    echo_localizer_table(rows)
+
+
+@click.command()
+@store_arg
+@click.option("--drive", required=True, help="The drive to observe (ingested and detected).")
+@click.option("--register-every", type=click.IntRange(min=1), default=10, show_default=True,
+              help="Register a frame into the SfM model every N frames (method 1); propagate in between (method 2).")
+@click.option("--min-distance", type=click.FloatRange(min=0), default=2.0, show_default=True,
+              help="Near end of the distance range U (m).")
+@click.option("--max-distance", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Far end of U (m); default: from the localizer's error table.")
+@click.option("--group-radius", type=click.FloatRange(min=0, min_open=True), default=4.0, show_default=True,
+              help="Observations of one sign are averaged within this radius (m).")
+@click.option("--focal-px", type=float, default=None, help="The drive's focal length, if known (else refined).")
+@click.option("--truth", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="A synthetic world's folder: report pose errors and signs found against its truth.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+def observe(store, drive, register_every, min_distance, max_distance, group_radius, focal_px, truth, quiet):
+    """Camera poses, 3D sign positions and tracked sign observations of a drive: the real-time layer."""
+    from mapstore import realtime
+
+    with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
+        r = realtime.run(s, drive, every=register_every, u_min=min_distance, u_max=max_distance,
+                         group_radius=group_radius, truth=truth, progress=cb, focal_px=focal_px)
+        v = s.head()
+    c = r["pose_counts"]
+    click.echo(f"{r['frames_posed']}/{r['frames']} frames posed: {c.get('method1', 0)} registered "
+               f"({c.get('method1_failed', 0)} registrations failed), {c.get('method2', 0)} propagated; "
+               f"focal {r['focal_px']:.1f} px")
+    click.echo(f"{r['detections']} detections ({r['detections_in_range']} within {r['distance_range_m'][0]:g}-"
+               f"{r['distance_range_m'][1]:g} m), {r['signs']} signs observed ({r['methods']})")
+    t = r.get("truth", {})
+    for m, e in t.get("pose", {}).items():
+        click.echo(f"pose {m}: position error median {e['position_error_median_m']:.2f} m, orientation "
+                   f"{e['orientation_error_median_deg']:.2f} deg ({e['frames']} frames)")
+    if "signs" in t:
+        echo_truth(t["signs"], "signs in view")
+    click.echo(f"version {v}")

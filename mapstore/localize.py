@@ -31,13 +31,16 @@ def _size(box):
     return max(box[2] - box[0], box[3] - box[1])
 
 
-def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0):
+def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
     """Group detections into tracks: greedy association in frame order.
 
-    ``dets``: dicts with ``frame_index``, ``sign_class``, ``box`` (x0, y0, x1, y1).
-    A detection joins the track of its class whose last box (at most
+    ``dets``: dicts with ``frame_index``, ``sign_class``, ``score``, ``box``
+    (x0, y0, x1, y1). A detection joins the track whose last box (at most
     ``max_gap`` frames back) is nearest, if its centre moved less than
     ``reach`` box sizes plus ``min_px`` (boxes of near signs move fast).
+    Association ignores the class unless ``by_class``: a far sign read as
+    no-parking in one frame and no-stopping in the next is one sign, and its
+    track takes the class with the highest summed score.
     """
     tracks, open_ = [], []
     for f in sorted({d["frame_index"] for d in dets}):
@@ -46,7 +49,7 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0):
         cands = []
         for i, d in enumerate(here):
             for j, t in enumerate(open_):
-                if t.sign_class != d["sign_class"] or t.last["frame_index"] == f:
+                if (by_class and t.sign_class != d["sign_class"]) or t.last["frame_index"] == f:
                     continue
                 dist = np.linalg.norm(_centre(d["box"]) - _centre(t.last["box"]))
                 if dist < reach * max(_size(d["box"]), _size(t.last["box"])) + min_px:
@@ -63,6 +66,12 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0):
                 t = Track(d["sign_class"], [d])
                 tracks.append(t)
                 open_.append(t)
+    for t in tracks:
+        votes = {}
+        for d in t.items:
+            votes[d["sign_class"]] = votes.get(d["sign_class"], 0.0) + d.get("score", 1.0)
+        t.sign_class = max(votes.items(), key=lambda kv: kv[1])[0]
+        t.class_share = votes[t.sign_class] / sum(votes.values())
     return tracks
 
 
@@ -81,15 +90,20 @@ def triangulate(points2d, cams_from_world, cameras, max_error_deg=2.0):
     return xyz, np.asarray(r["inliers"], bool).ravel()
 
 
-def triangulation_error(xyz, centres, inliers, pixel_sigma=2.0, focal=1000.0):
-    """Expected error (m) of a triangulated point: depth uncertainty from the views' baseline.
+def triangulation_error(xyz, centres, inliers, pixel_sigma=2.0, focal=1000.0, angle_sigma_deg=1.0):
+    """Expected error (m) of a triangulated point from the parallax of its rays.
 
-    With the views spread along a baseline b at range z, a pixel error s at
-    focal f gives a depth error of about z^2 s / (f b).
+    A ray's direction is uncertain by the pixel error over the focal length
+    plus the pose's orientation error; at range z with a largest ray angle a
+    (forward motion gives small angles for signs far ahead) the depth error
+    is about z * sigma / sin(a).
     """
     C = np.asarray(centres)[np.asarray(inliers, bool)]
     if len(C) < 2:
         return float("inf")
-    z = float(np.median(np.linalg.norm(C - xyz, axis=1)))
-    b = float(np.linalg.norm(C.max(axis=0) - C.min(axis=0)))
-    return z * z * pixel_sigma / (focal * max(b, 1e-3))
+    rays = xyz - C
+    z = np.linalg.norm(rays, axis=1)
+    rays = rays / z[:, None]
+    parallax = np.arccos(np.clip(rays @ rays.T, -1, 1)).max()
+    sigma = pixel_sigma / focal + np.deg2rad(angle_sigma_deg)
+    return float(np.median(z) * sigma / max(np.sin(parallax), 1e-3))

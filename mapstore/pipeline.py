@@ -8,14 +8,14 @@ observe, detect-changes, promote, evaluate) plug in here.
 import shutil
 from pathlib import Path
 
-from . import detect, ingest, reconstruct
+from . import detect, ingest, reconstruct, semantic
 from .diff import diff, dumps, to_geojson, to_text
 from .errors import BadInput, StoreExists
 from .export import export
-from .plots import plot_geometric
+from .plots import plot_geometric, plot_signs
 from .store import Store
 
-NOT_YET = ["build-map", "train localizer", "observe", "detect-changes", "promote", "evaluate"]
+NOT_YET = ["train localizer", "observe", "detect-changes", "promote", "evaluate"]
 
 
 def _ingest(store, world, day, progress):
@@ -65,6 +65,16 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstruc
             say(f"detect day1: {d['detections']} sign detections in {d['frames']} frames, "
                 f"{len(d['per_class'])} classes")
             out["detect"] = d
+            m = semantic.run(store, truth=world if evaluate else None, progress=progress)
+            say(f"build-map: {m['signs']} signs from {m['sign_points']} sign points of {m['points']}")
+            t = m.get("truth")
+            if t and t.get("true"):
+                say(f"evaluate: {t['found']}/{t['true']} signs found, {t['false']} false, localization error "
+                    f"median {t.get('error_median_m', float('nan')):.2f} m")
+            out["build_map"] = m
+            plot_signs(store, outdir / "semantic.png", truth=world if evaluate else None,
+                       title=f"semantic layer after day 1: {m['signs']} signs")
+            say(f"picture: {outdir / 'semantic.png'}")
         since, until, diffs = diff(store, 0)
         (outdir / "diff_since_0.txt").write_text(to_text(since, until, diffs, limit=5) + "\n")
         (outdir / "diff_since_0.geojson").write_text(dumps(to_geojson(since, until, diffs)))

@@ -31,9 +31,14 @@ def test_tracks_follow_boxes_of_one_class():
         dets.append(dict(frame_index=f, sign_class="s", box=(100 + 5 * f, 100, 120 + 6 * f, 120 + f)))
         dets.append(dict(frame_index=f, sign_class="s", box=(400 + 9 * f, 100, 420 + 10 * f, 120 + f)))
     dets.append(dict(frame_index=2, sign_class="t", box=(100, 100, 120, 120)))
-    tracks = track_detections(dets)
+    tracks = track_detections(dets, by_class=True)
     assert sorted(len(t.items) for t in tracks) == [1, 6, 6]
     assert {t.sign_class for t in tracks} == {"s", "t"}
+    # without the class, a one-frame misreading joins its sign's track and is outvoted
+    far = [dict(d, score=0.9) for d in dets if d["sign_class"] == "s" and d["box"][0] >= 400]
+    far[3] = dict(far[3], sign_class="t", score=0.6)
+    tracks = track_detections(far)
+    assert len(tracks) == 1 and tracks[0].sign_class == "s" and len(tracks[0].items) == 6
 
 
 def test_build_map_finds_the_signs_of_the_world(mapped):
