@@ -109,23 +109,30 @@ def eval_localizer(store):
               help="Near end of the distance range U (m).")
 @click.option("--max-distance", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Far end of U (m); default: from the localizer's error table.")
-@click.option("--group-radius", type=click.FloatRange(min=0, min_open=True), default=4.0, show_default=True,
-              help="Observations of one sign are averaged within this radius (m).")
+@click.option("--group-radius", type=click.FloatRange(min=0, min_open=True), default=10.0, show_default=True,
+              help="Largest distance (m) at which two estimates of one sign are averaged (they must also agree within their expected errors).")
+@click.option("--min-frames", type=click.IntRange(min=1), default=5, show_default=True,
+              help="Fewest frames a sign must be detected in to be observed.")
+@click.option("--no-tracking", is_flag=True,
+              help="Between registrations use only the paper's method 2 (GPS + propagated orientation), not KLT tracking.")
 @click.option("--focal-px", type=float, default=None, help="The drive's focal length, if known (else refined).")
 @click.option("--truth", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="A synthetic world's folder: report pose errors and signs found against its truth.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
-def observe(store, drive, register_every, min_distance, max_distance, group_radius, focal_px, truth, quiet):
+def observe(store, drive, register_every, min_distance, max_distance, group_radius, min_frames, no_tracking, focal_px,
+            truth, quiet):
     """Camera poses, 3D sign positions and tracked sign observations of a drive: the real-time layer."""
     from mapstore import realtime
 
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
         r = realtime.run(s, drive, every=register_every, u_min=min_distance, u_max=max_distance,
-                         group_radius=group_radius, truth=truth, progress=cb, focal_px=focal_px)
+                         group_radius=group_radius, truth=truth, progress=cb, focal_px=focal_px,
+                         min_frames=min_frames, tracking=not no_tracking)
         v = s.head()
     c = r["pose_counts"]
     click.echo(f"{r['frames_posed']}/{r['frames']} frames posed: {c.get('method1', 0)} registered "
-               f"({c.get('method1_failed', 0)} registrations failed), {c.get('method2', 0)} propagated; "
+               f"({c.get('method1_failed', 0)} registrations failed), {c.get('tracked', 0)} tracked, "
+               f"{c.get('method2', 0)} propagated; "
                f"focal {r['focal_px']:.1f} px")
     click.echo(f"{r['detections']} detections ({r['detections_in_range']} within {r['distance_range_m'][0]:g}-"
                f"{r['distance_range_m'][1]:g} m), {r['signs']} signs observed ({r['methods']})")
@@ -136,3 +143,64 @@ def observe(store, drive, register_every, min_distance, max_distance, group_radi
     if "signs" in t:
         echo_truth(t["signs"], "signs in view")
     click.echo(f"version {v}")
+
+
+@click.command("detect-changes")
+@store_arg
+@click.option("--drive", required=True, help="The observed drive to compare with the map.")
+@click.option("--radius", type=float, default=20.0, show_default=True,
+              help="R: an observation matches a map sign of its type within this distance (m).")
+@click.option("--engine", type=click.Choice(["gpkg", "geopandas", "dask"]), default="gpkg", show_default=True,
+              help="Spatial join: the GeoPackage's R-tree, geopandas sjoin, or dask-geopandas.")
+@click.option("--scheduler", default=None, help="Dask scheduler address (with --engine dask); default: a local cluster.")
+def detect_changes(store, drive, radius, engine, scheduler):
+    """Compare a drive's observations with the temporary layer: added, removed, replaced, moved, confirmed."""
+    from mapstore import changes
+
+    with Store.open(store, write=True) as s:
+        r = changes.detect_changes(s, drive, radius=radius, engine=engine, scheduler=scheduler)
+        v = s.head()
+    ev = ", ".join(f"{n} {k}" for k, n in sorted(r["events"].items())) or "no changes"
+    click.echo(f"{r['observations']} observations against {r['map_signs']} map signs ({r['in_corridor']} in the "
+               f"drive's view): {r['confirmed']} confirmed; {ev}")
+    if r["evidence"]:
+        click.echo("evidence on pending changes: " + ", ".join(f"{n} {k}" for k, n in sorted(r["evidence"].items())))
+    click.echo(f"version {v}")
+
+
+@click.command()
+@store_arg
+@click.option("--min-vehicles", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Distinct vehicles that must support a change before it becomes permanent.")
+@click.option("--min-days", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Distinct days that must support a change before it becomes permanent.")
+def promote(store, min_vehicles, min_days):
+    """Make confirmed changes permanent in the semantic layer; reject contradicted ones."""
+    from mapstore import changes
+
+    with Store.open(store, write=True) as s:
+        r = changes.promote(s, min_vehicles=min_vehicles, min_days=min_days)
+        v = s.head()
+    p = ", ".join(f"{n} {k}" for k, n in sorted(r["promoted"].items())) or "none"
+    click.echo(f"{r['pending']} pending changes: promoted {p}; rejected {r['rejected']}; waiting for more "
+               f"evidence {r['waiting']}")
+    click.echo(f"version {v}")
+
+
+@click.command()
+@store_arg
+@click.option("--truth", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True,
+              help="A synthetic world's folder (its truth/ is read here only).")
+@click.option("--json", "as_json", is_flag=True, help="Print the measures as JSON.")
+def evaluate(store, truth, as_json):
+    """The paper's measures: change detection confusion matrix, accuracy, P/R/F1; localization errors."""
+    import json
+
+    from mapstore import evaluation
+
+    with Store.open(store) as s:
+        r = evaluation.evaluate(s, truth)
+    if as_json:
+        click.echo(json.dumps(r, indent=1, default=float))
+        return
+    click.echo(evaluation.to_text(r))

@@ -31,6 +31,16 @@ def _size(box):
     return max(box[2] - box[0], box[3] - box[1])
 
 
+def _distinct(dets):
+    """One detection an object in a frame: a box whose centre lies in a better-scored box is its duplicate."""
+    keep = []
+    for d in sorted(dets, key=lambda d: -d.get("score", 1.0)):
+        c = _centre(d["box"])
+        if not any(k["box"][0] <= c[0] <= k["box"][2] and k["box"][1] <= c[1] <= k["box"][3] for k in keep):
+            keep.append(d)
+    return keep
+
+
 def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
     """Group detections into tracks: greedy association in frame order.
 
@@ -43,8 +53,11 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
     track takes the class with the highest summed score.
     """
     tracks, open_ = [], []
-    for f in sorted({d["frame_index"] for d in dets}):
-        here = [d for d in dets if d["frame_index"] == f]
+    by_frame = {}
+    for d in dets:
+        by_frame.setdefault(d["frame_index"], []).append(d)
+    for f in sorted(by_frame):
+        here = _distinct(by_frame[f])
         open_ = [t for t in open_ if f - t.last["frame_index"] <= max_gap]
         cands = []
         for i, d in enumerate(here):

@@ -35,7 +35,7 @@ from .synth import SEG_CLASSES
 
 SIGN = SEG_CLASSES.index("traffic-sign")
 # prior orientation uncertainty of each pose method (degrees), for the triangulation's expected error
-POSE_ANGLE_SIGMA_DEG = {"registered": 1.5, "propagated": 2.5}
+POSE_ANGLE_SIGMA_DEG = {"registered": 1.5, "tracked": 1.5, "propagated": 2.5}
 
 
 class Reference:
@@ -82,8 +82,9 @@ def _to_uint8_scale(desc):
 class PoseEstimator:
     """Method 1 (registration into the SfM model) and method 2 (GPS + propagated orientation)."""
 
-    def __init__(self, ref, width, height, every=10, min_inliers=40, focal_px=None):
+    def __init__(self, ref, width, height, every=10, min_inliers=40, focal_px=None, tracking=True):
         self.ref = ref
+        self.tracking = tracking
         self.every = every
         self.min_inliers = min_inliers
         c = ref.camera
@@ -99,6 +100,8 @@ class PoseEstimator:
         self.offset = np.zeros(3)   # registered centre minus GPS, from the last registration
         self.since = None
         self.counts = defaultdict(int)
+        self.track_gray = self.track_p2 = self.track_p3 = None
+        self.track_start = 0
 
     def register(self, gray, gps, heading_vec):
         kp, desc = self.sift.extract(gray)
@@ -132,6 +135,36 @@ class PoseEstimator:
                 self.focals.append(f)
                 self.camera.params = [float(np.median(self.focals)), self.camera.width / 2.0, self.camera.height / 2.0]
         pose = r["cam_from_world"]
+        inl = np.asarray(r["inlier_mask"], bool)
+        self._keep_tracks(gray, np.array(p2, np.float32)[inl], np.array(p3, float)[inl])
+        return pose.rotation.matrix(), pose.inverse().translation, int(r["num_inliers"])
+
+    def _keep_tracks(self, gray, p2, p3):
+        self.track_gray, self.track_p2, self.track_p3 = gray, p2, p3
+        self.track_start = len(p2)
+
+    def track(self, gray):
+        """Pose by following the last registration's 2D-3D inliers with optical flow (KLT), then PnP.
+
+        Beyond the paper: between registrations the 3D points stay known, so
+        every frame gets a pose from the model instead of from the GPS.
+        """
+        if self.track_gray is None or len(self.track_p2) < self.min_inliers:
+            return None
+        nxt, st, _ = cv2.calcOpticalFlowPyrLK(self.track_gray, gray, self.track_p2.reshape(-1, 1, 2), None,
+                                              winSize=(21, 21), maxLevel=3)
+        ok = st.ravel() == 1
+        if ok.sum() < self.min_inliers:
+            return None
+        p2, p3 = nxt.reshape(-1, 2)[ok], self.track_p3[ok]
+        est = pycolmap.AbsolutePoseEstimationOptions()
+        est.ransac.max_error = 4.0
+        r = pycolmap.estimate_and_refine_absolute_pose(p2.astype(float), p3, self.camera, est)
+        if r is None or r["num_inliers"] < self.min_inliers:
+            return None
+        inl = np.asarray(r["inlier_mask"], bool)
+        self.track_gray, self.track_p2, self.track_p3 = gray, p2[inl].astype(np.float32), p3[inl]
+        pose = r["cam_from_world"]
         return pose.rotation.matrix(), pose.inverse().translation, int(r["num_inliers"])
 
     def pose(self, frame_i, gray, gps, heading_vec):
@@ -151,6 +184,18 @@ class PoseEstimator:
         if self.last is None:
             self.counts["no_pose"] += 1
             return None
+        if self.tracking:
+            got = self.track(gray)
+            if got is not None:
+                R, C, n = got
+                self.offset = C - gps
+                self.last = (R, C, self.ref.nearest(C, R.T[2], 1)[0])
+                self.counts["tracked"] += 1
+                if n < 0.3 * self.track_start:  # the followed points are running out: register next frame
+                    self.since = None
+                return R, C, "tracked", n
+            self.counts["tracking_lost"] += 1
+            self.track_gray = None
         R_prev, _, j_prev = self.last
         C = gps + self.offset
         j = self.ref.nearest(C, R_prev.T[2], 1)[0]
@@ -159,6 +204,14 @@ class PoseEstimator:
         self.last = (R, C, j)
         self.counts["method2"] += 1
         return R, C, "propagated", 0
+
+
+def box_support(sign_prob, box, width, height):
+    """Share of a box's cells that the segmenter calls sign (a red car read as a stop sign is a vehicle)."""
+    h, w = sign_prob.shape
+    x0, x1 = int(box[0] * w / width), int(np.ceil(box[2] * w / width))
+    y0, y1 = int(box[1] * h / height), int(np.ceil(box[3] * h / height))
+    return float((sign_prob[y0:max(y1, y0 + 1), x0:max(x1, x0 + 1)] > 0.5).mean())
 
 
 def box_offset(B, box, width, height, sign_prob=None):
@@ -189,13 +242,15 @@ def _quiet_colmap():
     pycolmap.logging.minloglevel = 2
 
 
-def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=4.0, truth=None, progress=None,
-        focal_px=None, detector=None):
+def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=None, progress=None,
+        focal_px=None, detector=None, tracking=True, min_frames=5):
     """Observe ``drive``: poses, detections, 3D positions, tracked signs; one new version. Returns the report."""
     if u_max is not None and not 0 <= u_min < u_max:
         raise BadInput("the distance range needs 0 <= --min-distance < --max-distance")
     if every < 1:
         raise BadInput("--register-every must be at least 1")
+    if min_frames < 1:
+        raise BadInput("--min-frames must be at least 1")
     _quiet_colmap()
     frames = _frames(store, drive)
     ref = Reference(store)
@@ -220,7 +275,7 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=4.0, truth=N
     if first is None:
         raise BadInput(f"cannot read {frames['image'].iloc[0]}; ingest the drive again with --replace")
     height, width = first.shape[:2]
-    poser = PoseEstimator(ref, width, height, every=every, focal_px=focal_px)
+    poser = PoseEstimator(ref, width, height, every=every, focal_px=focal_px, tracking=tracking)
     vehicle = next((r["vehicle"] for r in store.rows("drives") if r["drive"] == drive), None)
     timings = defaultdict(float)
     per_frame, poses = [], {}
@@ -250,18 +305,19 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=4.0, truth=N
         timings["localize_s"] += time.perf_counter() - t3
         for _, cls, score, x0, y0, x1, y1 in fd:
             b = box_offset(B, (x0, y0, x1, y1), width, height, sp)
+            support = box_support(sp, (x0, y0, x1, y1), width, height) if sp is not None else 1.0
             dist = float(np.linalg.norm(b))
             P = R.T @ b + C       # P = R^T B + C
             per_frame.append(dict(frame_index=int(r.frame_index), time=r.time, sign_class=cls, score=float(score),
                                   box=(x0, y0, x1, y1), B=b, P=P, distance=dist, R=R, C=C, pose_method=method,
-                                  in_range=u_min <= dist <= u_max))
+                                  in_range=u_min <= dist <= u_max, support=support))
         if progress and k % 10 == 0:
             progress("observe", k + 1, n)
     if progress:
         progress("observe", n, n)
     if not poses:
         raise BadInput(f"no frame of {drive!r} could be placed in the model: is it the same street?")
-    obs = group(per_frame, poses, poser.camera, card, group_radius)
+    obs = group(per_frame, poses, poser.camera, card, group_radius, min_frames=min_frames)
     report = dict(drive=drive, frames=n, frames_posed=len(poses), detections=len(per_frame),
                   detections_in_range=sum(d["in_range"] for d in per_frame), signs=len(obs),
                   pose_counts=dict(poser.counts), focal_px=float(poser.camera.mean_focal_length()),
@@ -276,9 +332,9 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=4.0, truth=N
         obs_rows.append(dict(geometry=Point(float(lon_), float(lat_), float(h_)), drive=drive, vehicle=vehicle,
                              time=o["time"], sign_class=o["sign_class"], score=o["score"],
                              camera_distance=o["distance"], method=o["method"], n_frames=o["n_frames"],
-                             distance_min=u_min, distance_max=u_max))
+                             distance_min=u_min, distance_max=u_max, expected_error_m=o["expected_error_m"]))
     with store.stage("observe", dict(drive=drive, every=every, u_min=u_min, u_max=u_max,
-                                     group_radius=group_radius)) as w:
+                                     group_radius=group_radius, min_frames=min_frames, tracking=tracking)) as w:
         w.remove_where("realtime_observations", "drive = ?", (drive,))
         w.remove_where("realtime_detections", "drive = ?", (drive,))
         ids = w.add("realtime_observations", obs_rows)
@@ -312,9 +368,12 @@ def pd_counts(items):
 def merge(obs, radius):
     """Tracks of one class within ``radius`` of each other are one sign (a track broken by a missed frame)."""
     merged = []
-    for o in sorted(obs, key=lambda o: -o["n_frames"]):
+    for o in sorted(obs, key=lambda o: (o["expected_error_m"], -o["n_frames"])):
+        # two estimates of one sign agree within their expected errors; two well-placed signs of one type
+        # a few metres apart (two crossings, one each side) stay two
         m = next((m for m in merged if m["sign_class"] == o["sign_class"]
-                  and np.linalg.norm(m["P"][:2] - o["P"][:2]) <= radius), None)
+                  and np.linalg.norm(m["P"][:2] - o["P"][:2])
+                  <= min(radius, 2 * np.hypot(m["expected_error_m"], o["expected_error_m"]) + 0.5)), None)
         if m is None:
             merged.append(dict(o, members=list(o["members"])))
             continue
@@ -327,11 +386,14 @@ def merge(obs, radius):
     return merged
 
 
-def group(per_frame, poses, camera, card, radius, min_frames=2):
+def group(per_frame, poses, camera, card, radius, min_frames=5, min_support=0.15):
     """One observation a sign: tracks of detections, averaged within ``radius``, or triangulated."""
     out = []
     for t in track_detections(per_frame, max_gap=4):
         if len(t.items) < min_frames:
+            continue
+        # as in build-map: the segmenter must agree, in the nearest few frames, that the boxes hold a sign
+        if np.mean(sorted(d["support"] for d in t.items)[-3:]) < min_support:
             continue
         inr = [d for d in t.items if d["in_range"]]
         cand = []
@@ -353,10 +415,8 @@ def group(per_frame, poses, camera, card, radius, min_frames=2):
                 dist = float(np.median(np.linalg.norm(C[inl] - xyz, axis=1)))
                 front = all((d["R"] @ xyz + (-d["R"] @ d["C"]))[2] > 0 for d in t.items)
                 if front and dist <= 2 * max(d["distance"] for d in t.items):
-                    registered = np.mean([d["pose_method"] == "registered" for d in t.items])
-                    err = triangulation_error(xyz, C, inl, focal=camera.mean_focal_length(),
-                                              angle_sigma_deg=POSE_ANGLE_SIGMA_DEG["registered"] * registered
-                                              + POSE_ANGLE_SIGMA_DEG["propagated"] * (1 - registered))
+                    sigma = np.mean([POSE_ANGLE_SIGMA_DEG[d["pose_method"]] for d in t.items])
+                    err = triangulation_error(xyz, C, inl, focal=camera.mean_focal_length(), angle_sigma_deg=sigma)
                     cand.append((err, "triangulated", xyz, dist))
         if not cand:
             continue
@@ -371,8 +431,6 @@ def evaluate(store, frame, frames, poses, obs, truth, drive):
     """Pose errors per method and signs found / true / false against a synthetic world (evaluation only)."""
     import csv
     from pathlib import Path
-
-    from .semantic import evaluate_signs
 
     truth = Path(truth)
     pose_file = truth / "truth" / f"poses_{drive}.csv"
@@ -395,25 +453,48 @@ def evaluate(store, frame, frames, poses, obs, truth, drive):
         out["pose"] = {m: dict(frames=len(e[0]), position_error_median_m=float(np.median(e[0])),
                                orientation_error_median_deg=float(np.median(e[1])))
                        for m, e in errs.items() if e[0]}
+    found = []
+    for o in obs:
+        lon_, lat_, h_ = frame.to_wgs84(*o["P"])
+        found.append(dict(geometry=Point(float(lon_), float(lat_), float(h_)), sign_class=o["sign_class"]))
+    signs = evaluate_observations(found, truth, drive)
+    if signs is not None:
+        out["signs"] = signs
+    return out
+
+
+def signs_in_view(truth, drive, max_distance=40.0, min_px=10, min_frames=3):
+    """A synthetic world's true signs that the drive's camera saw (evaluation only).
+
+    In view: at least ``min_frames`` frames with a box of ``min_px`` or more, within ``max_distance``.
+    """
+    from pathlib import Path
+
+    truth = Path(truth)
     signs_file = truth / "truth" / f"signs_{drive}.geojson"
     boxes_file = truth / "truth" / f"boxes_{drive}.json"
-    if signs_file.exists():
-        feats = json.loads(signs_file.read_text())["features"]
-        in_view = None
-        if boxes_file.exists():
-            # a sign is in view when the camera saw it at least 3 frames, 10 px or more, inside the distance range
-            seen = defaultdict(int)
-            for b in json.loads(boxes_file.read_text()):
-                if b["box"][2] - b["box"][0] >= 10 and b["distance_m"] <= 40:
-                    seen[b["sign_id"]] += 1
-            in_view = {i for i, c in seen.items() if c >= 3}
-        tr = [dict(sign_class=f["properties"]["sign_class"], lon=f["geometry"]["coordinates"][0],
-                   lat=f["geometry"]["coordinates"][1], h=f["geometry"]["coordinates"][2])
-              for f in feats if in_view is None or f["id"] in in_view]
-        found = []
-        for o in obs:
-            lon_, lat_, h_ = frame.to_wgs84(*o["P"])
-            found.append(dict(geometry=Point(float(lon_), float(lat_), float(h_)), sign_class=o["sign_class"]))
-        out["signs"] = evaluate_signs(found, tr)
-        out["signs"]["in_view"] = len(tr)
+    if not signs_file.exists():
+        return None
+    feats = json.loads(signs_file.read_text())["features"]
+    in_view = None
+    if boxes_file.exists():
+        seen = defaultdict(int)
+        for b in json.loads(boxes_file.read_text()):
+            if b["box"][2] - b["box"][0] >= min_px and b["distance_m"] <= max_distance:
+                seen[b["sign_id"]] += 1
+        in_view = {i for i, c in seen.items() if c >= min_frames}
+    return [dict(sign_class=f["properties"]["sign_class"], lon=f["geometry"]["coordinates"][0],
+                 lat=f["geometry"]["coordinates"][1], h=f["geometry"]["coordinates"][2])
+            for f in feats if in_view is None or f["id"] in in_view]
+
+
+def evaluate_observations(found, truth, drive):
+    """Signs found / in view, false observations and localization error; ``found``: dicts with geometry, sign_class."""
+    from .semantic import evaluate_signs
+
+    tr = signs_in_view(truth, drive)
+    if tr is None:
+        return None
+    out = evaluate_signs(found, tr)
+    out["in_view"] = len(tr)
     return out

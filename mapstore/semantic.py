@@ -259,7 +259,6 @@ def run(store, td=3.0, min_points=3, min_images=2, truth=None, force=False, prog
     date = min(starts)[:10] if starts else None
     vehicles = {r["drive"]: r["vehicle"] for r in store.rows("drives")}
 
-    point_sign = {}
     sign_rows = []
     for s in signs:
         lon, lat, h = frame.to_wgs84(*s["centre"])
