@@ -36,6 +36,7 @@ BELIEF = ("confirmed", "pending_added")          # statuses of signs believed to
 PENDING_REMOVAL = "pending_removed"
 MIN_VISIBLE_FRAMES = 5
 HALF_FOV_DEG = 35.0
+MISREAD_M = 1.5          # one sign read as two types lands this close to itself
 
 
 def _metric_crs(gdf):
@@ -191,23 +192,35 @@ def detect_changes(store, drive, radius=20.0, engine="gpkg", same_place=None, mo
     status_of = dict(zip(believed["feature_id"], believed["status"]))
     change_of = dict(zip(believed["feature_id"], believed["change_feature_id"]))
 
-    # confirmations: each observation to its nearest same-type sign within R
+    # confirmations: observations and map signs of one type paired one to one within R (nearest first),
+    # so that a new sign beside an old one of its type is not taken for it
     confirmed = {}   # obs index -> (fid, d)
-    for i, fid, d in pairs:
-        if d <= radius and cls_of[fid] == obs["sign_class"].iloc[i]:
-            if i not in confirmed or d < confirmed[i][1]:
-                confirmed[i] = (fid, d)
-    confirmed_signs = {fid for fid, _ in confirmed.values()}
+    taken = set()
+    for i, fid, d in sorted(pairs, key=lambda p: p[2]):
+        if d <= radius and cls_of[fid] == obs["sign_class"].iloc[i] and i not in confirmed and fid not in taken:
+            confirmed[i] = (fid, d)
+            taken.add(fid)
+    confirmed_signs = set(taken)
     seen = visible(store, drive, believed, max_dist)
-    missing = [fid for fid in believed["feature_id"] if fid in seen and fid not in confirmed_signs]
+    # two signs of one type closer than the drive can tell apart may come out as one observation: a map sign
+    # with an observation of its type at the same place is not reported removed
+    ambiguous = {fid for i, fid, d in pairs if d <= same_place and cls_of[fid] == obs["sign_class"].iloc[i]}
+    missing = [fid for fid in believed["feature_id"] if fid in seen and fid not in confirmed_signs
+               and fid not in ambiguous]
     unmatched = [i for i in range(len(obs)) if i not in confirmed]
-    # an unmatched observation standing on a confirmed observation of another class is a misreading of it
-    conf_pts = [obs.geometry.iloc[i] for i in confirmed]
+    # an unmatched observation on a better-seen confirmed observation of another type is a misreading of it
+    conf = [(obs.geometry.iloc[i], obs["n_frames"].iloc[i]) for i in confirmed]
     events = []
+    report_dups = []
     used_missing = set()
     for i in sorted(unmatched, key=lambda i: -obs["n_frames"].iloc[i]):
         g = obs.geometry.iloc[i]
-        if any(distance_m(g.x, g.y, p.x, p.y) <= same_place for p in conf_pts):
+        if any(distance_m(g.x, g.y, p.x, p.y) <= MISREAD_M and n > obs["n_frames"].iloc[i] for p, n in conf):
+            continue
+        # a second, worse estimate of a sign that another observation confirmed
+        if any(j == i and d <= same_place and fid in taken and cls_of[fid] == obs["sign_class"].iloc[i]
+               for j, fid, d in pairs):
+            report_dups.append(i)
             continue
         cls = obs["sign_class"].iloc[i]
         near = sorted((d, fid) for j, fid, d in pairs if j == i and fid in missing and fid not in used_missing
@@ -227,7 +240,7 @@ def detect_changes(store, drive, radius=20.0, engine="gpkg", same_place=None, mo
             events.append(dict(change_type="removed", obs=None, old=fid, distance=None))
 
     temp_by_fid = believed.set_index("feature_id")
-    report = dict(drive=drive, radius=radius, engine=engine, pairs=len(pairs), observations=len(obs), map_signs=len(believed),
+    report = dict(drive=drive, radius=radius, engine=engine, pairs=len(pairs), duplicates=len(report_dups), observations=len(obs), map_signs=len(believed),
                   in_corridor=len(seen), confirmed=len(confirmed_signs), events=defaultdict(int),
                   evidence=defaultdict(int))
     with store.stage("detect-changes", dict(drive=drive, radius=radius, engine=engine)) as w:

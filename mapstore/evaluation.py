@@ -16,7 +16,7 @@ def evaluate(store, truth):
     out = {"changes": changes_mod.evaluate(store, truth)}
     builds = [v for v in store.versions() if v["command"] == "build-map"]
     if builds:
-        v = builds[0]["id"]
+        v = builds[-1]["id"]
         signs = store.read("semantic_signs", at=v)
         rows = [dict(geometry=g, sign_class=c) for g, c in zip(signs.geometry, signs["sign_class"])]
         drives = sorted(set(store.read("geometric_cameras", at=v)["drive"]))

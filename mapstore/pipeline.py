@@ -8,14 +8,13 @@ observe, detect-changes, promote, evaluate) plug in here.
 import shutil
 from pathlib import Path
 
-from . import detect, ingest, reconstruct, semantic
+from . import changes, detect, evaluation, ingest, localizer, realtime, reconstruct, semantic
 from .diff import diff, dumps, to_geojson, to_text
 from .errors import BadInput, StoreExists
 from .export import export
-from .plots import plot_geometric, plot_signs
+from .plots import plot_before_after, plot_geometric, plot_signs
+from .webmap import web_map
 from .store import Store
-
-NOT_YET = ["train localizer", "observe", "detect-changes", "promote", "evaluate"]
 
 
 def _ingest(store, world, day, progress):
@@ -72,9 +71,40 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstruc
                 say(f"evaluate: {t['found']}/{t['true']} signs found, {t['false']} false, localization error "
                     f"median {t.get('error_median_m', float('nan')):.2f} m")
             out["build_map"] = m
-            plot_signs(store, outdir / "semantic.png", truth=world if evaluate else None,
-                       title=f"semantic layer after day 1: {m['signs']} signs")
-            say(f"picture: {outdir / 'semantic.png'}")
+            before = store.head()
+            card = localizer.run_train(store, progress=progress)
+            e = {row["range"]: row for row in card["evaluation"]}
+            say("train localizer: " + ", ".join(f"{k} depth {v['depth_rel']:.0%}" for k, v in e.items() if v["n"]))
+            if (world / "day2" / "video.mp4").exists():
+                d2 = detect.run(store, "day2", progress=progress)
+                say(f"detect day2: {d2['detections']} sign detections in {d2['frames']} frames")
+                o = realtime.run(store, "day2", truth=world if evaluate else None, progress=progress)
+                c = o["pose_counts"]
+                say(f"observe day2: {o['frames_posed']}/{o['frames']} frames posed ({c.get('method1', 0)} registered, "
+                    f"{c.get('tracked', 0)} tracked, {c.get('method2', 0)} propagated), {o['signs']} signs observed")
+                out["observe"] = o
+                ch = changes.detect_changes(store, "day2")
+                say("detect-changes day2: " + (", ".join(f"{n} {k}" for k, n in sorted(ch["events"].items()))
+                                               or "no changes") + f"; {ch['confirmed']} signs confirmed")
+                out["changes"] = ch
+                # one vehicle on one day is all the sample world has: the demo promotes on that evidence
+                pr = changes.promote(store, min_vehicles=1, min_days=1)
+                say(f"promote (1 vehicle, 1 day): " + (", ".join(f"{n} {k}" for k, n in sorted(pr["promoted"].items()))
+                                                        or "nothing"))
+                out["promote"] = pr
+                plot_before_after(store, outdir / "changes.png", before, truth=world if evaluate else None)
+                say(f"picture: {outdir / 'changes.png'}")
+                web_map(store, outdir / "map.html")
+                say(f"web map: {outdir / 'map.html'}")
+                for layer in ("semantic_signs", "changes"):
+                    n = export(store, layer, outdir / f"{layer}.geojson")
+                    say(f"export: {n} {layer} to {outdir / (layer + '.geojson')}")
+                if evaluate:
+                    r = evaluation.evaluate(store, world)
+                    (outdir / "evaluation.txt").write_text(evaluation.to_text(r) + "\n")
+                    (outdir / "evaluation.json").write_text(dumps(r))
+                    say("evaluate:\n" + evaluation.to_text(r))
+                    out["evaluation"] = r
         since, until, diffs = diff(store, 0)
         (outdir / "diff_since_0.txt").write_text(to_text(since, until, diffs, limit=5) + "\n")
         (outdir / "diff_since_0.geojson").write_text(dumps(to_geojson(since, until, diffs)))
@@ -84,5 +114,4 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstruc
         out["summary"] = store.summary()
     if (world / "world.png").exists():
         shutil.copy(world / "world.png", outdir / "world.png")
-    say("not yet in the pipeline (open issues): " + ", ".join(NOT_YET))
     return out

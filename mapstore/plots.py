@@ -117,6 +117,30 @@ def plot_signs(store, png, truth=None, at=None, title=None, changes=True):
     ``truth``: a synthetic world's folder or a GeoJSON of true signs, drawn
     as rings for comparison (evaluation only).
     """
+    fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
+    _draw_signs(ax, store, truth, at, title, changes)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+    return png
+
+
+def plot_before_after(store, png, before, truth=None):
+    """Two maps side by side: the semantic layer at version ``before`` and now, with the change events marked."""
+    fig, axes = plt.subplots(1, 2, figsize=(16, 8.5), dpi=100)
+    n0 = store.count("semantic_signs", at=before)
+    _draw_signs(axes[0], store, truth, before, f"before: version {before}, {n0} signs", changes=False)
+    ch = store.read("changes")
+    kinds = ", ".join(f"{(ch['change_type'] == k).sum()} {k}" for k in _CHANGE_MARKERS if (ch["change_type"] == k).any())
+    _draw_signs(axes[1], store, None, None, f"after: version {store.head()}, {store.count('semantic_signs')} signs; "
+                f"changes: {kinds or 'none'}", changes=True)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+    return png
+
+
+def _draw_signs(ax, store, truth, at, title, changes):
     from .semantic import truth_signs
 
     signs = store.read("semantic_signs", at=at)
@@ -124,7 +148,6 @@ def plot_signs(store, png, truth=None, at=None, title=None, changes=True):
     if not len(cams):
         raise ValueError("the store has no geometric layer yet")
     frame = LocalFrame(float(cams.geometry.x.mean()), float(cams.geometry.y.mean()), 0.0)
-    fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
     pts = store.read("geometric_points", at=at)
     if len(pts):
         e, n, _ = frame.to_local(pts.geometry.x.to_numpy(), pts.geometry.y.to_numpy(), 0.0)
@@ -166,10 +189,9 @@ def plot_signs(store, png, truth=None, at=None, title=None, changes=True):
     ax.set_aspect("equal")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    ax.set_title(title or f"semantic layer: {len(signs)} signs")
-    ax.legend(loc="upper right", fontsize=6, markerscale=2)
+    ax.set_title(title or f"semantic layer: {len(signs)} signs", fontsize=9)
+    leg = ax.legend(loc="upper right", fontsize=6)
+    for h in getattr(leg, "legend_handles", []):
+        if hasattr(h, "set_sizes"):
+            h.set_sizes([25])
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(png)
-    plt.close(fig)
-    return png

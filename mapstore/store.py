@@ -42,6 +42,16 @@ _BULK_ROWS = 2000  # from this many rows a write fills the R-tree directly
 _LOCK_TIMEOUT_ENV = "MAPSTORE_LOCK_TIMEOUT"
 
 
+def _install_styles(conn):
+    from .styles import install
+
+    install(conn)
+
+
+# rows a migration needs that are easier to build in Python than to write in SQL
+_POST_STEPS = {"0007_layer_styles": _install_styles}
+
+
 def utc_now():
     """The current UTC time as ISO 8601 with a Z suffix (millisecond precision)."""
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
@@ -276,6 +286,8 @@ class Store:
                     "INSERT INTO gpkg_geometry_columns VALUES (?, ?, ?, ?, ?, ?)", (f"{t}_current",) + geom
                 )
                 gpkg.create_rtree(conn, t, geom[0])
+        if name in _POST_STEPS:
+            _POST_STEPS[name](conn)
         conn.execute("INSERT INTO mapstore_migrations VALUES (?, ?)", (name, utc_now()))
 
     def close(self):

@@ -35,6 +35,10 @@ for sub in meta.querySublayers(path):
         "features": lyr.featureCount(),
         "geometry": QgsWkbTypes.displayString(lyr.wkbType()),
         "crs": lyr.crs().authid(),
+        # the default style QGIS took from the GeoPackage's layer_styles table
+        "renderer": lyr.renderer().type() if lyr.isValid() and lyr.isSpatial() else None,
+        "categories": len(lyr.renderer().categories()) if lyr.isValid() and lyr.isSpatial()
+        and hasattr(lyr.renderer(), "categories") else 0,
     }
     if lyr.isValid() and lyr.isSpatial() and name.endswith("_current"):
         layers.append(lyr)

@@ -1,0 +1,61 @@
+"""An HTML map of the store (Leaflet, through folium) that opens in any browser.
+
+Layers: the map's signs coloured as they are, the change events by type and
+status, their cautionary areas, and the drives' observations; each layer can
+be switched on and off. The base map is a blank canvas unless ``tiles`` is
+given: the tool runs offline and a vendor's tiles need a network.
+"""
+
+import html
+
+import folium
+
+from .plots import _CHANGE_MARKERS, _COLORS
+
+
+def web_map(store, out, tiles=None):
+    signs = store.read("semantic_signs")
+    cams = store.read("geometric_cameras")
+    if not len(cams):
+        raise ValueError("the store has no geometric layer yet")
+    centre = [float(cams.geometry.y.mean()), float(cams.geometry.x.mean())]
+    m = folium.Map(location=centre, zoom_start=19, max_zoom=22, tiles=tiles, control_scale=True)
+    route = folium.FeatureGroup(name="reference drive")
+    folium.PolyLine([[g.y, g.x] for g in cams.geometry], color="#1f57b4", weight=2, opacity=0.6).add_to(route)
+    route.add_to(m)
+    g = folium.FeatureGroup(name=f"map signs ({len(signs)})")
+    for r in signs.itertuples():
+        tip = f"{r.sign_class}<br>{r.method or r.source}, since {r.date_detected}"
+        folium.CircleMarker([r.geometry.y, r.geometry.x], radius=6, color="black", weight=1, fill=True,
+                            fill_color=_COLORS.get(r.color, "#000000"), fill_opacity=0.9,
+                            tooltip=html.escape(r.sign_class), popup=tip).add_to(g)
+    g.add_to(m)
+    areas = store.read("cautionary_areas")
+    ga = folium.FeatureGroup(name=f"cautionary areas ({len(areas)})")
+    for r in areas.itertuples():
+        folium.Polygon([[y, x] for x, y in r.geometry.exterior.coords], color="#ff7f0e", weight=1, fill=True,
+                       fill_opacity=0.15, tooltip=f"{r.change_type} ({r.status}), radius {r.radius_m:.1f} m").add_to(ga)
+    ga.add_to(m)
+    ch = store.read("changes")
+    gc = folium.FeatureGroup(name=f"changes ({len(ch)})")
+    for r in ch.itertuples():
+        colour = _CHANGE_MARKERS.get(r.change_type, ("o", "#000000"))[1]
+        text = f"{r.change_type} ({r.status}): {r.sign_class}"
+        if r.old_class:
+            text += f" (was {r.old_class})"
+        folium.RegularPolygonMarker([r.geometry.y, r.geometry.x], number_of_sides=4, radius=9, color=colour,
+                                    fill=True, fill_opacity=0.7 if r.status != "rejected" else 0.2,
+                                    tooltip=html.escape(text)).add_to(gc)
+        if r.change_type == "moved" and r.from_lon is not None and r.from_lon == r.from_lon:
+            folium.PolyLine([[r.from_lat, r.from_lon], [r.geometry.y, r.geometry.x]], color=colour, weight=2,
+                            dash_array="4").add_to(gc)
+    gc.add_to(m)
+    obs = store.read("realtime_observations")
+    go = folium.FeatureGroup(name=f"observations ({len(obs)})", show=False)
+    for r in obs.itertuples():
+        folium.CircleMarker([r.geometry.y, r.geometry.x], radius=3, color="#555555", weight=1,
+                            tooltip=html.escape(f"{r.drive}: {r.sign_class} ({r.method}, {r.n_frames} frames)")).add_to(go)
+    go.add_to(m)
+    folium.LayerControl(collapsed=False).add_to(m)
+    m.save(str(out))
+    return out
