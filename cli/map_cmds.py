@@ -148,7 +148,7 @@ def observe(store, drive, register_every, min_distance, max_distance, group_radi
 @click.command("detect-changes")
 @store_arg
 @click.option("--drive", required=True, help="The observed drive to compare with the map.")
-@click.option("--radius", type=float, default=20.0, show_default=True,
+@click.option("--radius", type=click.FloatRange(min=0, min_open=True), default=20.0, show_default=True,
               help="R: an observation matches a map sign of its type within this distance (m).")
 @click.option("--engine", type=click.Choice(["gpkg", "geopandas", "dask"]), default="gpkg", show_default=True,
               help="Spatial join: the GeoPackage's R-tree, geopandas sjoin, or dask-geopandas.")

@@ -175,10 +175,14 @@ def detect_changes(store, drive, radius=20.0, engine="gpkg", same_place=None, mo
     if not len(store.read("frames", where="drive = ?", args=(drive,))):
         raise BadInput(f"no drive {drive!r} in {store.path.name}; ingest it first")
     obs = store.read("realtime_observations", where="drive = ?", args=(drive,))
-    observed = any(v["command"] == "observe" and (v.get("params") or {}).get("drive") == drive
-                   for v in store.versions())
-    if not observed:
+    runs = [v for v in store.versions() if v["command"] == "observe" and (v.get("params") or {}).get("drive") == drive]
+    if not runs:
         raise BadInput(f"drive {drive!r} has not been observed yet; run mapstore observe {store.path.name} --drive {drive}")
+    models = store.read("geometric_models")
+    made_with = (runs[-1].get("params") or {}).get("model")
+    if made_with is not None and len(models) and int(models["feature_id"].iloc[-1]) != made_with:
+        raise BadInput(f"the observations of {drive!r} were made against another geometric model than the store's "
+                       f"current one (reconstructed since); run mapstore observe {store.path.name} --drive {drive} again")
     temp = store.read("temporary_signs")
     if not len(temp):
         raise BadInput(f"the map of {store.path.name} is empty; run mapstore build-map first")
@@ -366,7 +370,8 @@ def promote(store, min_vehicles=2, min_days=2):
             sup, con = e[e["verdict"] == "supports"], e[e["verdict"] == "contradicts"]
             mine = temp[temp["change_feature_id"] == r.feature_id]
             row = {k: v for k, v in r._asdict().items() if k != "Index"}
-            if len(con) > len(sup):
+            # as many looks against it as for it (its own first sighting included): it was a false alarm
+            if len(con) >= len(sup):
                 row["status"] = "rejected"
                 w.update("changes", [row])
                 for t in mine.itertuples():

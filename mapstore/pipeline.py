@@ -71,6 +71,9 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstruc
                 say(f"evaluate: {t['found']}/{t['true']} signs found, {t['false']} false, localization error "
                     f"median {t.get('error_median_m', float('nan')):.2f} m")
             out["build_map"] = m
+            plot_signs(store, outdir / "semantic.png", truth=world if evaluate else None,
+                       title=f"semantic layer after day 1: {m['signs']} signs")
+            say(f"picture: {outdir / 'semantic.png'}")
             before = store.head()
             card = localizer.run_train(store, progress=progress)
             e = {row["range"]: row for row in card["evaluation"]}
@@ -89,7 +92,7 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstruc
                 out["changes"] = ch
                 # one vehicle on one day is all the sample world has: the demo promotes on that evidence
                 pr = changes.promote(store, min_vehicles=1, min_days=1)
-                say(f"promote (1 vehicle, 1 day): " + (", ".join(f"{n} {k}" for k, n in sorted(pr["promoted"].items()))
+                say("promote (1 vehicle, 1 day): " + (", ".join(f"{n} {k}" for k, n in sorted(pr["promoted"].items()))
                                                         or "nothing"))
                 out["promote"] = pr
                 plot_before_after(store, outdir / "changes.png", before, truth=world if evaluate else None)

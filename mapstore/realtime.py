@@ -333,8 +333,9 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=
                              time=o["time"], sign_class=o["sign_class"], score=o["score"],
                              camera_distance=o["distance"], method=o["method"], n_frames=o["n_frames"],
                              distance_min=u_min, distance_max=u_max, expected_error_m=o["expected_error_m"]))
-    with store.stage("observe", dict(drive=drive, every=every, u_min=u_min, u_max=u_max,
-                                     group_radius=group_radius, min_frames=min_frames, tracking=tracking)) as w:
+    model_id = int(store.read("geometric_models")["feature_id"].iloc[-1])
+    with store.stage("observe", dict(drive=drive, every=every, u_min=u_min, u_max=u_max, group_radius=group_radius,
+                                     min_frames=min_frames, tracking=tracking, model=model_id)) as w:
         w.remove_where("realtime_observations", "drive = ?", (drive,))
         w.remove_where("realtime_detections", "drive = ?", (drive,))
         ids = w.add("realtime_observations", obs_rows)

@@ -115,3 +115,17 @@ def mapped(reconstructed, small_world, tmp_path_factory):
         detect.run(s, "day1")
         report = semantic.run(s, truth=small_world)
     return path, report
+
+
+@pytest.fixture(scope="session")
+def observed(mapped, small_world, tmp_path_factory):
+    """The mapped store after day 2 is ingested, the localizer trained, and day 2 detected and observed."""
+    from mapstore import detect, ingest, localizer, realtime
+
+    path = copy_store(mapped[0], tmp_path_factory.mktemp("observed"))
+    with Store.open(path, write=True) as s:
+        ingest.run(s, small_world / "day2" / "video.mp4", "day2", "v2", gps=small_world / "day2" / "track.nmea")
+        card = localizer.run_train(s, epochs=12)
+        detect.run(s, "day2")
+        report = realtime.run(s, "day2", truth=small_world)
+    return path, report, card

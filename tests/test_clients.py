@@ -99,6 +99,12 @@ def test_qgis_opens_lists_and_renders(filled_store, tmp_path):
     assert seen["semantic_signs"]["features"] == 20
     assert seen["semantic_signs_current"]["crs"] == "EPSG:4326"
     assert seen["cautionary_areas_current"]["geometry"].startswith("Polygon")
+    # the default styles in layer_styles: QGIS draws signs by colour and changes by type and status at once
+    assert seen["semantic_signs_current"]["renderer"] == "categorizedSymbol"
+    assert seen["semantic_signs_current"]["categories"] == 4
+    assert seen["changes_current"]["renderer"] == "categorizedSymbol"
+    assert seen["changes_current"]["categories"] == 12
+    assert seen["cautionary_areas_current"]["renderer"] == "singleSymbol"
     from PIL import Image
     import numpy as np
 

@@ -1,0 +1,180 @@
+"""Change detection (spatial join with radius R and type equality), evidence, promotion and rejection."""
+
+import geopandas as gpd
+import numpy as np
+import pytest
+from shapely.geometry import Point
+
+from mapstore import changes, evaluation
+from mapstore.errors import BadInput
+from mapstore.geo import LocalFrame
+from mapstore.store import Store
+
+from conftest import copy_store
+
+F = LocalFrame(13.4, 52.5, 40.0)
+
+
+def _p(e, n, u=2.0):
+    lon, lat, h = F.to_wgs84(e, n, u)
+    return Point(float(lon), float(lat), float(h))
+
+
+def _street_store(path):
+    """A store with a straight street driven north, a stop sign beside it and a sign 500 m away."""
+    s = Store.create(path)
+    with s.stage("build-map", {}) as w:
+        ids = w.add("semantic_signs", [dict(geometry=_p(4, 40), sign_class="regulatory--stop--g1", color="red",
+                                            date_detected="2026-01-01", source="build-map", method="points"),
+                                       dict(geometry=_p(500, 500), sign_class="regulatory--yield--g1", color="red",
+                                            date_detected="2026-01-01", source="build-map", method="points")])
+        w.add("temporary_signs", [dict(geometry=_p(4, 40), sign_class="regulatory--stop--g1", status="confirmed",
+                                       semantic_feature_id=ids[0], evidence_count=3, n_vehicles=1, n_days=1),
+                                  dict(geometry=_p(500, 500), sign_class="regulatory--yield--g1", status="confirmed",
+                                       semantic_feature_id=ids[1], evidence_count=3, n_vehicles=1, n_days=1)])
+    return s
+
+
+def _drive(s, drive, vehicle, day, observations):
+    """A drive up the street (frames every 2 m, heading north) and its observations, as ingest and observe write."""
+    with s.stage("ingest", {"drive": drive}) as w:
+        w.add("drives", [dict(drive=drive, vehicle=vehicle, start_time=f"{day}T10:00:00.000Z")])
+        w.add("frames", [dict(geometry=_p(0, n, 1.4), drive=drive, frame_index=k, time=f"{day}T10:00:{k:02d}.000Z",
+                              image=f"x/{k}.jpg", heading_deg=0.0) for k, n in enumerate(range(0, 100, 2))])
+    with s.stage("observe", {"drive": drive, "model": None}) as w:
+        w.add("realtime_observations", [dict(geometry=_p(e, n), drive=drive, vehicle=vehicle, time=f"{day}T10:00:05Z",
+                                             sign_class=c, n_frames=20, method="triangulated", distance_min=2.0,
+                                             distance_max=25.0, expected_error_m=0.8) for e, n, c in observations])
+
+
+def test_added_sign_waits_for_two_vehicles_on_two_days_then_becomes_permanent(tmp_path):
+    s = _street_store(tmp_path / "m.gpkg")
+    _drive(s, "a", "v1", "2026-02-01", [(4.5, 40.5, "regulatory--stop--g1"), (-4, 70, "regulatory--no-entry--g1")])
+    r = changes.detect_changes(s, "a")
+    assert r["events"] == {"added": 1} and r["confirmed"] == 1
+    # the yield sign 500 m away was never passed: never reported removed
+    assert r["in_corridor"] == 1
+    ch = s.read("changes")
+    assert list(ch["change_type"]) == ["added"] and list(ch["status"]) == ["pending"]
+    assert s.read("cautionary_areas").geometry.iloc[0].contains(ch.geometry.iloc[0])
+    assert changes.promote(s)["waiting"] == 1
+    assert "regulatory--no-entry--g1" not in set(s.read("semantic_signs")["sign_class"])
+    _drive(s, "b", "v2", "2026-02-03", [(4.2, 39.8, "regulatory--stop--g1"), (-3.6, 69.5, "regulatory--no-entry--g1")])
+    r = changes.detect_changes(s, "b")
+    assert r["events"] == {} and r["evidence"] == {"supports": 1}
+    ch = s.read("changes")
+    assert (ch["n_vehicles"].iloc[0], ch["n_days"].iloc[0]) == (2, 2)
+    before = s.head()
+    p = changes.promote(s)
+    assert p["promoted"] == {"added": 1}
+    sem = s.read("semantic_signs")
+    assert "regulatory--no-entry--g1" in set(sem["sign_class"])
+    assert s.read("changes")["status"].iloc[0] == "permanent"
+    assert set(s.read("temporary_signs")["status"]) == {"confirmed"}
+    # map vendors see exactly the promotion
+    d = s.diff(before)
+    assert len(d["semantic_signs"].added) == 1 and not d["semantic_signs"].removed
+
+
+def test_removal_contradicted_by_a_later_drive_is_rejected(tmp_path):
+    s = _street_store(tmp_path / "m.gpkg")
+    _drive(s, "a", "v1", "2026-02-01", [])
+    r = changes.detect_changes(s, "a")
+    assert r["events"] == {"removed": 1}
+    assert s.read("temporary_signs")["status"].value_counts()["pending_removed"] == 1
+    _drive(s, "b", "v2", "2026-02-02", [(3.8, 40.2, "regulatory--stop--g1")])
+    r = changes.detect_changes(s, "b")
+    assert r["evidence"] == {"contradicts": 1}
+    p = changes.promote(s, min_vehicles=1, min_days=1)
+    assert p["rejected"] == 1 and not p["promoted"]
+    assert s.read("changes")["status"].iloc[0] == "rejected"
+    assert set(s.read("temporary_signs")["status"]) == {"confirmed"}
+    assert len(s.read("semantic_signs")) == 2
+
+
+def test_replaced_and_moved(tmp_path):
+    s = _street_store(tmp_path / "m.gpkg")
+    _drive(s, "a", "v1", "2026-02-01", [(4.4, 40.3, "regulatory--yield--g1")])
+    r = changes.detect_changes(s, "a")
+    assert r["events"] == {"replaced": 1}
+    c = s.read("changes").iloc[0]
+    assert (c["sign_class"], c["old_class"]) == ("regulatory--yield--g1", "regulatory--stop--g1")
+    s2 = _street_store(tmp_path / "m2.gpkg")
+    _drive(s2, "a", "v1", "2026-02-01", [(-4, 80, "regulatory--stop--g1")])   # 40 m further up: beyond R
+    r = changes.detect_changes(s2, "a")
+    assert r["events"] == {"moved": 1}
+    c = s2.read("changes").iloc[0]
+    assert c["from_lon"] == pytest.approx(_p(4, 40).x) and c["from_lat"] == pytest.approx(_p(4, 40).y)
+    changes.promote(s2, min_vehicles=1, min_days=1)
+    sem = s2.read("semantic_signs")
+    stop = sem[sem["sign_class"] == "regulatory--stop--g1"]
+    assert len(stop) == 1 and stop.geometry.iloc[0].distance(_p(-4, 80)) < 1e-9   # moved, same identity
+    assert int(stop["feature_id"].iloc[0]) == 1
+
+
+@pytest.mark.parametrize("engine", ["geopandas", "dask"])
+def test_join_engines_agree_with_the_geopackage_rtree(tmp_path, engine):
+    rng = np.random.default_rng(3)
+    s = Store.create(tmp_path / "j.gpkg")
+    signs = [dict(geometry=_p(*rng.uniform(-500, 500, 2)), sign_class="s", status="confirmed") for _ in range(600)]
+    with s.stage("build-map", {}) as w:
+        w.add("temporary_signs", signs)
+    temp = s.read("temporary_signs")
+    obs = gpd.GeoDataFrame(geometry=[_p(*rng.uniform(-520, 520, 2)) for _ in range(3000)], crs="EPSG:4326")
+    ref = changes.candidate_pairs(s, obs, temp, 20.0, "gpkg")
+    assert len(ref) > 100
+    assert changes.candidate_pairs(s, obs, temp, 20.0, engine) == ref
+    # and a brute-force check of the radius itself
+    d = np.array([p[2] for p in ref])
+    assert d.max() <= 20.0
+
+
+def test_bad_inputs_leave_the_store_as_it_was(tmp_path, run_cli):
+    s = _street_store(tmp_path / "m.gpkg")
+    _drive(s, "a", "v1", "2026-02-01", [])
+    with s.stage("ingest", {"drive": "b"}) as w:
+        w.add("drives", [dict(drive="b", vehicle="v9")])
+        w.add("frames", [dict(geometry=_p(0, 0), drive="b", frame_index=0, time="2026-02-02T00:00:00Z", image="x")])
+    head = s.head()
+    s.close()
+    p = str(tmp_path / "m.gpkg")
+    for args, msg in ((["--radius", "0"], "--radius"), (["--radius", "-5"], "--radius")):
+        r = run_cli("detect-changes", p, "--drive", "a", *args)
+        assert r.exit_code != 0 and msg in r.output and "Traceback" not in r.output
+    r = run_cli("detect-changes", p, "--drive", "b")
+    assert r.exit_code != 0 and "not been observed" in r.output
+    r = run_cli("detect-changes", p, "--drive", "zz")
+    assert r.exit_code != 0 and "no drive" in r.output
+    empty = Store.create(tmp_path / "e.gpkg")
+    _drive(empty, "a", "v1", "2026-02-01", [])
+    empty.close()
+    r = run_cli("detect-changes", str(tmp_path / "e.gpkg"), "--drive", "a")
+    assert r.exit_code != 0 and "empty" in r.output
+    with Store.open(p) as s:
+        assert s.head() == head
+
+
+def test_whole_pipeline_changes_against_truth(observed, small_world, tmp_path, run_cli):
+    path = copy_store(observed[0], tmp_path / "p")
+    r = run_cli("detect-changes", str(path), "--drive", "day2")
+    assert r.exit_code == 0, r.output
+    r = run_cli("promote", str(path), "--min-vehicles", "1", "--min-days", "1")
+    assert r.exit_code == 0, r.output
+    with Store.open(path) as s:
+        ev = evaluation.evaluate(s, small_world)
+    c = ev["changes"]
+    assert c["f1"] >= 0.95, c
+    r = run_cli("evaluate", str(path), "--truth", str(small_world))
+    assert r.exit_code == 0 and "confusion matrix" in r.output and "F1" in r.output
+
+
+def test_observations_of_an_older_model_are_refused(observed, tmp_path):
+    path = copy_store(observed[0], tmp_path / "o")
+    with Store.open(path, write=True) as s:
+        m = s.read("geometric_models")
+        with s.stage("reconstruct", {}) as w:   # a new model (same content, new identity)
+            w.replace_all("geometric_models", m.drop(columns=["feature_id"]))
+        head = s.head()
+        with pytest.raises(BadInput, match="another geometric model"):
+            changes.detect_changes(s, "day2")
+        assert s.head() == head

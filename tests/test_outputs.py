@@ -1,0 +1,59 @@
+"""What people look at: the before/after PNG, the HTML map in a real browser, and GeoJSON for map vendors."""
+
+import json
+import shutil
+import subprocess
+
+from mapstore import changes
+from mapstore.export import export
+from mapstore.plots import plot_before_after
+from mapstore.store import Store
+from mapstore.webmap import web_map
+
+from conftest import copy_store, need
+
+
+def _promoted(observed, tmp_path):
+    path = copy_store(observed[0], tmp_path / "p")
+    with Store.open(path, write=True) as s:
+        before = s.head()
+        changes.detect_changes(s, "day2")
+        changes.promote(s, min_vehicles=1, min_days=1)
+    return path, before
+
+
+def test_html_map_opens_in_headless_chromium(observed, tmp_path):
+    chromium = shutil.which("chromium")
+    need(chromium, "Chromium (Debian's chromium)")
+    path, before = _promoted(observed, tmp_path)
+    html = tmp_path / "map.html"
+    with Store.open(path) as s:
+        web_map(s, html)
+        n_signs, n_changes = s.count("semantic_signs"), s.count("changes")
+        n_areas = s.count("cautionary_areas")
+    text = html.read_text()
+    assert "cdn.jsdelivr" not in text.split("</style>")[-1]  # no script or style from a network
+    r = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--enable-logging=stderr", "--v=1",
+                        "--virtual-time-budget=5000", "--dump-dom", html.as_uri()],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "Uncaught" not in r.stderr, [l for l in r.stderr.splitlines() if "CONSOLE" in l]
+    dom = r.stdout
+    assert "leaflet-control-layers" in dom
+    # one SVG path a sign, change and area, plus the route (observations start hidden)
+    assert dom.count("<path") >= n_signs + n_changes + n_areas + 1
+
+
+def test_before_after_picture_and_vendor_geojson(observed, tmp_path):
+    path, before = _promoted(observed, tmp_path)
+    png = tmp_path / "changes.png"
+    with Store.open(path) as s:
+        plot_before_after(s, png, before)
+        n = export(s, "changes", tmp_path / "changes.geojson")
+        m = export(s, "semantic_signs", tmp_path / "signs.geojson")
+        assert m == s.count("semantic_signs")
+    assert png.stat().st_size > 50_000
+    doc = json.loads((tmp_path / "changes.geojson").read_text())
+    assert len(doc["features"]) == n > 0
+    props = doc["features"][0]["properties"]
+    assert {"change_type", "status", "sign_class", "old_class", "from_lon", "from_lat"} <= set(props)

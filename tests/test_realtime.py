@@ -1,0 +1,94 @@
+"""The real-time layer: poses of a later drive, the 3D localization network, and tracked sign observations."""
+
+import numpy as np
+import pytest
+
+from mapstore import localizer, realtime
+from mapstore.errors import BadInput
+from mapstore.store import Store
+
+from conftest import copy_store
+
+
+def test_localizer_is_trained_on_the_store_and_stored_safely(observed):
+    path, _, card = observed
+    assert card["channels"] == ["lateral", "height", "depth"]
+    assert card["training"]["held_out"] > 0 and set(card["frozen"]) >= {"e1", "e2", "e3", "e4"}
+    rows = {r["range"]: r for r in card["evaluation"]}
+    assert rows["0-10 m"]["n"] > 100 and rows["10-25 m"]["n"] > 100
+    # relative depth error on held-out reference images (the paper's BTS table is in the same units)
+    assert rows["0-10 m"]["depth_rel"] < 0.3 and rows["10-25 m"]["depth_rel"] < 0.3
+    assert rows["10-25 m"]["lateral_rel"] < 0.2
+    with Store.open(path) as s:
+        net, stored = localizer.load(s)
+        assert stored["evaluation"] == card["evaluation"]
+        x, y, m, names = localizer.training_set(s)
+        _, te = localizer.split(names)
+        # the stored weights reproduce the recorded table
+        again = localizer.evaluate(net, x[te], y[te], m[te])
+        assert np.isclose(again[1]["depth_abs_m"], rows["10-25 m"]["depth_abs_m"], rtol=1e-4)
+
+
+def test_corrupt_stored_weights_are_a_clear_error(observed, tmp_path):
+    path = copy_store(observed[0], tmp_path / "c")
+    with Store.open(path, write=True) as s:
+        with s.stage("test-corrupt", {}) as w:
+            w.remove_where("store_models", "1")
+            w.add("store_models", [dict(name="localizer", weights=b"not safetensors", card="{}")])
+        with pytest.raises(BadInput, match="not readable"):
+            localizer.load(s)
+
+
+def test_poses_of_the_later_drive(observed):
+    _, r, _ = observed
+    assert r["frames_posed"] == r["frames"]
+    c = r["pose_counts"]
+    assert c["method1"] >= r["frames"] // 10 - 3
+    pose = r["truth"]["pose"]
+    assert pose["registered"]["position_error_median_m"] < 3.0       # paper: 7.79 m and 6.22 m
+    assert pose["registered"]["orientation_error_median_deg"] < 3.0  # paper: 6.18 degrees
+    # the second camera's focal length is found while registering (it differs from the first drive's)
+    assert r["focal_px"] > 0
+
+
+def test_signs_observed_against_truth(observed):
+    path, r, _ = observed
+    t = r["truth"]["signs"]
+    assert t["recall"] >= 0.75, t
+    assert t["false"] <= 1, t
+    assert t["error_median_m"] < 3.0, t
+    with Store.open(path) as s:
+        obs = s.read("realtime_observations")
+        det = s.read("realtime_detections")
+        assert s.versions()[-1]["command"] == "observe"
+    assert len(obs) == r["signs"] and (obs["drive"] == "day2").all()
+    assert set(obs["method"]) <= {"localizer", "triangulated"}
+    assert (obs["n_frames"] >= 5).all() and obs["expected_error_m"].notna().all()
+    assert len(det) == r["detections"]
+    assert set(det["pose_method"]) <= {"registered", "tracked", "propagated"}
+    linked = det["observation_id"].dropna().astype(int)
+    assert set(linked) == set(obs["feature_id"])
+
+
+def test_paper_method_two_alone(observed, tmp_path):
+    """Without KLT tracking, frames between registrations get the paper's GPS + propagated orientation."""
+    path = copy_store(observed[0], tmp_path / "m2")
+    with Store.open(path, write=True) as s:
+        r = realtime.run(s, "day2", tracking=False, every=10)
+    assert r["pose_counts"].get("tracked", 0) == 0
+    assert r["pose_counts"]["method2"] > r["pose_counts"]["method1"]
+
+
+def test_observe_bad_inputs(observed, mapped, tmp_path, run_cli):
+    path = copy_store(observed[0], tmp_path / "b")
+    r = run_cli("observe", str(path), "--drive", "nope", "-q")
+    assert r.exit_code != 0 and "no drive 'nope'" in r.output and "Traceback" not in r.output
+    r = run_cli("observe", str(path), "--drive", "day2", "--register-every", "0")
+    assert r.exit_code == 2
+    fresh = copy_store(mapped[0], tmp_path / "nol")
+    with Store.open(fresh) as s:
+        head = s.head()
+    r = run_cli("observe", str(fresh), "--drive", "day1", "-q")
+    assert r.exit_code != 0 and "train localizer" in r.output
+    with Store.open(fresh) as s:
+        assert s.head() == head
