@@ -208,6 +208,9 @@ def triangulated_signs(store, rec, signs, td, min_images, box_support, max_range
             for r in store.stream("frame_detections", ["frame_index", "image", "sign_class", "score",
                                                        "box_x0", "box_y0", "box_x1", "box_y1", "feature_id"])
             if r[1] in images]
+    by_image = defaultdict(list)
+    for d in dets:
+        by_image[d["image"]].append(d)
     out = []
     for t in track_detections(dets, max_gap=4):
         if len(t.items) < max(min_images, 3):
@@ -227,10 +230,41 @@ def triangulated_signs(store, rec, signs, td, min_images, box_support, max_range
         near = [(s["sign_class"], np.linalg.norm(s["centre"] - xyz)) for s in signs + out]
         if any(d < td or (c == t.sign_class and d < 2 * td) for c, d in near):
             continue
+        facing = (centres[inl] - xyz).mean(axis=0)
+        facing /= max(np.linalg.norm(facing), 1e-9)
+        seen, hit = _reprojection_support(xyz, t.sign_class, images, by_image, facing)
+        if seen < 3 or hit < 0.5 * seen:
+            continue
         scores = [d["score"] for d in t.items]
         out.append(dict(sign_class=t.sign_class, centre=xyz, members=np.zeros(0, int), n_images=int(inl.sum()),
                         confidence=float(np.mean(scores)) * float(inl.mean()), radius=0.0, method="triangulated"))
     return out
+
+
+def _reprojection_support(xyz, cls, images, by_image, facing, max_range_m=25.0):
+    """In how many reference images the point should be seen (in front, in frame, in range, from the side its
+    track saw it: a sign has a face and a back), and in how many of those a detection of its class covers it.
+    A real sign is detected in most frames that see its face near."""
+    seen = hit = 0
+    for name, im in images.items():
+        ray = im.projection_center() - xyz
+        if ray @ facing < 0.5 * np.linalg.norm(ray):   # more than 60 degrees off the track's side
+            continue
+        pose = im.cam_from_world()
+        xc = pose.rotation.matrix() @ xyz + pose.translation
+        if not 1.0 < xc[2] < max_range_m:
+            continue
+        uv = im.camera.img_from_cam(xc)
+        if uv is None or not (0 <= uv[0] < im.camera.width and 0 <= uv[1] < im.camera.height):
+            continue
+        seen += 1
+        for d in by_image.get(name, ()):
+            x0, y0, x1, y1 = d["box"]
+            m = 0.5 * max(x1 - x0, y1 - y0)
+            if d["sign_class"] == cls and x0 - m <= uv[0] <= x1 + m and y0 - m <= uv[1] <= y1 + m:
+                hit += 1
+                break
+    return seen, hit
 
 
 def run(store, td=3.0, min_points=3, min_images=2, truth=None, force=False, progress=None):
