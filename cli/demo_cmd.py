@@ -16,10 +16,14 @@ from .progress import progress_bar
 @click.option("--overwrite", is_flag=True, help="Replace OUTDIR's contents.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def demo(outdir, world, overwrite, quiet):
-    """Run every pipeline stage on WORLD into OUTDIR (a store, exports and pictures)."""
+    """Run every pipeline stage on WORLD into OUTDIR (a store, exports, pictures, evaluation)."""
     with progress_bar(quiet) as cb:
         out = run_demo(outdir, world, overwrite=overwrite, progress=cb, say=click.echo)
     click.echo(f"store: {out['store']}  versions: " + ", ".join(f"{i} {c}" for i, c in out["versions"]))
     for l in out["summary"]["layers"]:
         if l["count"]:
             click.echo(f"  {l['name']}: {l['count']}")
+
+
+run = click.Command("run", params=demo.params, callback=demo.callback,
+                    help="The whole job on WORLD into OUTDIR (the same as mapstore demo).")

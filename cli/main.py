@@ -61,6 +61,7 @@ def _register():
     perception_cmd.train.add_command(map_cmds.train_localizer)
     perception_cmd.eval_.add_command(map_cmds.eval_localizer)
     cli.add_command(demo_cmd.demo)
+    cli.add_command(demo_cmd.run)
 
 
 _register()

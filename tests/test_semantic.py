@@ -30,8 +30,10 @@ def test_tracks_follow_boxes_of_one_class():
     for f in range(6):  # two signs of one type, side by side, both growing as the car nears
         dets.append(dict(frame_index=f, sign_class="s", box=(100 + 5 * f, 100, 120 + 6 * f, 120 + f)))
         dets.append(dict(frame_index=f, sign_class="s", box=(400 + 9 * f, 100, 420 + 10 * f, 120 + f)))
-    dets.append(dict(frame_index=2, sign_class="t", box=(100, 100, 120, 120)))
-    tracks = track_detections(dets, by_class=True)
+    dets.append(dict(frame_index=2, sign_class="t", box=(250, 100, 270, 120)))
+    # a second box on the same object in one frame is a duplicate, not a second sign
+    dup = dict(frame_index=3, sign_class="s", box=(112, 101, 130, 121), score=0.5)
+    tracks = track_detections(dets + [dup], by_class=True)
     assert sorted(len(t.items) for t in tracks) == [1, 6, 6]
     assert {t.sign_class for t in tracks} == {"s", "t"}
     # without the class, a one-frame misreading joins its sign's track and is outvoted

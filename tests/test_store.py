@@ -180,7 +180,7 @@ def test_cli_log_diff_export(store_path, run_cli, tmp_path):
         "geometry": {"type": "Point", "coordinates": [13.4, 52.5, 40.0]},
         "properties": {"sign_class": "regulatory--stop--g1", "color": None, "date_detected": None,
                        "confidence": 0.5, "evidence_count": 0, "n_points": None, "n_images": None,
-                       "source": None},
+                       "source": None, "method": None},
     }
     assert len(doc["features"]) == 3
     r = run_cli("export", store_path, "--layer", "semantic_signs", "-o", out)
