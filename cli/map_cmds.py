@@ -150,15 +150,18 @@ def observe(store, drive, register_every, min_distance, max_distance, group_radi
 @click.option("--drive", required=True, help="The observed drive to compare with the map.")
 @click.option("--radius", type=click.FloatRange(min=0, min_open=True), default=20.0, show_default=True,
               help="R: an observation matches a map sign of its type within this distance (m).")
+@click.option("--move-radius", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="A removal and an addition of one type within this distance (m) are one moved sign; default 5 R.")
 @click.option("--engine", type=click.Choice(["gpkg", "geopandas", "dask"]), default="gpkg", show_default=True,
               help="Spatial join: the GeoPackage's R-tree, geopandas sjoin, or dask-geopandas.")
 @click.option("--scheduler", default=None, help="Dask scheduler address (with --engine dask); default: a local cluster.")
-def detect_changes(store, drive, radius, engine, scheduler):
+def detect_changes(store, drive, radius, move_radius, engine, scheduler):
     """Compare a drive's observations with the temporary layer: added, removed, replaced, moved, confirmed."""
     from mapstore import changes
 
     with Store.open(store, write=True) as s:
-        r = changes.detect_changes(s, drive, radius=radius, engine=engine, scheduler=scheduler)
+        r = changes.detect_changes(s, drive, radius=radius, engine=engine, scheduler=scheduler,
+                                   move_radius=move_radius)
         v = s.head()
     ev = ", ".join(f"{n} {k}" for k, n in sorted(r["events"].items())) or "no changes"
     click.echo(f"{r['observations']} observations against {r['map_signs']} map signs ({r['in_corridor']} in the "

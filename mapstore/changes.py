@@ -36,6 +36,7 @@ BELIEF = ("confirmed", "pending_added")          # statuses of signs believed to
 PENDING_REMOVAL = "pending_removed"
 MIN_VISIBLE_FRAMES = 5
 HALF_FOV_DEG = 35.0
+MOVE_FACTOR = 5.0        # "found again within a few R": a removal and an addition of one type this close are a move
 MISREAD_M = 1.5          # one sign read as two types lands this close to itself
 
 
@@ -164,7 +165,7 @@ def _day(time):
     return str(time)[:10] if time else None
 
 
-def detect_changes(store, drive, radius=20.0, engine="gpkg", same_place=None, move_factor=3.0, scheduler=None):
+def detect_changes(store, drive, radius=20.0, engine="gpkg", same_place=None, move_radius=None, scheduler=None):
     """Compare ``drive``'s observations with the temporary layer; write changes, evidence, temporary signs and
     cautionary areas as one version. Returns the report."""
     if not radius or radius <= 0:
@@ -172,6 +173,9 @@ def detect_changes(store, drive, radius=20.0, engine="gpkg", same_place=None, mo
     if engine not in ENGINES:
         raise BadInput(f"unknown --engine {engine!r}; use one of: {', '.join(ENGINES)}")
     same_place = same_place or radius / 4
+    move_radius = move_radius or MOVE_FACTOR * radius
+    if move_radius < radius:
+        raise BadInput("--move-radius must be at least --radius")
     if not len(store.read("frames", where="drive = ?", args=(drive,))):
         raise BadInput(f"no drive {drive!r} in {store.path.name}; ingest it first")
     obs = store.read("realtime_observations", where="drive = ?", args=(drive,))
@@ -191,7 +195,7 @@ def detect_changes(store, drive, radius=20.0, engine="gpkg", same_place=None, mo
     day = _day(obs["time"].min()) if len(obs) else _day(next((r["start_time"] for r in store.rows("drives")
                                                               if r["drive"] == drive), None))
     max_dist = float(obs["distance_max"].max()) if len(obs) else 25.0
-    pairs = candidate_pairs(store, obs, believed, max(radius, radius * move_factor), engine, scheduler)
+    pairs = candidate_pairs(store, obs, believed, move_radius, engine, scheduler)
     cls_of = dict(zip(believed["feature_id"], believed["sign_class"]))
     status_of = dict(zip(believed["feature_id"], believed["status"]))
     change_of = dict(zip(believed["feature_id"], believed["change_feature_id"]))
@@ -247,7 +251,7 @@ def detect_changes(store, drive, radius=20.0, engine="gpkg", same_place=None, mo
     report = dict(drive=drive, radius=radius, engine=engine, pairs=len(pairs), duplicates=len(report_dups), observations=len(obs), map_signs=len(believed),
                   in_corridor=len(seen), confirmed=len(confirmed_signs), events=defaultdict(int),
                   evidence=defaultdict(int))
-    with store.stage("detect-changes", dict(drive=drive, radius=radius, engine=engine)) as w:
+    with store.stage("detect-changes", dict(drive=drive, radius=radius, engine=engine, move_radius=move_radius)) as w:
         w.remove_where("change_evidence", "drive = ?", (drive,))
         evidence = []
         # confirmations speak to pending changes: a pending addition seen again supports it; a pending removal

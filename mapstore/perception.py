@@ -268,9 +268,13 @@ def _colour_masks(hsv):
     return [red, blue, yellow]
 
 
-def propose(frame_bgr, sign_prob=None, scale=0.5, min_px=6, max_px=260):
+PROPOSAL_SCALE = 1.0   # full resolution: at half, the 10-20 px signs of far frames fell under the blob size
+PROPOSAL_PAD = 0.0     # boxes as tight as their blobs (chosen on a validation world, seed 201, not the sample world)
+
+
+def propose(frame_bgr, sign_prob=None, scale=PROPOSAL_SCALE, min_px=6, max_px=260, pad=PROPOSAL_PAD):
     """Candidate sign boxes (frame pixels): sign-coloured blobs, and blobs of the segmenter's sign class."""
-    small = cv2.resize(frame_bgr, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    small = frame_bgr if scale == 1 else cv2.resize(frame_bgr, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
     masks = _colour_masks(hsv)
     if sign_prob is not None:
@@ -285,9 +289,9 @@ def propose(frame_bgr, sign_prob=None, scale=0.5, min_px=6, max_px=260):
             bw, bh = w / scale, h / scale
             if not (min_px <= max(bw, bh) <= max_px) or not (0.33 < bw / max(bh, 1) < 3.0) or area < 6:
                 continue
-            pad = 0.12 * max(bw, bh)
-            boxes.append((max(0.0, x / scale - pad), max(0.0, y / scale - pad), min(W - 1.0, (x + w) / scale + pad),
-                          min(H - 1.0, (y + h) / scale + pad)))
+            p = pad * max(bw, bh)
+            boxes.append((max(0.0, x / scale - p), max(0.0, y / scale - p), min(W - 1.0, (x + w) / scale + p),
+                          min(H - 1.0, (y + h) / scale + p)))
     return _nms_boxes(boxes, 0.6)
 
 

@@ -19,7 +19,7 @@ each sign keeps the method with the smaller expected error.
 
 import json
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 
 import cv2
 import numpy as np
@@ -243,7 +243,7 @@ def _quiet_colmap():
 
 
 def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=None, progress=None,
-        focal_px=None, detector=None, tracking=True, min_frames=5):
+        focal_px=None, tracking=True, min_frames=5):
     """Observe ``drive``: poses, detections, 3D positions, tracked signs; one new version. Returns the report."""
     if u_max is not None and not 0 <= u_min < u_max:
         raise BadInput("the distance range needs 0 <= --min-distance < --max-distance")
@@ -266,7 +266,7 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=
     for row in store.stream("frame_detections", ["frame_index", "sign_class", "score", "box_x0", "box_y0", "box_x1",
                                                  "box_y1"], where="drive = ?", args=(drive,)):
         dets[row[0]].append(row)
-    segs = {}
+    segs = {}   # compressed sign maps, a few tens of kB a frame
     for fi, blob in store.stream("frame_segmentations", ["frame_index", "probs"], where="drive = ?", args=(drive,)):
         segs[fi] = blob
     if not segs:
@@ -322,7 +322,7 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=
                   detections_in_range=sum(d["in_range"] for d in per_frame), signs=len(obs),
                   pose_counts=dict(poser.counts), focal_px=float(poser.camera.mean_focal_length()),
                   distance_range_m=[u_min, u_max], register_every=every,
-                  methods=dict(pd_counts(o["method"] for o in obs)),
+                  methods=dict(Counter(o["method"] for o in obs)),
                   timings={k: round(v, 3) for k, v in timings.items()})
     if truth is not None:
         report["truth"] = evaluate(store, frame, frames, poses, obs, truth, drive)
@@ -357,13 +357,6 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=
         w.add("realtime_detections", det_rows)
         w.report = report
     return report
-
-
-def pd_counts(items):
-    out = defaultdict(int)
-    for i in items:
-        out[i] += 1
-    return out
 
 
 def merge(obs, radius):

@@ -205,24 +205,33 @@ def _sanity(rec, cams, min_images=3):
     return rec.num_reg_images() >= 3
 
 
-def _sweep_window(group):
-    """The SWEEP_FRAMES consecutive frames that turn the most (by GPS heading).
+def _sweep_windows(group, n_windows=3):
+    """Windows of SWEEP_FRAMES consecutive frames that turn the most (by GPS heading), sharpest first.
 
     Pure forward motion along a straight street gives COLMAP no initial pair
-    and leaves the focal length weakly determined; a turn fixes both.
+    and leaves the focal length weakly determined; a turn fixes both. The
+    next windows (not overlapping the first) are tried when a turn is too
+    tight to start a model (nearly pure rotation).
     """
     names = group["image"].tolist()
     if len(names) <= SWEEP_FRAMES:
-        return names
+        return [names]
     hd = group["heading_deg"].to_numpy(dtype=float)
     hd = np.where(np.isfinite(hd), hd, np.nan)
     if np.isnan(hd).all():
-        return names[:SWEEP_FRAMES]
+        return [names[:SWEEP_FRAMES]]
     hd = np.degrees(np.unwrap(np.radians(np.nan_to_num(hd, nan=np.nanmean(hd)))))
     turn = np.abs(np.diff(hd, prepend=hd[0]))
     window = np.convolve(turn, np.ones(SWEEP_FRAMES), mode="valid")
-    start = int(np.argmax(window))
-    return names[start:start + SWEEP_FRAMES]
+    out, taken = [], np.zeros(len(window), bool)
+    for start in np.argsort(-window, kind="stable"):
+        if taken[start]:
+            continue
+        out.append(names[start:start + SWEEP_FRAMES])
+        taken[max(0, start - SWEEP_FRAMES + 1):start + SWEEP_FRAMES] = True
+        if len(out) == n_windows:
+            break
+    return out
 
 
 def _set_focal(db, camera_id, focal):
@@ -236,6 +245,33 @@ def _set_focal(db, camera_id, focal):
         d.update_camera(cam)
     finally:
         d.close()
+
+
+def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress):
+    """Map ``names`` once for each candidate field of view; one trial row each."""
+    trials = []
+    for k, fov in enumerate(CANDIDATE_FOV_DEG):
+        f = (cam.width / 2) / math.tan(math.radians(fov) / 2)
+        trial_db = Path(workdir) / f"sweep_{drive}_{fov}.db"
+        shutil.copy(db, trial_db)
+        _set_focal(trial_db, cam_id, f)
+        out = Path(workdir) / f"sweep_{drive}_{fov}"
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir()
+        opts = _mapping_options(refine_distortion, names)
+        opts.multiple_models = False
+        recs = pycolmap.incremental_mapping(trial_db, root, out, options=opts)
+        rec, _ = _best(recs)
+        if rec is not None and _sanity(rec, cams, min_images=len(names) // 2):
+            c = rec.cameras[cam_id] if cam_id in rec.cameras else next(iter(rec.cameras.values()))
+            trials.append(dict(fov_deg=fov, start_px=f, registered=rec.num_reg_images(),
+                               error_px=rec.compute_mean_reprojection_error(), focal_px=c.mean_focal_length()))
+        else:
+            trials.append(dict(fov_deg=fov, start_px=f, registered=0, error_px=None, focal_px=None))
+        trial_db.unlink()
+        if progress:
+            progress("focal", k + 1, len(CANDIDATE_FOV_DEG))
+    return trials
 
 
 def _estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, progress):
@@ -257,37 +293,23 @@ def _estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, pro
         if cam.has_prior_focal_length:
             how[drive] = dict(method="EXIF focal length", focal_px=float(cam.mean_focal_length()))
             continue
-        names = _sweep_window(group)
-        trials = []
-        for k, fov in enumerate(CANDIDATE_FOV_DEG):
-            f = (cam.width / 2) / math.tan(math.radians(fov) / 2)
-            trial_db = Path(workdir) / f"sweep_{drive}_{fov}.db"
-            shutil.copy(db, trial_db)
-            _set_focal(trial_db, cam_id, f)
-            out = Path(workdir) / f"sweep_{drive}_{fov}"
-            out.mkdir(exist_ok=True)
-            opts = _mapping_options(refine_distortion, names)
-            opts.multiple_models = False
-            recs = pycolmap.incremental_mapping(trial_db, root, out, options=opts)
-            rec, _ = _best(recs)
-            if rec is not None and _sanity(rec, cams, min_images=len(names) // 2):
-                c = rec.cameras[cam_id] if cam_id in rec.cameras else next(iter(rec.cameras.values()))
-                trials.append(dict(fov_deg=fov, start_px=f, registered=rec.num_reg_images(),
-                                   error_px=rec.compute_mean_reprojection_error(), focal_px=c.mean_focal_length()))
-            else:
-                trials.append(dict(fov_deg=fov, start_px=f, registered=0, error_px=None, focal_px=None))
-            trial_db.unlink()
-            if progress:
-                progress("focal", k + 1, len(CANDIDATE_FOV_DEG))
-        good = [t for t in trials if t["registered"]]
+        tried = []
+        for w_i, names in enumerate(_sweep_windows(group)):
+            trials = _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress)
+            good = [t for t in trials if t["registered"]]
+            tried.append(len(names))
+            if good:
+                break
         if not good:
             raise StageFailed(
                 f"drive {drive}: no field of view from {CANDIDATE_FOV_DEG[0]} to {CANDIDATE_FOV_DEG[-1]} degrees gave "
-                f"a model of {len(names)} frames around its sharpest turn (too little texture or overlap); pass --focal-px if known"
+                f"a model of the frames around its {len(tried)} sharpest turns (too little texture or overlap); "
+                f"pass --focal-px if known"
             )
         best = max(good, key=lambda t: (t["registered"], -t["error_px"]))
         _set_focal(db, cam_id, best["focal_px"])
-        how[drive] = dict(method=f"field-of-view sweep on {len(names)} frames around the drive's sharpest turn",
+        which = "sharpest turn" if w_i == 0 else f"turn number {w_i + 1} by sharpness (sharper ones gave no model)"
+        how[drive] = dict(method=f"field-of-view sweep on {len(names)} frames around the drive's {which}",
                           focal_px=best["focal_px"], trials=trials)
     return how
 
