@@ -52,6 +52,9 @@ def main():
           len(imgs))
     timed("proposals only", lambda: [propose(f, p[k]) for f, p in zip(imgs, probs)], len(imgs))
     timed("detector (proposals + classifier)", lambda: [det.detect(f, p[k]) for f, p in zip(imgs, probs)], len(imgs))
+    fast = Detector(fast=True)
+    timed("detector --fast (half-res proposals)", lambda: [fast.detect(f, p[k]) for f, p in zip(imgs, probs)],
+          len(imgs))
 
     def both():
         for i in range(0, len(imgs), 8):

@@ -35,6 +35,7 @@ def main():
     ap.add_argument("--drive", default="day2")
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--every", type=int, default=10)
+    ap.add_argument("--fast", action="store_true", help="the detector's fast proposals (mapstore detect --fast)")
     a = ap.parse_args()
     _quiet_colmap()
     with Store.open(a.store) as s:
@@ -44,7 +45,7 @@ def main():
         gps = np.column_stack(ref.frame.to_local(frames.geometry.x.to_numpy(), frames.geometry.y.to_numpy(),
                                                  frames.geometry.apply(lambda g: g.z).to_numpy()))
         paths = [str(s.root / p) for p in frames["image"]]
-    seg, det = Segmenter(), Detector()
+    seg, det = Segmenter(), Detector(fast=a.fast)
     first = cv2.imread(paths[0])
     h, w = first.shape[:2]
     seg.probabilities([first])  # warm up
@@ -90,6 +91,7 @@ def main():
         return wall, t, dict(poser.counts), n_det
 
     print(f"real-time layer benchmark: {len(paths)} frames {w}x{h} of {a.drive}, registration every {a.every} frames, "
+          f"detector {'fast' if a.fast else 'default'}, "
           f"torch {torch.__version__} with {torch.get_num_threads()} threads")
     rows = []
     for name, overlap in (("one step after another", False), ("pose beside perception", True)):

@@ -79,13 +79,15 @@ for _k in ("detector", "segmenter"):
               help="Detector: .safetensors weights of mapstore's, or a user's .onnx model (layout in the README).")
 @click.option("--segmenter", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Segmenter weights.")
 @click.option("--every", type=int, default=1, show_default=True, help="Every N-th frame.")
+@click.option("--fast", is_flag=True,
+              help="Sign proposals at half resolution: about twice as quick, fewer far signs (see README).")
 @click.option("-q", "--quiet", is_flag=True)
-def detect(store, drive, detector, segmenter, every, quiet):
+def detect(store, drive, detector, segmenter, every, fast, quiet):
     """Detect traffic signs and segment the frames of a drive (one version)."""
     from mapstore import detect as detect_mod
     from mapstore.store import Store
 
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        r = detect_mod.run(s, drive, detector=detector, segmenter=segmenter, every=every, progress=cb)
+        r = detect_mod.run(s, drive, detector=detector, segmenter=segmenter, every=every, progress=cb, fast=fast)
         v = s.head()
     click.echo(f"{r['detections']} detections in {r['frames']} frames of {drive}; version {v}")

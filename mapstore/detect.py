@@ -27,14 +27,14 @@ def unpack_probs(blob):
     return npy_load(zlib.decompress(blob)).astype(np.float32) / 255.0
 
 
-def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=None):
+def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=None, fast=False):
     """Detect signs and segment every ``every``-th frame of ``drive``; returns the report."""
     frames = store.read("frames", where="drive = ?", args=(drive,))
     if not len(frames):
         raise BadInput(f"no drive {drive!r} in {store.path.name}; ingest it first")
     frames = frames.sort_values("frame_index").iloc[::max(1, every)]
     seg = segmenter if isinstance(segmenter, Segmenter) else Segmenter(segmenter)
-    det = detector if isinstance(detector, (Detector, OnnxDetector)) else load_detector(detector)
+    det = detector if isinstance(detector, (Detector, OnnxDetector)) else load_detector(detector, fast=fast)
     det_rows, seg_rows = [], []
     counts = {}
     rows = list(frames.itertuples())
@@ -59,7 +59,8 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
         if progress:
             progress("detect", min(i + batch, len(rows)), len(rows))
     report = dict(drive=drive, frames=len(rows), detections=len(det_rows), per_class=counts)
-    with store.stage("detect", dict(drive=drive, every=every, detector=str(detector), segmenter=str(segmenter))) as w:
+    with store.stage("detect", dict(drive=drive, every=every, detector=str(detector), segmenter=str(segmenter),
+                                    fast=fast)) as w:
         w.remove_where("frame_detections", "drive = ?", (drive,))
         w.remove_where("frame_segmentations", "drive = ?", (drive,))
         w.add("frame_detections", det_rows)

@@ -324,7 +324,9 @@ def _crop(frame, box):
 class Detector:
     """Boxes with a Mapillary class and a score; scores under SCORE_THRESHOLD are dropped."""
 
-    def __init__(self, weights=None, segmenter=None, threshold=SCORE_THRESHOLD):
+    def __init__(self, weights=None, segmenter=None, threshold=SCORE_THRESHOLD, fast=False):
+        # fast: proposals at half resolution with padded boxes, about twice as quick, misses more far signs
+        self.proposal = dict(scale=0.5, pad=0.12) if fast else {}
         self.net = SignNet()
         self.card = load_weights(self.net, weights or MODELS_DIR / "detector")
         self.segmenter = segmenter
@@ -332,7 +334,7 @@ class Detector:
 
     @torch.no_grad()
     def detect(self, frame_bgr, sign_prob=None):
-        boxes = propose(frame_bgr, sign_prob)
+        boxes = propose(frame_bgr, sign_prob, **self.proposal)
         if not boxes:
             return []
         p = torch.softmax(self.net(to_tensor([_crop(frame_bgr, b) for b in boxes])), 1).numpy()
@@ -727,8 +729,8 @@ class OnnxDetector:
         return out
 
 
-def load_detector(weights=None):
+def load_detector(weights=None, fast=False):
     """The default detector, a retrained one (``.safetensors``), or a user's ONNX model (``.onnx``)."""
     if weights is not None and str(weights).endswith(".onnx"):
         return OnnxDetector(weights)
-    return Detector(weights)
+    return Detector(weights, fast=fast)
