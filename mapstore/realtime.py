@@ -365,9 +365,17 @@ def merge(obs, radius):
     for o in sorted(obs, key=lambda o: (o["expected_error_m"], -o["n_frames"])):
         # two estimates of one sign agree within their expected errors; two well-placed signs of one type
         # a few metres apart (two crossings, one each side) stay two
-        m = next((m for m in merged if m["sign_class"] == o["sign_class"]
-                  and np.linalg.norm(m["P"][:2] - o["P"][:2])
-                  <= min(radius, 2 * np.hypot(m["expected_error_m"], o["expected_error_m"]) + 0.5)), None)
+        # a track broken in two (a missed frame, a class misread) never overlaps itself in time, while two
+        # signs side by side are seen together: pieces that follow each other merge up to half the radius
+        frames_o = {d["frame_index"] for d in o["members"]}
+
+        def same(m):
+            d = np.linalg.norm(m["P"][:2] - o["P"][:2])
+            if d <= min(radius, 2 * np.hypot(m["expected_error_m"], o["expected_error_m"]) + 0.5):
+                return True
+            return d <= radius / 2 and not frames_o & {x["frame_index"] for x in m["members"]}
+
+        m = next((m for m in merged if m["sign_class"] == o["sign_class"] and same(m)), None)
         if m is None:
             merged.append(dict(o, members=list(o["members"])))
             continue
