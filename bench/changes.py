@@ -46,9 +46,13 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="10000,100000,1000000")
     ap.add_argument("--radius", type=float, default=20.0)
+    ap.add_argument("--engines", default="gpkg,dask,geopandas", help="a subset, e.g. gpkg,geopandas for the largest sizes")
     a = ap.parse_args()
     rng = np.random.default_rng(0)
     sizes = [int(x) for x in a.sizes.split(",")]
+    engines = a.engines.split(",")
+    if "geopandas" not in engines:
+        engines.append("geopandas")  # the baseline every ratio is against
     print(f"change join benchmark: radius {a.radius} m, observations = 10 x map signs")
     print(f"{'signs':>9} {'obs':>10} {'pairs':>9} {'gpkg s':>8} {'dask s':>8} {'sjoin s':>8} "
           f"{'gpkg/sjoin':>10} {'dask/sjoin':>10} {'agree':>6}")
@@ -65,15 +69,16 @@ def main():
             obs = gpd.GeoDataFrame(geometry=og, crs="EPSG:4326")
             times = {}
             found = {}
-            for engine in ("gpkg", "dask", "geopandas"):
+            for engine in engines:
                 t0 = time.perf_counter()
                 found[engine] = changes.candidate_pairs(s, obs, temp, a.radius, engine)
                 times[engine] = time.perf_counter() - t0
             s.close()
-        agree = found["gpkg"] == found["dask"] == found["geopandas"]
-        print(f"{n:>9} {len(obs):>10} {len(found['gpkg']):>9} {times['gpkg']:>8.2f} {times['dask']:>8.2f} "
-              f"{times['geopandas']:>8.2f} {times['gpkg'] / times['geopandas']:>10.2f} "
-              f"{times['dask'] / times['geopandas']:>10.2f} {str(agree):>6}", flush=True)
+        agree = all(found[e] == found["geopandas"] for e in engines)
+        t = {e: times.get(e, float("nan")) for e in ("gpkg", "dask", "geopandas")}
+        print(f"{n:>9} {len(obs):>10} {len(found['geopandas']):>9} {t['gpkg']:>8.2f} {t['dask']:>8.2f} "
+              f"{t['geopandas']:>8.2f} {t['gpkg'] / t['geopandas']:>10.2f} "
+              f"{t['dask'] / t['geopandas']:>10.2f} {str(agree):>6}", flush=True)
         if prev:
             growth.append((prev[0], n, {k: times[k] / prev[1][k] for k in times}))
         prev = (n, times)
