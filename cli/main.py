@@ -44,25 +44,15 @@ def cli(verbose, quiet):
 def _register():
     from . import demo_cmd, ingest_cmd, map_cmds, perception_cmd, reconstruct_cmd, store_cmds, synth_cmd
 
-    for cmd in store_cmds.COMMANDS:
+    top = (*store_cmds.COMMANDS, synth_cmd.synth, ingest_cmd.ingest, reconstruct_cmd.reconstruct,
+           reconstruct_cmd.export_colmap, perception_cmd.train, perception_cmd.eval_, perception_cmd.detect,
+           map_cmds.build_map, map_cmds.observe, map_cmds.detect_changes, map_cmds.promote, map_cmds.evaluate,
+           demo_cmd.demo, demo_cmd.run)
+    for cmd in top:
         cli.add_command(cmd)
-    cli.add_command(synth_cmd.synth)
-    cli.add_command(ingest_cmd.ingest)
-    cli.add_command(reconstruct_cmd.reconstruct)
-    cli.add_command(reconstruct_cmd.export_colmap)
-    cli.add_command(perception_cmd.train)
-    cli.add_command(perception_cmd.eval_)
-    cli.add_command(perception_cmd.detect)
-    cli.add_command(map_cmds.build_map)
-    cli.add_command(map_cmds.observe)
-    cli.add_command(map_cmds.detect_changes)
-    cli.add_command(map_cmds.promote)
-    cli.add_command(map_cmds.evaluate)
+    # the localizer is trained and evaluated on a store, beside the detector and segmenter
     perception_cmd.train.add_command(map_cmds.train_localizer)
     perception_cmd.eval_.add_command(map_cmds.eval_localizer)
-    cli.add_command(demo_cmd.demo)
-    cli.add_command(demo_cmd.run)
-
 
 _register()
 

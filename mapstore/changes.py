@@ -337,12 +337,10 @@ def _recount(w, store):
     conn = store._conn
     rows = conn.execute("SELECT change_feature_id, vehicle, day, verdict FROM change_evidence "
                         "WHERE v_removed IS NULL").fetchall()
-    sup, con = defaultdict(list), defaultdict(int)
+    sup = defaultdict(list)
     for cid, veh, day, verdict in rows:
         if verdict == "supports":
             sup[cid].append((veh, day))
-        else:
-            con[cid] += 1
     ch = store.read("changes", where="status = 'pending'")
     upd = []
     for r in ch.itertuples():
