@@ -45,16 +45,20 @@ def _metric_crs(gdf):
 
 
 def _finish(obs, signs, cand, radius):
-    """Exact geodesic distances of candidate pairs (every engine ends here, so they agree to the bit)."""
+    """Exact geodesic distances of candidate pairs (every engine ends here, so they agree to the bit).
+    Returns (observation index, sign feature id, metres), sorted by observation then feature id."""
     if not len(cand):
         return []
-    cand = np.unique(np.asarray(cand, dtype=np.int64).reshape(-1, 2), axis=0)
-    ox, oy = obs.geometry.x.to_numpy()[cand[:, 0]], obs.geometry.y.to_numpy()[cand[:, 0]]
-    sx, sy = signs.geometry.x.to_numpy()[cand[:, 1]], signs.geometry.y.to_numpy()[cand[:, 1]]
+    cand = np.asarray(cand, dtype=np.int64).reshape(-1, 2)
+    key = np.unique(cand[:, 0] * len(signs) + cand[:, 1])   # one 1-D sort: faster than unique rows
+    i, j = key // len(signs), key % len(signs)
+    ox, oy = obs.geometry.x.to_numpy()[i], obs.geometry.y.to_numpy()[i]
+    sx, sy = signs.geometry.x.to_numpy()[j], signs.geometry.y.to_numpy()[j]
     d = np.asarray(distance_m(ox, oy, sx, sy), float)
     keep = d <= radius
-    fids = signs["feature_id"].to_numpy()
-    return sorted((int(i), int(fids[j]), float(x)) for i, j, x in zip(cand[keep, 0], cand[keep, 1], d[keep]))
+    i, fid, d = i[keep], signs["feature_id"].to_numpy()[j[keep]].astype(np.int64), d[keep]
+    order = np.lexsort((fid, i))
+    return list(zip(i[order].tolist(), fid[order].tolist(), d[order].tolist()))
 
 
 def join_gpkg(store, obs, signs, radius):
@@ -91,19 +95,35 @@ def join_geopandas(obs, signs, radius):
     return _finish(obs, signs, np.column_stack([j["i"].to_numpy(), j["j"].to_numpy()]), radius)
 
 
-def _partition_join(part, signs_m, radius):
-    if not len(part):
-        return pd.DataFrame({"i": np.zeros(0, np.int64), "j": np.zeros(0, np.int64)})
-    x0, y0, x1, y1 = part.total_bounds
-    sub = signs_m.cx[x0 - radius:x1 + radius, y0 - radius:y1 + radius]
-    j = gpd.sjoin(part, sub, predicate="dwithin", distance=radius)
-    return pd.DataFrame({"i": j["i"].to_numpy(np.int64), "j": j["j"].to_numpy(np.int64)})
+PARTITION_ROWS = 250_000   # observations per Dask partition: large enough that task overhead is small
+
+
+def _pair_join(o, s, radius):
+    """One task: the observations of one spatial partition against the map signs of one nearby partition."""
+    j = gpd.sjoin(o, s, predicate="dwithin", distance=radius)
+    return np.column_stack([j["i"].to_numpy(np.int64), j["j"].to_numpy(np.int64)])
+
+
+def _hilbert_partitions(client, gdf, bounds, npartitions):
+    """A Dask GeoDataFrame whose partitions are runs of the Hilbert curve, so each covers a compact area.
+    Sorting by the curve's distance in pandas is one argsort (dask-geopandas' spatial_shuffle would move
+    every row through a shuffle to reach the same order); the runs are scattered to the workers rather
+    than embedded in the task graph."""
+    import dask.dataframe as dd
+    import dask_geopandas  # noqa: F401  (registers GeoDataFrame partitions with dask)
+
+    order = np.argsort(gdf.geometry.hilbert_distance(total_bounds=bounds).to_numpy(), kind="stable")
+    runs = np.array_split(order, npartitions)
+    futures = client.scatter([gdf.iloc[r] for r in runs])
+    return dd.from_delayed(futures, meta=gdf.iloc[:0], verify_meta=False)
 
 
 def join_dask(obs, signs, radius, scheduler=None, npartitions=None):
-    """Candidates on Dask: observations spatially partitioned (Hilbert curve, dask-geopandas), each partition
-    joined with the map signs inside its bounds grown by R. ``scheduler``: an address, else a local cluster."""
-    import dask_geopandas
+    """Candidates on Dask with dask-geopandas' spatial partitioning: observations and map signs are each
+    cut into runs of one Hilbert curve, their partitions' hulls computed on the cluster, and only the
+    partition pairs whose hulls come within R are joined, one task each. ``scheduler``: an address, else
+    a local in-process cluster."""
+    import dask
     from distributed import Client, LocalCluster
 
     if not len(obs) or not len(signs):
@@ -111,24 +131,33 @@ def join_dask(obs, signs, radius, scheduler=None, npartitions=None):
     crs = _metric_crs(obs)
     o = gpd.GeoDataFrame({"i": np.arange(len(obs))}, geometry=obs.geometry.to_crs(crs).values, crs=crs)
     s = gpd.GeoDataFrame({"j": np.arange(len(signs))}, geometry=signs.geometry.to_crs(crs).values, crs=crs)
-    n = npartitions or max(1, min(64, len(o) // 50_000 + 1))
+    bounds = np.concatenate([np.minimum(o.total_bounds[:2], s.total_bounds[:2]),
+                             np.maximum(o.total_bounds[2:], s.total_bounds[2:])])
+    n_o = npartitions or max(1, min(256, -(-len(o) // PARTITION_ROWS)))
+    n_s = max(1, min(256, -(-len(s) // PARTITION_ROWS)))
     cluster = None
     client = Client(scheduler) if scheduler else None
     if client is None:
         cluster = LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None)
         client = Client(cluster)
     try:
-        d = dask_geopandas.from_geopandas(o, npartitions=n)
-        if n > 1:
-            d = d.spatial_shuffle(by="hilbert", npartitions=n)
-        s_f = client.scatter(s, broadcast=True)
-        meta = pd.DataFrame({"i": np.zeros(0, np.int64), "j": np.zeros(0, np.int64)})
-        res = d.map_partitions(_partition_join, s_f, radius + 1.0, meta=meta).compute()
+        do = _hilbert_partitions(client, o, bounds, n_o)
+        ds = _hilbert_partitions(client, s, bounds, n_s)
+        do.calculate_spatial_partitions()
+        ds.calculate_spatial_partitions()
+        near = gpd.sjoin(gpd.GeoDataFrame(geometry=do.spatial_partitions.values, crs=crs),
+                         gpd.GeoDataFrame(geometry=ds.spatial_partitions.values, crs=crs),
+                         predicate="dwithin", distance=radius + 1.0)
+        po, ps = do.to_delayed(), ds.to_delayed()
+        tasks = [client.compute(dask.delayed(_pair_join)(po[a], ps[b], radius + 1.0))
+                 for a, b in zip(near.index.to_numpy(), near["index_right"].to_numpy())]
+        parts = client.gather(tasks)
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
-    return _finish(obs, signs, np.column_stack([res["i"].to_numpy(), res["j"].to_numpy()]), radius)
+    cand = np.concatenate(parts) if parts else np.zeros((0, 2), np.int64)
+    return _finish(obs, signs, cand, radius)
 
 
 def candidate_pairs(store, obs, signs, radius, engine="gpkg", scheduler=None):
