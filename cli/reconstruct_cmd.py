@@ -61,3 +61,33 @@ def export_colmap(store, outdir, fmt):
     with Store.open(store) as s:
         n_img, n_pts = rec_mod.export_colmap(s, outdir, fmt)
     click.echo(f"wrote a COLMAP {fmt} model with {n_img} images and {n_pts} points to {outdir}")
+
+
+@click.command()
+@store_arg
+@click.option("--drive", "drives", multiple=True, required=True,
+              help="Later drive(s) of the same street whose GPS refines the geo-registration.")
+@click.option("--every", type=click.IntRange(min=1), default=10, show_default=True,
+              help="Register every N-th frame of each drive into the model.")
+@click.option("--truth", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="A synthetic world's folder: report the camera position error before and after.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+def georegister(store, drives, every, truth, quiet):
+    """Geo-register the geometric layer with several drives' GPS (their independent biases average out)."""
+    from mapstore import georegister as geo_mod
+
+    with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
+        r = geo_mod.run(s, list(drives), every=every, truth=truth, progress=cb)
+        v = s.head()
+    for d, e in r["drives"].items():
+        click.echo(f"{d}: {e['registered']} frames registered, " +
+                   (f"GPS offset {', '.join(f'{x:+.2f}' for x in e['offset_enu_m'])} m (E, N, U)"
+                    if "offset_enu_m" in e else e["skipped"]))
+    c = r["correction_enu_m"]
+    click.echo(f"moved the geometric layer by {c[0]:+.2f} E, {c[1]:+.2f} N, {c[2]:+.2f} U m "
+               f"(mean of {r['drives_used']} drives)")
+    t = r.get("truth")
+    if t and t["before"].get("matched"):
+        click.echo(f"camera position error median {t['before']['position_error_median_m']:.2f} m -> "
+                   f"{t['after']['position_error_median_m']:.2f} m")
+    click.echo(f"version {v}")

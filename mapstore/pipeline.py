@@ -8,7 +8,7 @@ observe, detect-changes, promote, evaluate) plug in here.
 import shutil
 from pathlib import Path
 
-from . import changes, detect, evaluation, ingest, localizer, realtime, reconstruct, semantic
+from . import changes, detect, evaluation, georegister, ingest, localizer, realtime, reconstruct, semantic
 from .diff import diff, dumps, to_geojson, to_text
 from .errors import BadInput, StoreExists
 from .export import export
@@ -58,6 +58,17 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstruc
                 say(f"evaluate: camera position error median {r['truth']['position_error_median_m']:.2f} m, "
                     f"90th percentile {r['truth']['position_error_p90_m']:.2f} m")
             out["reconstruct"] = r
+            later = [d for d in ("day2",) if (world / d / "video.mp4").exists()]
+            if later:
+                g = georegister.run(store, later, truth=world if evaluate else None, progress=progress)
+                c = g["correction_enu_m"]
+                say(f"georegister with {', '.join(later)}'s GPS: moved the model {c[0]:+.2f} E, {c[1]:+.2f} N, "
+                    f"{c[2]:+.2f} U m (mean of {g['drives_used']} drives)")
+                t = g.get("truth")
+                if t and t["after"].get("matched"):
+                    say(f"evaluate: camera position error median {t['before']['position_error_median_m']:.2f} m -> "
+                        f"{t['after']['position_error_median_m']:.2f} m")
+                out["georegister"] = g
             plot_geometric(store, outdir / "geometric.png", truth_dir=world if evaluate else None)
             say(f"picture: {outdir / 'geometric.png'}")
             d = detect.run(store, "day1", progress=progress)

@@ -1,0 +1,75 @@
+"""georegister: later drives' GPS moves the whole geometric layer by one common offset, in one version."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mapstore import ingest
+from mapstore.reconstruct import load_model
+from mapstore.store import Store
+
+from conftest import copy_store
+
+
+@pytest.fixture(scope="module")
+def with_day2(reconstructed, small_world, tmp_path_factory):
+    path = copy_store(reconstructed[0], tmp_path_factory.mktemp("geo"))
+    with Store.open(path, write=True) as s:
+        ingest.run(s, small_world / "day2" / "video.mp4", "day2", "v2", gps=small_world / "day2" / "track.nmea")
+    return path
+
+
+def test_georegister_moves_cameras_points_and_model_together(with_day2, small_world, tmp_path, run_cli):
+    path = copy_store(with_day2, tmp_path / "g")
+    with Store.open(path) as s:
+        head = s.head()
+        cams0, pts0 = s.read("geometric_cameras"), s.read("geometric_points")
+    r = run_cli("georegister", path, "--drive", "day2", "--truth", small_world, "-q")
+    assert r.exit_code == 0, r.output
+    assert "moved the geometric layer" in r.output and "camera position error" in r.output
+    with Store.open(path) as s:
+        assert s.head() == head + 1
+        cams1, pts1 = s.read("geometric_cameras"), s.read("geometric_points")
+        rec, frame, model = load_model(s)
+        report = json.loads(model["report"])["georegistration_refined"]
+    day2 = report["drives"]["day2"]
+    assert day2["registered"] >= 5
+    t = np.array(report["correction_enu_m"])
+    # the reconstruction's drive counts as offset zero: the correction is half of day 2's offset
+    assert np.allclose(t, np.array(day2["offset_enu_m"]) / 2, atol=2e-3)
+    assert len(cams1) == len(cams0) and len(pts1) == len(pts0)
+    for before, after in ((cams0, cams1), (pts0, pts1)):
+        d = after[["local_x", "local_y", "local_z"]].to_numpy() - before[["local_x", "local_y", "local_z"]].to_numpy()
+        assert np.allclose(d, t, atol=2e-3)
+        # WGS84 geometry follows the local coordinates
+        e, n, u = frame.to_local(after.geometry.x.to_numpy(), after.geometry.y.to_numpy(),
+                                 np.array([g.z for g in after.geometry]))
+        assert np.allclose(np.column_stack([e, n, u]), after[["local_x", "local_y", "local_z"]].to_numpy(), atol=1e-3)
+    # the stored COLMAP model moved with the tables, so later stages register against the refined model
+    centres = {im.name: im.projection_center() for im in rec.images.values() if im.has_pose}
+    got = np.array([centres[n] for n in cams1["image"]])
+    assert np.allclose(got, cams1[["local_x", "local_y", "local_z"]].to_numpy(), atol=1e-3)
+    T = np.array(json.loads(model["model_to_local"]))
+    assert T.shape == (3, 4)
+
+
+def test_georegister_bad_input_leaves_the_store_unchanged(with_day2, mapped, tmp_path, run_cli):
+    path = copy_store(with_day2, tmp_path / "b")
+    with Store.open(path) as s:
+        head = s.head()
+    r = run_cli("georegister", path, "--drive", "day1")
+    assert r.exit_code != 0 and "reconstructed from" in r.output and "Traceback" not in r.output
+    r = run_cli("georegister", path, "--drive", "day9")
+    assert r.exit_code != 0 and "no drive 'day9'" in r.output
+    r = run_cli("georegister", path, "--drive", "day2", "--every", "0")
+    assert r.exit_code == 2 and "--every" in r.output
+    with Store.open(path) as s:
+        assert s.head() == head
+    built = copy_store(mapped[0], tmp_path / "m")
+    with Store.open(built) as s:
+        head = s.head()
+    r = run_cli("georegister", built, "--drive", "day2")
+    assert r.exit_code != 0 and "before mapstore build-map" in r.output
+    with Store.open(built) as s:
+        assert s.head() == head
