@@ -132,6 +132,22 @@ def load_weights(model, path):
     return json.loads(card.read_text()) if card.exists() else {}
 
 
+def for_inference(model):
+    """An evaluation copy of ``model`` for CPU inference: each convolution's batch norm folded into it
+    (torch's fuse_conv_bn_eval) and activations in channels-last layout, which oneDNN's convolutions run
+    about twice as fast on small crops. Outputs agree with the model's to float rounding."""
+    import copy
+
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    m = copy.deepcopy(model).eval()
+    for seq in [x for x in m.modules() if isinstance(x, nn.Sequential)]:
+        for i in range(len(seq) - 1):
+            if isinstance(seq[i], nn.Conv2d) and isinstance(seq[i + 1], nn.BatchNorm2d):
+                seq[i], seq[i + 1] = fuse_conv_bn_eval(seq[i], seq[i + 1]), nn.Identity()
+    return m.to(memory_format=torch.channels_last)
+
+
 # --- segmentation -------------------------------------------------------------------------------
 
 class Segmenter:
@@ -140,12 +156,13 @@ class Segmenter:
     def __init__(self, weights=None):
         self.net = SegNet()
         self.card = load_weights(self.net, weights or MODELS_DIR / "segmenter")
+        self.fast_net = for_inference(self.net)
 
     @torch.no_grad()
     def probabilities(self, frames_bgr):
         """(N, C, 90, 160) float32 class probabilities for a batch of frames of any size."""
         x = to_tensor([cv2.resize(f, SEG_INPUT, interpolation=cv2.INTER_AREA) for f in frames_bgr])
-        return torch.softmax(self.net(x), 1).numpy()
+        return torch.softmax(self.fast_net(x.contiguous(memory_format=torch.channels_last)), 1).contiguous().numpy()
 
 
 def seg_training_data(worlds, every=1):
@@ -261,10 +278,12 @@ class Detection:
 
 
 def _colour_masks(hsv):
-    h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-    red = ((h < 10) | (h > 165)) & (s > 90) & (v > 60)
-    blue = (h > 95) & (h < 130) & (s > 110) & (v > 50)
-    yellow = (h > 15) & (h < 35) & (s > 110) & (v > 110)
+    # OpenCV's inRange (inclusive bounds) is several times quicker than numpy comparisons at full resolution;
+    # the bounds are the integer forms of: red h < 10 or h > 165, s > 90, v > 60; blue 95 < h < 130, s > 110,
+    # v > 50; yellow 15 < h < 35, s > 110, v > 110
+    red = cv2.inRange(hsv, (0, 91, 61), (9, 255, 255)) | cv2.inRange(hsv, (166, 91, 61), (180, 255, 255))
+    blue = cv2.inRange(hsv, (96, 111, 51), (129, 255, 255))
+    yellow = cv2.inRange(hsv, (16, 111, 111), (34, 255, 255))
     return [red, blue, yellow]
 
 
@@ -279,11 +298,11 @@ def propose(frame_bgr, sign_prob=None, scale=PROPOSAL_SCALE, min_px=6, max_px=26
     masks = _colour_masks(hsv)
     if sign_prob is not None:
         m = cv2.resize((sign_prob > SIGN_PROB_PROPOSAL).astype(np.uint8), (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
-        masks.append(m.astype(bool))
+        masks.append(m)
     boxes = []
     H, W = frame_bgr.shape[:2]
     for m in masks:
-        m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        m = cv2.morphologyEx((m > 0).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
         n, _, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
         for x, y, w, h, area in stats[1:]:
             bw, bh = w / scale, h / scale
@@ -304,14 +323,14 @@ def _iou(a, b):
 
 
 def _nms_boxes(boxes, thr, scores=None):
+    """Greedy non-maximum suppression (OpenCV's): by score, or by area when no scores are given.
+    Returns the kept boxes (no scores) or the kept indices (scores)."""
     if not boxes:
         return []
-    order = np.argsort(-np.asarray(scores)) if scores is not None else np.argsort(
-        [-(b[2] - b[0]) * (b[3] - b[1]) for b in boxes])
-    keep = []
-    for i in order:
-        if all(_iou(boxes[i], boxes[j]) < thr for j in keep):
-            keep.append(i)
+    b = np.asarray(boxes, float)
+    s = np.asarray(scores, float) if scores is not None else (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    keep = np.asarray(cv2.dnn.NMSBoxes(np.column_stack([b[:, :2], b[:, 2:] - b[:, :2]]).tolist(), s.tolist(),
+                                       0.0, thr)).ravel().tolist()
     return [boxes[i] for i in keep] if scores is None else keep
 
 
@@ -329,6 +348,7 @@ class Detector:
         self.proposal = dict(scale=0.5, pad=0.12) if fast else {}
         self.net = SignNet()
         self.card = load_weights(self.net, weights or MODELS_DIR / "detector")
+        self.fast_net = for_inference(self.net)
         self.segmenter = segmenter
         self.threshold = threshold
 
@@ -337,7 +357,8 @@ class Detector:
         boxes = propose(frame_bgr, sign_prob, **self.proposal)
         if not boxes:
             return []
-        p = torch.softmax(self.net(to_tensor([_crop(frame_bgr, b) for b in boxes])), 1).numpy()
+        x = to_tensor([_crop(frame_bgr, b) for b in boxes]).contiguous(memory_format=torch.channels_last)
+        p = torch.softmax(self.fast_net(x), 1).numpy()
         out = []
         for b, row in zip(boxes, p):
             k = int(np.argmax(row))

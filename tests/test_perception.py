@@ -209,3 +209,15 @@ def test_segmenter_training_runs(heldout_world):
     assert card["training"]["frames"] > 20 and not net.training
     r = perception.eval_segmenter(net, [heldout_world])
     assert 0.0 <= r["mean_iou"] <= 1.0
+
+
+def test_inference_copies_give_the_trained_models_outputs():
+    torch.manual_seed(0)
+    for net, x in ((perception.SignNet(), torch.rand(7, 3, 32, 32)), (perception.SegNet(), torch.rand(2, 3, 96, 160))):
+        perception.load_weights(net, MODELS / ("detector" if isinstance(net, perception.SignNet) else "segmenter"))
+        fast = perception.for_inference(net)
+        assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+        assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())  # the original is left as trained
+        with torch.no_grad():
+            a, b = net(x), fast(x.contiguous(memory_format=torch.channels_last))
+        assert torch.allclose(a, b, atol=1e-4), float((a - b).abs().max())
