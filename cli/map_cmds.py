@@ -116,18 +116,25 @@ def eval_localizer(store):
 @click.option("--no-tracking", is_flag=True,
               help="Between registrations use only the paper's method 2 (GPS + propagated orientation), not KLT tracking.")
 @click.option("--focal-px", type=float, default=None, help="The drive's focal length, if known (else refined).")
+@click.option("--engine", type=click.Choice(["local", "dask"]), default="local", show_default=True,
+              help="dask: observe runs of frames as Dask tasks (a local cluster, or --scheduler).")
+@click.option("--scheduler", default=None, help="Dask scheduler address (with --engine dask); the store must be on "
+                                                "a disk the workers share.")
+@click.option("--run-frames", type=click.IntRange(min=2), default=100, show_default=True,
+              help="Frames per Dask task (with --engine dask); each run starts with a registration.")
 @click.option("--truth", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="A synthetic world's folder: report pose errors and signs found against its truth.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def observe(store, drive, register_every, min_distance, max_distance, group_radius, min_frames, no_tracking, focal_px,
-            truth, quiet):
+            engine, scheduler, run_frames, truth, quiet):
     """Camera poses, 3D sign positions and tracked sign observations of a drive: the real-time layer."""
     from mapstore import realtime
 
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
         r = realtime.run(s, drive, every=register_every, u_min=min_distance, u_max=max_distance,
                          group_radius=group_radius, truth=truth, progress=cb, focal_px=focal_px,
-                         min_frames=min_frames, tracking=not no_tracking)
+                         min_frames=min_frames, tracking=not no_tracking, engine=engine, scheduler=scheduler,
+                         run_frames=run_frames)
         v = s.head()
     c = r["pose_counts"]
     click.echo(f"{r['frames_posed']}/{r['frames']} frames posed: {c.get('method1', 0)} registered "

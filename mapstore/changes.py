@@ -124,7 +124,8 @@ def join_dask(obs, signs, radius, scheduler=None, npartitions=None):
     partition pairs whose hulls come within R are joined, one task each. ``scheduler``: an address, else
     a local in-process cluster."""
     import dask
-    from distributed import Client, LocalCluster
+
+    from .cluster import dask_client
 
     if not len(obs) or not len(signs):
         return []
@@ -135,12 +136,7 @@ def join_dask(obs, signs, radius, scheduler=None, npartitions=None):
                              np.maximum(o.total_bounds[2:], s.total_bounds[2:])])
     n_o = npartitions or max(1, min(256, -(-len(o) // PARTITION_ROWS)))
     n_s = max(1, min(256, -(-len(s) // PARTITION_ROWS)))
-    cluster = None
-    client = Client(scheduler) if scheduler else None
-    if client is None:
-        cluster = LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None)
-        client = Client(cluster)
-    try:
+    with dask_client(scheduler) as client:
         do = _hilbert_partitions(client, o, bounds, n_o)
         ds = _hilbert_partitions(client, s, bounds, n_s)
         do.calculate_spatial_partitions()
@@ -152,10 +148,6 @@ def join_dask(obs, signs, radius, scheduler=None, npartitions=None):
         tasks = [client.compute(dask.delayed(_pair_join)(po[a], ps[b], radius + 1.0))
                  for a, b in zip(near.index.to_numpy(), near["index_right"].to_numpy())]
         parts = client.gather(tasks)
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
     cand = np.concatenate(parts) if parts else np.zeros((0, 2), np.int64)
     return _finish(obs, signs, cand, radius)
 

@@ -16,7 +16,9 @@ The correction is a translation in the local east-north-up frame: the
 rotation and scale come from the reconstruction's trajectory shape, which
 the bias does not change. It rewrites the geometric layer (cameras, points,
 the stored model) as one version, and runs before build-map, so that every
-later layer is built on the refined geometry.
+later layer is built on the refined geometry. Offsets are remembered
+relative to the reconstruction's fit, so a later run with a new drive
+averages over every drive so far; naming a drive again measures it anew.
 """
 
 import json
@@ -78,9 +80,14 @@ def run(store, drives, every=10, truth=None, progress=None):
     ref = Reference(store)
     model = store.read("geometric_models").iloc[-1]
     built_from = json.loads(model["drives"])
+    prev_report = json.loads(model["report"]) if model["report"] else {}
+    prev = prev_report.get("georegistration_refined", {})
+    # offsets are kept relative to the reconstruction's own fit, so that a later run with a new drive
+    # averages over every drive so far instead of starting again from the current position
+    applied = np.array(prev.get("total_correction_enu_m", [0.0, 0.0, 0.0]), float)
+    from_fit = {d: np.array(v, float) for d, v in prev.get("offsets_from_fit_enu_m", {}).items()}
     cams = store.read("geometric_cameras")
     report = dict(reconstruction_drives=built_from, drives={})
-    offsets = [np.zeros(3) for _ in built_from]  # the reconstruction's fit centred its own drives' residuals
     for d in drives:
         if d in built_from:
             raise BadInput(f"{d} is a drive the model was reconstructed from; name later drives")
@@ -88,17 +95,20 @@ def run(store, drives, every=10, truth=None, progress=None):
         entry = dict(registered=len(off))
         if len(off) >= MIN_REGISTERED:
             med = np.median(off, axis=0)
-            offsets.append(med)
+            from_fit[d] = med + applied
             entry["offset_enu_m"] = [round(float(v), 3) for v in med]
         else:
             entry["skipped"] = f"only {len(off)} frames registered (needs {MIN_REGISTERED})"
         report["drives"][d] = entry
-    used = len(offsets) - len(built_from)
-    if not used:
+    if not any("offset_enu_m" in e for e in report["drives"].values()):
         raise BadInput("no drive could be registered into the model often enough; is it the same street?")
-    t = np.mean(offsets, axis=0)
+    # the reconstruction's drives count as offset zero: its fit centred their residuals already
+    total = np.sum(list(from_fit.values()), axis=0) / (len(built_from) + len(from_fit))
+    t = total - applied
     report["correction_enu_m"] = [round(float(v), 3) for v in t]
-    report["drives_used"] = used + len(built_from)
+    report["total_correction_enu_m"] = [float(v) for v in total]
+    report["offsets_from_fit_enu_m"] = {d: [float(x) for x in v] for d, v in from_fit.items()}
+    report["drives_used"] = len(built_from) + len(from_fit)
 
     # the model, its stored matrix and both geometric tables move by t
     ref.rec.transform(pycolmap.Sim3d(np.column_stack([np.eye(3), t])))
@@ -108,7 +118,6 @@ def run(store, drives, every=10, truth=None, progress=None):
         ref.rec.write_binary(tmp)
         blobs = {p.stem: p.read_bytes() for p in Path(tmp).iterdir()}
     frame = ref.frame
-    prev_report = json.loads(model["report"]) if model["report"] else {}
     prev_report["georegistration_refined"] = report
     row = {c: model[c] for c in model.index if c != "feature_id"}
     row.update(model_to_local=json.dumps(T.tolist()), images_bin=blobs["images"], points3d_bin=blobs["points3D"],

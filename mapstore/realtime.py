@@ -242,49 +242,41 @@ def _quiet_colmap():
     pycolmap.logging.minloglevel = 2
 
 
-def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=None, progress=None,
-        focal_px=None, tracking=True, min_frames=5):
-    """Observe ``drive``: poses, detections, 3D positions, tracked signs; one new version. Returns the report."""
-    if u_max is not None and not 0 <= u_min < u_max:
-        raise BadInput("the distance range needs 0 <= --min-distance < --max-distance")
-    if every < 1:
-        raise BadInput("--register-every must be at least 1")
-    if min_frames < 1:
-        raise BadInput("--min-frames must be at least 1")
-    _quiet_colmap()
-    frames = _frames(store, drive)
-    ref = Reference(store)
-    net, card = loc.load(store)
-    if u_max is None:
-        u_max = loc.distance_limit(card)
+def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, tracking, ctx=None, progress=None):
+    """Poses and 3D sign detections of the drive's frames ``lo``..``hi - 1`` (positions in time order).
+
+    A run of frames has its own pose estimator, which starts by registering, so runs are independent:
+    ``observe --engine dask`` hands them to Dask workers. ``ctx``: (frames, reference, localizer) when the
+    caller has them loaded already."""
+    frames, ref, net = ctx or (_frames(store, drive), Reference(store), loc.load(store)[0])
     frame = ref.frame
     lon = frames.geometry.x.to_numpy()
     lat = frames.geometry.y.to_numpy()
     hgt = frames.geometry.apply(lambda g: g.z if g.has_z else 0.0).to_numpy()
     gps = np.column_stack(frame.to_local(lon, lat, hgt))
+    f0, f1 = int(frames["frame_index"].iloc[lo]), int(frames["frame_index"].iloc[hi - 1])
+    span = "drive = ? AND frame_index >= ? AND frame_index <= ?"
     dets = defaultdict(list)
     for row in store.stream("frame_detections", ["frame_index", "sign_class", "score", "box_x0", "box_y0", "box_x1",
-                                                 "box_y1"], where="drive = ?", args=(drive,)):
+                                                 "box_y1"], where=span, args=(drive, f0, f1)):
         dets[row[0]].append(row)
     segs = {}   # compressed sign maps, a few tens of kB a frame
-    for fi, blob in store.stream("frame_segmentations", ["frame_index", "probs"], where="drive = ?", args=(drive,)):
+    for fi, blob in store.stream("frame_segmentations", ["frame_index", "probs"], where=span, args=(drive, f0, f1)):
         segs[fi] = blob
-    if not segs:
-        raise BadInput(f"drive {drive!r} has no detections yet; run mapstore detect {store.path.name} --drive {drive}")
-    first = cv2.imread(str(store.root / frames["image"].iloc[0]))
+    first = cv2.imread(str(store.root / frames["image"].iloc[lo]))
     if first is None:
-        raise BadInput(f"cannot read {frames['image'].iloc[0]}; ingest the drive again with --replace")
+        raise BadInput(f"cannot read {frames['image'].iloc[lo]}; ingest the drive again with --replace")
     height, width = first.shape[:2]
     poser = PoseEstimator(ref, width, height, every=every, focal_px=focal_px, tracking=tracking)
-    vehicle = next((r["vehicle"] for r in store.rows("drives") if r["drive"] == drive), None)
     timings = defaultdict(float)
     per_frame, poses = [], {}
     n = len(frames)
-    for k, r in enumerate(frames.itertuples()):
+    for k in range(lo, hi):
+        r = frames.iloc[k]
         t0 = time.perf_counter()
-        img = cv2.imread(str(store.root / r.image))
+        img = cv2.imread(str(store.root / r["image"]))
         if img is None:
-            raise BadInput(f"cannot read {r.image}; ingest the drive again with --replace")
+            raise BadInput(f"cannot read {r['image']}; ingest the drive again with --replace")
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         heading = gps[min(k + 3, n - 1)] - gps[max(k - 3, 0)]
         t1 = time.perf_counter()
@@ -295,32 +287,101 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=
         if p is None:
             continue
         R, C, method, inliers = p
-        poses[int(r.frame_index)] = (R, C, method)
-        fd = dets.get(int(r.frame_index), [])
+        fi = int(r["frame_index"])
+        poses[fi] = (R, C, method)
+        fd = dets.get(fi, [])
         if not fd:
             continue
         t3 = time.perf_counter()
         B = loc.predict(net, [img])[0]
-        sp = unpack_probs(segs[int(r.frame_index)])[SIGN] if int(r.frame_index) in segs else None
+        sp = unpack_probs(segs[fi])[SIGN] if fi in segs else None
         timings["localize_s"] += time.perf_counter() - t3
         for _, cls, score, x0, y0, x1, y1 in fd:
             b = box_offset(B, (x0, y0, x1, y1), width, height, sp)
             support = box_support(sp, (x0, y0, x1, y1), width, height) if sp is not None else 1.0
             dist = float(np.linalg.norm(b))
             P = R.T @ b + C       # P = R^T B + C
-            per_frame.append(dict(frame_index=int(r.frame_index), time=r.time, sign_class=cls, score=float(score),
+            per_frame.append(dict(frame_index=fi, time=r["time"], sign_class=cls, score=float(score),
                                   box=(x0, y0, x1, y1), B=b, P=P, distance=dist, R=R, C=C, pose_method=method,
                                   in_range=u_min <= dist <= u_max, support=support))
-        if progress and k % 10 == 0:
-            progress("observe", k + 1, n)
+        if progress and (k - lo) % 10 == 0:
+            progress("observe", k - lo + 1, n)
+    return dict(per_frame=per_frame, poses=poses, counts=dict(poser.counts), timings=dict(timings),
+                focal=float(poser.camera.mean_focal_length()), width=width, height=height)
+
+
+def _observe_run(path, drive, lo, hi, kw):
+    """One Dask task: a run of frames, read from the store at ``path`` (on a disk the workers share)."""
+    from .store import Store
+
+    _quiet_colmap()
+    with Store.open(path) as s:
+        return _observe_frames(s, drive, lo, hi, **kw)
+
+
+def _observe_on_dask(store, drive, n, kw, run_frames, scheduler, progress):
+    from distributed import as_completed
+
+    from .cluster import dask_client
+
+    with dask_client(scheduler) as client:
+        futures = [client.submit(_observe_run, str(store.path), drive, lo, min(lo + run_frames, n), kw, pure=False)
+                   for lo in range(0, n, run_frames)]
+        for done, _ in enumerate(as_completed(futures), 1):
+            if progress:
+                progress("observe", min(done * run_frames, n), n)
+        return client.gather(futures)   # in frame order
+
+
+def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=None, progress=None,
+        focal_px=None, tracking=True, min_frames=5, engine="local", scheduler=None, run_frames=100):
+    """Observe ``drive``: poses, detections, 3D positions, tracked signs; one new version. Returns the report.
+
+    ``engine`` "dask" cuts the drive into runs of ``run_frames`` frames, observed as Dask tasks (a local
+    cluster, or ``scheduler``); grouping and the write stay here, in one version."""
+    if u_max is not None and not 0 <= u_min < u_max:
+        raise BadInput("the distance range needs 0 <= --min-distance < --max-distance")
+    if every < 1:
+        raise BadInput("--register-every must be at least 1")
+    if min_frames < 1:
+        raise BadInput("--min-frames must be at least 1")
+    if engine not in ("local", "dask"):
+        raise BadInput(f"unknown --engine {engine!r}; use local or dask")
+    if engine == "dask" and run_frames < 2 * every:
+        raise BadInput("--run-frames must be at least twice --register-every (each run starts by registering)")
+    _quiet_colmap()
+    frames = _frames(store, drive)
+    ref = Reference(store)
+    net, card = loc.load(store)
+    if u_max is None:
+        u_max = loc.distance_limit(card)
+    frame = ref.frame
+    if not store.count("frame_segmentations", where="drive = ?", args=(drive,)):
+        raise BadInput(f"drive {drive!r} has no detections yet; run mapstore detect {store.path.name} --drive {drive}")
+    vehicle = next((r["vehicle"] for r in store.rows("drives") if r["drive"] == drive), None)
+    n = len(frames)
+    kw = dict(every=every, u_min=u_min, u_max=u_max, focal_px=focal_px, tracking=tracking)
+    if engine == "dask":
+        parts = _observe_on_dask(store, drive, n, kw, run_frames, scheduler, progress)
+    else:
+        parts = [_observe_frames(store, drive, 0, n, ctx=(frames, ref, net), progress=progress, **kw)]
     if progress:
         progress("observe", n, n)
+    per_frame = [d for p in parts for d in p["per_frame"]]
+    poses = {k: v for p in parts for k, v in p["poses"].items()}
+    counts, timings = Counter(), Counter()
+    for p in parts:
+        counts.update(p["counts"])
+        timings.update(p["timings"])
     if not poses:
         raise BadInput(f"no frame of {drive!r} could be placed in the model: is it the same street?")
-    obs = group(per_frame, poses, poser.camera, card, group_radius, min_frames=min_frames)
+    w0, h0 = parts[0]["width"], parts[0]["height"]
+    f = float(np.median([p["focal"] for p in parts]))
+    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=w0, height=h0, params=[f, w0 / 2.0, h0 / 2.0])
+    obs = group(per_frame, poses, camera, card, group_radius, min_frames=min_frames)
     report = dict(drive=drive, frames=n, frames_posed=len(poses), detections=len(per_frame),
                   detections_in_range=sum(d["in_range"] for d in per_frame), signs=len(obs),
-                  pose_counts=dict(poser.counts), focal_px=float(poser.camera.mean_focal_length()),
+                  pose_counts=dict(counts), focal_px=f, engine=engine, runs=len(parts),
                   distance_range_m=[u_min, u_max], register_every=every,
                   methods=dict(Counter(o["method"] for o in obs)),
                   timings={k: round(v, 3) for k, v in timings.items()})
@@ -335,7 +396,8 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=
                              distance_min=u_min, distance_max=u_max, expected_error_m=o["expected_error_m"]))
     model_id = int(store.read("geometric_models")["feature_id"].iloc[-1])
     with store.stage("observe", dict(drive=drive, every=every, u_min=u_min, u_max=u_max, group_radius=group_radius,
-                                     min_frames=min_frames, tracking=tracking, model=model_id)) as w:
+                                     min_frames=min_frames, tracking=tracking, model=model_id, engine=engine,
+                                     run_frames=run_frames if engine == "dask" else None)) as w:
         w.remove_where("realtime_observations", "drive = ?", (drive,))
         w.remove_where("realtime_detections", "drive = ?", (drive,))
         ids = w.add("realtime_observations", obs_rows)

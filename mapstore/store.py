@@ -405,12 +405,14 @@ class Store:
             return "v_removed IS NULL", ()
         return "v_added <= ? AND (v_removed IS NULL OR v_removed > ?)", (at, at)
 
-    def count(self, layer, at=None):
-        """Number of features of a layer at a version (current by default)."""
+    def count(self, layer, at=None, where=None, args=()):
+        """Number of features of a layer at a version (current by default); ``where`` as in :meth:`read`."""
         lay = self.layer(layer)
-        where, args = self._alive(at)
-        sql = gpkg.ddl("SELECT count(*) FROM {t} WHERE ", t=lay.name) + where  # where: mapstore's own condition
-        return self._conn.execute(sql, args).fetchone()[0]
+        cond, cargs = self._alive(at)
+        if where:
+            cond = f"({cond}) AND ({where})"
+        sql = gpkg.ddl("SELECT count(*) FROM {t} WHERE ", t=lay.name) + cond  # cond: mapstore's own condition
+        return self._conn.execute(sql, (*cargs, *args)).fetchone()[0]
 
     def _select(self, lay, where, args, with_version=False):
         cols = ["feature_id"] + (["fid", "v_added", "v_removed"] if with_version else []) + lay.columns

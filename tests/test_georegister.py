@@ -52,6 +52,13 @@ def test_georegister_moves_cameras_points_and_model_together(with_day2, small_wo
     assert np.allclose(got, cams1[["local_x", "local_y", "local_z"]].to_numpy(), atol=1e-3)
     T = np.array(json.loads(model["model_to_local"]))
     assert T.shape == (3, 4)
+    # a second run with the same drive measures it again against the moved model: (almost) no further move
+    r = run_cli("georegister", path, "--drive", "day2", "-q")
+    assert r.exit_code == 0, r.output
+    with Store.open(path) as s:
+        again = json.loads(load_model(s)[2]["report"])["georegistration_refined"]
+    assert np.linalg.norm(again["correction_enu_m"]) < 0.2, again
+    assert np.allclose(again["total_correction_enu_m"], t, atol=0.2)
 
 
 def test_georegister_bad_input_leaves_the_store_unchanged(with_day2, mapped, tmp_path, run_cli):

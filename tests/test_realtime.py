@@ -79,12 +79,31 @@ def test_paper_method_two_alone(observed, tmp_path):
     assert r["pose_counts"]["method2"] > r["pose_counts"]["method1"]
 
 
+def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
+    """Runs of frames as Dask tasks on a local cluster: each run registers anew, the signs come out the same."""
+    path, local, _ = observed
+    path = copy_store(path, tmp_path / "dask")
+    with Store.open(path, write=True) as s:
+        r = realtime.run(s, "day2", truth=small_world, engine="dask", run_frames=60)
+        assert s.versions()[-1]["params"]["engine"] == "dask"
+        obs = s.read("realtime_observations")
+    assert r["runs"] == -(-r["frames"] // 60) and r["engine"] == "dask"
+    assert r["pose_counts"]["method1"] >= r["runs"]
+    assert abs(r["frames_posed"] - local["frames_posed"]) <= 2
+    assert r["signs"] == local["signs"] == len(obs)
+    a, b = r["truth"]["signs"], local["truth"]["signs"]
+    assert a["found"] == b["found"] and a["false"] == b["false"]
+    assert abs(a["error_median_m"] - b["error_median_m"]) < 0.5
+
+
 def test_observe_bad_inputs(observed, mapped, tmp_path, run_cli):
     path = copy_store(observed[0], tmp_path / "b")
     r = run_cli("observe", str(path), "--drive", "nope", "-q")
     assert r.exit_code != 0 and "no drive 'nope'" in r.output and "Traceback" not in r.output
     r = run_cli("observe", str(path), "--drive", "day2", "--register-every", "0")
     assert r.exit_code == 2
+    r = run_cli("observe", str(path), "--drive", "day2", "--engine", "dask", "--run-frames", "10", "-q")
+    assert r.exit_code != 0 and "--run-frames" in r.output and "Traceback" not in r.output
     fresh = copy_store(mapped[0], tmp_path / "nol")
     with Store.open(fresh) as s:
         head = s.head()
