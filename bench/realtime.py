@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from mapstore import localizer as loc
-from mapstore.perception import Detector, Segmenter
+from mapstore.perception import Detector, Segmenter, for_inference
 from mapstore.realtime import PoseEstimator, Reference, _quiet_colmap
 from mapstore.store import Store
 from mapstore.synth import SEG_CLASSES
@@ -41,6 +41,7 @@ def main():
     with Store.open(a.store) as s:
         ref = Reference(s)
         net, card = loc.load(s)
+        net = for_inference(net)  # as observe runs it
         frames = s.read("frames", where="drive = ?", args=(a.drive,)).sort_values("frame_index").head(a.frames)
         gps = np.column_stack(ref.frame.to_local(frames.geometry.x.to_numpy(), frames.geometry.y.to_numpy(),
                                                  frames.geometry.apply(lambda g: g.z).to_numpy()))

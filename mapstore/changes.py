@@ -62,23 +62,13 @@ def _finish(obs, signs, cand, radius):
 
 
 def join_gpkg(store, obs, signs, radius):
-    """Candidates from the GeoPackage's own R-tree of temporary_signs: one SQL join of the observations'
-    envelopes (a temporary table, not in the file) with the index."""
-    conn = store._conn
+    """Candidates from the GeoPackage's own R-tree of temporary_signs: the observations' envelopes (R plus
+    a metre, in degrees at their latitude) joined with the index in SQL."""
     lat = obs.geometry.y.to_numpy()
+    x = obs.geometry.x.to_numpy()
     dlat = (radius + 1.0) / 110_000.0
     dlon = (radius + 1.0) / (110_000.0 * np.maximum(np.cos(np.radians(lat)), 1e-6))
-    x, y = obs.geometry.x.to_numpy(), lat
-    conn.execute("CREATE TEMP TABLE IF NOT EXISTS mapstore_join_env (i INTEGER, minx REAL, maxx REAL, miny REAL, maxy REAL)")
-    conn.execute("DELETE FROM mapstore_join_env")
-    conn.executemany("INSERT INTO mapstore_join_env VALUES (?, ?, ?, ?, ?)",
-                     zip(range(len(obs)), (x - dlon).tolist(), (x + dlon).tolist(), (y - dlat).tolist(),
-                         (y + dlat).tolist()))
-    rows = conn.execute(
-        "SELECT e.i, t.feature_id FROM mapstore_join_env e JOIN rtree_temporary_signs_geom r "
-        "ON r.minx <= e.maxx AND r.maxx >= e.minx AND r.miny <= e.maxy AND r.maxy >= e.miny "
-        "JOIN temporary_signs t ON t.fid = r.id WHERE t.v_removed IS NULL").fetchall()
-    conn.execute("DELETE FROM mapstore_join_env")
+    rows = store.envelope_candidates("temporary_signs", x - dlon, x + dlon, lat - dlat, lat + dlat)
     pos = {int(f): k for k, f in enumerate(signs["feature_id"])}
     cand = [(i, pos[f]) for i, f in rows if f in pos]
     return _finish(obs, signs, cand, radius)
@@ -355,11 +345,8 @@ def _circle(p, radius_m):
 
 def _recount(w, store):
     """Evidence counts of every pending change from the change_evidence rows (vehicles, days)."""
-    conn = store._conn
-    rows = conn.execute("SELECT change_feature_id, vehicle, day, verdict FROM change_evidence "
-                        "WHERE v_removed IS NULL").fetchall()
     sup = defaultdict(list)
-    for cid, veh, day, verdict in rows:
+    for cid, veh, day, verdict in store.stream("change_evidence", ["change_feature_id", "vehicle", "day", "verdict"]):
         if verdict == "supports":
             sup[cid].append((veh, day))
     ch = store.read("changes", where="status = 'pending'")

@@ -163,7 +163,7 @@ def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
 def predict(net, frames_bgr):
     """(N, 3, h, w) lateral, height, depth in metres for frames of any size."""
     x = to_tensor([cv2.resize(f, SEG_INPUT, interpolation=cv2.INTER_AREA) for f in frames_bgr])
-    return net(x).numpy()
+    return net(x.contiguous(memory_format=torch.channels_last)).contiguous().numpy()
 
 
 @torch.no_grad()

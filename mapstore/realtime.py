@@ -30,6 +30,7 @@ from . import localizer as loc
 from .detect import unpack_probs
 from .errors import BadInput
 from .localize import track_detections, triangulate, triangulation_error
+from .perception import for_inference
 from .reconstruct import load_model, npy_load
 from .synth import SEG_CLASSES
 
@@ -248,7 +249,7 @@ def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, trackin
     A run of frames has its own pose estimator, which starts by registering, so runs are independent:
     ``observe --engine dask`` hands them to Dask workers. ``ctx``: (frames, reference, localizer) when the
     caller has them loaded already."""
-    frames, ref, net = ctx or (_frames(store, drive), Reference(store), loc.load(store)[0])
+    frames, ref, net = ctx or (_frames(store, drive), Reference(store), for_inference(loc.load(store)[0]))
     frame = ref.frame
     lon = frames.geometry.x.to_numpy()
     lat = frames.geometry.y.to_numpy()
@@ -364,7 +365,7 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=
     if engine == "dask":
         parts = _observe_on_dask(store, drive, n, kw, run_frames, scheduler, progress)
     else:
-        parts = [_observe_frames(store, drive, 0, n, ctx=(frames, ref, net), progress=progress, **kw)]
+        parts = [_observe_frames(store, drive, 0, n, ctx=(frames, ref, for_inference(net)), progress=progress, **kw)]
     if progress:
         progress("observe", n, n)
     per_frame = [d for p in parts for d in p["per_frame"]]

@@ -260,7 +260,13 @@ def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion
         out.mkdir()
         opts = _mapping_options(refine_distortion, names)
         opts.multiple_models = False
-        recs = pycolmap.incremental_mapping(trial_db, root, out, options=opts)
+        # a trial field of view that gives no model is an expected outcome, not an error to print
+        level = pycolmap.logging.minloglevel
+        pycolmap.logging.minloglevel = max(level, 3)
+        try:
+            recs = pycolmap.incremental_mapping(trial_db, root, out, options=opts)
+        finally:
+            pycolmap.logging.minloglevel = level
         rec, _ = _best(recs)
         if rec is not None and _sanity(rec, cams, min_images=len(names) // 2):
             c = rec.cameras[cam_id] if cam_id in rec.cameras else next(iter(rec.cameras.values()))

@@ -481,6 +481,27 @@ class Store:
                 return
             yield from rows
 
+    def envelope_candidates(self, layer, minx, maxx, miny, maxy):
+        """(envelope index, feature_id) of every current feature whose box in the layer's R-tree index meets
+        one of the envelopes (arrays of degrees), in one SQL join of a temporary table with the index."""
+        lay = self.layer(layer)
+        if not lay.geometry:
+            raise ValueError(f"layer {lay.name} has no geometry")
+        conn = self._conn
+        conn.execute("CREATE TEMP TABLE IF NOT EXISTS mapstore_envelopes "
+                     "(i INTEGER, minx REAL, maxx REAL, miny REAL, maxy REAL)")
+        conn.execute("DELETE FROM mapstore_envelopes")
+        try:
+            conn.executemany("INSERT INTO mapstore_envelopes VALUES (?, ?, ?, ?, ?)",
+                             zip(range(len(minx)), np.asarray(minx, float).tolist(), np.asarray(maxx, float).tolist(),
+                                 np.asarray(miny, float).tolist(), np.asarray(maxy, float).tolist()))
+            return conn.execute(gpkg.ddl(
+                "SELECT e.i, t.feature_id FROM mapstore_envelopes e JOIN rtree_{t}_{g} r "
+                "ON r.minx <= e.maxx AND r.maxx >= e.minx AND r.miny <= e.maxy AND r.maxy >= e.miny "
+                "JOIN {t} t ON t.fid = r.id WHERE t.v_removed IS NULL", t=lay.name, g=lay.geometry)).fetchall()
+        finally:
+            conn.execute("DELETE FROM mapstore_envelopes")
+
     def _check_version(self, at):
         if not isinstance(at, (int, np.integer)) or at < 0 or at > self.head():
             raise NoSuchVersion(f"no version {at} in {self.path.name}; versions are 0 to {self.head()}")
