@@ -108,7 +108,7 @@ def _hilbert_partitions(client, gdf, bounds, npartitions):
     return dd.from_delayed(futures, meta=gdf.iloc[:0], verify_meta=False)
 
 
-def join_dask(obs, signs, radius, scheduler=None, npartitions=None):
+def join_dask(obs, signs, radius, scheduler=None, rows_per_partition=PARTITION_ROWS):
     """Candidates on Dask with dask-geopandas' spatial partitioning: observations and map signs are each
     cut into runs of one Hilbert curve, their partitions' hulls computed on the cluster, and only the
     partition pairs whose hulls come within R are joined, one task each. ``scheduler``: an address, else
@@ -124,8 +124,8 @@ def join_dask(obs, signs, radius, scheduler=None, npartitions=None):
     s = gpd.GeoDataFrame({"j": np.arange(len(signs))}, geometry=signs.geometry.to_crs(crs).values, crs=crs)
     bounds = np.concatenate([np.minimum(o.total_bounds[:2], s.total_bounds[:2]),
                              np.maximum(o.total_bounds[2:], s.total_bounds[2:])])
-    n_o = npartitions or max(1, min(256, -(-len(o) // PARTITION_ROWS)))
-    n_s = max(1, min(256, -(-len(s) // PARTITION_ROWS)))
+    n_o = max(1, min(256, -(-len(o) // rows_per_partition)))
+    n_s = max(1, min(256, -(-len(s) // rows_per_partition)))
     with dask_client(scheduler) as client:
         do = _hilbert_partitions(client, o, bounds, n_o)
         ds = _hilbert_partitions(client, s, bounds, n_s)

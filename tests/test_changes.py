@@ -127,6 +127,14 @@ def test_join_engines_agree_with_the_geopackage_rtree(tmp_path, engine):
     # and a brute-force check of the radius itself
     d = np.array([p[2] for p in ref])
     assert d.max() <= 20.0
+    if engine == "dask":
+        # many spatial partitions on both sides (only pairs of nearby partitions are joined), and a
+        # scheduler given by its address, as in production
+        from distributed import LocalCluster
+
+        with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+            got = changes.join_dask(obs, temp, 20.0, scheduler=cluster.scheduler_address, rows_per_partition=400)
+        assert got == ref
 
 
 def test_bad_inputs_leave_the_store_as_it_was(tmp_path, run_cli):
