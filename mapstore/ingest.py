@@ -21,7 +21,7 @@ import numpy as np
 from shapely.geometry import Point
 
 from . import tracks
-from .errors import BadInput, StageFailed, StoreExists
+from .errors import BadInput, StoreExists
 
 log = logging.getLogger(__name__)
 

@@ -32,7 +32,7 @@ from .errors import BadInput
 from .localize import track_detections, triangulate, triangulation_error
 from .perception import for_inference
 from .reconstruct import load_model, npy_load
-from .synth import SEG_CLASSES
+from .synth import SEG_CLASSES, read_signs
 
 SIGN = SEG_CLASSES.index("traffic-sign")
 # prior orientation uncertainty of each pose method (degrees), for the triangulation's expected error
@@ -540,7 +540,7 @@ def signs_in_view(truth, drive, max_distance=40.0, min_px=10, min_frames=3):
     boxes_file = truth / "truth" / f"boxes_{drive}.json"
     if not signs_file.exists():
         return None
-    feats = json.loads(signs_file.read_text())["features"]
+    signs = read_signs(signs_file)
     in_view = None
     if boxes_file.exists():
         seen = defaultdict(int)
@@ -548,9 +548,7 @@ def signs_in_view(truth, drive, max_distance=40.0, min_px=10, min_frames=3):
             if b["box"][2] - b["box"][0] >= min_px and b["distance_m"] <= max_distance:
                 seen[b["sign_id"]] += 1
         in_view = {i for i, c in seen.items() if c >= min_frames}
-    return [dict(sign_class=f["properties"]["sign_class"], lon=f["geometry"]["coordinates"][0],
-                 lat=f["geometry"]["coordinates"][1], h=f["geometry"]["coordinates"][2])
-            for f in feats if in_view is None or f["id"] in in_view]
+    return [t for t in signs if in_view is None or t["id"] in in_view]
 
 
 def evaluate_observations(found, truth, drive):

@@ -26,7 +26,7 @@ from .errors import BadInput
 from .localize import track_detections, triangulate
 from .reconstruct import load_model
 from .signs import SIGN_COLORS
-from .synth import SEG_CLASSES
+from .synth import SEG_CLASSES, read_signs
 
 SIGN = SEG_CLASSES.index("traffic-sign")
 
@@ -348,9 +348,7 @@ def truth_signs(truth, drives=("day1",)):
                 break
     if not p.is_file():
         raise BadInput(f"no truth signs in {truth}: give a GeoJSON of signs or a world folder with truth/signs_day1.geojson")
-    feats = json.loads(p.read_text())["features"]
-    return [dict(sign_class=f["properties"]["sign_class"], lon=f["geometry"]["coordinates"][0],
-                 lat=f["geometry"]["coordinates"][1], h=(f["geometry"]["coordinates"] + [0.0])[2]) for f in feats]
+    return read_signs(p)
 
 
 def evaluate_signs(found, truth, match_radius=5.0):

@@ -816,6 +816,15 @@ def _signs_geojson(signs, frame):
     return {"type": "FeatureCollection", "features": feats}
 
 
+def read_signs(path):
+    """The true signs of a ``signs_dayN.geojson`` that ``_signs_geojson`` wrote (evaluation only):
+    dicts of id, sign_class, lon, lat, h."""
+    feats = json.loads(Path(path).read_text())["features"]
+    return [dict(id=f.get("id"), sign_class=f["properties"]["sign_class"], lon=f["geometry"]["coordinates"][0],
+                 lat=f["geometry"]["coordinates"][1], h=(list(f["geometry"]["coordinates"]) + [0.0])[2])
+            for f in feats]
+
+
 def _changes_geojson(changes, frame):
     feats = []
     for i, ch in enumerate(changes, 1):

@@ -8,7 +8,7 @@ import subprocess
 import fiona
 import geopandas as gpd
 import pytest
-from shapely.geometry import Point, Polygon
+from shapely.geometry import Point
 
 from mapstore.store import Store
 

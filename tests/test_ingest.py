@@ -1,13 +1,11 @@
 """Ingest of video and image drives with their GPS, and the synthetic world it is measured on."""
 
 import csv
-import datetime as dt
 import json
 import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 

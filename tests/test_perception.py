@@ -1,7 +1,6 @@
 """Sign perception: the shipped models load safely, detect and segment held-out synthetic frames."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -185,8 +184,6 @@ def test_user_onnx_detector_plugs_in(tmp_path, heldout_world):
     _onnx_detector(p, [[10, 20, 50, 60], [100, 100, 120, 130]], [0.9, 0.2], [1, 0],
                    classes=["regulatory--stop--g1", "regulatory--yield--g1"])
     det = perception.load_detector(p)
-    import cv2
-
     frame = np.zeros((360, 640, 3), np.uint8)
     out = det.detect(frame)
     assert [(d.sign_class, d.box) for d in out] == [("regulatory--yield--g1", (10.0, 20.0, 50.0, 60.0))]

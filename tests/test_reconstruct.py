@@ -2,19 +2,14 @@
 
 import json
 import sqlite3
-import subprocess
-from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
 
 from mapstore import ingest, reconstruct
-from mapstore.errors import BadInput, StageFailed
+from mapstore.errors import StageFailed
 from mapstore.store import Store
-from mapstore.synth import synth
-
-from conftest import REALDATA, need_realdata
 
 
 def test_reconstruction_registers_and_georegisters(reconstructed, small_world):

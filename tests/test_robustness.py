@@ -13,7 +13,7 @@ import pytest
 from mapstore.errors import ReadOnlyStore, StoreLocked
 from mapstore.store import Store
 
-from conftest import HERE, VALIDATE_GPKG, file_digest, need, run_subprocess, sign
+from conftest import HERE, VALIDATE_GPKG, file_digest, run_subprocess, sign
 
 WRITER = HERE / "helpers" / "slow_writer.py"
 

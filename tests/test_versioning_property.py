@@ -32,7 +32,7 @@ def test_read_at_and_diff_since_match_a_model(stages):
     with tempfile.TemporaryDirectory() as d:
         s = Store.create(Path(d) / "p.gpkg")
         model = {}
-        states = [dict(model)]
+        states, exact = [dict(model)], [dict(model)]
         next_id = 1
         for ops in stages:
             with s.stage("prop") as w:
@@ -43,7 +43,7 @@ def test_read_at_and_diff_since_match_a_model(stages):
                                 for k in range(o[1])]
                         ids = w.add("semantic_signs", rows)
                         for k, fid in enumerate(ids):
-                            model[fid] = (o[2], round(rows[k]["geometry"].x, 9), 50.0)
+                            model[fid] = (o[2], rows[k]["geometry"].x, 50.0)
                         next_id = max(ids) + 1
                     elif o[0] == "remove" and alive:
                         fid = alive[o[1] % len(alive)]
@@ -52,10 +52,11 @@ def test_read_at_and_diff_since_match_a_model(stages):
                     elif o[0] == "update" and alive:
                         fid = alive[o[1] % len(alive)]
                         _, x, y = model[fid]
-                        x = round(x + o[3] * 1e-4, 9)
+                        x = x + o[3] * 1e-4   # exact: the store keeps what was written, to the last bit
                         w.update("semantic_signs", [dict(feature_id=fid, sign_class=o[2], geometry=Point(x, y, 1.0))])
                         model[fid] = (o[2], x, y)
-            states.append(dict(model))
+            states.append({f: (c, round(x, 9), round(y, 9)) for f, (c, x, y) in model.items()})
+            exact.append(dict(model))
         head = s.head()
         assert head == len(stages)
         for v, expect in enumerate(states):
@@ -65,5 +66,7 @@ def test_read_at_and_diff_since_match_a_model(stages):
             d = s.diff(v)["semantic_signs"]
             assert {r["feature_id"] for r in d.added} == set(now) - set(then)
             assert {r["feature_id"] for r in d.removed} == set(then) - set(now)
-            assert {o["feature_id"] for o, n in d.modified} == {f for f in set(now) & set(then) if now[f] != then[f]}
+            e_now, e_then = exact[-1], exact[v]   # a rewrite that changes nothing is no modification
+            assert {o["feature_id"] for o, n in d.modified} == {f for f in set(now) & set(then)
+                                                                if e_now[f] != e_then[f]}
         s.close()
