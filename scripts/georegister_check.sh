@@ -29,7 +29,9 @@ echo "=== with georegister (day 2's GPS)"
 $M georegister "$S" --drive day2 --truth "$W" -q
 for store in "$S" "$N"; do
   [ "$store" = "$N" ] && echo "=== without georegister"
-  $M build-map "$store" --truth "$W" -q | tail -1
+  echo -n "semantic layer: "
+  $M build-map "$store" --truth "$W" -q | grep "against truth"
   $M train localizer "$store" -q > /dev/null
-  $M observe "$store" --drive day3 --truth "$W" -q | tail -2
+  echo -n "real-time layer, day 3: "
+  $M observe "$store" --drive day3 --truth "$W" -q | grep "against truth"
 done
