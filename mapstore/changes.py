@@ -40,8 +40,12 @@ MOVE_FACTOR = 5.0        # "found again within a few R": a removal and an additi
 MISREAD_M = 1.5          # one sign read as two types lands this close to itself
 
 
-def _metric_crs(gdf):
-    return gdf.estimate_utm_crs()
+def _metric_frames(obs, signs):
+    """Observations and signs in UTM metres (pyproj through geopandas), numbered i and j by position."""
+    crs = obs.estimate_utm_crs()
+    o = gpd.GeoDataFrame({"i": np.arange(len(obs))}, geometry=obs.geometry.to_crs(crs).values, crs=crs)
+    s = gpd.GeoDataFrame({"j": np.arange(len(signs))}, geometry=signs.geometry.to_crs(crs).values, crs=crs)
+    return crs, o, s
 
 
 def _finish(obs, signs, cand, radius):
@@ -78,9 +82,7 @@ def join_geopandas(obs, signs, radius):
     """Candidates with geopandas: ``sjoin`` with the ``dwithin`` predicate in UTM metres (shapely's STRtree)."""
     if not len(obs) or not len(signs):
         return []
-    crs = _metric_crs(obs)
-    o = gpd.GeoDataFrame({"i": np.arange(len(obs))}, geometry=obs.geometry.to_crs(crs).values, crs=crs)
-    s = gpd.GeoDataFrame({"j": np.arange(len(signs))}, geometry=signs.geometry.to_crs(crs).values, crs=crs)
+    _, o, s = _metric_frames(obs, signs)
     j = gpd.sjoin(o, s, predicate="dwithin", distance=radius + 1.0)
     return _finish(obs, signs, np.column_stack([j["i"].to_numpy(), j["j"].to_numpy()]), radius)
 
@@ -119,9 +121,7 @@ def join_dask(obs, signs, radius, scheduler=None, rows_per_partition=PARTITION_R
 
     if not len(obs) or not len(signs):
         return []
-    crs = _metric_crs(obs)
-    o = gpd.GeoDataFrame({"i": np.arange(len(obs))}, geometry=obs.geometry.to_crs(crs).values, crs=crs)
-    s = gpd.GeoDataFrame({"j": np.arange(len(signs))}, geometry=signs.geometry.to_crs(crs).values, crs=crs)
+    crs, o, s = _metric_frames(obs, signs)
     bounds = np.concatenate([np.minimum(o.total_bounds[:2], s.total_bounds[:2]),
                              np.maximum(o.total_bounds[2:], s.total_bounds[2:])])
     n_o = max(1, min(256, -(-len(o) // rows_per_partition)))

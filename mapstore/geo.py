@@ -51,3 +51,9 @@ def bearing_deg(lon1, lat1, lon2, lat2):
     """Forward azimuth(s) in degrees clockwise from north, in [0, 360)."""
     az = np.asarray(GEOD.inv(lon1, lat1, lon2, lat2)[0])
     return np.mod(az, 360.0)
+
+
+def lon_lat_h(points):
+    """Arrays of longitude, latitude and height of a GeoSeries of points (height 0 where a point has none)."""
+    return (points.x.to_numpy(), points.y.to_numpy(),
+            np.array([g.z if g.has_z else 0.0 for g in points], dtype=float))

@@ -22,8 +22,6 @@ averages over every drive so far; naming a drive again measures it anew.
 """
 
 import json
-import tempfile
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -31,7 +29,8 @@ import pycolmap
 from shapely.geometry import Point
 
 from .errors import BadInput
-from .reconstruct import evaluate_cameras
+from .geo import lon_lat_h
+from .reconstruct import evaluate_cameras, model_columns
 from .realtime import PoseEstimator, Reference, _frames, _quiet_colmap
 
 MIN_REGISTERED = 5   # frames a drive needs registered for its offset to count
@@ -40,10 +39,7 @@ MIN_REGISTERED = 5   # frames a drive needs registered for its offset to count
 def drive_offsets(store, ref, drive, every=10, progress=None):
     """GPS minus registered camera centre (local ENU metres) for every ``every``-th frame of ``drive``."""
     frames = _frames(store, drive)
-    lon = frames.geometry.x.to_numpy()
-    lat = frames.geometry.y.to_numpy()
-    hgt = frames.geometry.apply(lambda g: g.z if g.has_z else 0.0).to_numpy()
-    gps = np.column_stack(ref.frame.to_local(lon, lat, hgt))
+    gps = np.column_stack(ref.frame.to_local(*lon_lat_h(frames.geometry)))
     first = cv2.imread(str(store.root / frames["image"].iloc[0]))
     if first is None:
         raise BadInput(f"cannot read {frames['image'].iloc[0]}; ingest the drive again with --replace")
@@ -114,14 +110,10 @@ def run(store, drives, every=10, truth=None, progress=None):
     ref.rec.transform(pycolmap.Sim3d(np.column_stack([np.eye(3), t])))
     T = np.asarray(json.loads(model["model_to_local"]), float)
     T[:, 3] += t
-    with tempfile.TemporaryDirectory() as tmp:
-        ref.rec.write_binary(tmp)
-        blobs = {p.stem: p.read_bytes() for p in Path(tmp).iterdir()}
     frame = ref.frame
     prev_report["georegistration_refined"] = report
     row = {c: model[c] for c in model.index if c != "feature_id"}
-    row.update(model_to_local=json.dumps(T.tolist()), images_bin=blobs["images"], points3d_bin=blobs["points3D"],
-               frames_bin=blobs.get("frames"), rigs_bin=blobs.get("rigs"), report=json.dumps(prev_report))
+    row.update(model_to_local=json.dumps(T.tolist()), report=json.dumps(prev_report), **model_columns(ref.rec))
     pts = store.read("geometric_points")
     moved = {}
     for name, df in (("geometric_cameras", cams), ("geometric_points", pts)):

@@ -156,13 +156,13 @@ class Segmenter:
     def __init__(self, weights=None):
         self.net = SegNet()
         self.card = load_weights(self.net, weights or MODELS_DIR / "segmenter")
-        self.fast_net = for_inference(self.net)
+        self.infer_net = for_inference(self.net)
 
     @torch.no_grad()
     def probabilities(self, frames_bgr):
         """(N, C, 90, 160) float32 class probabilities for a batch of frames of any size."""
         x = to_tensor([cv2.resize(f, SEG_INPUT, interpolation=cv2.INTER_AREA) for f in frames_bgr])
-        return torch.softmax(self.fast_net(x.contiguous(memory_format=torch.channels_last)), 1).contiguous().numpy()
+        return torch.softmax(self.infer_net(x.contiguous(memory_format=torch.channels_last)), 1).contiguous().numpy()
 
 
 def seg_training_data(worlds, every=1):
@@ -348,7 +348,7 @@ class Detector:
         self.proposal = dict(scale=0.5, pad=0.12) if fast else {}
         self.net = SignNet()
         self.card = load_weights(self.net, weights or MODELS_DIR / "detector")
-        self.fast_net = for_inference(self.net)
+        self.infer_net = for_inference(self.net)
         self.segmenter = segmenter
         self.threshold = threshold
 
@@ -358,7 +358,7 @@ class Detector:
         if not boxes:
             return []
         x = to_tensor([_crop(frame_bgr, b) for b in boxes]).contiguous(memory_format=torch.channels_last)
-        p = torch.softmax(self.fast_net(x), 1).numpy()
+        p = torch.softmax(self.infer_net(x), 1).numpy()
         out = []
         for b, row in zip(boxes, p):
             k = int(np.argmax(row))

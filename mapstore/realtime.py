@@ -29,6 +29,7 @@ from shapely.geometry import Point
 from . import localizer as loc
 from .detect import unpack_probs
 from .errors import BadInput
+from .geo import lon_lat_h
 from .localize import track_detections, triangulate, triangulation_error
 from .perception import for_inference
 from .reconstruct import load_model, npy_load
@@ -250,11 +251,7 @@ def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, trackin
     ``observe --engine dask`` hands them to Dask workers. ``ctx``: (frames, reference, localizer) when the
     caller has them loaded already."""
     frames, ref, net = ctx or (_frames(store, drive), Reference(store), for_inference(loc.load(store)[0]))
-    frame = ref.frame
-    lon = frames.geometry.x.to_numpy()
-    lat = frames.geometry.y.to_numpy()
-    hgt = frames.geometry.apply(lambda g: g.z if g.has_z else 0.0).to_numpy()
-    gps = np.column_stack(frame.to_local(lon, lat, hgt))
+    gps = np.column_stack(ref.frame.to_local(*lon_lat_h(frames.geometry)))
     f0, f1 = int(frames["frame_index"].iloc[lo]), int(frames["frame_index"].iloc[hi - 1])
     span = "drive = ? AND frame_index >= ? AND frame_index <= ?"
     dets = defaultdict(list)

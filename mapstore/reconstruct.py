@@ -28,7 +28,7 @@ import pycolmap
 from shapely.geometry import Point
 
 from .errors import BadInput, StageFailed
-from .geo import LocalFrame, distance_m
+from .geo import LocalFrame, distance_m, lon_lat_h
 
 log = logging.getLogger(__name__)
 
@@ -299,17 +299,15 @@ def _estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, pro
         if cam.has_prior_focal_length:
             how[drive] = dict(method="EXIF focal length", focal_px=float(cam.mean_focal_length()))
             continue
-        tried = []
         for w_i, names in enumerate(_sweep_windows(group)):
             trials = _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress)
             good = [t for t in trials if t["registered"]]
-            tried.append(len(names))
             if good:
                 break
         if not good:
             raise StageFailed(
                 f"drive {drive}: no field of view from {CANDIDATE_FOV_DEG[0]} to {CANDIDATE_FOV_DEG[-1]} degrees gave "
-                f"a model of the frames around its {len(tried)} sharpest turns (too little texture or overlap); "
+                f"a model of the frames around its {w_i + 1} sharpest turns (too little texture or overlap); "
                 f"pass --focal-px if known"
             )
         best = max(good, key=lambda t: (t["registered"], -t["error_px"]))
@@ -388,8 +386,7 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
     frames = keyframes(all_frames, min_baseline_m)
     if len(frames) < MIN_FRAMES:
         raise StageFailed(f"{len(frames)} frames are too few to reconstruct; at least {MIN_FRAMES} are needed")
-    lon, lat = frames.geometry.x.to_numpy(), frames.geometry.y.to_numpy()
-    hgt = frames.geometry.apply(lambda g: g.z if g.has_z else 0.0).to_numpy()
+    lon, lat, hgt = lon_lat_h(frames.geometry)
     frame = LocalFrame(float(np.mean(lon)), float(np.mean(lat)), float(np.mean(hgt)))
     enu = np.column_stack(frame.to_local(lon, lat, hgt))
     report = dict(drives=drives, matching=matching, mapper=mapper, frames_ingested=len(all_frames),
@@ -485,10 +482,7 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
             if cam_id is not None:
                 h["refined_focal_px"] = float(rec.cameras[cam_id].mean_focal_length())
 
-        model_dir = Path(workdir) / "model"
-        model_dir.mkdir()
-        rec.write_binary(str(model_dir))
-        blobs = {p.stem: p.read_bytes() for p in model_dir.iterdir()}
+        blobs = model_columns(rec)
         refs = _reference_features(db, rec, frames, by_name)
         cam_rows, point_rows = _layer_rows(rec, imgs, frames, by_name, frame)
 
@@ -502,9 +496,7 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
         w.replace_all("geometric_points", point_rows)
         w.replace_all("geometric_models", [dict(
             drives=json.dumps(drives), origin_lon=frame.lon0, origin_lat=frame.lat0, origin_h=frame.h0,
-            model_to_local=json.dumps(T.tolist()), cameras_bin=blobs["cameras"], images_bin=blobs["images"],
-            points3d_bin=blobs["points3D"], frames_bin=blobs.get("frames"), rigs_bin=blobs.get("rigs"),
-            report=json.dumps(_jsonable(report)))])
+            model_to_local=json.dumps(T.tolist()), report=json.dumps(_jsonable(report)), **blobs)])
         w.replace_all("reference_features", refs)
         w.report = _jsonable(report)
     return report
@@ -604,6 +596,19 @@ def _jsonable(o):
     return o
 
 
+# COLMAP's binary model files and the geometric_models columns that hold them
+MODEL_FILES = (("cameras", "cameras_bin"), ("images", "images_bin"), ("points3D", "points3d_bin"),
+               ("frames", "frames_bin"), ("rigs", "rigs_bin"))
+
+
+def model_columns(rec):
+    """The reconstruction as geometric_models columns: each COLMAP binary file's bytes (None if absent)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        rec.write_binary(tmp)
+        return {col: (Path(tmp) / f"{name}.bin").read_bytes() if (Path(tmp) / f"{name}.bin").exists() else None
+                for name, col in MODEL_FILES}
+
+
 def load_model(store):
     """The stored COLMAP model (local ENU frame), its :class:`LocalFrame` and its row."""
     rows = store.read("geometric_models")
@@ -611,8 +616,7 @@ def load_model(store):
         raise BadInput(f"{store.path.name} has no geometric model yet; run mapstore reconstruct first")
     r = rows.iloc[-1]
     with tempfile.TemporaryDirectory() as tmp:
-        for name, col in (("cameras", "cameras_bin"), ("images", "images_bin"), ("points3D", "points3d_bin"),
-                          ("frames", "frames_bin"), ("rigs", "rigs_bin")):
+        for name, col in MODEL_FILES:
             if r[col] is not None:
                 (Path(tmp) / f"{name}.bin").write_bytes(r[col])
         rec = pycolmap.Reconstruction(tmp)
