@@ -6,6 +6,8 @@ import sys
 import click
 
 from mapstore import diff as diff_mod
+from mapstore import frames as frames_mod
+from mapstore.errors import EXIT_BAD_INPUT
 from mapstore.export import export as export_layer
 from mapstore.store import Store
 
@@ -23,13 +25,32 @@ def init(store):
 @click.command()
 @store_arg
 @click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
-def info(store, as_json):
-    """Show the store's layers, feature counts and current version."""
-    with Store.open(store) as s:
+@click.option("--check", is_flag=True, help="Also check that every frame row names the image that holds its frame.")
+@click.option("--repair", is_flag=True, help="With --check: point misnamed frame rows at their own images (one version).")
+def info(store, as_json, check, repair):
+    """Show the store's layers, feature counts and current version.
+
+    With --check, exits 8 when a problem is found that was not repaired.
+    """
+    if repair and not check:
+        raise click.UsageError("--repair goes with --check")
+    with Store.open(store, write=repair) as s:
+        checked = frames_mod.check(s, repair=repair) if check else None
         summary = s.summary()
+    if checked is not None:
+        summary["check"] = checked
     if as_json:
         click.echo(json.dumps(summary, indent=1))
-        return
+    else:
+        _print_summary(summary)
+    if checked is not None:
+        for line in checked["problems"]:
+            click.echo(f"check: {line}", err=True)
+        if checked["unresolved"]:
+            sys.exit(EXIT_BAD_INPUT)
+
+
+def _print_summary(summary):
     click.echo(f"{summary['path']}: version {summary['version']} ({summary['last_command']}, {summary['last_time']})")
     click.echo(f"schema: {', '.join(summary['schema'])}")
     for l in summary["layers"]:

@@ -11,6 +11,7 @@ import zlib
 import cv2
 import numpy as np
 
+from . import frames as frames_mod
 from .errors import BadInput
 from .perception import Detector, OnnxDetector, Segmenter, load_detector
 from .reconstruct import npy_bytes, npy_load
@@ -29,10 +30,7 @@ def unpack_probs(blob):
 
 def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=None, fast=False):
     """Detect signs and segment every ``every``-th frame of ``drive``; returns the report."""
-    frames = store.read("frames", where="drive = ?", args=(drive,))
-    if not len(frames):
-        raise BadInput(f"no drive {drive!r} in {store.path.name}; ingest it first")
-    frames = frames.sort_values("frame_index").iloc[::max(1, every)]
+    frames = frames_mod.read(store, drive).iloc[::max(1, every)]
     seg = segmenter if isinstance(segmenter, Segmenter) else Segmenter(segmenter)
     det = detector if isinstance(detector, (Detector, OnnxDetector)) else load_detector(detector, fast=fast)
     det_rows, seg_rows = [], []

@@ -31,14 +31,15 @@ from shapely.geometry import Point
 from .errors import BadInput
 from .geo import lon_lat_h
 from .reconstruct import evaluate_cameras, model_columns
-from .realtime import PoseEstimator, Reference, _frames, _quiet_colmap
+from . import frames as frames_mod
+from .realtime import PoseEstimator, Reference, _quiet_colmap
 
 MIN_REGISTERED = 5   # frames a drive needs registered for its offset to count
 
 
 def drive_offsets(store, ref, drive, every=10, progress=None):
     """GPS minus registered camera centre (local ENU metres) for every ``every``-th frame of ``drive``."""
-    frames = _frames(store, drive)
+    frames = frames_mod.read(store, drive)
     gps = np.column_stack(ref.frame.to_local(*lon_lat_h(frames.geometry)))
     first = cv2.imread(str(store.root / frames["image"].iloc[0]))
     if first is None:

@@ -21,6 +21,7 @@ import numpy as np
 from shapely.geometry import Point
 
 from . import tracks
+from .frames import frame_image_name, frames_dir
 from .errors import BadInput, StoreExists
 
 log = logging.getLogger(__name__)
@@ -30,11 +31,6 @@ IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 _DRIVE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 # times dashcams write into file names: 20240501_083015, 2024-05-01_08-30-15, 20240501-083015
 _NAME_TIME = re.compile(r"(20\d{2})[-_]?(\d{2})[-_]?(\d{2})[-_T ]?(\d{2})[-_:]?(\d{2})[-_:]?(\d{2})")
-
-
-def frames_dir(store, drive):
-    """Folder of a drive's frame images, relative to the store's folder."""
-    return Path(f"{store.path.stem}_frames") / drive
 
 
 def video_start_time(path, track_hint=None):
@@ -85,7 +81,7 @@ def _decode_video(path, fps, start, tmp, progress):
             break
         t = i / src_fps
         if t + 0.5 / src_fps >= next_t:
-            name = f"{len(frames):06d}.jpg"
+            name = frame_image_name(len(frames))
             if not cv2.imwrite(str(tmp / name), img, [cv2.IMWRITE_JPEG_QUALITY, 95]):
                 raise BadInput(f"cannot write frame images into {tmp}")
             size = img.shape[1], img.shape[0]
@@ -126,7 +122,7 @@ def _read_images(folder, tmp, start_time, fps, progress):
         img = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if img is None:
             raise BadInput(f"{p.name}: OpenCV cannot read this image")
-        name = f"{k:06d}.jpg"
+        name = frame_image_name(k)
         cv2.imwrite(str(tmp / name), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
         size = img.shape[1], img.shape[0]
         frames.append((name, t))
@@ -215,17 +211,20 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
             )
         if dropped:
             warnings.append(f"dropped {dropped} of {len(frames)} frames outside the GPS track or in gaps of its fixes")
+        # The kept images are renamed to follow frame_index, and each row names the file it
+        # will find after the renaming (the decoded name is only the image's place in the source).
+        kept_names = {frames[k][0]: frame_image_name(i) for i, k in enumerate(keep)}
         rows = []
         for new_idx, k in enumerate(keep):
             name, t = frames[k]
             h = pos["h"][k]
             rows.append(dict(
-                drive=drive, frame_index=new_idx, time=_iso(t), image=str(rel_dir / name),
+                drive=drive, frame_index=new_idx, time=_iso(t), image=str(rel_dir / kept_names[name]),
                 speed_mps=float(pos["speed"][k]), heading_deg=None if np.isnan(pos["heading"][k]) else float(pos["heading"][k]),
                 geometry=Point(float(pos["lon"][k]), float(pos["lat"][k]), 0.0 if np.isnan(h) else float(h)),
             ))
-        # renumber the kept images so names follow frame_index
-        kept_names = {frames[k][0]: f"{i:06d}.jpg" for i, k in enumerate(keep)}
+        # renumber: new names never exceed old ones, so renaming in ascending order never
+        # overwrites a kept image that has not been moved yet
         for p in tmp.iterdir():
             if p.name not in kept_names:
                 p.unlink()

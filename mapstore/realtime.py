@@ -26,6 +26,7 @@ import numpy as np
 import pycolmap
 from shapely.geometry import Point
 
+from . import frames as frames_mod
 from . import localizer as loc
 from .detect import unpack_probs
 from .errors import BadInput
@@ -232,14 +233,6 @@ def box_offset(B, box, width, height, sign_prob=None):
     return np.median(cells, axis=1)
 
 
-def _frames(store, drive):
-    frames = store.read("frames", where="drive = ?", args=(drive,))
-    if not len(frames):
-        known = ", ".join(sorted({r["drive"] for r in store.rows("drives")})) or "none"
-        raise BadInput(f"no drive {drive!r} in {store.path.name} (drives: {known}); ingest it first")
-    return frames.sort_values("frame_index").reset_index(drop=True)
-
-
 def _quiet_colmap():
     pycolmap.logging.minloglevel = 2
 
@@ -250,7 +243,7 @@ def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, trackin
     A run of frames has its own pose estimator, which starts by registering, so runs are independent:
     ``observe --engine dask`` hands them to Dask workers. ``ctx``: (frames, reference, localizer) when the
     caller has them loaded already."""
-    frames, ref, net = ctx or (_frames(store, drive), Reference(store), for_inference(loc.load(store)[0]))
+    frames, ref, net = ctx or (frames_mod.read(store, drive), Reference(store), for_inference(loc.load(store)[0]))
     gps = np.column_stack(ref.frame.to_local(*lon_lat_h(frames.geometry)))
     f0, f1 = int(frames["frame_index"].iloc[lo]), int(frames["frame_index"].iloc[hi - 1])
     span = "drive = ? AND frame_index >= ? AND frame_index <= ?"
@@ -348,7 +341,7 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, truth=
     if engine == "dask" and run_frames < 2 * every:
         raise BadInput("--run-frames must be at least twice --register-every (each run starts by registering)")
     _quiet_colmap()
-    frames = _frames(store, drive)
+    frames = frames_mod.read(store, drive)
     ref = Reference(store)
     net, card = loc.load(store)
     if u_max is None:

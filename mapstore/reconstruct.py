@@ -27,6 +27,7 @@ import numpy as np
 import pycolmap
 from shapely.geometry import Point
 
+from . import frames as frames_mod
 from .errors import BadInput, StageFailed
 from .geo import LocalFrame, distance_m, lon_lat_h
 
@@ -48,20 +49,6 @@ def npy_bytes(arr):
 def npy_load(blob):
     """Read .npy bytes written by :func:`npy_bytes`; refuses pickled objects."""
     return np.load(io.BytesIO(blob), allow_pickle=False)
-
-
-def _frames_of(store, drives):
-    frames = store.read("frames")
-    missing = [d for d in drives if d not in set(frames["drive"])]
-    if missing:
-        known = ", ".join(sorted(set(frames["drive"]))) or "none"
-        raise BadInput(f"no drive {', '.join(missing)} in {store.path.name} (drives: {known}); ingest it first")
-    frames = frames[frames["drive"].isin(drives)].sort_values(["drive", "frame_index"]).reset_index(drop=True)
-    absent = [p for p in frames["image"] if not (store.root / p).exists()]
-    if absent:
-        raise BadInput(f"{len(absent)} frame images are missing under {store.root} (first: {absent[0]}); "
-                       f"ingest the drive again with --replace")
-    return frames
 
 
 def keyframes(frames, min_baseline_m, turn_deg_per_m=1.5):
@@ -382,7 +369,7 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
         raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
     if mapper not in ("incremental", "global"):
         raise BadInput("--mapper must be incremental or global")
-    all_frames = _frames_of(store, drives)
+    all_frames = frames_mod.read(store, drives)
     frames = keyframes(all_frames, min_baseline_m)
     if len(frames) < MIN_FRAMES:
         raise StageFailed(f"{len(frames)} frames are too few to reconstruct; at least {MIN_FRAMES} are needed")

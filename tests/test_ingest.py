@@ -1,6 +1,7 @@
 """Ingest of video and image drives with their GPS, and the synthetic world it is measured on."""
 
 import csv
+import datetime as dt
 import json
 import os
 import shutil
@@ -9,7 +10,9 @@ import subprocess
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+import pandas as pd
 import pytest
 
 from mapstore import ingest
@@ -162,6 +165,104 @@ def test_truncated_video_ingests_what_it_has(tiny_world, tmp_path):
     store.close()
 
 
+def _late_gappy_track(world, day, path):
+    """The day's GPS with its first fixes, a 6 s stretch in the middle and its last fixes lost."""
+    from mapstore.tracks import read_track
+
+    tr = read_track(world / f"day{day}" / "track.gpx")
+    t = tr.t
+    t0 = ingest.video_start_time(world / f"day{day}" / "video.mp4")[0].timestamp()
+    t1 = t0 + _video_frames(world / f"day{day}" / "video.mp4")[0].__len__() / 10.0
+    assert t[0] <= t0 and t1 - t0 >= 14, "the tiny world's drive is too short for this test"
+    gap = (t > t0 + 4.5) & (t < t0 + 10.5)
+    keep = (t >= t0 + 1.5) & ~gap & (t <= t1 - 1.5)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["time", "lat", "lon"])
+        for k in np.flatnonzero(keep):
+            when = dt.datetime.fromtimestamp(t[k], dt.timezone.utc).isoformat().replace("+00:00", "Z")
+            w.writerow([when, f"{tr.lat[k]:.8f}", f"{tr.lon[k]:.8f}"])
+    return path
+
+
+def _video_frames(path):
+    cap = cv2.VideoCapture(str(path))
+    out = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            return out, cap.get(cv2.CAP_PROP_FPS)
+        out.append(img)
+
+
+def _as_stored(img):
+    """A frame as ingest stores it: JPEG quality 95, decoded again."""
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+
+def _source_index(frames, start, fps):
+    t = pd.to_datetime(frames["time"], utc=True)
+    return np.rint((t - pd.Timestamp(start)).dt.total_seconds().to_numpy() * fps).astype(int)
+
+
+def test_frames_dropped_at_start_middle_and_end_keep_their_own_images(tiny_world, tmp_path):
+    """Issue 20: each kept row's image is, pixel for pixel, the video's frame at that row's time."""
+    video = tiny_world / "day1" / "video.mp4"
+    track = _late_gappy_track(tiny_world, 1, tmp_path / "late.csv")
+    store = Store.create(tmp_path / "m.gpkg")
+    r = ingest.run(store, video, "d1", "car", gps=track)
+    src, fps = _video_frames(video)
+    frames = store.read("frames").sort_values("frame_index")
+    k = _source_index(frames, r["start_time"], fps)
+    # frames went at the start, in the middle and at the end
+    assert k[0] > 0 and k[-1] < len(src) - 1 and np.diff(k).max() > 30, (k[0], k[-1], np.diff(k).max())
+    assert r["dropped"] == len(src) - len(frames) and r["frames"] == len(frames)
+    assert list(frames["frame_index"]) == list(range(len(frames)))
+    folder = tmp_path / "m_frames" / "d1"
+    assert sorted(p.name for p in folder.iterdir()) == sorted(Path(p).name for p in frames["image"])
+    for row, ki in zip(frames.itertuples(), k):
+        got = cv2.imread(str(store.root / row.image))
+        assert np.array_equal(got, _as_stored(src[ki])), (row.frame_index, row.image, ki)
+    # the same after --replace
+    ingest.run(store, video, "d1", "car", gps=track, replace=True)
+    again = store.read("frames").sort_values("frame_index")
+    assert list(again["image"]) == list(frames["image"]) and list(again["time"]) == list(frames["time"])
+    store.close()
+
+
+def test_store_with_misnamed_frames_is_refused_then_repaired(tiny_world, tmp_path, run_cli):
+    """A store written by the buggy ingest (rows naming the pre-renumbering files) is caught and repaired."""
+    from mapstore import frames as frames_mod
+
+    video = tiny_world / "day1" / "video.mp4"
+    s = tmp_path / "m.gpkg"
+    with Store.create(s) as store:
+        r = ingest.run(store, video, "d1", "car", gps=_late_gappy_track(tiny_world, 1, tmp_path / "late.csv"))
+        good = store.read("frames").sort_values("frame_index")
+        _, fps = _video_frames(video)
+        k = _source_index(good, r["start_time"], fps)
+        bad = good.copy()   # what mapstore wrote before the fix: the decoded names
+        bad["image"] = [str(Path(p).parent / f"{ki:06d}.jpg") for p, ki in zip(good["image"], k)]
+        with store.stage("ingest", {}) as w:
+            w.update("frames", bad)
+        with pytest.raises(BadInput, match=r"point at the wrong image .*info m.gpkg --check --repair"):
+            frames_mod.read(store, "d1")
+        head = store.head()
+    res = run_cli("info", s, "--check")
+    assert res.exit_code == 8 and "drive 'd1': " in res.output and "point at the wrong image" in res.output
+    with Store.open(s) as store:
+        assert store.head() == head   # --check alone writes nothing
+    res = run_cli("info", s, "--check", "--repair")
+    assert res.exit_code == 0 and "repaired" in res.output
+    with Store.open(s) as store:
+        assert store.head() == head + 1 and store.versions()[-1]["command"] == "repair-frames"
+        fixed = frames_mod.read(store, "d1")
+        assert list(fixed["image"]) == list(good["image"])
+    res = run_cli("info", s, "--check")
+    assert res.exit_code == 0 and "check:" not in res.output
+
+
 def test_gopro_video_with_embedded_gps(tmp_path):
     need_realdata()
     store = Store.create(tmp_path / "m.gpkg")
@@ -169,9 +270,21 @@ def test_gopro_video_with_embedded_gps(tmp_path):
     assert r["start_time_from"] == "embedded GPS time (GoPro GPSU)" and r["gps_source"].startswith("gpmf:")
     assert r["source_fps"] == pytest.approx(29.97, abs=0.01)
     assert 100 <= r["frames"] <= 106
-    f = store.read("frames")
+    f = store.read("frames").sort_values("frame_index")
     assert f.geometry.y.between(33.12, 33.13).all()
     assert (np.diff(f["frame_index"]) == 1).all()
+    # issue 20: its first frame comes before the first GPS fix; every row still names its own image
+    assert r["dropped"] >= 1 and all((store.root / p).is_file() for p in f["image"])
+    src, fps = _video_frames(REALDATA / "gopro_gpmf" / "max-heromode.mp4")
+    k = np.rint((pd.to_datetime(f["time"], utc=True) - pd.Timestamp(r["start_time"])).dt.total_seconds() * fps)
+    for row, ki in list(zip(f.itertuples(), k.astype(int)))[::10]:
+        assert np.array_equal(cv2.imread(str(store.root / row.image)), _as_stored(src[ki])), row.frame_index
+    # and the geometric layer is built from them (the clip has no turn to find the focal from: issue 15)
+    from mapstore import reconstruct
+
+    rep = reconstruct.run(store, ["gopro"], focal_px=450, min_baseline_m=0.3)
+    assert rep["frames_registered"] >= 0.8 * rep["frames_total"] >= 20, rep
+    assert store.count("geometric_cameras") == rep["frames_registered"]
     store.close()
 
 
