@@ -46,13 +46,14 @@ def read(store, drives, check_images=True):
     Refuses (BadInput) an unknown drive, rows that point at the wrong image
     and, with ``check_images``, images that are missing.
     """
-    drives = [drives] if isinstance(drives, str) else list(drives)
+    single = isinstance(drives, str)
+    drives = [drives] if single else list(drives)
     frames = store.read("frames")
     known = set(frames["drive"]) if len(frames) else set()
     missing = [d for d in drives if d not in known]
     if missing:
         names = ", ".join(sorted(known)) or "none"
-        raise BadInput(f"no drive {', '.join(missing)} in {store.path.name} (drives: {names}); "
+        raise BadInput(f"no drive {repr(missing[0]) if single else ', '.join(missing)} in {store.path.name} (drives: {names}); "
                        f"ingest it first")
     frames = frames[frames["drive"].isin(drives)].sort_values(["drive", "frame_index"]).reset_index(drop=True)
     bad = _misnamed(frames)
