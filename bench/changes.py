@@ -20,9 +20,9 @@ import geopandas as gpd
 import numpy as np
 import shapely
 
-from mapstore import changes
 from mapstore.geo import LocalFrame
-from mapstore.store import Store
+from mapstore.geometry import joins as changes
+from mapstore.store.store import Store
 
 F = LocalFrame(13.4, 52.5, 40.0)
 

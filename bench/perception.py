@@ -14,8 +14,9 @@ from pathlib import Path
 import cv2
 import torch
 
-from mapstore.perception import Detector, Segmenter, propose
-from mapstore.synth import SEG_CLASSES
+from mapstore.perception.detector import Detector, propose
+from mapstore.perception.segmenter import Segmenter
+from mapstore.taxonomy import SEG_CLASSES
 
 
 def frames(world, n):

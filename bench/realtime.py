@@ -20,11 +20,13 @@ import cv2
 import numpy as np
 import torch
 
-from mapstore import localizer as loc
-from mapstore.perception import Detector, Segmenter, for_inference
-from mapstore.realtime import PoseEstimator, Reference, _quiet_colmap
-from mapstore.store import Store
-from mapstore.synth import SEG_CLASSES
+from mapstore.geometry.registration import PoseEstimator, Reference, _quiet_colmap
+from mapstore.perception import localizer as loc
+from mapstore.perception.detector import Detector
+from mapstore.perception.nets import for_inference
+from mapstore.perception.segmenter import Segmenter
+from mapstore.store.store import Store
+from mapstore.taxonomy import SEG_CLASSES
 
 SIGN = SEG_CLASSES.index("traffic-sign")
 

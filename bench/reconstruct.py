@@ -13,8 +13,9 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from mapstore import ingest, reconstruct
-from mapstore.store import Store
+from mapstore.evaluation import geometric as eval_geometric
+from mapstore.stages import ingest, reconstruct
+from mapstore.store.store import Store
 
 
 def main():
@@ -31,7 +32,8 @@ def main():
             ingest.run(s, args.world / "day1" / "video.mp4", "day1", "v1", gps=args.world / "day1" / "track.gpx")
             with s.stage("trim") as w:  # keep the first N frames
                 w.remove_where("frames", "frame_index >= ?", (args.frames,))
-            r = reconstruct.run(s, ["day1"], matching=mode, focal_px=focal, truth=args.world)
+            r = reconstruct.run(s, ["day1"], matching=mode, focal_px=focal)
+            r["truth"] = eval_geometric.cameras(s, args.world)
             if focal is None:
                 focal = r["focal"]["day1"]["refined_focal_px"]
             rows.append((mode, r))

@@ -17,9 +17,9 @@ import tracemalloc
 
 import numpy as np
 
-from mapstore import semantic
-from mapstore.reconstruct import load_model
-from mapstore.store import Store
+from mapstore.geometry.sfm import load_model
+from mapstore.stages import build_map as semantic
+from mapstore.store.store import Store
 
 
 def scaled(obs, X, pids, k, rng):

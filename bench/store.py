@@ -18,7 +18,7 @@ import geopandas as gpd
 import numpy as np
 import pyogrio
 
-from mapstore.store import Store
+from mapstore.store.store import Store
 
 
 def features(n, seed=0):

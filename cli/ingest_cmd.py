@@ -4,8 +4,8 @@ from pathlib import Path
 
 import click
 
-from mapstore import ingest as ingest_mod
-from mapstore.store import Store
+from mapstore.stages import ingest as ingest_mod
+from mapstore.store.store import Store
 
 from .options import store_arg
 from .progress import progress_bar

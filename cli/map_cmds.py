@@ -4,9 +4,11 @@ from pathlib import Path
 
 import click
 
-from mapstore import semantic
-from mapstore.plots import plot_signs
-from mapstore.store import Store
+from mapstore.evaluation import signs as eval_signs
+from mapstore.outputs.plots import plot_signs
+from mapstore.stages import build_map as semantic
+from mapstore.stages import observe as observe_stage
+from mapstore.store.store import Store
 
 from .options import store_arg
 from .progress import progress_bar
@@ -40,16 +42,16 @@ def echo_truth(t, what):
 def build_map(store, td, min_points, min_images, truth, png, force, quiet):
     """Label the point cloud, cluster sign points (T_D rule) and write the semantic layer."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        r = semantic.run(s, td=td, min_points=min_points, min_images=min_images, truth=truth, force=force,
-                         progress=cb)
+        r = semantic.run(s, td=td, min_points=min_points, min_images=min_images, force=force, progress=cb)
         v = s.head()
+        t = eval_signs.semantic_layer(s, truth) if truth else {}
         if png:
             plot_signs(s, png, truth=truth)
     click.echo(f"labelled {r['points_observed']}/{r['points']} points from {r['images_segmented']} images; "
                f"{r['sign_points']} sign points, {r['signs']} signs")
     for c, n in r["per_class"].items():
         click.echo(f"  {n} x {c}")
-    echo_truth(r.get("truth", {}), "signs")
+    echo_truth(t, "signs")
     if png:
         click.echo(f"picture: {png}")
     click.echo(f"version {v}")
@@ -62,10 +64,10 @@ def build_map(store, td, min_points, min_images, truth, png, force, quiet):
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def train_localizer(store, epochs, seed, quiet):
     """Train the 3D localization network on the store's geometric layer (weights stored in the store)."""
-    from mapstore import localizer
+    from mapstore.stages import train_localizer as train_localizer_mod
 
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        card = localizer.run_train(s, epochs=epochs, seed=seed, progress=cb)
+        card = train_localizer_mod.run_train(s, epochs=epochs, seed=seed, progress=cb)
         v = s.head()
     t = card["training"]
     click.echo(f"trained the localizer on {t['images']} reference images ({t['held_out']} held out), {epochs} epochs")
@@ -89,7 +91,7 @@ def echo_localizer_table(rows):
 @store_arg
 def eval_localizer(store):
     """Print the localizer's error table (held-out reference images of the store)."""
-    from mapstore import localizer
+    from mapstore.perception import localizer
 
     with Store.open(store) as s:
         net, card = localizer.load(s)
@@ -128,13 +130,12 @@ def eval_localizer(store):
 def observe(store, drive, register_every, min_distance, max_distance, group_radius, min_frames, no_tracking, focal_px,
             engine, scheduler, run_frames, truth, quiet):
     """Camera poses, 3D sign positions and tracked sign observations of a drive: the real-time layer."""
-    from mapstore import realtime
-
+    products = {}
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        r = realtime.run(s, drive, every=register_every, u_min=min_distance, u_max=max_distance,
-                         group_radius=group_radius, truth=truth, progress=cb, focal_px=focal_px,
-                         min_frames=min_frames, tracking=not no_tracking, engine=engine, scheduler=scheduler,
-                         run_frames=run_frames)
+        r = observe_stage.run(s, drive, every=register_every, u_min=min_distance, u_max=max_distance,
+                              group_radius=group_radius, progress=cb, focal_px=focal_px, min_frames=min_frames,
+                              tracking=not no_tracking, engine=engine, scheduler=scheduler, run_frames=run_frames,
+                              products=products)
         v = s.head()
     c = r["pose_counts"]
     click.echo(f"{r['frames_posed']}/{r['frames']} frames posed: {c.get('method1', 0)} registered "
@@ -143,7 +144,7 @@ def observe(store, drive, register_every, min_distance, max_distance, group_radi
                f"focal {r['focal_px']:.1f} px")
     click.echo(f"{r['detections']} detections ({r['detections_in_range']} within {r['distance_range_m'][0]:g}-"
                f"{r['distance_range_m'][1]:g} m), {r['signs']} signs observed ({r['methods']})")
-    t = r.get("truth", {})
+    t = eval_signs.observed(products, truth, drive) if truth else {}
     for m, e in t.get("pose", {}).items():
         click.echo(f"pose {m}: position error median {e['position_error_median_m']:.2f} m, orientation "
                    f"{e['orientation_error_median_deg']:.2f} deg ({e['frames']} frames)")
@@ -164,10 +165,10 @@ def observe(store, drive, register_every, min_distance, max_distance, group_radi
 @click.option("--scheduler", default=None, help="Dask scheduler address (with --engine dask); default: a local cluster.")
 def detect_changes(store, drive, radius, move_radius, engine, scheduler):
     """Compare a drive's observations with the temporary layer: added, removed, replaced, moved, confirmed."""
-    from mapstore import changes
+    from mapstore.stages import detect_changes as detect_changes_mod
 
     with Store.open(store, write=True) as s:
-        r = changes.detect_changes(s, drive, radius=radius, engine=engine, scheduler=scheduler,
+        r = detect_changes_mod.run(s, drive, radius=radius, engine=engine, scheduler=scheduler,
                                    move_radius=move_radius)
         v = s.head()
     ev = ", ".join(f"{n} {k}" for k, n in sorted(r["events"].items())) or "no changes"
@@ -186,10 +187,10 @@ def detect_changes(store, drive, radius, move_radius, engine, scheduler):
               help="Distinct days that must support a change before it becomes permanent.")
 def promote(store, min_vehicles, min_days):
     """Make confirmed changes permanent in the semantic layer; reject contradicted ones."""
-    from mapstore import changes
+    from mapstore.stages import promote as promote_mod
 
     with Store.open(store, write=True) as s:
-        r = changes.promote(s, min_vehicles=min_vehicles, min_days=min_days)
+        r = promote_mod.run(s, min_vehicles=min_vehicles, min_days=min_days)
         v = s.head()
     p = ", ".join(f"{n} {k}" for k, n in sorted(r["promoted"].items())) or "none"
     click.echo(f"{r['pending']} pending changes: promoted {p}; rejected {r['rejected']}; waiting for more "
@@ -206,7 +207,7 @@ def evaluate(store, truth, as_json):
     """The paper's measures: change detection confusion matrix, accuracy, P/R/F1; localization errors."""
     import json
 
-    from mapstore import evaluation
+    from mapstore.evaluation import report as evaluation
 
     with Store.open(store) as s:
         r = evaluation.evaluate(s, truth)

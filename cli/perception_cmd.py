@@ -4,7 +4,8 @@ from pathlib import Path
 
 import click
 
-from mapstore import perception
+from mapstore.evaluation import perception as perception_mod
+from mapstore.perception import training as perception
 
 from .progress import progress_bar
 
@@ -51,7 +52,7 @@ def _eval_cmd(kind):
     @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None)
     @click.option("--record", is_flag=True, help="Write the figures into the model's card.")
     def cmd(worlds, weights, record):
-        res = perception.evaluate(kind, worlds, weights=weights, record=record)
+        res = perception_mod.evaluate(kind, worlds, weights=weights, record=record)
         for w, r in res.items():
             if kind == "segmenter":
                 ious = ", ".join(f"{c} {v:.2f}" for c, v in r["iou"].items() if v is not None)
@@ -84,8 +85,8 @@ for _k in ("detector", "segmenter"):
 @click.option("-q", "--quiet", is_flag=True)
 def detect(store, drive, detector, segmenter, every, fast, quiet):
     """Detect traffic signs and segment the frames of a drive (one version)."""
-    from mapstore import detect as detect_mod
-    from mapstore.store import Store
+    from mapstore.stages import detect as detect_mod
+    from mapstore.store.store import Store
 
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
         r = detect_mod.run(s, drive, detector=detector, segmenter=segmenter, every=every, progress=cb, fast=fast)

@@ -4,8 +4,11 @@ from pathlib import Path
 
 import click
 
-from mapstore import reconstruct as rec_mod
-from mapstore.store import Store
+from mapstore.evaluation import geometric as eval_geometric
+from mapstore.geometry import sfm as rec_mod
+from mapstore.stages import georegister as geo_mod
+from mapstore.stages import reconstruct as reconstruct_mod
+from mapstore.store.store import Store
 
 from .options import store_arg
 from .progress import progress_bar
@@ -30,10 +33,11 @@ def reconstruct(store, drives, matching, camera_model, focal_px, max_features, r
                 min_baseline_m, truth, quiet):
     """Reconstruct drives with COLMAP, geo-register to WGS84, write the geometric layer."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        r = rec_mod.run(s, list(drives), matching=matching, camera_model=camera_model, focal_px=focal_px,
-                        max_features=max_features, refine_distortion=refine_distortion, mapper=mapper, truth=truth,
+        r = reconstruct_mod.run(s, list(drives), matching=matching, camera_model=camera_model, focal_px=focal_px,
+                        max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
                         progress=cb, min_baseline_m=min_baseline_m)
         v = s.head()
+        t = eval_geometric.cameras(s, truth) if truth else {}
     for w in r["warnings"]:
         click.echo(f"Warning: {w}", err=True)
     g = r["georegistration"]
@@ -45,8 +49,7 @@ def reconstruct(store, drives, matching, camera_model, focal_px, max_features, r
                    f"from the {h['method']})")
     click.echo(f"geo-registration residual: median {g['residual_median_m']:.2f} m, 90th percentile "
                f"{g['residual_p90_m']:.2f} m ({g['inliers']} inliers)")
-    if "truth" in r and r["truth"].get("matched"):
-        t = r["truth"]
+    if t.get("matched"):
         click.echo(f"camera position error against truth: median {t['position_error_median_m']:.2f} m, "
                    f"90th percentile {t['position_error_p90_m']:.2f} m ({t['matched']} cameras)")
     click.echo(f"version {v}")
@@ -74,11 +77,12 @@ def export_colmap(store, outdir, fmt):
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def georegister(store, drives, every, truth, quiet):
     """Geo-register the geometric layer with several drives' GPS (their independent biases average out)."""
-    from mapstore import georegister as geo_mod
-
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        r = geo_mod.run(s, list(drives), every=every, truth=truth, progress=cb)
+        before = s.head()
+        r = geo_mod.run(s, list(drives), every=every, progress=cb)
         v = s.head()
+        t = dict(before=eval_geometric.cameras(s, truth, at=before), after=eval_geometric.cameras(s, truth)) \
+            if truth else None
     for d, e in r["drives"].items():
         click.echo(f"{d}: {e['registered']} frames registered, " +
                    (f"GPS offset {', '.join(f'{x:+.2f}' for x in e['offset_enu_m'])} m (E, N, U)"
@@ -86,7 +90,6 @@ def georegister(store, drives, every, truth, quiet):
     c = r["correction_enu_m"]
     click.echo(f"moved the geometric layer by {c[0]:+.2f} E, {c[1]:+.2f} N, {c[2]:+.2f} U m "
                f"(mean of {r['drives_used']} drives)")
-    t = r.get("truth")
     if t and t["before"].get("matched"):
         click.echo(f"camera position error median {t['before']['position_error_median_m']:.2f} m -> "
                    f"{t['after']['position_error_median_m']:.2f} m")

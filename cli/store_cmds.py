@@ -5,11 +5,11 @@ import sys
 
 import click
 
-from mapstore import diff as diff_mod
-from mapstore import frames as frames_mod
 from mapstore.errors import EXIT_BAD_INPUT
-from mapstore.export import export as export_layer
-from mapstore.store import Store
+from mapstore.io import frames as frames_mod
+from mapstore.outputs import diff as diff_mod
+from mapstore.outputs.export import export as export_layer
+from mapstore.store.store import Store
 
 from .options import store_arg
 

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import click
 
-from mapstore.synth import synth as synth_world
+from mapstore.pipeline import synth_world
 
 from .progress import progress_bar
 

@@ -1,32 +1,191 @@
-"""The whole job on one world, stage after stage, as ``mapstore demo`` runs it.
+"""The whole job on one world, stage after stage, as ``mapstore demo`` (and ``run``) walks it.
 
-The stages are listed in order in ``STAGES``; each calls one library
-function. Stages that later issues add (reconstruct, detect, build-map,
-observe, detect-changes, promote, evaluate) plug in here.
+``STAGES`` is the ordered list of the paper's processing stages as the demo
+runs them on a synthetic world: each entry calls one stage's ``run`` (one
+version each) and says one line of its report. Evaluation against the world's
+truth and the pictures come after a stage, outside it (``Stage.then``), so the
+stages themselves never see the truth. ``UPDATE_STAGES`` names the stages a
+later drive goes through (ingest, detect, observe, detect-changes, promote).
 """
 
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
-from . import changes, detect, evaluation, georegister, ingest, localizer, realtime, reconstruct, semantic
-from .diff import diff, dumps, to_geojson, to_text
-from .errors import BadInput, StoreExists
-from .export import export
-from .plots import plot_before_after, plot_geometric, plot_signs
-from .webmap import web_map
-from .store import Store
+from mapstore.errors import BadInput, StoreExists
+from mapstore.evaluation import geometric as eval_geometric
+from mapstore.evaluation import report as eval_report
+from mapstore.evaluation import signs as eval_signs
+from mapstore.outputs.diff import diff, dumps, to_geojson, to_text
+from mapstore.outputs.export import export
+from mapstore.outputs.plots import plot_before_after, plot_geometric, plot_signs, plot_world
+from mapstore.outputs.webmap import web_map
+from mapstore.stages import (
+    build_map,
+    detect,
+    detect_changes,
+    georegister,
+    ingest,
+    observe,
+    promote,
+    reconstruct,
+    train_localizer,
+)
+from mapstore.store.store import Store
+from mapstore.synth.world import synth
 
 
-def _ingest(store, world, day, progress):
-    d = world / f"day{day}"
-    track = d / ("track.gpx" if day == 1 else "track.nmea")
-    return ingest.run(store, d / "video.mp4", f"day{day}", f"vehicle-{day}", gps=track, progress=progress)
+def synth_world(outdir, **kw):
+    """``mapstore synth``: write a world (:func:`mapstore.synth.world.synth`) and its top view ``world.png``."""
+    world = synth(outdir, **kw)
+    plot_world(outdir, Path(outdir) / "world.png")
+    return world
 
 
-def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstructing=True, evaluate=True):
-    """Run every stage that exists on ``world`` into ``outdir``; returns a dict of what was made.
+@dataclass
+class Walk:
+    """What a walk through the stages carries from one to the next."""
 
-    ``evaluate`` compares with the world's truth (synthetic worlds only), after the stages ran.
+    store: Store
+    world: Path
+    outdir: Path
+    progress: Callable = None
+    say: Callable = print
+    evaluate: bool = True
+    out: dict = field(default_factory=dict)
+    localizer_epochs: int = 20
+    products: dict = field(default_factory=dict)   # what observe computed beyond the store, for evaluation
+    geometric_version: int = 0                      # the version reconstruct wrote (georegister's "before")
+    map_version: int = 0                            # the version build-map wrote (the change picture's "before")
+
+    def has(self, day):
+        return (self.world / day / "video.mp4").exists()
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the walk: ``run`` calls the stage and returns its report, ``says`` makes its line."""
+
+    key: str                                  # where its report goes in run_demo's result
+    run: Callable[[Walk], dict]
+    says: Callable[[dict], str]
+    when: Callable[[Walk], bool] = lambda w: True
+    first: Callable[[Walk], None] = None       # pictures of what the stages before it made
+    then: Callable[[Walk, dict], None] = None  # evaluation and pictures after the stage
+
+
+def _ingest(day):
+    def run(w):
+        d = w.world / day
+        track = d / ("track.gpx" if day == "day1" else "track.nmea")
+        return ingest.run(w.store, d / "video.mp4", day, f"vehicle-{day[3:]}", gps=track, progress=w.progress)
+    return run
+
+
+def _after_reconstruct(w, r):
+    if w.evaluate:
+        t = eval_geometric.cameras(w.store, w.world)
+        if t.get("matched"):
+            w.say(f"evaluate: camera position error median {t['position_error_median_m']:.2f} m, "
+                  f"90th percentile {t['position_error_p90_m']:.2f} m")
+    w.geometric_version = w.store.head()
+
+
+def _after_georegister(w, g):
+    if w.evaluate:
+        before = eval_geometric.cameras(w.store, w.world, at=w.geometric_version)
+        after = eval_geometric.cameras(w.store, w.world)
+        if after.get("matched"):
+            w.say(f"evaluate: camera position error median {before['position_error_median_m']:.2f} m -> "
+                  f"{after['position_error_median_m']:.2f} m")
+
+
+def _geometric_picture(w):
+    plot_geometric(w.store, w.outdir / "geometric.png", truth_dir=w.world if w.evaluate else None)
+    w.say(f"picture: {w.outdir / 'geometric.png'}")
+
+
+def _after_build_map(w, m):
+    if w.evaluate:
+        t = eval_signs.semantic_layer(w.store, w.world)
+        if t.get("true"):
+            w.say(f"evaluate: {t['found']}/{t['true']} signs found, {t['false']} false, localization error "
+                  f"median {t.get('error_median_m', float('nan')):.2f} m")
+    plot_signs(w.store, w.outdir / "semantic.png", truth=w.world if w.evaluate else None,
+               title=f"semantic layer after day 1: {m['signs']} signs")
+    w.say(f"picture: {w.outdir / 'semantic.png'}")
+    w.map_version = w.store.head()
+
+
+def _after_observe(w, o):
+    if w.evaluate:
+        t = eval_signs.observed(w.products, w.world, "day2")
+        w.out["observe_truth"] = t
+        for m, e in t.get("pose", {}).items():
+            w.say(f"evaluate: day2 pose {m}: position error median {e['position_error_median_m']:.2f} m, "
+                  f"orientation {e['orientation_error_median_deg']:.2f} deg ({e['frames']} frames)")
+
+
+def _after_promote(w, p):
+    plot_before_after(w.store, w.outdir / "changes.png", w.map_version, truth=w.world if w.evaluate else None)
+    w.say(f"picture: {w.outdir / 'changes.png'}")
+
+
+def _focal(r):
+    f = r["focal"]["day1"]
+    return f"{f.get('refined_focal_px', 0):.0f} px ({f['method']})"
+
+
+def _day2(w):
+    return w.has("day2")
+
+
+STAGES = [
+    Stage("ingest_day1", _ingest("day1"), lambda r: f"ingest day1: {r['frames']} frames, start {r['start_time']} "
+          f"({r['start_time_from']}), GPS {r['gps_source']}", when=lambda w: w.has("day1")),
+    Stage("ingest_day2", _ingest("day2"), lambda r: f"ingest day2: {r['frames']} frames, start {r['start_time']} "
+          f"({r['start_time_from']}), GPS {r['gps_source']}", when=_day2),
+    Stage("reconstruct", lambda w: reconstruct.run(w.store, ["day1"], progress=w.progress),
+          lambda r: f"reconstruct day1: {r['frames_registered']}/{r['frames_total']} reference frames, "
+          f"{r['points']} points, {r['mean_reprojection_error_px']:.2f} px, focal {_focal(r)}, "
+          f"geo-registration median {r['georegistration']['residual_median_m']:.2f} m", then=_after_reconstruct),
+    Stage("georegister", lambda w: georegister.run(w.store, ["day2"], progress=w.progress),
+          lambda g: "georegister with day2's GPS: moved the model {:+.2f} E, {:+.2f} N, {:+.2f} U m (mean of {} "
+          "drives)".format(*g["correction_enu_m"], g["drives_used"]), when=_day2, then=_after_georegister),
+    Stage("detect", lambda w: detect.run(w.store, "day1", progress=w.progress),
+          lambda d: f"detect day1: {d['detections']} sign detections in {d['frames']} frames, "
+          f"{len(d['per_class'])} classes", first=_geometric_picture),
+    Stage("build_map", lambda w: build_map.run(w.store, progress=w.progress),
+          lambda m: f"build-map: {m['signs']} signs from {m['sign_points']} sign points of {m['points']}",
+          then=_after_build_map),
+    Stage("train_localizer", lambda w: train_localizer.run_train(w.store, epochs=w.localizer_epochs, progress=w.progress),
+          lambda c: "train localizer: " + ", ".join(f"{row['range']} depth {row['depth_rel']:.0%}"
+                                                    for row in c["evaluation"] if row["n"])),
+    Stage("detect_day2", lambda w: detect.run(w.store, "day2", progress=w.progress),
+          lambda d: f"detect day2: {d['detections']} sign detections in {d['frames']} frames", when=_day2),
+    Stage("observe", lambda w: observe.run(w.store, "day2", progress=w.progress, products=w.products),
+          lambda o: f"observe day2: {o['frames_posed']}/{o['frames']} frames posed "
+          f"({o['pose_counts'].get('method1', 0)} registered, {o['pose_counts'].get('tracked', 0)} tracked, "
+          f"{o['pose_counts'].get('method2', 0)} propagated), {o['signs']} signs observed",
+          when=_day2, then=_after_observe),
+    Stage("changes", lambda w: detect_changes.run(w.store, "day2"),
+          lambda c: "detect-changes day2: " + (", ".join(f"{n} {k}" for k, n in sorted(c["events"].items()))
+                                               or "no changes") + f"; {c['confirmed']} signs confirmed", when=_day2),
+    # one vehicle on one day is all the sample world has: the demo promotes on that evidence
+    Stage("promote", lambda w: promote.run(w.store, min_vehicles=1, min_days=1),
+          lambda p: "promote (1 vehicle, 1 day): " + (", ".join(f"{n} {k}" for k, n in sorted(p["promoted"].items()))
+                                                      or "nothing"), when=_day2, then=_after_promote),
+]
+
+# the stages a later drive of the fleet goes through, in order
+UPDATE_STAGES = ("ingest", "detect", "observe", "detect-changes", "promote")
+
+
+def run_demo(outdir, world, overwrite=False, progress=None, say=None, evaluate=True, localizer_epochs=20):
+    """Walk ``STAGES`` on ``world`` into ``outdir``; returns a dict of what was made.
+
+    ``evaluate`` compares with the world's truth (synthetic worlds only), after each stage, outside it.
     """
     outdir, world = Path(outdir), Path(world)
     say = say or (lambda msg: None)
@@ -41,91 +200,45 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, reconstruc
     out = {"store": str(path)}
     with Store.create(path) as store:
         say(f"init: created {path}")
-        for day in (1, 2):
-            if not (world / f"day{day}" / "video.mp4").exists():
+        w = Walk(store, world, outdir, progress=progress, say=say, evaluate=evaluate,
+                 localizer_epochs=localizer_epochs)
+        for stage in STAGES:
+            if not stage.when(w):
                 continue
-            r = _ingest(store, world, day, progress)
-            say(f"ingest day{day}: {r['frames']} frames, start {r['start_time']} ({r['start_time_from']}), "
-                f"GPS {r['gps_source']}")
-        if reconstructing:
-            r = reconstruct.run(store, ["day1"], truth=world if evaluate else None, progress=progress)
-            g = r["georegistration"]
-            say(f"reconstruct day1: {r['frames_registered']}/{r['frames_total']} reference frames, "
-                f"{r['points']} points, {r['mean_reprojection_error_px']:.2f} px, focal "
-                f"{r['focal']['day1'].get('refined_focal_px', 0):.0f} px ({r['focal']['day1']['method']}), "
-                f"geo-registration median {g['residual_median_m']:.2f} m")
-            if evaluate and r.get("truth", {}).get("matched"):
-                say(f"evaluate: camera position error median {r['truth']['position_error_median_m']:.2f} m, "
-                    f"90th percentile {r['truth']['position_error_p90_m']:.2f} m")
-            out["reconstruct"] = r
-            later = [d for d in ("day2",) if (world / d / "video.mp4").exists()]
-            if later:
-                g = georegister.run(store, later, truth=world if evaluate else None, progress=progress)
-                c = g["correction_enu_m"]
-                say(f"georegister with {', '.join(later)}'s GPS: moved the model {c[0]:+.2f} E, {c[1]:+.2f} N, "
-                    f"{c[2]:+.2f} U m (mean of {g['drives_used']} drives)")
-                t = g.get("truth")
-                if t and t["after"].get("matched"):
-                    say(f"evaluate: camera position error median {t['before']['position_error_median_m']:.2f} m -> "
-                        f"{t['after']['position_error_median_m']:.2f} m")
-                out["georegister"] = g
-            plot_geometric(store, outdir / "geometric.png", truth_dir=world if evaluate else None)
-            say(f"picture: {outdir / 'geometric.png'}")
-            d = detect.run(store, "day1", progress=progress)
-            say(f"detect day1: {d['detections']} sign detections in {d['frames']} frames, "
-                f"{len(d['per_class'])} classes")
-            out["detect"] = d
-            m = semantic.run(store, truth=world if evaluate else None, progress=progress)
-            say(f"build-map: {m['signs']} signs from {m['sign_points']} sign points of {m['points']}")
-            t = m.get("truth")
-            if t and t.get("true"):
-                say(f"evaluate: {t['found']}/{t['true']} signs found, {t['false']} false, localization error "
-                    f"median {t.get('error_median_m', float('nan')):.2f} m")
-            out["build_map"] = m
-            plot_signs(store, outdir / "semantic.png", truth=world if evaluate else None,
-                       title=f"semantic layer after day 1: {m['signs']} signs")
-            say(f"picture: {outdir / 'semantic.png'}")
-            before = store.head()
-            card = localizer.run_train(store, progress=progress)
-            e = {row["range"]: row for row in card["evaluation"]}
-            say("train localizer: " + ", ".join(f"{k} depth {v['depth_rel']:.0%}" for k, v in e.items() if v["n"]))
-            if (world / "day2" / "video.mp4").exists():
-                d2 = detect.run(store, "day2", progress=progress)
-                say(f"detect day2: {d2['detections']} sign detections in {d2['frames']} frames")
-                o = realtime.run(store, "day2", truth=world if evaluate else None, progress=progress)
-                c = o["pose_counts"]
-                say(f"observe day2: {o['frames_posed']}/{o['frames']} frames posed ({c.get('method1', 0)} registered, "
-                    f"{c.get('tracked', 0)} tracked, {c.get('method2', 0)} propagated), {o['signs']} signs observed")
-                out["observe"] = o
-                ch = changes.detect_changes(store, "day2")
-                say("detect-changes day2: " + (", ".join(f"{n} {k}" for k, n in sorted(ch["events"].items()))
-                                               or "no changes") + f"; {ch['confirmed']} signs confirmed")
-                out["changes"] = ch
-                # one vehicle on one day is all the sample world has: the demo promotes on that evidence
-                pr = changes.promote(store, min_vehicles=1, min_days=1)
-                say("promote (1 vehicle, 1 day): " + (", ".join(f"{n} {k}" for k, n in sorted(pr["promoted"].items()))
-                                                        or "nothing"))
-                out["promote"] = pr
-                plot_before_after(store, outdir / "changes.png", before, truth=world if evaluate else None)
-                say(f"picture: {outdir / 'changes.png'}")
-                web_map(store, outdir / "map.html")
-                say(f"web map: {outdir / 'map.html'}")
-                for layer in ("semantic_signs", "changes"):
-                    n = export(store, layer, outdir / f"{layer}.geojson")
-                    say(f"export: {n} {layer} to {outdir / (layer + '.geojson')}")
-                if evaluate:
-                    r = evaluation.evaluate(store, world)
-                    (outdir / "evaluation.txt").write_text(evaluation.to_text(r) + "\n")
-                    (outdir / "evaluation.json").write_text(dumps(r))
-                    say("evaluate:\n" + evaluation.to_text(r))
-                    out["evaluation"] = r
-        since, until, diffs = diff(store, 0)
-        (outdir / "diff_since_0.txt").write_text(to_text(since, until, diffs, limit=5) + "\n")
-        (outdir / "diff_since_0.geojson").write_text(dumps(to_geojson(since, until, diffs)))
-        n = export(store, "frames", outdir / "frames.geojson")
-        say(f"export: {n} frames to {outdir / 'frames.geojson'}")
-        out["versions"] = [(v["id"], v["command"]) for v in store.versions()]
-        out["summary"] = store.summary()
+            if stage.first:
+                stage.first(w)
+            r = stage.run(w)
+            say(stage.says(r))
+            out[stage.key] = r
+            if stage.then:
+                stage.then(w, r)
+        _outputs(w, out)
     if (world / "world.png").exists():
         shutil.copy(world / "world.png", outdir / "world.png")
     return out
+
+
+def _outputs(w, out):
+    """After the stages: the web map, exports for vendors, the evaluation, the diff since the store began."""
+    store, outdir, say = w.store, w.outdir, w.say
+    if store.count("semantic_signs"):
+        web_map(store, outdir / "map.html")
+        say(f"web map: {outdir / 'map.html'}")
+        for layer in ("semantic_signs", "changes"):
+            n = export(store, layer, outdir / f"{layer}.geojson")
+            say(f"export: {n} {layer} to {outdir / (layer + '.geojson')}")
+        if w.evaluate and w.has("day2"):
+            r = eval_report.evaluate(store, w.world)
+            if "observe_truth" in w.out:
+                r["realtime_poses"] = {"day2": w.out["observe_truth"].get("pose", {})}
+            (outdir / "evaluation.txt").write_text(eval_report.to_text(r) + "\n")
+            (outdir / "evaluation.json").write_text(dumps(r))
+            say("evaluate:\n" + eval_report.to_text(r))
+            out["evaluation"] = r
+    since, until, diffs = diff(store, 0)
+    (outdir / "diff_since_0.txt").write_text(to_text(since, until, diffs, limit=5) + "\n")
+    (outdir / "diff_since_0.geojson").write_text(dumps(to_geojson(since, until, diffs)))
+    n = export(store, "frames", outdir / "frames.geojson")
+    say(f"export: {n} frames to {outdir / 'frames.geojson'}")
+    out["versions"] = [(v["id"], v["command"]) for v in store.versions()]
+    out["summary"] = store.summary()

@@ -9,7 +9,9 @@ from click.testing import CliRunner
 from shapely.geometry import Point
 
 from mapstore.cli.main import cli
-from mapstore.store import Store
+from mapstore.evaluation import geometric as eval_geometric
+from mapstore.evaluation import signs as eval_signs
+from mapstore.store.store import Store
 
 HERE = Path(__file__).parent
 REPO = HERE.parent
@@ -76,7 +78,7 @@ def file_digest(path):
 # geometric, semantic, real-time and change tests build on it.
 @pytest.fixture(scope="session")
 def small_world(tmp_path_factory):
-    from mapstore.synth import synth
+    from mapstore.synth.world import synth
 
     out = tmp_path_factory.mktemp("w640") / "w"
     synth(out, seed=5, length_m=160, days=2, width=640, height=360, fps=10, labels_every=0)
@@ -85,12 +87,13 @@ def small_world(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def reconstructed(small_world, tmp_path_factory):
-    from mapstore import ingest, reconstruct
+    from mapstore.stages import ingest, reconstruct
 
     d = tmp_path_factory.mktemp("rec")
     s = Store.create(d / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx")
-    report = reconstruct.run(s, ["day1"], truth=small_world)
+    report = reconstruct.run(s, ["day1"])
+    report["truth"] = eval_geometric.cameras(s, small_world)   # evaluation after the stage, outside it
     s.close()
     return d / "m.gpkg", report
 
@@ -108,24 +111,30 @@ def copy_store(path, dst_dir):
 @pytest.fixture(scope="session")
 def mapped(reconstructed, small_world, tmp_path_factory):
     """The small world's store after detect and build-map on day 1 (a copy, shared read-only)."""
-    from mapstore import detect, semantic
+    from mapstore.stages import build_map as semantic
+    from mapstore.stages import detect
 
     path = copy_store(reconstructed[0], tmp_path_factory.mktemp("mapped"))
     with Store.open(path, write=True) as s:
         detect.run(s, "day1")
-        report = semantic.run(s, truth=small_world)
+        report = semantic.run(s)
+        report["truth"] = eval_signs.semantic_layer(s, small_world)
     return path, report
 
 
 @pytest.fixture(scope="session")
 def observed(mapped, small_world, tmp_path_factory):
     """The mapped store after day 2 is ingested, the localizer trained, and day 2 detected and observed."""
-    from mapstore import detect, ingest, localizer, realtime
+    from mapstore.stages import detect, ingest
+    from mapstore.stages import observe as realtime
+    from mapstore.stages import train_localizer as localizer
 
     path = copy_store(mapped[0], tmp_path_factory.mktemp("observed"))
     with Store.open(path, write=True) as s:
         ingest.run(s, small_world / "day2" / "video.mp4", "day2", "v2", gps=small_world / "day2" / "track.nmea")
         card = localizer.run_train(s, epochs=12)
         detect.run(s, "day2")
-        report = realtime.run(s, "day2", truth=small_world)
+        products = {}
+        report = realtime.run(s, "day2", products=products)
+        report["truth"] = eval_signs.observed(products, small_world, "day2")
     return path, report, card

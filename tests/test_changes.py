@@ -3,14 +3,16 @@
 import geopandas as gpd
 import numpy as np
 import pytest
+from conftest import copy_store
 from shapely.geometry import Point
 
-from mapstore import changes, evaluation
 from mapstore.errors import BadInput
+from mapstore.evaluation import report as evaluation
 from mapstore.geo import LocalFrame
-from mapstore.store import Store
-
-from conftest import copy_store
+from mapstore.geometry import joins as changes
+from mapstore.stages import detect_changes as detect_changes_mod
+from mapstore.stages import promote as promote_mod
+from mapstore.store.store import Store
 
 F = LocalFrame(13.4, 52.5, 40.0)
 
@@ -50,22 +52,22 @@ def _drive(s, drive, vehicle, day, observations):
 def test_added_sign_waits_for_two_vehicles_on_two_days_then_becomes_permanent(tmp_path):
     s = _street_store(tmp_path / "m.gpkg")
     _drive(s, "a", "v1", "2026-02-01", [(4.5, 40.5, "regulatory--stop--g1"), (-4, 70, "regulatory--no-entry--g1")])
-    r = changes.detect_changes(s, "a")
+    r = detect_changes_mod.run(s, "a")
     assert r["events"] == {"added": 1} and r["confirmed"] == 1
     # the yield sign 500 m away was never passed: never reported removed
     assert r["in_corridor"] == 1
     ch = s.read("changes")
     assert list(ch["change_type"]) == ["added"] and list(ch["status"]) == ["pending"]
     assert s.read("cautionary_areas").geometry.iloc[0].contains(ch.geometry.iloc[0])
-    assert changes.promote(s)["waiting"] == 1
+    assert promote_mod.run(s)["waiting"] == 1
     assert "regulatory--no-entry--g1" not in set(s.read("semantic_signs")["sign_class"])
     _drive(s, "b", "v2", "2026-02-03", [(4.2, 39.8, "regulatory--stop--g1"), (-3.6, 69.5, "regulatory--no-entry--g1")])
-    r = changes.detect_changes(s, "b")
+    r = detect_changes_mod.run(s, "b")
     assert r["events"] == {} and r["evidence"] == {"supports": 1}
     ch = s.read("changes")
     assert (ch["n_vehicles"].iloc[0], ch["n_days"].iloc[0]) == (2, 2)
     before = s.head()
-    p = changes.promote(s)
+    p = promote_mod.run(s)
     assert p["promoted"] == {"added": 1}
     sem = s.read("semantic_signs")
     assert "regulatory--no-entry--g1" in set(sem["sign_class"])
@@ -79,13 +81,13 @@ def test_added_sign_waits_for_two_vehicles_on_two_days_then_becomes_permanent(tm
 def test_removal_contradicted_by_a_later_drive_is_rejected(tmp_path):
     s = _street_store(tmp_path / "m.gpkg")
     _drive(s, "a", "v1", "2026-02-01", [])
-    r = changes.detect_changes(s, "a")
+    r = detect_changes_mod.run(s, "a")
     assert r["events"] == {"removed": 1}
     assert s.read("temporary_signs")["status"].value_counts()["pending_removed"] == 1
     _drive(s, "b", "v2", "2026-02-02", [(3.8, 40.2, "regulatory--stop--g1")])
-    r = changes.detect_changes(s, "b")
+    r = detect_changes_mod.run(s, "b")
     assert r["evidence"] == {"contradicts": 1}
-    p = changes.promote(s, min_vehicles=1, min_days=1)
+    p = promote_mod.run(s, min_vehicles=1, min_days=1)
     assert p["rejected"] == 1 and not p["promoted"]
     assert s.read("changes")["status"].iloc[0] == "rejected"
     assert set(s.read("temporary_signs")["status"]) == {"confirmed"}
@@ -95,17 +97,17 @@ def test_removal_contradicted_by_a_later_drive_is_rejected(tmp_path):
 def test_replaced_and_moved(tmp_path):
     s = _street_store(tmp_path / "m.gpkg")
     _drive(s, "a", "v1", "2026-02-01", [(4.4, 40.3, "regulatory--yield--g1")])
-    r = changes.detect_changes(s, "a")
+    r = detect_changes_mod.run(s, "a")
     assert r["events"] == {"replaced": 1}
     c = s.read("changes").iloc[0]
     assert (c["sign_class"], c["old_class"]) == ("regulatory--yield--g1", "regulatory--stop--g1")
     s2 = _street_store(tmp_path / "m2.gpkg")
     _drive(s2, "a", "v1", "2026-02-01", [(-4, 80, "regulatory--stop--g1")])   # 40 m further up: beyond R
-    r = changes.detect_changes(s2, "a")
+    r = detect_changes_mod.run(s2, "a")
     assert r["events"] == {"moved": 1}
     c = s2.read("changes").iloc[0]
     assert c["from_lon"] == pytest.approx(_p(4, 40).x) and c["from_lat"] == pytest.approx(_p(4, 40).y)
-    changes.promote(s2, min_vehicles=1, min_days=1)
+    promote_mod.run(s2, min_vehicles=1, min_days=1)
     sem = s2.read("semantic_signs")
     stop = sem[sem["sign_class"] == "regulatory--stop--g1"]
     assert len(stop) == 1 and stop.geometry.iloc[0].distance(_p(-4, 80)) < 1e-9   # moved, same identity
@@ -184,5 +186,5 @@ def test_observations_of_an_older_model_are_refused(observed, tmp_path):
             w.replace_all("geometric_models", m.drop(columns=["feature_id"]))
         head = s.head()
         with pytest.raises(BadInput, match="another geometric model"):
-            changes.detect_changes(s, "day2")
+            detect_changes_mod.run(s, "day2")
         assert s.head() == head

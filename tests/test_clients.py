@@ -8,11 +8,10 @@ import subprocess
 import fiona
 import geopandas as gpd
 import pytest
+from conftest import HERE, SYSTEM_PYTHON, VALIDATE_GPKG, need, sign
 from shapely.geometry import Point
 
-from mapstore.store import Store
-
-from conftest import HERE, SYSTEM_PYTHON, VALIDATE_GPKG, need, sign
+from mapstore.store.store import Store
 
 
 @pytest.fixture
@@ -105,8 +104,8 @@ def test_qgis_opens_lists_and_renders(filled_store, tmp_path):
     assert seen["changes_current"]["renderer"] == "categorizedSymbol"
     assert seen["changes_current"]["categories"] == 12
     assert seen["cautionary_areas_current"]["renderer"] == "singleSymbol"
-    from PIL import Image
     import numpy as np
+    from PIL import Image
 
     img = np.asarray(Image.open(png).convert("RGB"))
     assert img.shape == (600, 800, 3)

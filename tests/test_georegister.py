@@ -4,12 +4,11 @@ import json
 
 import numpy as np
 import pytest
-
-from mapstore import ingest
-from mapstore.reconstruct import load_model
-from mapstore.store import Store
-
 from conftest import copy_store
+
+from mapstore.geometry.sfm import load_model
+from mapstore.stages import ingest
+from mapstore.store.store import Store
 
 
 @pytest.fixture(scope="module")

@@ -14,14 +14,14 @@ import cv2
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import REALDATA, mapstore_exe, need_realdata
 
-from mapstore import ingest
 from mapstore.errors import BadInput, StoreExists
 from mapstore.geo import distance_m
-from mapstore.store import Store
-from mapstore.synth import synth
-
-from conftest import REALDATA, mapstore_exe, need_realdata
+from mapstore.io import video as video_mod
+from mapstore.stages import ingest
+from mapstore.store.store import Store
+from mapstore.synth.world import synth
 
 DATA = Path(__file__).parent / "data"
 
@@ -167,11 +167,11 @@ def test_truncated_video_ingests_what_it_has(tiny_world, tmp_path):
 
 def _late_gappy_track(world, day, path):
     """The day's GPS with its first fixes, a 6 s stretch in the middle and its last fixes lost."""
-    from mapstore.tracks import read_track
+    from mapstore.io.gps import read_track
 
     tr = read_track(world / f"day{day}" / "track.gpx")
     t = tr.t
-    t0 = ingest.video_start_time(world / f"day{day}" / "video.mp4")[0].timestamp()
+    t0 = video_mod.video_start_time(world / f"day{day}" / "video.mp4")[0].timestamp()
     t1 = t0 + _video_frames(world / f"day{day}" / "video.mp4")[0].__len__() / 10.0
     assert t[0] <= t0 and t1 - t0 >= 14, "the tiny world's drive is too short for this test"
     gap = (t > t0 + 4.5) & (t < t0 + 10.5)
@@ -233,7 +233,7 @@ def test_frames_dropped_at_start_middle_and_end_keep_their_own_images(tiny_world
 
 def test_store_with_misnamed_frames_is_refused_then_repaired(tiny_world, tmp_path, run_cli):
     """A store written by the buggy ingest (rows naming the pre-renumbering files) is caught and repaired."""
-    from mapstore import frames as frames_mod
+    from mapstore.io import frames as frames_mod
 
     video = tiny_world / "day1" / "video.mp4"
     s = tmp_path / "m.gpkg"
@@ -280,7 +280,7 @@ def test_gopro_video_with_embedded_gps(tmp_path):
     for row, ki in list(zip(f.itertuples(), k.astype(int)))[::10]:
         assert np.array_equal(cv2.imread(str(store.root / row.image)), _as_stored(src[ki])), row.frame_index
     # and the geometric layer is built from them (the clip has no turn to find the focal from: issue 15)
-    from mapstore import reconstruct
+    from mapstore.stages import reconstruct
 
     rep = reconstruct.run(store, ["gopro"], focal_px=450, min_baseline_m=0.3)
     assert rep["frames_registered"] >= 0.8 * rep["frames_total"] >= 20, rep

@@ -4,21 +4,22 @@ import json
 import shutil
 import subprocess
 
-from mapstore import changes
-from mapstore.export import export
-from mapstore.plots import plot_before_after
-from mapstore.store import Store
-from mapstore.webmap import web_map
-
 from conftest import copy_store, need
+
+from mapstore.outputs.export import export
+from mapstore.outputs.plots import plot_before_after
+from mapstore.outputs.webmap import web_map
+from mapstore.stages import detect_changes as detect_changes_mod
+from mapstore.stages import promote as promote_mod
+from mapstore.store.store import Store
 
 
 def _promoted(observed, tmp_path):
     path = copy_store(observed[0], tmp_path / "p")
     with Store.open(path, write=True) as s:
         before = s.head()
-        changes.detect_changes(s, "day2")
-        changes.promote(s, min_vehicles=1, min_days=1)
+        detect_changes_mod.run(s, "day2")
+        promote_mod.run(s, min_vehicles=1, min_days=1)
     return path, before
 
 

@@ -6,10 +6,17 @@ import numpy as np
 import pytest
 import torch
 
-from mapstore import detect, perception
 from mapstore.errors import BadInput
-from mapstore.signs import SIGN_CLASSES
-from mapstore.synth import SEG_CLASSES, synth
+from mapstore.evaluation import perception as perception_mod
+from mapstore.perception import datasets as datasets_mod
+from mapstore.perception import detector as detector_mod
+from mapstore.perception import nets as perception
+from mapstore.perception import segmenter as segmenter_mod
+from mapstore.perception import training as training_mod
+from mapstore.stages import detect as detect_mod
+from mapstore.store import blobs as detect
+from mapstore.synth.world import synth
+from mapstore.taxonomy import SEG_CLASSES, SIGN_CLASSES
 
 MODELS = perception.MODELS_DIR
 
@@ -36,25 +43,25 @@ def test_corrupt_or_foreign_weights_are_clear_errors(tmp_path):
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"\x80\x04not a safetensors file")
     with pytest.raises(BadInput, match="not a readable safetensors file"):
-        perception.Segmenter(bad)
+        segmenter_mod.Segmenter(bad)
     from safetensors.torch import save_file
 
     save_file({"x": torch.zeros(3)}, str(tmp_path / "foreign.safetensors"))
     with pytest.raises(BadInput, match="does not hold weights of a SegNet"):
-        perception.Segmenter(tmp_path / "foreign")
+        segmenter_mod.Segmenter(tmp_path / "foreign")
     with pytest.raises(BadInput, match="no model weights"):
-        perception.Detector(tmp_path / "missing")
+        detector_mod.Detector(tmp_path / "missing")
 
 
 def test_segmenter_on_heldout_frames(heldout_world):
-    r = perception.eval_segmenter(perception.Segmenter().net, [heldout_world])
+    r = perception_mod.eval_segmenter(segmenter_mod.Segmenter().net, [heldout_world])
     assert r["frames"] > 20
     assert r["iou"]["road"] > 0.8 and r["iou"]["sky"] > 0.8 and r["iou"]["building"] > 0.6
     assert r["mean_iou"] > 0.5
 
 
 def test_detector_on_heldout_frames(heldout_world):
-    r = perception.eval_detector(perception.Detector(), heldout_world, day=1, segmenter=perception.Segmenter())
+    r = perception_mod.eval_detector(detector_mod.Detector(), heldout_world, day=1, segmenter=segmenter_mod.Segmenter())
     assert r["mAP"] > 0.5, r
     found = sum(v["detected"] for v in r["per_class"].values())
     right = sum(round(v["recall"] * v["true"]) for v in r["per_class"].values() if v["recall"] is not None)
@@ -66,7 +73,7 @@ def test_detector_on_heldout_frames(heldout_world):
 def test_average_precision_by_hand():
     truths = {0: [(0, 0, 10, 10)], 1: [(0, 0, 10, 10)]}
     dets = [(0, 0.9, (0, 0, 10, 10)), (1, 0.8, (50, 50, 60, 60)), (1, 0.7, (1, 1, 10, 10))]
-    ap, tp, n = perception.average_precision(dets, truths, 0.4)
+    ap, tp, n = perception_mod.average_precision(dets, truths, 0.4)
     # precision 1 at recall 0.5, then 2/3 at recall 1
     assert (tp, n) == (2, 2) and ap == pytest.approx(0.5 * 1 + 0.5 * (2 / 3))
 
@@ -80,12 +87,12 @@ def test_probability_maps_pack_compactly():
 
 
 def test_detect_stage_writes_one_version(heldout_world, tmp_path):
-    from mapstore import ingest
-    from mapstore.store import Store
+    from mapstore.stages import ingest
+    from mapstore.store.store import Store
 
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, heldout_world / "day1" / "video.mp4", "d", "v", gps=heldout_world / "day1" / "track.gpx", fps=2)
-    r = detect.run(s, "d")
+    r = detect_mod.run(s, "d")
     assert s.head() == 2 and s.count("frame_segmentations") == r["frames"]
     assert s.count("frame_detections") == r["detections"] > 0
     dets = s.read("frame_detections")
@@ -99,7 +106,7 @@ def _annotated_images(tmp_path, n=2):
     """Images with signs pasted at known boxes, as a user's annotated data would have them."""
     import cv2
 
-    from mapstore.signs import draw_sign
+    from mapstore.synth.signs import draw_sign
 
     rng = np.random.default_rng(1)
     out = []
@@ -127,7 +134,7 @@ def test_coco_and_mtsd_annotations_become_training_crops(tmp_path):
             "annotations": [{"id": 10 * i + j, "image_id": i, "category_id": names.index(b[0]), "bbox": list(b[1:])}
                             for i, (_, bs) in enumerate(imgs) for j, b in enumerate(bs)]}
     (tmp_path / "ann.json").write_text(json.dumps(coco))
-    crops, labels, skipped = perception.crops_from_coco(tmp_path / "ann.json")
+    crops, labels, skipped = datasets_mod.crops_from_coco(tmp_path / "ann.json")
     assert crops.shape == (4, 32, 32, 3) and skipped == 2
     assert labels.count("regulatory--stop--g1") == 2
     mtsd = tmp_path / "mtsd"
@@ -138,24 +145,24 @@ def test_coco_and_mtsd_annotations_become_training_crops(tmp_path):
         objs = [{"label": b[0], "bbox": {"xmin": b[1], "ymin": b[2], "xmax": b[1] + b[3], "ymax": b[2] + b[4]}}
                 for b in bs]
         (mtsd / "annotations" / f"k{i}.json").write_text(json.dumps({"width": 320, "height": 240, "objects": objs}))
-    c2, l2, s2 = perception.crops_from_mtsd(mtsd)
+    c2, l2, s2 = datasets_mod.crops_from_mtsd(mtsd)
     assert c2.shape == crops.shape and sorted(l2) == sorted(labels) and s2 == 2
     with pytest.raises(BadInput, match="not a COCO detection file"):
         (tmp_path / "bad.json").write_text("{}")
-        perception.crops_from_coco(tmp_path / "bad.json")
+        datasets_mod.crops_from_coco(tmp_path / "bad.json")
     with pytest.raises(BadInput, match="no annotations/ folder"):
-        perception.crops_from_mtsd(tmp_path)
+        datasets_mod.crops_from_mtsd(tmp_path)
 
 
 def test_training_with_real_crops_runs(heldout_world, tmp_path):
     imgs = _annotated_images(tmp_path, n=1)
-    crops = np.stack([perception._crop(__import__("cv2").imread(str(imgs[0][0])), (b[1], b[2], b[1] + b[3], b[2] + b[4]))
+    crops = np.stack([detector_mod._crop(__import__("cv2").imread(str(imgs[0][0])), (b[1], b[2], b[1] + b[3], b[2] + b[4]))
                       for b in imgs[0][1][:2]])
-    net, card = perception.train_detector([heldout_world], epochs=1, n_per_class=4,
+    net, card = training_mod.train_detector([heldout_world], epochs=1, n_per_class=4,
                                           extra=(crops, [b[0] for b in imgs[0][1][:2]]))
     assert card["training"]["real_samples"] == 2
     out = net(perception.to_tensor(crops))
-    assert out.shape == (2, len(perception.DET_CLASSES)) and torch.isfinite(out).all()
+    assert out.shape == (2, len(detector_mod.DET_CLASSES)) and torch.isfinite(out).all()
 
 
 def _onnx_detector(path, boxes, scores, labels, classes=None):
@@ -183,28 +190,28 @@ def test_user_onnx_detector_plugs_in(tmp_path, heldout_world):
     p = tmp_path / "theirs.onnx"
     _onnx_detector(p, [[10, 20, 50, 60], [100, 100, 120, 130]], [0.9, 0.2], [1, 0],
                    classes=["regulatory--stop--g1", "regulatory--yield--g1"])
-    det = perception.load_detector(p)
+    det = detector_mod.load_detector(p)
     frame = np.zeros((360, 640, 3), np.uint8)
     out = det.detect(frame)
     assert [(d.sign_class, d.box) for d in out] == [("regulatory--yield--g1", (10.0, 20.0, 50.0, 60.0))]
     # and through the stage, as a user would pass it with --detector
-    from mapstore import ingest
-    from mapstore.store import Store
+    from mapstore.stages import ingest
+    from mapstore.store.store import Store
 
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, heldout_world / "day1" / "video.mp4", "d", "v", gps=heldout_world / "day1" / "track.gpx", fps=1)
-    r = detect.run(s, "d", detector=p)
+    r = detect_mod.run(s, "d", detector=p)
     assert r["detections"] == r["frames"] and set(s.read("frame_detections")["sign_class"]) == {"regulatory--yield--g1"}
     s.close()
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
     with pytest.raises(BadInput, match="not a readable ONNX model"):
-        perception.load_detector(tmp_path / "junk.onnx")
+        detector_mod.load_detector(tmp_path / "junk.onnx")
 
 
 def test_segmenter_training_runs(heldout_world):
-    net, card = perception.train_segmenter([heldout_world], epochs=1, batch=8)
+    net, card = training_mod.train_segmenter([heldout_world], epochs=1, batch=8)
     assert card["training"]["frames"] > 20 and not net.training
-    r = perception.eval_segmenter(net, [heldout_world])
+    r = perception_mod.eval_segmenter(net, [heldout_world])
     assert 0.0 <= r["mean_iou"] <= 1.0
 
 

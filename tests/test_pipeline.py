@@ -1,31 +1,49 @@
-"""The whole job on the bundled sample world, and the CLI's own contract."""
+"""The whole job, stage after stage, on a small world, and the CLI's own contract."""
 
 import json
 import re
 
 import pytest
-
-from mapstore.cli.main import cli
-from mapstore.pipeline import run_demo
-from mapstore.store import Store
-
 from conftest import REPO
 
+from mapstore.cli.main import cli
+from mapstore.errors import BadInput, StoreExists
+from mapstore.pipeline import run_demo
+from mapstore.store.store import Store
 
-def test_demo_on_sample_world(tmp_path):
-    # the reconstruction of the sample world is measured by bench/reconstruct.py and `make demo`;
-    # here the pipeline's plumbing on the real sample data
-    out = run_demo(tmp_path / "demo", REPO / "sample_data" / "world", reconstructing=False)
-    assert [c for _, c in out["versions"]] == ["init", "ingest", "ingest"]
+
+@pytest.mark.slow
+def test_whole_pipeline_walks_every_stage_on_a_small_world(small_world, tmp_path):
+    """run_demo walks STAGES for real: reconstruct, detect, build-map, train localizer, observe, changes, promote."""
+    out = run_demo(tmp_path / "demo", small_world, localizer_epochs=8)
+    assert [c for _, c in out["versions"]] == [
+        "init", "ingest", "ingest", "reconstruct", "georegister", "detect", "build-map", "train-localizer", "detect",
+        "observe", "detect-changes", "promote"]
+    assert out["reconstruct"]["frames_registered"] >= 0.9 * out["reconstruct"]["frames_total"]
+    ev = out["evaluation"]
+    # the small world's figures (README): every sign of the map, every change of day 2
+    assert ev["semantic"]["found"] >= ev["semantic"]["true"] - 1 and ev["semantic"]["false"] <= 1, ev["semantic"]
+    assert ev["semantic"]["error_median_m"] < 1.5
+    assert ev["changes"]["f1"] >= 0.8, ev["changes"]
+    assert ev["realtime_poses"]["day2"]["method1"]["position_error_median_m"] < 2.0
     with Store.open(out["store"]) as s:
         drives = s.read("drives")
         assert sorted(drives["drive"]) == ["day1", "day2"]
         assert s.count("frames") == int(drives["n_frames"].sum())
+        assert s.count("semantic_signs") == json.loads((tmp_path / "demo" / "semantic_signs.geojson").read_text()
+                                                       )["features"].__len__()
     geo = json.loads((tmp_path / "demo" / "frames.geojson").read_text())
     assert len(geo["features"]) == s_count(out)
-    assert (tmp_path / "demo" / "world.png").stat().st_size > 10_000
-    with pytest.raises(Exception, match="not empty; pass --overwrite"):
-        run_demo(tmp_path / "demo", REPO / "sample_data" / "world", reconstructing=False)
+    for png in ("geometric.png", "semantic.png", "changes.png"):
+        assert (tmp_path / "demo" / png).stat().st_size > 10_000, png
+    assert "change detection:" in (tmp_path / "demo" / "evaluation.txt").read_text()
+    with pytest.raises(StoreExists, match="not empty; pass --overwrite"):
+        run_demo(tmp_path / "demo", small_world)
+
+
+def test_demo_refuses_a_folder_that_is_not_a_world(tmp_path):
+    with pytest.raises(BadInput, match="is not a mapstore world .* mapstore synth"):
+        run_demo(tmp_path / "demo", REPO / "sample_data")
 
 
 def s_count(out):

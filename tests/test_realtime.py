@@ -2,12 +2,13 @@
 
 import numpy as np
 import pytest
-
-from mapstore import localizer, realtime
-from mapstore.errors import BadInput
-from mapstore.store import Store
-
 from conftest import copy_store
+
+from mapstore.errors import BadInput
+from mapstore.evaluation import signs as eval_signs
+from mapstore.perception import localizer
+from mapstore.stages import observe as realtime
+from mapstore.store.store import Store
 
 
 def test_localizer_is_trained_on_the_store_and_stored_safely(observed):
@@ -84,7 +85,9 @@ def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
     path, local, _ = observed
     path = copy_store(path, tmp_path / "dask")
     with Store.open(path, write=True) as s:
-        r = realtime.run(s, "day2", truth=small_world, engine="dask", run_frames=60)
+        products = {}
+        r = realtime.run(s, "day2", engine="dask", run_frames=60, products=products)
+        r["truth"] = eval_signs.observed(products, small_world, "day2")
         assert s.versions()[-1]["params"]["engine"] == "dask"
         obs = s.read("realtime_observations")
     assert r["runs"] == -(-r["frames"] // 60) and r["engine"] == "dask"

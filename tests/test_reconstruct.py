@@ -7,9 +7,12 @@ import numpy as np
 import pycolmap
 import pytest
 
-from mapstore import ingest, reconstruct
 from mapstore.errors import StageFailed
-from mapstore.store import Store
+from mapstore.evaluation import geometric as eval_geometric
+from mapstore.stages import ingest
+from mapstore.stages import reconstruct as reconstruct_mod
+from mapstore.store import blobs as reconstruct
+from mapstore.store.store import Store
 
 
 def test_reconstruction_registers_and_georegisters(reconstructed, small_world):
@@ -53,7 +56,7 @@ def test_geometric_layer_in_the_store(reconstructed):
 def test_picture_of_the_geometric_layer(reconstructed, small_world, tmp_path):
     from PIL import Image
 
-    from mapstore.plots import plot_geometric
+    from mapstore.outputs.plots import plot_geometric
 
     path, _ = reconstructed
     with Store.open(path) as s:
@@ -80,7 +83,7 @@ def test_spatial_matching_with_a_focal_hint(small_world, tmp_path):
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.nmea", fps=5)
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
-    r = reconstruct.run(s, ["day1"], matching="spatial", focal_px=true_f * 1.05)
+    r = reconstruct_mod.run(s, ["day1"], matching="spatial", focal_px=true_f * 1.05)
     assert r["focal"]["day1"]["method"] == "hint (--focal-px)"
     assert r["frames_registered"] >= 0.9 * r["frames_total"]
     assert abs(r["focal"]["day1"]["refined_focal_px"] - true_f) / true_f < 0.03
@@ -115,7 +118,7 @@ def test_frames_that_do_not_overlap(tmp_path):
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, folder, "noise", "v", gps=track, start_time="2024-05-01T08:00:00Z", fps=1)
     with pytest.raises(StageFailed, match="too little texture or overlap|do not overlap"):
-        reconstruct.run(s, ["noise"])
+        reconstruct_mod.run(s, ["noise"])
     assert s.head() == 1
     s.close()
 
@@ -126,7 +129,8 @@ def test_two_drives_with_different_cameras_into_one_model(small_world, tmp_path)
         ingest.run(s, small_world / f"day{day}" / "video.mp4", f"day{day}", f"v{day}",
                    gps=small_world / f"day{day}" / "track.gpx", fps=5)
     world = json.loads((small_world / "world.json").read_text())
-    r = reconstruct.run(s, ["day1", "day2"], matching="custom", truth=small_world)
+    r = reconstruct_mod.run(s, ["day1", "day2"], matching="custom")
+    r["truth"] = eval_geometric.cameras(s, small_world)
     assert r["frames_registered"] >= 0.9 * r["frames_total"]
     for day in (1, 2):
         true_f = world["cameras"][f"day{day}"]["fx"]
@@ -141,7 +145,8 @@ def test_global_mapper(small_world, tmp_path):
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx", fps=5)
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
-    r = reconstruct.run(s, ["day1"], mapper="global", focal_px=true_f, truth=small_world)
+    r = reconstruct_mod.run(s, ["day1"], mapper="global", focal_px=true_f)
+    r["truth"] = eval_geometric.cameras(s, small_world)
     assert r["mapper"] == "global" and r["frames_registered"] >= 0.9 * r["frames_total"]
     assert r["mean_reprojection_error_px"] < 1.0 and r["truth"]["position_error_median_m"] < 3.0
     s.close()

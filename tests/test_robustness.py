@@ -9,11 +9,10 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import HERE, VALIDATE_GPKG, file_digest, run_subprocess, sign
 
 from mapstore.errors import ReadOnlyStore, StoreLocked
-from mapstore.store import Store
-
-from conftest import HERE, VALIDATE_GPKG, file_digest, run_subprocess, sign
+from mapstore.store.store import Store
 
 WRITER = HERE / "helpers" / "slow_writer.py"
 

@@ -2,13 +2,12 @@
 
 import numpy as np
 import pytest
-
-from mapstore import semantic
-from mapstore.errors import BadInput
-from mapstore.localize import track_detections
-from mapstore.store import Store
-
 from conftest import copy_store
+
+from mapstore.errors import BadInput
+from mapstore.perception.tracking import track_detections
+from mapstore.stages import build_map as semantic
+from mapstore.store.store import Store
 
 
 def test_kmeans_takes_the_smallest_k_with_every_radius_under_td():

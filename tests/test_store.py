@@ -4,13 +4,12 @@ import json
 import sqlite3
 
 import pytest
+from conftest import sign
 from shapely.geometry import Point
 
-from mapstore import gpkg
 from mapstore.errors import NoSuchLayer, NoSuchVersion, StoreTooNew
-from mapstore.store import Store, migrations
-
-from conftest import sign
+from mapstore.store import gpkg
+from mapstore.store.store import Store, migrations
 
 
 def test_init_is_a_geopackage_by_the_book(store_path):
@@ -108,7 +107,7 @@ def test_identifiers_are_checked(store_path):
 
 def _store_with_migrations(path, n):
     """A store as an older mapstore with only the first n migrations would have made it."""
-    import mapstore.store as st
+    import mapstore.store.store as st
 
     all_m = migrations()
     orig = st.migrations

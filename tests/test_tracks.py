@@ -5,13 +5,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REALDATA, need_realdata
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mapstore import tracks
 from mapstore.errors import BadInput
-
-from conftest import REALDATA, need_realdata
+from mapstore.io import gps as tracks
 
 DATA = Path(__file__).parent / "data"
 UTC = dt.timezone.utc

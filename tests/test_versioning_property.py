@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from shapely.geometry import Point
 
-from mapstore.store import Store
+from mapstore.store.store import Store
 
 CLASSES = ["regulatory--stop--g1", "regulatory--yield--g1", "warning--roadworks--g1"]
 

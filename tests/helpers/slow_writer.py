@@ -13,7 +13,7 @@ from pathlib import Path
 
 from shapely.geometry import Point
 
-from mapstore.store import Store
+from mapstore.store.store import Store
 
 path, n, marker = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])
 pause = float(sys.argv[4]) if len(sys.argv) > 4 else 0.0

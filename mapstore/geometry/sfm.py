@@ -1,0 +1,423 @@
+"""Structure from motion with pycolmap: reference frames, features, matching, focal search, mapping,
+the gravity-constrained geo-registration, and the COLMAP model kept in the store.
+"""
+
+import json
+import logging
+import math
+import shutil
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+from shapely.geometry import Point
+
+from mapstore.errors import BadInput, StageFailed
+from mapstore.geo import LocalFrame
+from mapstore.store.blobs import npy_bytes
+
+log = logging.getLogger(__name__)
+
+
+MATCHING = ("sequential", "spatial", "custom", "exhaustive", "vocabtree")
+
+
+CANDIDATE_FOV_DEG = (50, 62, 75, 90, 105)
+
+
+SWEEP_FRAMES = 40
+
+
+MIN_FRAMES = 8
+
+
+def keyframes(frames, min_baseline_m, turn_deg_per_m=1.5):
+    """Reference frames: at least ``min_baseline_m`` apart on straights, every frame in turns.
+
+    Consecutive 10 fps frames of a slow car are 0.5-1 m apart: one a metre
+    halves matching and bundle adjustment on straights and loses nothing
+    (sample world: 219 of 469 frames, all registered, 0.45 px). In turns
+    forward views share little, so every frame is kept there; turns are found
+    from the GPS track smoothed over +-2 s, which its noise cannot fake.
+    """
+    if not min_baseline_m:
+        return frames
+
+    keep = []
+    for _, g in frames.groupby("drive", sort=False):
+        lon, lat = g.geometry.x.to_numpy(), g.geometry.y.to_numpy()
+        e, n, _ = LocalFrame(float(lon[0]), float(lat[0])).to_local(lon, lat, 0.0)
+        t = np.array([np.datetime64(x.rstrip("Z")) for x in g["time"]]).astype("datetime64[ms]").astype(float) / 1000
+        dt_med = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+        w = max(1, int(round(2.0 / max(dt_med, 1e-3))))
+        idx = np.arange(len(g))
+        a, b = np.clip(idx - w, 0, len(g) - 1), np.clip(idx + w, 0, len(g) - 1)
+        heading = np.unwrap(np.arctan2(n[b] - n[a], e[b] - e[a]))
+        step = np.r_[0.0, np.hypot(np.diff(e), np.diff(n))]
+        path = np.cumsum(step)
+        lo, hi = np.clip(idx - w, 0, len(g) - 1), np.clip(idx + w, 0, len(g) - 1)
+        turn = np.degrees(np.abs(heading[hi] - heading[lo])) / np.maximum(path[hi] - path[lo], 1e-3)
+        travelled = 0.0
+        for k, row in enumerate(g.index):
+            travelled += step[k]
+            if k == 0 or k == len(g) - 1 or travelled >= min_baseline_m or turn[k] > turn_deg_per_m:
+                keep.append(row)
+                travelled = 0.0
+    return frames.loc[keep].reset_index(drop=True)
+
+
+def _extract(db, root, names, camera_model, max_features, max_image_size):
+    eo = pycolmap.FeatureExtractionOptions()
+    eo.sift.max_num_features = max_features
+    eo.sift.first_octave = 0  # 4096 features at octave 0 registered as well as the default at a fifth of the time
+    eo.num_threads = -1
+    if max_image_size:
+        eo.max_image_size = max_image_size
+    ro = pycolmap.ImageReaderOptions()
+    ro.camera_model = camera_model
+    pycolmap.extract_features(db, root, image_names=list(names), camera_mode=pycolmap.CameraMode.PER_FOLDER,
+                              reader_options=ro, extraction_options=eo, device=pycolmap.Device.cpu)
+
+
+def _gps_pairs(frames, enu, max_dist=30.0, k=12):
+    """Pairs of frames near each other by GPS (the paper's custom matching), as name pairs."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(enu[:, :2])
+    pairs = set()
+    names = frames["image"].tolist()
+    for i, nb in enumerate(tree.query(enu[:, :2], k=min(k + 1, len(names)), distance_upper_bound=max_dist)[1]):
+        for j in np.atleast_1d(nb):
+            if j < len(names) and j != i:
+                pairs.add((min(i, j), max(i, j)))
+    return [(names[i], names[j]) for i, j in sorted(pairs)]
+
+
+def _match(db, matching, frames, enu, workdir):
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = -1
+    if matching == "sequential":
+        po = pycolmap.SequentialPairingOptions()
+        po.overlap = 10
+        # loop detection would fetch a vocabulary tree and abort the process offline
+        po.loop_detection = False
+        pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
+    elif matching == "exhaustive":
+        pycolmap.match_exhaustive(db, matching_options=mo, device=pycolmap.Device.cpu)
+    elif matching == "spatial":
+        d = pycolmap.Database.open(str(db))
+        try:
+            by_name = {im.name: im for im in d.read_all_images()}
+            for name, (e, n, u) in zip(frames["image"], enu):
+                im = by_name[name]
+                prior = pycolmap.PosePrior(position=np.array([e, n, u]),
+                                           coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN)
+                prior.corr_data_id = im.data_id
+                d.write_pose_prior(prior)
+        finally:
+            d.close()
+        po = pycolmap.SpatialPairingOptions()
+        po.max_distance = 30.0
+        po.max_num_neighbors = 20
+        po.ignore_z = True
+        pycolmap.match_spatial(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
+    elif matching == "custom":
+        pairs = _gps_pairs(frames, enu)
+        path = Path(workdir) / "pairs.txt"
+        path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+        po = pycolmap.ImportedPairingOptions()
+        po.match_list_path = str(path)
+        pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
+    elif matching == "vocabtree":
+        raise BadInput(
+            "--matching vocabtree needs a vocabulary tree, and pycolmap aborts the whole process when it tries to "
+            "download one offline; use --matching spatial or custom (GPS-guided), which cover the same need"
+        )
+    else:
+        raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
+
+
+def _mapping_options(refine_distortion, names=None):
+    opts = pycolmap.IncrementalPipelineOptions()
+    # refining distortion from an uncalibrated forward-moving camera runs away (shared/notes/pycolmap.md)
+    opts.ba_refine_extra_params = refine_distortion
+    opts.mapper.abs_pose_refine_extra_params = refine_distortion
+    opts.ba_refine_focal_length = True
+    # global BA when the model grew by half (COLMAP's 10% made long drives take minutes per frame)
+    opts.ba_global_frames_ratio = 1.5
+    opts.ba_global_points_ratio = 1.5
+    opts.num_threads = -1
+    opts.random_seed = 0
+    if names is not None:
+        opts.image_names = list(names)
+    return opts
+
+
+def _best(recs):
+    if not recs:
+        return None, []
+    ranked = sorted(recs.values(), key=lambda r: r.num_reg_images(), reverse=True)
+    return ranked[0], [r.num_reg_images() for r in ranked[1:]]
+
+
+def _sanity(rec, cams, min_images=3):
+    """A model whose focal ran away (COLMAP can return a junk model beside the good one) is not usable."""
+    if rec.num_reg_images() < min_images:
+        return False
+    for c in rec.cameras.values():
+        w = c.width
+        if not (0.2 * w < c.mean_focal_length() < 5 * w):
+            return False
+    return rec.num_reg_images() >= 3
+
+
+def _sweep_windows(group, n_windows=3):
+    """Windows of SWEEP_FRAMES consecutive frames that turn the most (by GPS heading), sharpest first.
+
+    Pure forward motion along a straight street gives COLMAP no initial pair
+    and leaves the focal length weakly determined; a turn fixes both. The
+    next windows (not overlapping the first) are tried when a turn is too
+    tight to start a model (nearly pure rotation).
+    """
+    names = group["image"].tolist()
+    if len(names) <= SWEEP_FRAMES:
+        return [names]
+    hd = group["heading_deg"].to_numpy(dtype=float)
+    hd = np.where(np.isfinite(hd), hd, np.nan)
+    if np.isnan(hd).all():
+        return [names[:SWEEP_FRAMES]]
+    hd = np.degrees(np.unwrap(np.radians(np.nan_to_num(hd, nan=np.nanmean(hd)))))
+    turn = np.abs(np.diff(hd, prepend=hd[0]))
+    window = np.convolve(turn, np.ones(SWEEP_FRAMES), mode="valid")
+    out, taken = [], np.zeros(len(window), bool)
+    for start in np.argsort(-window, kind="stable"):
+        if taken[start]:
+            continue
+        out.append(names[start:start + SWEEP_FRAMES])
+        taken[max(0, start - SWEEP_FRAMES + 1):start + SWEEP_FRAMES] = True
+        if len(out) == n_windows:
+            break
+    return out
+
+
+def _set_focal(db, camera_id, focal):
+    d = pycolmap.Database.open(str(db))
+    try:
+        cam = d.read_camera(camera_id)
+        p = np.array(cam.params, float)
+        for i in cam.focal_length_idxs():
+            p[i] = focal
+        cam.params = p
+        d.update_camera(cam)
+    finally:
+        d.close()
+
+
+def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress):
+    """Map ``names`` once for each candidate field of view; one trial row each."""
+    trials = []
+    for k, fov in enumerate(CANDIDATE_FOV_DEG):
+        f = (cam.width / 2) / math.tan(math.radians(fov) / 2)
+        trial_db = Path(workdir) / f"sweep_{drive}_{fov}.db"
+        shutil.copy(db, trial_db)
+        _set_focal(trial_db, cam_id, f)
+        out = Path(workdir) / f"sweep_{drive}_{fov}"
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir()
+        opts = _mapping_options(refine_distortion, names)
+        opts.multiple_models = False
+        # a trial field of view that gives no model is an expected outcome, not an error to print
+        level = pycolmap.logging.minloglevel
+        pycolmap.logging.minloglevel = max(level, 3)
+        try:
+            recs = pycolmap.incremental_mapping(trial_db, root, out, options=opts)
+        finally:
+            pycolmap.logging.minloglevel = level
+        rec, _ = _best(recs)
+        if rec is not None and _sanity(rec, cams, min_images=len(names) // 2):
+            c = rec.cameras[cam_id] if cam_id in rec.cameras else next(iter(rec.cameras.values()))
+            trials.append(dict(fov_deg=fov, start_px=f, registered=rec.num_reg_images(),
+                               error_px=rec.compute_mean_reprojection_error(), focal_px=c.mean_focal_length()))
+        else:
+            trials.append(dict(fov_deg=fov, start_px=f, registered=0, error_px=None, focal_px=None))
+        trial_db.unlink()
+        if progress:
+            progress("focal", k + 1, len(CANDIDATE_FOV_DEG))
+    return trials
+
+
+def _estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, progress):
+    """Initial focal of every camera: hint, EXIF, or the best of a field-of-view sweep. Returns {drive: how}."""
+    d = pycolmap.Database.open(str(db))
+    try:
+        cams = {c.camera_id: c for c in d.read_all_cameras()}
+        by_name = {im.name: im.camera_id for im in d.read_all_images()}
+    finally:
+        d.close()
+    how = {}
+    for drive, group in frames.groupby("drive", sort=False):
+        cam_id = by_name[group["image"].iloc[0]]
+        cam = cams[cam_id]
+        if focal_px:
+            _set_focal(db, cam_id, focal_px)
+            how[drive] = dict(method="hint (--focal-px)", focal_px=float(focal_px))
+            continue
+        if cam.has_prior_focal_length:
+            how[drive] = dict(method="EXIF focal length", focal_px=float(cam.mean_focal_length()))
+            continue
+        for w_i, names in enumerate(_sweep_windows(group)):
+            trials = _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress)
+            good = [t for t in trials if t["registered"]]
+            if good:
+                break
+        if not good:
+            raise StageFailed(
+                f"drive {drive}: no field of view from {CANDIDATE_FOV_DEG[0]} to {CANDIDATE_FOV_DEG[-1]} degrees gave "
+                f"a model of the frames around its {w_i + 1} sharpest turns (too little texture or overlap); "
+                f"pass --focal-px if known"
+            )
+        best = max(good, key=lambda t: (t["registered"], -t["error_px"]))
+        _set_focal(db, cam_id, best["focal_px"])
+        which = "sharpest turn" if w_i == 0 else f"turn number {w_i + 1} by sharpness (sharper ones gave no model)"
+        how[drive] = dict(method=f"field-of-view sweep on {len(names)} frames around the drive's {which}",
+                          focal_px=best["focal_px"], trials=trials)
+    return how
+
+
+def _rot_between(a, b):
+    """The rotation taking unit vector a onto unit vector b."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    if np.linalg.norm(v) < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx * (1 / (1 + c))
+
+
+def gravity_aligned_sim3(centres, downs, enu, threshold_m=6.0):
+    """A similarity (3x4 matrix, model to local ENU) from model camera centres to their GPS positions.
+
+    ``downs`` are the cameras' down axes in the model frame; the model is
+    levelled so their mean points down, then a RANSAC 2D similarity in
+    east/north (OpenCV) and a median height offset finish the fit.
+    Returns (matrix, inlier mask).
+    """
+    L = _rot_between(np.mean(downs, axis=0), np.array([0.0, 0.0, -1.0]))
+    p = centres @ L.T
+    M, inl = cv2.estimateAffinePartial2D(p[:, :2].astype(np.float64), enu[:, :2].astype(np.float64),
+                                         method=cv2.RANSAC, ransacReprojThreshold=threshold_m, maxIters=5000,
+                                         confidence=0.999, refineIters=50)
+    if M is None:
+        raise StageFailed("the GPS is too noisy to align the model (no consistent similarity found)")
+    inl = inl.ravel().astype(bool)
+    s = math.hypot(M[0, 0], M[1, 0])
+    R2 = M[:, :2] / s
+    R3 = np.eye(3)
+    R3[:2, :2] = R2
+    dz = np.median(enu[inl, 2] - s * p[inl, 2])
+    A = s * R3 @ L
+    t = np.array([M[0, 2], M[1, 2], dz])
+    return np.column_stack([A, t]), inl
+
+
+def _reference_features(db, rec, frames, by_name):
+    """Each registered image's triangulated keypoints with descriptors and 3D point ids."""
+    d = pycolmap.Database.open(str(db))
+    rows = []
+    try:
+        db_images = {im.name: im.image_id for im in d.read_all_images()}
+        for im in rec.images.values():
+            if not im.has_pose or im.name not in db_images:
+                continue
+            desc = d.read_descriptors(db_images[im.name])
+            desc = np.asarray(desc.data if hasattr(desc, "data") else desc)
+            pts = im.points2D
+            idx = [k for k, p in enumerate(pts) if p.has_point3D()]
+            if not idx:
+                continue
+            kp = np.array([pts[k].xy for k in idx], np.float32)
+            pid = np.array([pts[k].point3D_id for k in idx], np.int64)
+            cam = im.camera
+            rows.append(dict(image=im.name, drive=frames["drive"].iloc[by_name[im.name]],
+                             camera_params=json.dumps(dict(model=cam.model_name, width=cam.width, height=cam.height,
+                                                           params=[float(v) for v in cam.params])),
+                             keypoints=npy_bytes(kp), descriptors=npy_bytes(desc[idx].astype(np.uint8)),
+                             point3d_ids=npy_bytes(pid)))
+    finally:
+        d.close()
+    return rows
+
+
+def _layer_rows(rec, imgs, frames, by_name, frame):
+    cams = []
+    C = np.array([im.projection_center() for im in imgs])
+    lon, lat, h = frame.to_wgs84(C[:, 0], C[:, 1], C[:, 2])
+    for k, im in enumerate(imgs):
+        q = im.cam_from_world().rotation.quat  # x, y, z, w
+        view = im.cam_from_world().rotation.matrix().T @ np.array([0.0, 0.0, 1.0])
+        row = frames.iloc[by_name[im.name]]
+        cam = im.camera
+        cams.append(dict(
+            drive=row["drive"], image=im.name, frame_time=row["time"], qw=float(q[3]), qx=float(q[0]),
+            qy=float(q[1]), qz=float(q[2]), heading_deg=float(math.degrees(math.atan2(view[0], view[1])) % 360),
+            camera_model=cam.model_name, width=int(cam.width), height=int(cam.height),
+            focal_px=float(cam.mean_focal_length()), params=json.dumps([float(v) for v in cam.params]),
+            local_x=float(C[k, 0]), local_y=float(C[k, 1]), local_z=float(C[k, 2]),
+            n_points=int(im.num_points3D), geometry=Point(float(lon[k]), float(lat[k]), float(h[k]))))
+    pts = list(rec.points3D.items())
+    if pts:
+        X = np.array([p.xyz for _, p in pts])
+        plon, plat, ph = frame.to_wgs84(X[:, 0], X[:, 1], X[:, 2])
+    points = []
+    for k, (pid, p) in enumerate(pts):
+        points.append(dict(
+            feature_id=int(pid), color_r=int(p.color[0]), color_g=int(p.color[1]), color_b=int(p.color[2]),
+            error=float(p.error), track_length=int(p.track.length()), local_x=float(X[k, 0]), local_y=float(X[k, 1]),
+            local_z=float(X[k, 2]), geometry=Point(float(plon[k]), float(plat[k]), float(ph[k]))))
+    return cams, points
+
+
+# COLMAP's binary model files and the geometric_models columns that hold them
+MODEL_FILES = (("cameras", "cameras_bin"), ("images", "images_bin"), ("points3D", "points3d_bin"),
+               ("frames", "frames_bin"), ("rigs", "rigs_bin"))
+
+
+def model_columns(rec):
+    """The reconstruction as geometric_models columns: each COLMAP binary file's bytes (None if absent)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        rec.write_binary(tmp)
+        return {col: (Path(tmp) / f"{name}.bin").read_bytes() if (Path(tmp) / f"{name}.bin").exists() else None
+                for name, col in MODEL_FILES}
+
+
+def load_model(store):
+    """The stored COLMAP model (local ENU frame), its :class:`LocalFrame` and its row."""
+    rows = store.read("geometric_models")
+    if not len(rows):
+        raise BadInput(f"{store.path.name} has no geometric model yet; run mapstore reconstruct first")
+    r = rows.iloc[-1]
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, col in MODEL_FILES:
+            if r[col] is not None:
+                (Path(tmp) / f"{name}.bin").write_bytes(r[col])
+        rec = pycolmap.Reconstruction(tmp)
+    return rec, LocalFrame(float(r["origin_lon"]), float(r["origin_lat"]), float(r["origin_h"])), r
+
+
+def export_colmap(store, outdir, fmt="text"):
+    """Write the stored COLMAP model (in the local ENU frame) as a COLMAP text or binary model."""
+    rec, _, r = load_model(store)
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    if fmt == "text":
+        rec.write_text(str(outdir))
+    elif fmt == "binary":
+        rec.write_binary(str(outdir))
+    else:
+        raise BadInput("--format must be text or binary")
+    (outdir / "local_frame.json").write_text(json.dumps(dict(origin_lon=r["origin_lon"], origin_lat=r["origin_lat"],
+                                                            origin_h=r["origin_h"], frame="east-north-up, metres")))
+    return rec.num_reg_images(), rec.num_points3D()

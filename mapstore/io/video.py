@@ -1,0 +1,131 @@
+"""Frames in: a dashcam video decoded with OpenCV, or a folder of images, with their capture times.
+"""
+
+import datetime as dt
+import logging
+import re
+from pathlib import Path
+
+import av
+import cv2
+
+from mapstore.errors import BadInput
+from mapstore.io import gps as tracks
+from mapstore.io.frames import frame_image_name
+
+log = logging.getLogger(__name__)
+
+
+VIDEO_EXTS = {".mp4", ".mov", ".avi", ".mkv", ".m4v", ".ts"}
+
+
+IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+
+
+# times dashcams write into file names: 20240501_083015, 2024-05-01_08-30-15, 20240501-083015
+_NAME_TIME = re.compile(r"(20\d{2})[-_]?(\d{2})[-_]?(\d{2})[-_T ]?(\d{2})[-_:]?(\d{2})[-_:]?(\d{2})")
+
+
+def video_start_time(path, track_hint=None):
+    """When the video started, as a real camera records it: (UTC datetime or None, how it was found).
+
+    Order: GPS embedded in the video (its UTC clock), the container's
+    creation time, a time in the file name (taken as UTC).
+    """
+    if track_hint is not None and getattr(track_hint, "video_start", None) is not None:
+        return track_hint.video_start, "embedded GPS time (GoPro GPSU)"
+    try:
+        with av.open(str(path)) as c:
+            ct = c.metadata.get("creation_time")
+        if ct:
+            t = dt.datetime.fromisoformat(ct.replace("Z", "+00:00"))
+            if t.year > 1971:
+                return (t if t.tzinfo else t.replace(tzinfo=dt.timezone.utc)), "container creation time"
+    except (av.error.FFmpegError, ValueError, OSError) as e:  # unreadable container: try the file name
+        log.debug("no creation time from %s: %s", path, e)
+    m = _NAME_TIME.search(Path(path).stem)
+    if m:
+        try:
+            return dt.datetime(*map(int, m.groups()), tzinfo=dt.timezone.utc), "time in the file name"
+        except ValueError:
+            pass
+    return None, None
+
+
+def _decode_video(path, fps, start, tmp, progress):
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise BadInput(f"{Path(path).name}: OpenCV cannot open this video (corrupt, or an unsupported codec)")
+    src_fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+    expected = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    if not (1.0 <= src_fps <= 1000.0):
+        cap.release()
+        raise BadInput(f"{Path(path).name}: the video reports no usable frame rate ({src_fps}); re-encode it")
+    if fps > src_fps + 1e-6:
+        log.warning("requested %.2f fps but the video has %.2f fps; keeping every frame", fps, src_fps)
+        fps = src_fps
+    frames = []
+    i = 0
+    next_t = 0.0
+    size = None
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        t = i / src_fps
+        if t + 0.5 / src_fps >= next_t:
+            name = frame_image_name(len(frames))
+            if not cv2.imwrite(str(tmp / name), img, [cv2.IMWRITE_JPEG_QUALITY, 95]):
+                raise BadInput(f"cannot write frame images into {tmp}")
+            size = img.shape[1], img.shape[0]
+            frames.append((name, start + dt.timedelta(seconds=t)))
+            next_t += 1.0 / fps
+        i += 1
+        if progress and i % 10 == 0:
+            progress("decode", i, max(expected, i))
+    cap.release()
+    warnings = []
+    if i == 0:
+        raise BadInput(f"{Path(path).name}: no frame could be decoded (corrupt or truncated video)")
+    if expected and i < expected * 0.98:
+        warnings.append(f"the video ended after {i} of {expected} frames (truncated?)")
+    return frames, size, src_fps, fps, warnings
+
+
+def _read_images(folder, tmp, start_time, fps, progress):
+    files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS)
+    if not files:
+        raise BadInput(f"{folder}: no images (jpg, png, tif) in this folder")
+    exifs = [tracks.read_exif(p) for p in files]
+    times = [e["time"] for e in exifs]
+    if start_time is not None:
+        times = [start_time + dt.timedelta(seconds=k / fps) for k in range(len(files))]
+        how = "--start-time and --fps"
+    elif all(t is not None for t in times):
+        how = "EXIF GPS time"
+    else:
+        missing = sum(t is None for t in times)
+        raise BadInput(
+            f"{folder}: {missing} of {len(files)} images carry no UTC capture time in EXIF; "
+            f"pass --start-time (and --fps for their rate)"
+        )
+    frames = []
+    size = None
+    for k, (p, t) in enumerate(zip(files, times)):
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if img is None:
+            raise BadInput(f"{p.name}: OpenCV cannot read this image")
+        name = frame_image_name(k)
+        cv2.imwrite(str(tmp / name), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        size = img.shape[1], img.shape[0]
+        frames.append((name, t))
+        if progress:
+            progress("images", k + 1, len(files))
+    return frames, size, exifs, how
+
+
+def _exif_track(folder, exifs, frames):
+    fixes = [(t, e["lat"], e["lon"], e["h"], None, None) for (_, t), e in zip(frames, exifs) if e["lat"] is not None]
+    if not fixes:
+        raise BadInput(f"{folder}: the images carry no EXIF GPS; pass --gps with a track")
+    return tracks.Track.from_fixes(fixes, f"exif:{Path(folder).name}")

@@ -1,0 +1,116 @@
+"""Labelled data in: a synthetic world's label maps and videos, COCO detection files, the MTSD layout.
+"""
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mapstore.errors import BadInput
+from mapstore.perception.detector import _crop
+from mapstore.perception.nets import CROP, SEG_INPUT
+from mapstore.taxonomy import SIGN_CLASSES
+
+
+def seg_training_data(worlds, every=1):
+    """(frames at SEG_INPUT, labels at half that) from synthetic worlds' videos and truth/labels_dayN."""
+    xs, ys = [], []
+    for w in worlds:
+        w = Path(w)
+        for labdir in sorted((w / "truth").glob("labels_day*")):
+            day = labdir.name.split("_")[-1]
+            cap = cv2.VideoCapture(str(w / day / "video.mp4"))
+            idx = 0
+            wanted = {int(p.stem): p for p in labdir.glob("*.png")}
+            while True:
+                ok, img = cap.read()
+                if not ok:
+                    break
+                if idx in wanted and (idx // max(1, every)) * every == idx:
+                    lab = cv2.imread(str(wanted[idx]), cv2.IMREAD_GRAYSCALE)
+                    xs.append(cv2.resize(img, SEG_INPUT, interpolation=cv2.INTER_AREA))
+                    ys.append(cv2.resize(lab, (SEG_INPUT[0] // 2, SEG_INPUT[1] // 2), interpolation=cv2.INTER_NEAREST))
+                idx += 1
+            cap.release()
+    if not xs:
+        raise BadInput("no labelled frames found (worlds need truth/labels_dayN, see mapstore synth --labels-every)")
+    return np.stack(xs), np.stack(ys).astype(np.int64)
+
+
+def _video_frames(path, every=1, max_frames=10**6):
+    out = []
+    cap = cv2.VideoCapture(str(path))
+    i = 0
+    while len(out) < max_frames:
+        ok, img = cap.read()
+        if not ok:
+            break
+        if i % every == 0:
+            out.append(img)
+        i += 1
+    cap.release()
+    return out
+
+
+def _crops_from(image_path, boxes, cache):
+    img = cache.get(image_path)
+    if img is None:
+        img = cv2.imread(str(image_path))
+        if img is None:
+            raise BadInput(f"cannot read annotated image {image_path}")
+        cache.clear()
+        cache[image_path] = img
+    return [_crop(img, b) for b in boxes]
+
+
+def crops_from_coco(json_path, images_dir=None):
+    """Classifier crops from a COCO detection file whose category names are Mapillary sign classes.
+
+    Returns (crops, class names, skipped): annotations of other categories are skipped and counted.
+    """
+    json_path = Path(json_path)
+    try:
+        doc = json.loads(json_path.read_text())
+        cats = {c["id"]: c["name"] for c in doc["categories"]}
+        images = {im["id"]: im["file_name"] for im in doc["images"]}
+        anns = doc["annotations"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise BadInput(f"{json_path.name}: not a COCO detection file ({e})") from None
+    root = Path(images_dir) if images_dir else json_path.parent
+    crops, names, skipped, cache = [], [], 0, {}
+    for a in sorted(anns, key=lambda a: a["image_id"]):
+        name = cats.get(a.get("category_id"))
+        if name not in SIGN_CLASSES:
+            skipped += 1
+            continue
+        x, y, w, h = a["bbox"]
+        crops += _crops_from(root / images[a["image_id"]], [(x, y, x + w, y + h)], cache)
+        names.append(name)
+    return np.array(crops).reshape(-1, CROP, CROP, 3), names, skipped
+
+
+def crops_from_mtsd(root):
+    """Classifier crops from a folder in the Mapillary Traffic Sign Dataset layout.
+
+    ``root/annotations/KEY.json`` (``objects`` with ``label`` and ``bbox`` xmin/ymin/xmax/ymax)
+    and ``root/images/KEY.jpg``. Labels outside the sign classes are skipped and counted.
+    """
+    root = Path(root)
+    ann_dir = root / "annotations"
+    if not ann_dir.is_dir():
+        raise BadInput(f"{root}: no annotations/ folder; the MTSD layout is annotations/KEY.json and images/KEY.jpg")
+    crops, names, skipped, cache = [], [], 0, {}
+    for p in sorted(ann_dir.glob("*.json")):
+        try:
+            objs = json.loads(p.read_text())["objects"]
+        except (ValueError, KeyError) as e:
+            raise BadInput(f"{p.name}: not an MTSD annotation ({e})") from None
+        for o in objs:
+            if o.get("label") not in SIGN_CLASSES:
+                skipped += 1
+                continue
+            b = o["bbox"]
+            crops += _crops_from(root / "images" / f"{p.stem}.jpg", [(b["xmin"], b["ymin"], b["xmax"], b["ymax"])], cache)
+            names.append(o["label"])
+    return np.array(crops).reshape(-1, CROP, CROP, 3), names, skipped

@@ -1,0 +1,177 @@
+"""Sign detection (step A.2.2): colour and sign-segment proposals classified by a small CNN, or an
+ONNX detector of the user's own.
+"""
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from mapstore.errors import BadInput
+from mapstore.perception.nets import CROP, MODELS_DIR, SignNet, for_inference, load_weights, to_tensor
+from mapstore.taxonomy import BACKGROUND, DET_CLASSES, SIGN_CLASSES
+
+log = logging.getLogger(__name__)
+
+
+SCORE_THRESHOLD = 0.4  # the paper's detection threshold
+
+
+SIGN_PROB_PROPOSAL = 0.3  # segmenter sign probability that makes a region a candidate
+
+
+
+
+
+
+@dataclass
+class Detection:
+    box: tuple  # x0, y0, x1, y1 in frame pixels
+    sign_class: str
+    score: float
+
+
+def _colour_masks(hsv):
+    # OpenCV's inRange (inclusive bounds) is several times quicker than numpy comparisons at full resolution;
+    # the bounds are the integer forms of: red h < 10 or h > 165, s > 90, v > 60; blue 95 < h < 130, s > 110,
+    # v > 50; yellow 15 < h < 35, s > 110, v > 110
+    red = cv2.inRange(hsv, (0, 91, 61), (9, 255, 255)) | cv2.inRange(hsv, (166, 91, 61), (180, 255, 255))
+    blue = cv2.inRange(hsv, (96, 111, 51), (129, 255, 255))
+    yellow = cv2.inRange(hsv, (16, 111, 111), (34, 255, 255))
+    return [red, blue, yellow]
+
+
+PROPOSAL_SCALE = 1.0   # full resolution: at half, the 10-20 px signs of far frames fell under the blob size
+
+
+PROPOSAL_PAD = 0.0     # boxes as tight as their blobs (chosen on a validation world, seed 201, not the sample world)
+
+
+def propose(frame_bgr, sign_prob=None, scale=PROPOSAL_SCALE, min_px=6, max_px=260, pad=PROPOSAL_PAD):
+    """Candidate sign boxes (frame pixels): sign-coloured blobs, and blobs of the segmenter's sign class."""
+    small = frame_bgr if scale == 1 else cv2.resize(frame_bgr, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+    masks = _colour_masks(hsv)
+    if sign_prob is not None:
+        m = cv2.resize((sign_prob > SIGN_PROB_PROPOSAL).astype(np.uint8), (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
+        masks.append(m)
+    boxes = []
+    H, W = frame_bgr.shape[:2]
+    for m in masks:
+        m = cv2.morphologyEx((m > 0).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        n, _, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        for x, y, w, h, area in stats[1:]:
+            bw, bh = w / scale, h / scale
+            if not (min_px <= max(bw, bh) <= max_px) or not (0.33 < bw / max(bh, 1) < 3.0) or area < 6:
+                continue
+            p = pad * max(bw, bh)
+            boxes.append((max(0.0, x / scale - p), max(0.0, y / scale - p), min(W - 1.0, (x + w) / scale + p),
+                          min(H - 1.0, (y + h) / scale + p)))
+    return _nms_boxes(boxes, 0.6)
+
+
+def _iou(a, b):
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    u = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / u if u > 0 else 0.0
+
+
+def _nms_boxes(boxes, thr, scores=None):
+    """Greedy non-maximum suppression (OpenCV's): by score, or by area when no scores are given.
+    Returns the kept boxes (no scores) or the kept indices (scores)."""
+    if not boxes:
+        return []
+    b = np.asarray(boxes, float)
+    s = np.asarray(scores, float) if scores is not None else (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    keep = np.asarray(cv2.dnn.NMSBoxes(np.column_stack([b[:, :2], b[:, 2:] - b[:, :2]]).tolist(), s.tolist(),
+                                       0.0, thr)).ravel().tolist()
+    return [boxes[i] for i in keep] if scores is None else keep
+
+
+def _crop(frame, box):
+    x0, y0, x1, y1 = (int(round(v)) for v in box)
+    c = frame[max(0, y0):max(y0 + 1, y1), max(0, x0):max(x0 + 1, x1)]
+    return cv2.resize(c, (CROP, CROP), interpolation=cv2.INTER_AREA if c.shape[0] > CROP else cv2.INTER_LINEAR)
+
+
+class Detector:
+    """Boxes with a Mapillary class and a score; scores under SCORE_THRESHOLD are dropped."""
+
+    def __init__(self, weights=None, segmenter=None, threshold=SCORE_THRESHOLD, fast=False):
+        # fast: proposals at half resolution with padded boxes, about twice as quick, misses more far signs
+        self.proposal = dict(scale=0.5, pad=0.12) if fast else {}
+        self.net = SignNet()
+        self.card = load_weights(self.net, weights or MODELS_DIR / "detector")
+        self.infer_net = for_inference(self.net)
+        self.segmenter = segmenter
+        self.threshold = threshold
+
+    @torch.no_grad()
+    def detect(self, frame_bgr, sign_prob=None):
+        boxes = propose(frame_bgr, sign_prob, **self.proposal)
+        if not boxes:
+            return []
+        x = to_tensor([_crop(frame_bgr, b) for b in boxes]).contiguous(memory_format=torch.channels_last)
+        p = torch.softmax(self.infer_net(x), 1).numpy()
+        out = []
+        for b, row in zip(boxes, p):
+            k = int(np.argmax(row))
+            if DET_CLASSES[k] != BACKGROUND and row[k] >= self.threshold:
+                out.append(Detection(tuple(float(v) for v in b), DET_CLASSES[k], float(row[k])))
+        keep = _nms_boxes([d.box for d in out], 0.4, [d.score for d in out])
+        return [out[i] for i in keep]
+
+
+class OnnxDetector:
+    """A user's detector as an ONNX model, so a detector trained on real imagery plugs in without code.
+
+    Layout: one input, float32 (1, 3, H, W), RGB in [0, 1], at the frame's size;
+    three outputs in this order: boxes float32 (N, 4) as x0, y0, x1, y1 in frame
+    pixels, scores float32 (N,), labels int64 (N,) indexing the class list of the
+    JSON file beside the model (``MODEL.json``: ``{"classes": [...]}``, Mapillary
+    names; default: the paper's 24 classes in ``SIGN_CLASSES`` order). ONNX is a
+    graph, not code: loading it runs nothing of the file's author.
+    """
+
+    def __init__(self, path, threshold=SCORE_THRESHOLD):
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.exists():
+            raise BadInput(f"no detector model at {path}")
+        try:
+            self.session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types for malformed files
+            raise BadInput(f"{path.name} is not a readable ONNX model ({str(e).splitlines()[0][:160]})") from None
+        ins, outs = self.session.get_inputs(), self.session.get_outputs()
+        if len(ins) != 1 or len(outs) < 3:
+            raise BadInput(f"{path.name}: expected 1 input and 3 outputs (boxes, scores, labels), found "
+                           f"{len(ins)} and {len(outs)}")
+        self.input = ins[0].name
+        card = path.with_suffix(".json")
+        self.classes = json.loads(card.read_text()).get("classes", SIGN_CLASSES) if card.exists() else SIGN_CLASSES
+        self.threshold = threshold
+        self.card = dict(model=f"onnx:{path.name}", classes=self.classes)
+
+    def detect(self, frame_bgr, sign_prob=None):
+        x = to_tensor([frame_bgr]).numpy()
+        boxes, scores, labels = self.session.run(None, {self.input: x})[:3]
+        out = []
+        for b, s, k in zip(np.asarray(boxes).reshape(-1, 4), np.asarray(scores).ravel(), np.asarray(labels).ravel()):
+            k = int(k)
+            if s >= self.threshold and 0 <= k < len(self.classes):
+                out.append(Detection(tuple(float(v) for v in b), self.classes[k], float(s)))
+        return out
+
+
+def load_detector(weights=None, fast=False):
+    """The default detector, a retrained one (``.safetensors``), or a user's ONNX model (``.onnx``)."""
+    if weights is not None and str(weights).endswith(".onnx"):
+        return OnnxDetector(weights)
+    return Detector(weights, fast=fast)

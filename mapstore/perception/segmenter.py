@@ -1,0 +1,31 @@
+"""Per-pixel semantic segmentation of frames (step A.2.1): the shipped U-Net at inference.
+"""
+
+import cv2
+import numpy as np
+import torch
+
+from mapstore.perception.nets import MODELS_DIR, SEG_INPUT, SegNet, for_inference, load_weights, to_tensor
+
+
+class Segmenter:
+    """Per-pixel class probabilities at a quarter of SEG_INPUT... of the frame (160x90)."""
+
+    def __init__(self, weights=None):
+        self.net = SegNet()
+        self.card = load_weights(self.net, weights or MODELS_DIR / "segmenter")
+        self.infer_net = for_inference(self.net)
+
+    @torch.no_grad()
+    def probabilities(self, frames_bgr):
+        """(N, C, 90, 160) float32 class probabilities for a batch of frames of any size."""
+        x = to_tensor([cv2.resize(f, SEG_INPUT, interpolation=cv2.INTER_AREA) for f in frames_bgr])
+        return torch.softmax(self.infer_net(x.contiguous(memory_format=torch.channels_last)), 1).contiguous().numpy()
+
+
+def box_support(sign_prob, box, width, height):
+    """Share of a box's cells that the segmenter calls sign (a red car read as a stop sign is a vehicle)."""
+    h, w = sign_prob.shape
+    x0, x1 = int(box[0] * w / width), int(np.ceil(box[2] * w / width))
+    y0, y1 = int(box[1] * h / height), int(np.ceil(box[3] * h / height))
+    return float((sign_prob[y0:max(y1, y0 + 1), x0:max(x1, x0 + 1)] > 0.5).mean())

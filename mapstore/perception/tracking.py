@@ -1,0 +1,83 @@
+"""Detections tracked across frames by box continuity (one sign, many frames).
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Track:
+    """Detections of one sign in consecutive frames (same class, boxes that follow each other)."""
+
+    sign_class: str
+    items: list = field(default_factory=list)   # dicts with frame_index, box, score (and anything else)
+
+    @property
+    def last(self):
+        return self.items[-1]
+
+
+def _centre(box):
+    return np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
+
+
+def _size(box):
+    return max(box[2] - box[0], box[3] - box[1])
+
+
+def _distinct(dets):
+    """One detection an object in a frame: a box whose centre lies in a better-scored box is its duplicate."""
+    keep = []
+    for d in sorted(dets, key=lambda d: -d.get("score", 1.0)):
+        c = _centre(d["box"])
+        if not any(k["box"][0] <= c[0] <= k["box"][2] and k["box"][1] <= c[1] <= k["box"][3] for k in keep):
+            keep.append(d)
+    return keep
+
+
+def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
+    """Group detections into tracks: greedy association in frame order.
+
+    ``dets``: dicts with ``frame_index``, ``sign_class``, ``score``, ``box``
+    (x0, y0, x1, y1). A detection joins the track whose last box (at most
+    ``max_gap`` frames back) is nearest, if its centre moved less than
+    ``reach`` box sizes plus ``min_px`` (boxes of near signs move fast).
+    Association ignores the class unless ``by_class``: a far sign read as
+    no-parking in one frame and no-stopping in the next is one sign, and its
+    track takes the class with the highest summed score.
+    """
+    tracks, open_ = [], []
+    by_frame = {}
+    for d in dets:
+        by_frame.setdefault(d["frame_index"], []).append(d)
+    for f in sorted(by_frame):
+        here = _distinct(by_frame[f])
+        open_ = [t for t in open_ if f - t.last["frame_index"] <= max_gap]
+        cands = []
+        for i, d in enumerate(here):
+            for j, t in enumerate(open_):
+                if (by_class and t.sign_class != d["sign_class"]) or t.last["frame_index"] == f:
+                    continue
+                dist = np.linalg.norm(_centre(d["box"]) - _centre(t.last["box"]))
+                if dist < reach * max(_size(d["box"]), _size(t.last["box"])) + min_px:
+                    cands.append((dist, i, j))
+        used_d, used_t = set(), set()
+        for dist, i, j in sorted(cands):
+            if i in used_d or j in used_t:
+                continue
+            open_[j].items.append(here[i])
+            used_d.add(i)
+            used_t.add(j)
+        for i, d in enumerate(here):
+            if i not in used_d:
+                t = Track(d["sign_class"], [d])
+                tracks.append(t)
+                open_.append(t)
+    for t in tracks:
+        votes = {}
+        for d in t.items:
+            votes[d["sign_class"]] = votes.get(d["sign_class"], 0.0) + d.get("score", 1.0)
+        t.sign_class = max(votes.items(), key=lambda kv: kv[1])[0]
+        t.class_share = votes[t.sign_class] / sum(votes.values())
+    return tracks

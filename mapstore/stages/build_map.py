@@ -1,0 +1,332 @@
+"""``mapstore build-map``: the semantic layer from the labelled point cloud (step A.3, Algorithm 1).
+
+Every 3D point of the geometric layer gets the class of highest average
+segmentation probability over the pixels where its images see it (its COLMAP
+track). Points of the traffic-sign class take their sign type from the
+detection boxes that contain those pixels. The sign points are then grouped
+by the boxes they share across frames (two signs of one type side by side
+fall in different boxes, which K-means alone would merge), and each group is
+clustered with K-means, k the smallest integer with every cluster radius
+D_i < T_D. Each cluster centre is one sign.
+
+The probability maps are read one frame at a time: memory grows with the
+number of points, never with images x image size.
+"""
+
+import json
+from collections import defaultdict
+
+import numpy as np
+from shapely.geometry import Point
+from sklearn.cluster import KMeans
+
+from mapstore.errors import BadInput
+from mapstore.geometry.sfm import load_model
+from mapstore.geometry.triangulation import triangulate
+from mapstore.perception.tracking import track_detections
+from mapstore.store.blobs import unpack_probs
+from mapstore.taxonomy import SEG_CLASSES, SIGN_COLORS
+
+SIGN = SEG_CLASSES.index("traffic-sign")
+
+
+def kmeans_td(X, td, max_k=None, seed=0):
+    """K-means with the smallest k whose every cluster radius (centre to furthest point) is under ``td``.
+
+    Returns (labels, centres). The paper's Eq. 1: max_i D_i < T_D.
+    """
+    X = np.asarray(X, float)
+    n = len(X)
+    if n == 0:
+        return np.zeros(0, int), np.zeros((0, X.shape[1] if X.ndim == 2 else 3))
+    max_k = min(n, max_k or n)
+    for k in range(1, max_k + 1):
+        if k == 1:
+            labels, centres = np.zeros(n, int), X.mean(axis=0, keepdims=True)
+        else:
+            km = KMeans(n_clusters=k, n_init=4, random_state=seed).fit(X)
+            labels, centres = km.labels_, km.cluster_centers_
+        radius = np.linalg.norm(X - centres[labels], axis=1)
+        if radius.max() < td:
+            return labels, centres
+    return labels, centres
+
+
+class _UnionFind:
+    """Groups of sign points linked by a shared detection box (scipy's is for sparse graphs; this is 10 lines)."""
+
+    def __init__(self, n):
+        self.parent = np.arange(n)
+
+    def find(self, a):
+        while self.parent[a] != a:
+            self.parent[a] = self.parent[self.parent[a]]
+            a = self.parent[a]
+        return a
+
+    def union(self, a, b):
+        ra, rb = self.find(a), self.find(b)
+        if ra != rb:
+            self.parent[rb] = ra
+
+
+def observations(rec):
+    """Each registered image's triangulated keypoints: name -> (xy (m, 2), 3D point ids (m,), (width, height))."""
+    out = {}
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        obs = [(pt.xy, pt.point3D_id) for pt in im.points2D if pt.has_point3D()]
+        xy = np.array([o[0] for o in obs], float).reshape(-1, 2)
+        out[im.name] = (xy, np.array([o[1] for o in obs], np.int64), (im.camera.width, im.camera.height))
+    return out
+
+
+def label_points(store, obs, point_ids, progress=None):
+    """Average segmentation probabilities and detection votes over every point's observations.
+
+    ``obs`` from :func:`observations`; ``point_ids`` sorted (n,). Returns a
+    dict with ``mean_probs`` (n, C), ``n_obs`` (n,), and ``votes``: a list of
+    (point index, detection id, class, score, image) for observations inside
+    a box on a sign pixel.
+    """
+    prob_sum = np.zeros((len(point_ids), len(SEG_CLASSES)), np.float32)
+    n_obs = np.zeros(len(point_ids), np.int32)
+    dets = defaultdict(list)
+    for row in store.stream("frame_detections", ["feature_id", "image", "sign_class", "score",
+                                                 "box_x0", "box_y0", "box_x1", "box_y1"]):
+        if row[1] in obs:
+            dets[row[1]].append(row)
+    n_seg = store.count("frame_segmentations")
+    if not n_seg:
+        raise BadInput(f"{store.path.name} has no segmentation yet; run mapstore detect --drive NAME first")
+    votes = []
+    support = {}
+    seen = 0
+    for k, (image, classes, blob) in enumerate(store.stream("frame_segmentations", ["image", "classes", "probs"])):
+        if progress and k % 20 == 0:
+            progress("label points", k, n_seg)
+        if image not in obs:
+            continue
+        if json.loads(classes) != SEG_CLASSES:
+            raise BadInput(f"the segmentation of {image} has other classes than this mapstore; run mapstore detect again")
+        seen += 1
+        p = unpack_probs(blob)
+        xy, pid, (width, height) = obs[image]
+        if not len(pid):
+            continue
+        idx = np.searchsorted(point_ids, pid)
+        u = np.clip((xy[:, 0] * p.shape[2] / width).astype(int), 0, p.shape[2] - 1)
+        v = np.clip((xy[:, 1] * p.shape[1] / height).astype(int), 0, p.shape[1] - 1)
+        vals = p[:, v, u].T
+        np.add.at(prob_sum, idx, vals)
+        np.add.at(n_obs, idx, 1)
+        # the box intersected with the sign segment: a box pixel that the segmenter calls background
+        # (the building behind a sign) gives no vote
+        on_sign = vals.argmax(axis=1) == SIGN
+        seg_sign = p.argmax(axis=0) == SIGN
+        for fid, _, cls, score, x0, y0, x1, y1 in dets.get(image, ()):
+            # how much of the box the segmenter calls sign (red cars read as stop signs are vehicles)
+            bx0, bx1 = int(x0 * p.shape[2] / width), int(np.ceil(x1 * p.shape[2] / width))
+            by0, by1 = int(y0 * p.shape[1] / height), int(np.ceil(y1 * p.shape[1] / height))
+            support[int(fid)] = float(seg_sign[by0:max(by1, by0 + 1), bx0:max(bx1, bx0 + 1)].mean())
+            inside = on_sign & (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+            for i in idx[inside]:
+                votes.append((int(i), int(fid), cls, float(score), image))
+    if progress:
+        progress("label points", n_seg, n_seg)
+    if not seen:
+        raise BadInput("no segmented frame is a reference image of the model; run mapstore detect on the "
+                       "reconstructed drive")
+    mean = prob_sum / np.maximum(n_obs, 1)[:, None]
+    return dict(mean_probs=mean, box_support=support, n_obs=n_obs, votes=votes, images_segmented=seen)
+
+
+def sign_clusters(X, votes, is_sign, td, min_points, min_images):
+    """Signs from the labelled points: box-linked groups, then K-means with the T_D rule.
+
+    ``X`` (n, 3) local positions, ``votes`` from :func:`label_points`,
+    ``is_sign`` (n,) bool. Returns a list of dicts (centre, class, members, ...).
+    """
+    score = defaultdict(lambda: defaultdict(float))
+    for i, _, cls, s, _ in votes:
+        if is_sign[i]:
+            score[i][cls] += s
+    point_class = {i: max(c.items(), key=lambda kv: kv[1])[0] for i, c in score.items()}
+    members = sorted(point_class)
+    if not members:
+        return []
+    pos = {p: k for k, p in enumerate(members)}
+    uf = _UnionFind(len(members))
+    by_box = defaultdict(list)
+    for i, fid, cls, _, _ in votes:
+        if i in pos and point_class[i] == cls:
+            by_box[fid].append(pos[i])
+    for ks in by_box.values():
+        for k in ks[1:]:
+            uf.union(ks[0], k)
+    groups = defaultdict(list)
+    for k, i in enumerate(members):
+        groups[(point_class[i], uf.find(k))].append(i)
+    images_of = defaultdict(set)
+    score_of = defaultdict(list)
+    for i, _, cls, s, image in votes:
+        if i in pos:
+            images_of[i].add(image)
+            score_of[i].append((cls, s))
+    signs = []
+    for (cls, _), pts in sorted(groups.items(), key=lambda kv: (kv[0][0], min(kv[1]))):
+        pts = np.array(pts)
+        labels, centres = kmeans_td(X[pts], td)
+        for c in range(len(centres)):
+            m = pts[labels == c]
+            imgs = set().union(*(images_of[i] for i in m))
+            if len(m) < min_points or len(imgs) < min_images:
+                continue
+            all_votes = [v for i in m for v in score_of[i]]
+            mine = [s for c_, s in all_votes if c_ == cls]
+            share = sum(mine) / max(sum(s for _, s in all_votes), 1e-9)
+            radius = float(np.linalg.norm(X[m] - centres[c], axis=1).max())
+            signs.append(dict(sign_class=cls, centre=centres[c], members=m, n_images=len(imgs),
+                              confidence=float(share * np.mean(mine)), radius=radius))
+    return signs
+
+
+def triangulated_signs(store, rec, signs, td, min_images, box_support, max_range_m=40.0, min_support=0.15):
+    """Signs the detector tracks across reference frames but no point cluster explains: triangulate their boxes.
+
+    A sign of plain colour can give SfM almost no keypoints on its face, so
+    the labelled point cloud misses it although every frame sees it. Its
+    detection track, triangulated with the reference poses, places it; it
+    counts only when the segmenter agrees that its boxes hold a sign and no
+    point-cluster sign lies within T_D of it (of its class: 2 T_D), which
+    would make it a class confusion or a duplicate.
+    """
+    images = {im.name: im for im in rec.images.values() if im.has_pose}
+    dets = [dict(frame_index=r[0], image=r[1], sign_class=r[2], score=r[3], box=r[4:8], fid=r[8])
+            for r in store.stream("frame_detections", ["frame_index", "image", "sign_class", "score",
+                                                       "box_x0", "box_y0", "box_x1", "box_y1", "feature_id"])
+            if r[1] in images]
+    by_image = defaultdict(list)
+    for d in dets:
+        by_image[d["image"]].append(d)
+    out = []
+    for t in track_detections(dets, max_gap=4):
+        if len(t.items) < max(min_images, 3):
+            continue
+        # far boxes are a cell or two of the probability map, so ask for agreement in the nearest few frames
+        if np.mean(sorted(box_support.get(d["fid"], 0.0) for d in t.items)[-3:]) < min_support:
+            continue
+        pts = [((d["box"][0] + d["box"][2]) / 2, (d["box"][1] + d["box"][3]) / 2) for d in t.items]
+        ims = [images[d["image"]] for d in t.items]
+        r = triangulate(pts, [im.cam_from_world() for im in ims], [im.camera for im in ims])
+        if r is None or r[1].sum() < max(min_images, 3):
+            continue
+        xyz, inl = r
+        centres = np.array([im.projection_center() for im in ims])
+        if np.median(np.linalg.norm(centres[inl] - xyz, axis=1)) > max_range_m:
+            continue
+        near = [(s["sign_class"], np.linalg.norm(s["centre"] - xyz)) for s in signs + out]
+        if any(d < td or (c == t.sign_class and d < 2 * td) for c, d in near):
+            continue
+        facing = (centres[inl] - xyz).mean(axis=0)
+        facing /= max(np.linalg.norm(facing), 1e-9)
+        seen, hit = _reprojection_support(xyz, t.sign_class, images, by_image, facing)
+        if seen < 3 or hit < 0.5 * seen:
+            continue
+        scores = [d["score"] for d in t.items]
+        out.append(dict(sign_class=t.sign_class, centre=xyz, members=np.zeros(0, int), n_images=int(inl.sum()),
+                        confidence=float(np.mean(scores)) * float(inl.mean()), radius=0.0, method="triangulated"))
+    return out
+
+
+def _reprojection_support(xyz, cls, images, by_image, facing, max_range_m=25.0):
+    """In how many reference images the point should be seen (in front, in frame, in range, from the side its
+    track saw it: a sign has a face and a back), and in how many of those a detection of its class covers it.
+    A real sign is detected in most frames that see its face near."""
+    seen = hit = 0
+    for name, im in images.items():
+        ray = im.projection_center() - xyz
+        if ray @ facing < 0.5 * np.linalg.norm(ray):   # more than 60 degrees off the track's side
+            continue
+        pose = im.cam_from_world()
+        xc = pose.rotation.matrix() @ xyz + pose.translation
+        if not 1.0 < xc[2] < max_range_m:
+            continue
+        uv = im.camera.img_from_cam(xc)
+        if uv is None or not (0 <= uv[0] < im.camera.width and 0 <= uv[1] < im.camera.height):
+            continue
+        seen += 1
+        for d in by_image.get(name, ()):
+            x0, y0, x1, y1 = d["box"]
+            m = 0.5 * max(x1 - x0, y1 - y0)
+            if d["sign_class"] == cls and x0 - m <= uv[0] <= x1 + m and y0 - m <= uv[1] <= y1 + m:
+                hit += 1
+                break
+    return seen, hit
+
+
+def run(store, td=3.0, min_points=3, min_images=2, force=False, progress=None):
+    """Build the semantic layer (and its copy in the temporary layer) as one version; returns the report."""
+    if td <= 0:
+        raise BadInput("--td must be a positive distance in metres")
+    if min_points < 1 or min_images < 1:
+        raise BadInput("--min-points and --min-images must be at least 1")
+    if store.count("changes") and not force:
+        raise BadInput("the map already has change events; build-map would start it anew and drop them from the "
+                       "temporary layer. Pass --force to rebuild anyway")
+    rec, frame, model = load_model(store)
+    pids = np.array(sorted(rec.points3D.keys()), np.int64)
+    lab = label_points(store, observations(rec), pids, progress)
+    X = np.array([rec.points3D[int(p)].xyz for p in pids]).reshape(-1, 3)
+    cls_idx = lab["mean_probs"].argmax(axis=1)
+    observed = lab["n_obs"] > 0
+    is_sign = (cls_idx == SIGN) & observed
+    signs = sign_clusters(X, lab["votes"], is_sign, td, min_points, min_images)
+    for s in signs:
+        s["method"] = "points"
+    signs += triangulated_signs(store, rec, signs, td, min_images, lab["box_support"])
+
+    drives = json.loads(model["drives"])
+    starts = [r["start_time"] for r in store.rows("drives") if r["drive"] in drives and r["start_time"]]
+    date = min(starts)[:10] if starts else None
+    vehicles = {r["drive"]: r["vehicle"] for r in store.rows("drives")}
+
+    sign_rows = []
+    for s in signs:
+        lon, lat, h = frame.to_wgs84(*s["centre"])
+        sign_rows.append(dict(geometry=Point(float(lon), float(lat), float(h)), sign_class=s["sign_class"],
+                              color=SIGN_COLORS.get(s["sign_class"], "unknown"), date_detected=date,
+                              confidence=round(s["confidence"], 4), evidence_count=s["n_images"],
+                              n_points=len(s["members"]), n_images=s["n_images"], source="build-map",
+                              method=s["method"]))
+    points = store.read("geometric_points")
+    classes = np.array(SEG_CLASSES, dtype=object)[cls_idx]
+    pos = {int(p): k for k, p in enumerate(pids)}
+    k_of = points["feature_id"].map(pos)
+    have = k_of.notna().to_numpy()
+    kk = k_of.fillna(0).astype(int).to_numpy()
+    points["semantic_class"] = np.where(have & observed[kk], classes[kk], None)
+    vote_class = {}
+    for s in signs:
+        for i in s["members"]:
+            vote_class[i] = s["sign_class"]
+    points["sign_class"] = [vote_class.get(int(k)) if h else None for k, h in zip(kk, have)]
+    counts = defaultdict(int)
+    for r in sign_rows:
+        counts[r["sign_class"]] += 1
+    report = dict(td=td, min_points=min_points, min_images=min_images, points=len(pids),
+                  points_observed=int(observed.sum()), images_segmented=lab["images_segmented"],
+                  sign_points=int(is_sign.sum()), sign_points_typed=int(sum(len(s["members"]) for s in signs)),
+                  signs=len(sign_rows), per_class=dict(sorted(counts.items())),
+                  point_classes={c: int((classes[observed] == c).sum()) for c in SEG_CLASSES})
+    params = dict(td=td, min_points=min_points, min_images=min_images, force=force)
+    with store.stage("build-map", params) as w:
+        w.update("geometric_points", points.drop(columns=[c for c in ("fid",) if c in points.columns]))
+        ids = w.replace_all("semantic_signs", sign_rows)
+        w.replace_all("temporary_signs", [dict(
+            geometry=r["geometry"], sign_class=r["sign_class"], status="confirmed", semantic_feature_id=fid,
+            evidence_count=r["evidence_count"], n_vehicles=len({vehicles.get(d) for d in drives}), n_days=1,
+            first_seen=date, last_seen=date) for r, fid in zip(sign_rows, ids)])
+        w.report = report
+    return report

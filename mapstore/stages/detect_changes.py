@@ -1,0 +1,289 @@
+"""Change detection and map update (steps B.3, C.1 and C.2).
+
+``detect_changes`` compares a drive's observations with the temporary layer
+(the current belief) as a spatial join: a buffer of radius R around each
+observation, plus equality of type.
+
+- an observation with no sign of its type within R: **added**, or
+  **replaced** when a map sign of another type that the drive did not confirm
+  stands at the same place, or **moved** when a map sign of its type that the
+  drive did not confirm stands within a few R;
+- a map sign inside the drive's visibility corridor (within the distance
+  range and field of view of enough frames) that no observation matched:
+  **removed**; a sign the drive never passed is never reported removed;
+- matched: **confirmed**, with their distance.
+
+Two engines compute the join and agree: ``gpkg`` asks the GeoPackage's own
+R-tree index for candidates, ``geopandas`` runs ``sjoin`` on buffers in a
+metric CRS (UTM, through pyproj).
+
+``promote`` makes a pending change permanent in the semantic layer once
+enough distinct vehicles on enough distinct days support it, and rejects one
+that later drives contradict more than they support.
+"""
+
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from mapstore.errors import BadInput
+from mapstore.geo import LocalFrame, distance_m
+from mapstore.geometry.joins import ENGINES, candidate_pairs
+
+BELIEF = ("confirmed", "pending_added")          # statuses of signs believed to stand
+
+
+PENDING_REMOVAL = "pending_removed"
+
+
+MIN_VISIBLE_FRAMES = 5
+
+
+HALF_FOV_DEG = 35.0
+
+
+MOVE_FACTOR = 5.0        # "found again within a few R": a removal and an addition of one type this close are a move
+
+
+MISREAD_M = 1.5          # one sign read as two types lands this close to itself
+
+
+def visible(store, drive, signs, max_distance, min_frames=MIN_VISIBLE_FRAMES, half_fov=HALF_FOV_DEG):
+    """Feature ids of the map signs inside the drive's visibility corridor (range and field of view)."""
+    frames = store.read("frames", where="drive = ?", args=(drive,))
+    if not len(frames) or not len(signs):
+        return set()
+    f0 = LocalFrame(float(frames.geometry.x.mean()), float(frames.geometry.y.mean()), 0.0)
+    fe, fn, _ = f0.to_local(frames.geometry.x.to_numpy(), frames.geometry.y.to_numpy(), 0.0)
+    se, sn, _ = f0.to_local(signs.geometry.x.to_numpy(), signs.geometry.y.to_numpy(), 0.0)
+    hd = np.radians(frames["heading_deg"].fillna(0).to_numpy())
+    out = set()
+    for k, fid in enumerate(signs["feature_id"]):
+        de, dn = se[k] - fe, sn[k] - fn
+        dist = np.hypot(de, dn)
+        ang = np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(de, dn) - hd)))))
+        if ((dist <= max_distance) & (dist >= 2.0) & (ang <= half_fov)).sum() >= min_frames:
+            out.add(int(fid))
+    return out
+
+
+def _day(time):
+    return str(time)[:10] if time else None
+
+
+@dataclass
+class Events:
+    """What one drive says of the map: confirmations, missing map signs, change events."""
+
+    confirmed: dict    # observation index -> (map feature id, distance m)
+    missing: list      # map feature ids in the corridor that nothing matched
+    events: list       # dicts: change_type, obs (index or None), old (feature id or None), distance
+    duplicates: list   # observation indices that are second estimates of a confirmed sign
+
+
+def classify(obs, believed, pairs, seen, radius, same_place):
+    """The change events of one drive, from its candidate pairs: pure, no store.
+
+    ``obs``: the drive's observations; ``believed``: the temporary layer's signs believed to stand or pending
+    removal; ``pairs``: (observation index, map feature id, distance m) within the move radius; ``seen``: the
+    map signs inside the drive's visibility corridor. Returns :class:`Events`.
+    """
+    cls_of = dict(zip(believed["feature_id"], believed["sign_class"]))
+    status_of = dict(zip(believed["feature_id"], believed["status"]))
+
+    # confirmations: observations and map signs of one type paired one to one within R (nearest first),
+    # so that a new sign beside an old one of its type is not taken for it
+    confirmed = {}   # obs index -> (fid, d)
+    taken = set()
+    for i, fid, d in sorted(pairs, key=lambda p: p[2]):
+        if d <= radius and cls_of[fid] == obs["sign_class"].iloc[i] and i not in confirmed and fid not in taken:
+            confirmed[i] = (fid, d)
+            taken.add(fid)
+    confirmed_signs = set(taken)
+    # two signs of one type closer than the drive can tell apart may come out as one observation: a map sign
+    # with an observation of its type at the same place is not reported removed
+    ambiguous = {fid for i, fid, d in pairs if d <= same_place and cls_of[fid] == obs["sign_class"].iloc[i]}
+    missing = [fid for fid in believed["feature_id"] if fid in seen and fid not in confirmed_signs
+               and fid not in ambiguous]
+    unmatched = [i for i in range(len(obs)) if i not in confirmed]
+    # an unmatched observation on a better-seen confirmed observation of another type is a misreading of it
+    conf = [(obs.geometry.iloc[i], obs["n_frames"].iloc[i]) for i in confirmed]
+    events = []
+    report_dups = []
+    used_missing = set()
+    for i in sorted(unmatched, key=lambda i: -obs["n_frames"].iloc[i]):
+        g = obs.geometry.iloc[i]
+        if any(distance_m(g.x, g.y, p.x, p.y) <= MISREAD_M and n > obs["n_frames"].iloc[i] for p, n in conf):
+            continue
+        # a second, worse estimate of a sign that another observation confirmed
+        if any(j == i and d <= same_place and fid in taken and cls_of[fid] == obs["sign_class"].iloc[i]
+               for j, fid, d in pairs):
+            report_dups.append(i)
+            continue
+        cls = obs["sign_class"].iloc[i]
+        near = sorted((d, fid) for j, fid, d in pairs if j == i and fid in missing and fid not in used_missing
+                      and status_of[fid] != PENDING_REMOVAL)
+        repl = [(d, fid) for d, fid in near if d <= same_place and cls_of[fid] != cls]
+        moved = [(d, fid) for d, fid in near if cls_of[fid] == cls]
+        if repl:
+            used_missing.add(repl[0][1])
+            events.append(dict(change_type="replaced", obs=i, old=repl[0][1], distance=repl[0][0]))
+        elif moved:
+            used_missing.add(moved[0][1])
+            events.append(dict(change_type="moved", obs=i, old=moved[0][1], distance=moved[0][0]))
+        else:
+            events.append(dict(change_type="added", obs=i, old=None, distance=None))
+    for fid in missing:
+        if fid not in used_missing:
+            events.append(dict(change_type="removed", obs=None, old=fid, distance=None))
+
+    return Events(confirmed=confirmed, missing=missing, events=events, duplicates=report_dups)
+
+
+def run(store, drive, radius=20.0, engine="gpkg", same_place=None, move_radius=None, scheduler=None):
+    """Compare ``drive``'s observations with the temporary layer; write changes, evidence, temporary signs and
+    cautionary areas as one version. Returns the report."""
+    if not radius or radius <= 0:
+        raise BadInput("--radius must be a positive distance in metres")
+    if engine not in ENGINES:
+        raise BadInput(f"unknown --engine {engine!r}; use one of: {', '.join(ENGINES)}")
+    same_place = same_place or radius / 4
+    move_radius = move_radius or MOVE_FACTOR * radius
+    if move_radius < radius:
+        raise BadInput("--move-radius must be at least --radius")
+    if not len(store.read("frames", where="drive = ?", args=(drive,))):
+        raise BadInput(f"no drive {drive!r} in {store.path.name}; ingest it first")
+    obs = store.read("realtime_observations", where="drive = ?", args=(drive,))
+    runs = [v for v in store.versions() if v["command"] == "observe" and (v.get("params") or {}).get("drive") == drive]
+    if not runs:
+        raise BadInput(f"drive {drive!r} has not been observed yet; run mapstore observe {store.path.name} --drive {drive}")
+    models = store.read("geometric_models")
+    made_with = (runs[-1].get("params") or {}).get("model")
+    if made_with is not None and len(models) and int(models["feature_id"].iloc[-1]) != made_with:
+        raise BadInput(f"the observations of {drive!r} were made against another geometric model than the store's "
+                       f"current one (reconstructed since); run mapstore observe {store.path.name} --drive {drive} again")
+    temp = store.read("temporary_signs")
+    if not len(temp):
+        raise BadInput(f"the map of {store.path.name} is empty; run mapstore build-map first")
+    believed = temp[temp["status"].isin(BELIEF + (PENDING_REMOVAL,))].reset_index(drop=True)
+    vehicle = next((r["vehicle"] for r in store.rows("drives") if r["drive"] == drive), None)
+    day = _day(obs["time"].min()) if len(obs) else _day(next((r["start_time"] for r in store.rows("drives")
+                                                              if r["drive"] == drive), None))
+    max_dist = float(obs["distance_max"].max()) if len(obs) else 25.0
+    pairs = candidate_pairs(store, obs, believed, move_radius, engine, scheduler)
+    seen = visible(store, drive, believed, max_dist)
+    ev = classify(obs, believed, pairs, seen, radius, same_place)
+    report = dict(drive=drive, radius=radius, engine=engine, pairs=len(pairs), duplicates=len(ev.duplicates),
+                  observations=len(obs), map_signs=len(believed), in_corridor=len(seen),
+                  confirmed=len(ev.confirmed), events=defaultdict(int), evidence=defaultdict(int))
+    with store.stage("detect-changes", dict(drive=drive, radius=radius, engine=engine, move_radius=move_radius)) as w:
+        _write(w, store, drive, vehicle, day, obs, believed, ev, report)
+        w.report = report
+    return report
+
+
+def _write(w, store, drive, vehicle, day, obs, believed, ev, report):
+    """Write the events of :func:`classify`: evidence, temporary signs, changes and cautionary areas."""
+    status_of = dict(zip(believed["feature_id"], believed["status"]))
+    change_of = dict(zip(believed["feature_id"], believed["change_feature_id"]))
+    confirmed, missing, events = ev.confirmed, ev.missing, ev.events
+    temp_by_fid = believed.set_index("feature_id")
+    w.remove_where("change_evidence", "drive = ?", (drive,))
+    evidence = []
+    # confirmations speak to pending changes: a pending addition seen again supports it; a pending removal
+    # seen standing contradicts it
+    for i, (fid, d) in confirmed.items():
+        ch = change_of.get(fid)
+        if ch is not None and not pd.isna(ch):
+            verdict = "supports" if status_of[fid] == "pending_added" else "contradicts"
+            evidence.append(dict(change_feature_id=int(ch), drive=drive, vehicle=vehicle, day=day,
+                                 verdict=verdict, observation_id=int(obs["feature_id"].iloc[i]), distance=d))
+    for fid in missing:
+        ch = change_of.get(fid)
+        if ch is not None and not pd.isna(ch):
+            verdict = "supports" if status_of[fid] == PENDING_REMOVAL else "contradicts"
+            evidence.append(dict(change_feature_id=int(ch), drive=drive, vehicle=vehicle, day=day,
+                                 verdict=verdict, observation_id=None, distance=None))
+    updates = []
+    for i, (fid, d) in confirmed.items():
+        row = temp_by_fid.loc[fid]
+        if status_of[fid] == "confirmed":
+            updates.append(dict(feature_id=int(fid), geometry=row.geometry, sign_class=row.sign_class,
+                                status="confirmed", semantic_feature_id=row.semantic_feature_id,
+                                evidence_count=int((row.evidence_count or 0) + 1), n_vehicles=row.n_vehicles,
+                                n_days=row.n_days, first_seen=row.first_seen, last_seen=day,
+                                change_feature_id=None))
+    seen_upd = set()
+    updates = [u for u in updates if not (u["feature_id"] in seen_upd or seen_upd.add(u["feature_id"]))]
+    if updates:
+        w.update("temporary_signs", updates)
+    for e in events:
+        o = obs.iloc[e["obs"]] if e["obs"] is not None else None
+        old = temp_by_fid.loc[e["old"]] if e["old"] is not None else None
+        geom = o.geometry if o is not None else old.geometry
+        row = dict(geometry=geom, change_type=e["change_type"], status="pending",
+                   sign_class=o.sign_class if o is not None else old.sign_class,
+                   old_class=old.sign_class if (old is not None and e["change_type"] == "replaced") else None,
+                   from_lon=float(old.geometry.x) if (old is not None and e["change_type"] == "moved") else None,
+                   from_lat=float(old.geometry.y) if (old is not None and e["change_type"] == "moved") else None,
+                   distance=e["distance"], drive=drive, vehicle=vehicle, day=day, evidence_count=1,
+                   n_vehicles=1, n_days=1, first_seen=day, last_seen=day,
+                   semantic_feature_id=int(old.semantic_feature_id) if old is not None
+                   and not pd.isna(old.semantic_feature_id) else None)
+        cid = w.add("changes", [row])[0]
+        evidence.append(dict(change_feature_id=cid, drive=drive, vehicle=vehicle, day=day, verdict="supports",
+                             observation_id=int(o.feature_id) if o is not None else None, distance=e["distance"]))
+        if old is not None:
+            w.update("temporary_signs", [dict(
+                feature_id=int(e["old"]), geometry=old.geometry, sign_class=old.sign_class,
+                status=PENDING_REMOVAL, semantic_feature_id=old.semantic_feature_id,
+                evidence_count=old.evidence_count, n_vehicles=old.n_vehicles, n_days=old.n_days,
+                first_seen=old.first_seen, last_seen=old.last_seen, change_feature_id=cid)])
+        if o is not None:
+            w.add("temporary_signs", [dict(geometry=o.geometry, sign_class=o.sign_class, status="pending_added",
+                                           semantic_feature_id=None, evidence_count=1, n_vehicles=1, n_days=1,
+                                           first_seen=day, last_seen=day, change_feature_id=cid)])
+        r_m = float(max(3.0, 2 * (o.expected_error_m if o is not None and o.expected_error_m
+                                  and np.isfinite(o.expected_error_m) else 2.0)))
+        w.add("cautionary_areas", [dict(geometry=_circle(geom, r_m), change_feature_id=cid,
+                                        change_type=e["change_type"], status="pending",
+                                        sign_class=row["sign_class"], radius_m=r_m)])
+        report["events"][e["change_type"]] += 1
+    w.add("change_evidence", evidence)
+    for ev in evidence:
+        report["evidence"][ev["verdict"]] += 1
+    _recount(w, store)
+    report["events"] = dict(report["events"])
+    report["evidence"] = dict(report["evidence"])
+
+
+def _circle(p, radius_m):
+    """A polygon of ``radius_m`` metres around a WGS84 point (buffered in a local metric frame by pyproj)."""
+    f = LocalFrame(p.x, p.y, 0.0)
+    a = np.linspace(0, 2 * np.pi, 33)[:-1]
+    lon, lat, _ = f.to_wgs84(radius_m * np.sin(a), radius_m * np.cos(a), 0.0)
+    from shapely.geometry import Polygon
+    return Polygon(zip(lon, lat))
+
+
+def _recount(w, store):
+    """Evidence counts of every pending change from the change_evidence rows (vehicles, days)."""
+    sup = defaultdict(list)
+    for cid, veh, day, verdict in store.stream("change_evidence", ["change_feature_id", "vehicle", "day", "verdict"]):
+        if verdict == "supports":
+            sup[cid].append((veh, day))
+    ch = store.read("changes", where="status = 'pending'")
+    upd = []
+    for r in ch.itertuples():
+        s = sup.get(r.feature_id, [])
+        n_v, n_d = len({v for v, _ in s}), len({d for _, d in s})
+        if (len(s), n_v, n_d) != (r.evidence_count, r.n_vehicles, r.n_days):
+            d = r._asdict()
+            d.pop("Index")
+            d.update(evidence_count=len(s), n_vehicles=n_v, n_days=n_d,
+                     last_seen=max([x for _, x in s if x] or [r.last_seen]))
+            upd.append(d)
+    if upd:
+        w.update("changes", upd)

@@ -1,0 +1,164 @@
+"""Drives in: dashcam video or image folders with their GPS, into the store's drives and frames.
+
+Video is decoded with OpenCV and decimated to the requested rate; each kept
+frame gets a UTC time and a GPS position interpolated from the track. Frame
+images go to ``<store>_frames/<drive>/`` beside the store (paths relative to
+the store's folder). The images are written to a temporary folder and moved
+into place only as the stage commits, so a failed ingest leaves neither rows
+nor images behind.
+"""
+
+import datetime as dt
+import os
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+from shapely.geometry import Point
+
+from mapstore.errors import BadInput, StoreExists
+from mapstore.io import gps as tracks
+from mapstore.io.frames import frame_image_name, frames_dir
+from mapstore.io.video import VIDEO_EXTS, _decode_video, _exif_track, _read_images, video_start_time
+
+_DRIVE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start_time=None, replace=False,
+        camera=None, progress=None):
+    """Ingest one drive into the store as one version. Returns the stage report (a dict).
+
+    ``source`` is a video file or a folder of images; ``gps`` a GPX, NMEA or
+    CSV track (optional for GoPro video with GPMF and for images with EXIF GPS).
+    ``gps_offset`` (seconds) is added to the track's clock; ``start_time``
+    overrides the video's own start time.
+    """
+    source = Path(source)
+    if not _DRIVE_NAME.match(drive or ""):
+        raise BadInput(f"drive name {drive!r}: use letters, digits, '-', '_' or '.', up to 64 characters")
+    if not vehicle:
+        raise BadInput("--vehicle must not be empty")
+    if fps <= 0:
+        raise BadInput("--fps must be positive")
+    if not source.exists():
+        raise BadInput(f"{source} does not exist; give a video file or a folder of images")
+    existing = store.read("drives", where="drive = ?", args=(drive,))
+    if len(existing) and not replace:
+        raise StoreExists(f"drive {drive!r} is already in {store.path.name}; pass --replace to ingest it again")
+    if isinstance(start_time, str):
+        start_time = tracks.parse_time(start_time, "--start-time")
+    is_video = source.is_file() and source.suffix.lower() in VIDEO_EXTS
+    if source.is_file() and not is_video:
+        raise BadInput(f"{source.name}: unknown source format; give a video ({', '.join(sorted(VIDEO_EXTS))}) "
+                       f"or a folder of images")
+    track = tracks.read_track(gps) if gps else None
+    rel_dir = frames_dir(store, drive)
+    final = store.root / rel_dir
+    tmp = final.parent / f".{drive}.ingest-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    warnings = []
+    try:
+        if is_video:
+            embedded = tracks.read_gpmf(source)
+            if track is None:
+                if embedded is None:
+                    raise BadInput(f"{source.name} carries no GPS of its own; pass --gps with a GPX, NMEA or CSV track")
+                track = embedded
+            if start_time is None:
+                start_time, how = video_start_time(source, embedded)
+                if start_time is None:
+                    raise BadInput(f"{source.name}: no start time in the video (no creation time, no time in its name); "
+                                   f"pass --start-time")
+            else:
+                how = "--start-time"
+            frames, size, src_fps, used_fps, w = _decode_video(source, fps, start_time, tmp, progress)
+            warnings += w
+            source_kind = "video"
+        else:
+            frames, size, exifs, how = _read_images(source, tmp, start_time, fps, progress)
+            src_fps = used_fps = None
+            if track is None:
+                track = _exif_track(source, exifs, frames)
+            source_kind = "images"
+        if gps_offset:
+            track = track.shifted(gps_offset)
+        warnings += track.warnings
+        times = np.array([t.timestamp() for _, t in frames])
+        pos = track.interpolate(times)
+        keep = np.flatnonzero(pos["valid"])
+        dropped = len(frames) - len(keep)
+        if len(keep) == 0:
+            raise BadInput(
+                f"the GPS track ({track.start:%Y-%m-%d %H:%M:%S} to {track.end:%H:%M:%S} UTC) covers none of the "
+                f"{len(frames)} frames ({frames[0][1]:%Y-%m-%d %H:%M:%S} to {frames[-1][1]:%H:%M:%S} UTC); "
+                f"check the track, or shift it with --gps-offset SECONDS"
+            )
+        if dropped:
+            warnings.append(f"dropped {dropped} of {len(frames)} frames outside the GPS track or in gaps of its fixes")
+        # The kept images are renamed to follow frame_index, and each row names the file it
+        # will find after the renaming (the decoded name is only the image's place in the source).
+        kept_names = {frames[k][0]: frame_image_name(i) for i, k in enumerate(keep)}
+        rows = []
+        for new_idx, k in enumerate(keep):
+            name, t = frames[k]
+            h = pos["h"][k]
+            rows.append(dict(
+                drive=drive, frame_index=new_idx, time=_iso(t), image=str(rel_dir / kept_names[name]),
+                speed_mps=float(pos["speed"][k]), heading_deg=None if np.isnan(pos["heading"][k]) else float(pos["heading"][k]),
+                geometry=Point(float(pos["lon"][k]), float(pos["lat"][k]), 0.0 if np.isnan(h) else float(h)),
+            ))
+        # renumber: new names never exceed old ones, so renaming in ascending order never
+        # overwrites a kept image that has not been moved yet
+        for p in tmp.iterdir():
+            if p.name not in kept_names:
+                p.unlink()
+        for old, new in sorted(kept_names.items()):
+            if old != new:
+                os.replace(tmp / old, tmp / new)
+        report = dict(
+            drive=drive, vehicle=vehicle, source=str(source), source_kind=source_kind, frames=len(rows),
+            dropped=dropped, source_fps=src_fps, fps=used_fps, start_time=_iso(frames[0][1]), start_time_from=how,
+            gps_source=track.source, gps_fixes=len(track), width=size[0], height=size[1], warnings=warnings,
+            frames_dir=str(rel_dir),
+        )
+        params = dict(source=str(source), drive=drive, vehicle=vehicle, gps=str(gps) if gps else None, fps=fps,
+                      gps_offset=gps_offset, start_time=_iso(start_time) if start_time else None, replace=replace)
+        trash = None
+        moved = False
+        try:
+            with store.stage("ingest", params) as w:
+                if len(existing):
+                    w.remove("drives", existing["feature_id"].tolist())
+                    w.remove_where("frames", "drive = ?", (drive,))
+                w.add("drives", [dict(drive=drive, vehicle=vehicle, camera=camera or "camera0", source=str(source),
+                                      gps_source=track.source, start_time=rows[0]["time"], end_time=rows[-1]["time"],
+                                      fps=used_fps, n_frames=len(rows), n_dropped=dropped, width=size[0],
+                                      height=size[1], frames_dir=str(rel_dir))])
+                w.add("frames", rows)
+                w.report = report
+                # move the images into place last; if the commit fails they are moved back
+                if final.exists():
+                    trash = final.parent / f".{drive}.old-{os.getpid()}"
+                    os.replace(final, trash)
+                os.replace(tmp, final)
+                moved = True
+        except BaseException:
+            if moved:
+                os.replace(final, tmp)
+            if trash is not None and trash.exists():
+                os.replace(trash, final)
+            raise
+        if trash is not None:
+            shutil.rmtree(trash, ignore_errors=True)
+        return report
+    except BaseException:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _iso(t):
+    return t.astimezone(dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")

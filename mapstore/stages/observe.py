@@ -1,0 +1,288 @@
+"""``mapstore observe``: the real-time layer of a later drive (steps B.1.1, B.1.2, B.1.3 and B.2).
+
+For every frame: a camera pose, the sign detections, and their 3D position.
+
+Pose, method 1: the frame's SIFT features are matched (FLANN, ratio test)
+with the GPS-nearest reference images, whose keypoints carry 3D point ids;
+pycolmap solves the absolute pose with LO-RANSAC and refines it. The first
+registrations also refine the focal length: a later drive is often another
+camera. Method 2, between registrations: the position from GPS (corrected by
+the offset the last registration found), the orientation propagated with
+R_t = R_{t-1} R'^T_{t-1} R'_t from the nearest reference images' R'.
+
+Localization: the 3D localization network's (lateral, height, depth) at the
+box's sign pixels gives B in the camera frame, P = R^T B + C in the world.
+Observations of one sign across frames are tracked (class, box, time) and
+averaged within a radius; the track's box centres are also triangulated, and
+each sign keeps the method with the smaller expected error.
+"""
+
+import time
+from collections import Counter, defaultdict
+
+import cv2
+import numpy as np
+import pycolmap
+from shapely.geometry import Point
+
+from mapstore.cluster import dask_client
+from mapstore.errors import BadInput
+from mapstore.geo import lon_lat_h
+from mapstore.geometry.registration import POSE_ANGLE_SIGMA_DEG, PoseEstimator, Reference, _quiet_colmap
+from mapstore.geometry.triangulation import triangulate, triangulation_error
+from mapstore.io import frames as frames_mod
+from mapstore.perception import localizer as loc
+from mapstore.perception.localizer import box_offset
+from mapstore.perception.nets import for_inference
+from mapstore.perception.segmenter import box_support
+from mapstore.perception.tracking import track_detections
+from mapstore.store.blobs import unpack_probs
+from mapstore.store.store import Store
+from mapstore.taxonomy import SEG_CLASSES
+
+SIGN = SEG_CLASSES.index("traffic-sign")
+
+
+def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, tracking, ctx=None, progress=None):
+    """Poses and 3D sign detections of the drive's frames ``lo``..``hi - 1`` (positions in time order).
+
+    A run of frames has its own pose estimator, which starts by registering, so runs are independent:
+    ``observe --engine dask`` hands them to Dask workers. ``ctx``: (frames, reference, localizer) when the
+    caller has them loaded already."""
+    frames, ref, net = ctx or (frames_mod.read(store, drive), Reference(store), for_inference(loc.load(store)[0]))
+    gps = np.column_stack(ref.frame.to_local(*lon_lat_h(frames.geometry)))
+    f0, f1 = int(frames["frame_index"].iloc[lo]), int(frames["frame_index"].iloc[hi - 1])
+    span = "drive = ? AND frame_index >= ? AND frame_index <= ?"
+    dets = defaultdict(list)
+    for row in store.stream("frame_detections", ["frame_index", "sign_class", "score", "box_x0", "box_y0", "box_x1",
+                                                 "box_y1"], where=span, args=(drive, f0, f1)):
+        dets[row[0]].append(row)
+    segs = {}   # compressed sign maps, a few tens of kB a frame
+    for fi, blob in store.stream("frame_segmentations", ["frame_index", "probs"], where=span, args=(drive, f0, f1)):
+        segs[fi] = blob
+    first = cv2.imread(str(store.root / frames["image"].iloc[lo]))
+    if first is None:
+        raise BadInput(f"cannot read {frames['image'].iloc[lo]}; ingest the drive again with --replace")
+    height, width = first.shape[:2]
+    poser = PoseEstimator(ref, width, height, every=every, focal_px=focal_px, tracking=tracking)
+    timings = defaultdict(float)
+    per_frame, poses = [], {}
+    n = len(frames)
+    for k in range(lo, hi):
+        r = frames.iloc[k]
+        t0 = time.perf_counter()
+        img = cv2.imread(str(store.root / r["image"]))
+        if img is None:
+            raise BadInput(f"cannot read {r['image']}; ingest the drive again with --replace")
+        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        heading = gps[min(k + 3, n - 1)] - gps[max(k - 3, 0)]
+        t1 = time.perf_counter()
+        p = poser.pose(k, gray, gps[k], heading)
+        t2 = time.perf_counter()
+        timings["read_s"] += t1 - t0
+        timings["pose_s"] += t2 - t1
+        if p is None:
+            continue
+        R, C, method, inliers = p
+        fi = int(r["frame_index"])
+        poses[fi] = (R, C, method)
+        fd = dets.get(fi, [])
+        if not fd:
+            continue
+        t3 = time.perf_counter()
+        B = loc.predict(net, [img])[0]
+        sp = unpack_probs(segs[fi])[SIGN] if fi in segs else None
+        timings["localize_s"] += time.perf_counter() - t3
+        for _, cls, score, x0, y0, x1, y1 in fd:
+            b = box_offset(B, (x0, y0, x1, y1), width, height, sp)
+            support = box_support(sp, (x0, y0, x1, y1), width, height) if sp is not None else 1.0
+            dist = float(np.linalg.norm(b))
+            P = R.T @ b + C       # P = R^T B + C
+            per_frame.append(dict(frame_index=fi, time=r["time"], sign_class=cls, score=float(score),
+                                  box=(x0, y0, x1, y1), B=b, P=P, distance=dist, R=R, C=C, pose_method=method,
+                                  in_range=u_min <= dist <= u_max, support=support))
+        if progress and (k - lo) % 10 == 0:
+            progress("observe", k - lo + 1, n)
+    return dict(per_frame=per_frame, poses=poses, counts=dict(poser.counts), timings=dict(timings),
+                focal=float(poser.camera.mean_focal_length()), width=width, height=height)
+
+
+def _observe_run(path, drive, lo, hi, kw):
+    """One Dask task: a run of frames, read from the store at ``path`` (on a disk the workers share)."""
+
+    _quiet_colmap()
+    with Store.open(path) as s:
+        return _observe_frames(s, drive, lo, hi, **kw)
+
+
+def _observe_on_dask(store, drive, n, kw, run_frames, scheduler, progress):
+    from distributed import as_completed
+
+
+    with dask_client(scheduler) as client:
+        futures = [client.submit(_observe_run, str(store.path), drive, lo, min(lo + run_frames, n), kw, pure=False)
+                   for lo in range(0, n, run_frames)]
+        for done, _ in enumerate(as_completed(futures), 1):
+            if progress:
+                progress("observe", min(done * run_frames, n), n)
+        return client.gather(futures)   # in frame order
+
+
+def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, progress=None,
+        focal_px=None, tracking=True, min_frames=5, engine="local", scheduler=None, run_frames=100, products=None):
+    """Observe ``drive``: poses, detections, 3D positions, tracked signs; one new version. Returns the report.
+
+    ``engine`` "dask" cuts the drive into runs of ``run_frames`` frames, observed as Dask tasks (a local
+    cluster, or ``scheduler``); grouping and the write stay here, in one version. ``products``, a dict,
+    receives the per-frame poses and the signs (``frame``, ``frames``, ``poses``, ``obs``) that the store
+    keeps only in part: :func:`mapstore.evaluation.signs.observed` measures them against a world's truth."""
+    if u_max is not None and not 0 <= u_min < u_max:
+        raise BadInput("the distance range needs 0 <= --min-distance < --max-distance")
+    if every < 1:
+        raise BadInput("--register-every must be at least 1")
+    if min_frames < 1:
+        raise BadInput("--min-frames must be at least 1")
+    if engine not in ("local", "dask"):
+        raise BadInput(f"unknown --engine {engine!r}; use local or dask")
+    if engine == "dask" and run_frames < 2 * every:
+        raise BadInput("--run-frames must be at least twice --register-every (each run starts by registering)")
+    _quiet_colmap()
+    frames = frames_mod.read(store, drive)
+    ref = Reference(store)
+    net, card = loc.load(store)
+    if u_max is None:
+        u_max = loc.distance_limit(card)
+    frame = ref.frame
+    if not store.count("frame_segmentations", where="drive = ?", args=(drive,)):
+        raise BadInput(f"drive {drive!r} has no detections yet; run mapstore detect {store.path.name} --drive {drive}")
+    vehicle = next((r["vehicle"] for r in store.rows("drives") if r["drive"] == drive), None)
+    n = len(frames)
+    kw = dict(every=every, u_min=u_min, u_max=u_max, focal_px=focal_px, tracking=tracking)
+    if engine == "dask":
+        parts = _observe_on_dask(store, drive, n, kw, run_frames, scheduler, progress)
+    else:
+        parts = [_observe_frames(store, drive, 0, n, ctx=(frames, ref, for_inference(net)), progress=progress, **kw)]
+    if progress:
+        progress("observe", n, n)
+    per_frame = [d for p in parts for d in p["per_frame"]]
+    poses = {k: v for p in parts for k, v in p["poses"].items()}
+    counts, timings = Counter(), Counter()
+    for p in parts:
+        counts.update(p["counts"])
+        timings.update(p["timings"])
+    if not poses:
+        raise BadInput(f"no frame of {drive!r} could be placed in the model: is it the same street?")
+    w0, h0 = parts[0]["width"], parts[0]["height"]
+    f = float(np.median([p["focal"] for p in parts]))
+    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=w0, height=h0, params=[f, w0 / 2.0, h0 / 2.0])
+    obs = group(per_frame, poses, camera, card, group_radius, min_frames=min_frames)
+    report = dict(drive=drive, frames=n, frames_posed=len(poses), detections=len(per_frame),
+                  detections_in_range=sum(d["in_range"] for d in per_frame), signs=len(obs),
+                  pose_counts=dict(counts), focal_px=f, engine=engine, runs=len(parts),
+                  distance_range_m=[u_min, u_max], register_every=every,
+                  methods=dict(Counter(o["method"] for o in obs)),
+                  timings={k: round(v, 3) for k, v in timings.items()})
+    if products is not None:   # what the stage computed beyond the store, for evaluation after it
+        products.update(frame=frame, frames=frames, poses=poses, obs=obs)
+    det_rows, obs_rows = [], []
+    for o in obs:
+        lon_, lat_, h_ = frame.to_wgs84(*o["P"])
+        obs_rows.append(dict(geometry=Point(float(lon_), float(lat_), float(h_)), drive=drive, vehicle=vehicle,
+                             time=o["time"], sign_class=o["sign_class"], score=o["score"],
+                             camera_distance=o["distance"], method=o["method"], n_frames=o["n_frames"],
+                             distance_min=u_min, distance_max=u_max, expected_error_m=o["expected_error_m"]))
+    model_id = int(store.read("geometric_models")["feature_id"].iloc[-1])
+    with store.stage("observe", dict(drive=drive, every=every, u_min=u_min, u_max=u_max, group_radius=group_radius,
+                                     min_frames=min_frames, tracking=tracking, model=model_id, engine=engine,
+                                     run_frames=run_frames if engine == "dask" else None)) as w:
+        w.remove_where("realtime_observations", "drive = ?", (drive,))
+        w.remove_where("realtime_detections", "drive = ?", (drive,))
+        ids = w.add("realtime_observations", obs_rows)
+        obs_id = {}
+        for o, fid in zip(obs, ids):
+            for d in o["members"]:
+                obs_id[id(d)] = fid
+        for d in per_frame:
+            lon_, lat_, h_ = frame.to_wgs84(*d["P"])
+            clon, clat, ch = frame.to_wgs84(*d["C"])
+            q = pycolmap.Rotation3d(d["R"]).quat  # x, y, z, w
+            det_rows.append(dict(geometry=Point(float(lon_), float(lat_), float(h_)), drive=drive,
+                                 frame_index=d["frame_index"], time=d["time"], sign_class=d["sign_class"],
+                                 score=d["score"], box_x0=d["box"][0], box_y0=d["box"][1], box_x1=d["box"][2],
+                                 box_y1=d["box"][3], camera_distance=d["distance"], cam_lon=float(clon),
+                                 cam_lat=float(clat), cam_height=float(ch), qw=float(q[3]), qx=float(q[0]),
+                                 qy=float(q[1]), qz=float(q[2]), pose_method=d["pose_method"],
+                                 observation_id=obs_id.get(id(d))))
+        w.add("realtime_detections", det_rows)
+        w.report = report
+    return report
+
+
+def merge(obs, radius):
+    """Tracks of one class within ``radius`` of each other are one sign (a track broken by a missed frame)."""
+    merged = []
+    for o in sorted(obs, key=lambda o: (o["expected_error_m"], -o["n_frames"])):
+        # two estimates of one sign agree within their expected errors; two well-placed signs of one type
+        # a few metres apart (two crossings, one each side) stay two
+        # a track broken in two (a missed frame, a class misread) never overlaps itself in time, while two
+        # signs side by side are seen together: pieces that follow each other merge up to half the radius
+        frames_o = {d["frame_index"] for d in o["members"]}
+
+        def same(m):
+            d = np.linalg.norm(m["P"][:2] - o["P"][:2])
+            if d <= min(radius, 2 * np.hypot(m["expected_error_m"], o["expected_error_m"]) + 0.5):
+                return True
+            return d <= radius / 2 and not frames_o & {x["frame_index"] for x in m["members"]}
+
+        m = next((m for m in merged if m["sign_class"] == o["sign_class"] and same(m)), None)
+        if m is None:
+            merged.append(dict(o, members=list(o["members"])))
+            continue
+        w0, w1 = m["n_frames"], o["n_frames"]
+        m["P"] = (m["P"] * w0 + o["P"] * w1) / (w0 + w1)
+        m["n_frames"] = w0 + w1
+        m["members"] += o["members"]
+        m["score"] = (m["score"] * w0 + o["score"] * w1) / (w0 + w1)
+        m["time"] = min(m["time"], o["time"])
+    return merged
+
+
+def group(per_frame, poses, camera, card, radius, min_frames=5, min_support=0.15):
+    """One observation a sign: tracks of detections, averaged within ``radius``, or triangulated."""
+    out = []
+    for t in track_detections(per_frame, max_gap=4):
+        if len(t.items) < min_frames:
+            continue
+        # as in build-map: the segmenter must agree, in the nearest few frames, that the boxes hold a sign
+        if np.mean(sorted(d["support"] for d in t.items)[-3:]) < min_support:
+            continue
+        inr = [d for d in t.items if d["in_range"]]
+        cand = []
+        if inr:
+            P = np.array([d["P"] for d in inr])
+            med = np.median(P, axis=0)
+            near = np.linalg.norm(P - med, axis=1) <= radius
+            P_loc = P[near].mean(axis=0) if near.any() else med
+            dist = float(np.median([d["distance"] for d in inr]))
+            # not divided by the number of frames: the network's errors along one track are not independent
+            cand.append((loc.expected_error(card, dist), "localizer", P_loc, dist))
+        if len(t.items) >= 3:
+            pts = [((d["box"][0] + d["box"][2]) / 2, (d["box"][1] + d["box"][3]) / 2) for d in t.items]
+            cams = [pycolmap.Rigid3d(pycolmap.Rotation3d(d["R"]), -d["R"] @ d["C"]) for d in t.items]
+            tri = triangulate(pts, cams, [camera] * len(pts))
+            if tri is not None and tri[1].sum() >= 3:
+                xyz, inl = tri
+                C = np.array([d["C"] for d in t.items])
+                dist = float(np.median(np.linalg.norm(C[inl] - xyz, axis=1)))
+                front = all((d["R"] @ xyz + (-d["R"] @ d["C"]))[2] > 0 for d in t.items)
+                if front and dist <= 2 * max(d["distance"] for d in t.items):
+                    sigma = np.mean([POSE_ANGLE_SIGMA_DEG[d["pose_method"]] for d in t.items])
+                    err = triangulation_error(xyz, C, inl, focal=camera.mean_focal_length(), angle_sigma_deg=sigma)
+                    cand.append((err, "triangulated", xyz, dist))
+        if not cand:
+            continue
+        err, method, P, dist = min(cand, key=lambda c: c[0])
+        out.append(dict(sign_class=t.sign_class, P=P, method=method, expected_error_m=float(err), distance=dist,
+                        n_frames=len(t.items), score=float(np.mean([d["score"] for d in t.items])),
+                        time=t.items[0]["time"], members=t.items))
+    return merge(out, radius)

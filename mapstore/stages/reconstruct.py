@@ -1,0 +1,169 @@
+"""Stage ``reconstruct`` (step A.1): the geometric layer of a first drive, geo-registered to WGS84.
+"""
+
+import json
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from mapstore.errors import BadInput, StageFailed
+from mapstore.geo import LocalFrame, lon_lat_h
+from mapstore.geometry.sfm import (
+    MATCHING,
+    MIN_FRAMES,
+    _best,
+    _estimate_focals,
+    _extract,
+    _layer_rows,
+    _mapping_options,
+    _match,
+    _reference_features,
+    _sanity,
+    gravity_aligned_sim3,
+    keyframes,
+    log,
+    model_columns,
+)
+from mapstore.io import frames as frames_mod
+from mapstore.store.blobs import _jsonable
+
+
+def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", focal_px=None, max_features=4096,
+        max_image_size=None, refine_distortion=False, mapper="incremental", progress=None,
+        min_baseline_m=1.0):
+    """Reconstruct ``drives`` into one model and write it as one new version of the geometric layer.
+
+    Returns the report: frames registered / total, mean reprojection error,
+    how the focal length was found, the geo-registration residual (median and
+    90th percentile, metres). Evaluation against a world's truth is
+    :func:`mapstore.evaluation.geometric.cameras`, after the stage.
+    """
+    # COLMAP logs every image it touches; keep its log for -vv (debug) runs
+    pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.DEBUG) else 2
+    drives = list(dict.fromkeys(drives))
+    if not drives:
+        raise BadInput("give at least one --drive")
+    if matching not in MATCHING:
+        raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
+    if mapper not in ("incremental", "global"):
+        raise BadInput("--mapper must be incremental or global")
+    all_frames = frames_mod.read(store, drives)
+    frames = keyframes(all_frames, min_baseline_m)
+    if len(frames) < MIN_FRAMES:
+        raise StageFailed(f"{len(frames)} frames are too few to reconstruct; at least {MIN_FRAMES} are needed")
+    lon, lat, hgt = lon_lat_h(frames.geometry)
+    frame = LocalFrame(float(np.mean(lon)), float(np.mean(lat)), float(np.mean(hgt)))
+    enu = np.column_stack(frame.to_local(lon, lat, hgt))
+    report = dict(drives=drives, matching=matching, mapper=mapper, frames_ingested=len(all_frames),
+                  frames_total=len(frames), min_baseline_m=min_baseline_m, warnings=[])
+    timings = {}
+    with tempfile.TemporaryDirectory(prefix="mapstore-sfm-") as workdir:
+        db = Path(workdir) / "database.db"
+        t0 = time.perf_counter()
+        if progress:
+            progress("extract", 0, 1)
+        _extract(db, store.root, frames["image"], camera_model, max_features, max_image_size)
+        timings["extract_s"] = time.perf_counter() - t0
+        if progress:
+            progress("extract", 1, 1)
+            progress("match", 0, 1)
+        t0 = time.perf_counter()
+        _match(db, matching, frames, enu, workdir)
+        timings["match_s"] = time.perf_counter() - t0
+        d = pycolmap.Database.open(str(db))
+        report["matched_pairs"] = int(d.num_verified_image_pairs())
+        d.close()
+        if progress:
+            progress("match", 1, 1)
+        t0 = time.perf_counter()
+        report["focal"] = _estimate_focals(db, store.root, frames, workdir, focal_px, refine_distortion, progress)
+        timings["focal_s"] = time.perf_counter() - t0
+        out = Path(workdir) / "sparse"
+        out.mkdir()
+        t0 = time.perf_counter()
+        registered = [0]
+
+        def tick():
+            registered[0] += 1
+            if progress:
+                progress("map", min(registered[0], len(frames)), len(frames))
+
+        if mapper == "global":
+            recs = pycolmap.global_mapping(db, store.root, out)
+        else:
+            opts = _mapping_options(refine_distortion)
+            opts.multiple_models = True
+            recs = pycolmap.incremental_mapping(db, store.root, out, options=opts, next_image_callback=tick)
+        timings["map_s"] = time.perf_counter() - t0
+        recs = {k: r for k, r in recs.items() if _sanity(r, None)}
+        rec, _ = _best(recs)
+        if rec is not None:
+            # other models count only for the frames the kept model lacks
+            kept = {im.name for im in rec.images.values() if im.has_pose}
+            others = sorted((n for n in (len({im.name for im in r.images.values() if im.has_pose} - kept)
+                                         for r in recs.values() if r is not rec) if n), reverse=True)
+        if rec is None:
+            raise StageFailed(
+                "no model could be built: the frames do not overlap or have too little texture "
+                "(try --matching exhaustive, or --focal-px if the camera's focal length is known)"
+            )
+        if others:
+            report["warnings"].append(
+                f"the frames split into {len(others) + 1} models; kept the largest ({rec.num_reg_images()} frames), "
+                f"left out models of {others} frames"
+            )
+        report["other_models"] = others
+        report["frames_registered"] = rec.num_reg_images()
+        report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())
+        report["points"] = rec.num_points3D()
+        report["timings"] = timings
+
+        # geo-register: model -> local ENU
+        by_name = {n: i for i, n in enumerate(frames["image"])}
+        imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
+        centres = np.array([im.projection_center() for im in imgs])
+        downs = np.array([im.cam_from_world().rotation.matrix().T @ np.array([0.0, 1.0, 0.0]) for im in imgs])
+        gps = enu[[by_name[im.name] for im in imgs]]
+        if len(imgs) < 3:
+            raise StageFailed("fewer than 3 registered frames: too few to geo-register the model")
+        T, inl = gravity_aligned_sim3(centres, downs, gps)
+        if inl.mean() < 0.5:
+            raise StageFailed(
+                f"the GPS is too noisy to align the model: only {inl.sum()} of {len(inl)} frames agree "
+                f"within 6 m; check the track or its --gps-offset"
+            )
+        rec.transform(pycolmap.Sim3d(T))
+        aligned = np.array([im.projection_center() for im in imgs])
+        res = np.linalg.norm(aligned - gps, axis=1)
+        res_h = np.linalg.norm(aligned[:, :2] - gps[:, :2], axis=1)
+        report["georegistration"] = dict(method="gravity-constrained 2D similarity (RANSAC) + height offset",
+                                         inliers=int(inl.sum()), scale=float(np.cbrt(abs(np.linalg.det(T[:, :3])))),
+                                         residual_median_m=float(np.median(res)),
+                                         residual_p90_m=float(np.percentile(res, 90)),
+                                         horizontal_median_m=float(np.median(res_h)))
+        for drive, h in report["focal"].items():
+            cam_id = next(im.camera_id for im in imgs if frames["drive"].iloc[by_name[im.name]] == drive) \
+                if any(frames["drive"].iloc[by_name[im.name]] == drive for im in imgs) else None
+            if cam_id is not None:
+                h["refined_focal_px"] = float(rec.cameras[cam_id].mean_focal_length())
+
+        blobs = model_columns(rec)
+        refs = _reference_features(db, rec, frames, by_name)
+        cam_rows, point_rows = _layer_rows(rec, imgs, frames, by_name, frame)
+
+    params = dict(drives=drives, matching=matching, camera_model=camera_model, focal_px=focal_px,
+                  max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
+                  min_baseline_m=min_baseline_m)
+    with store.stage("reconstruct", params) as w:
+        w.replace_all("geometric_cameras", cam_rows)
+        w.replace_all("geometric_points", point_rows)
+        w.replace_all("geometric_models", [dict(
+            drives=json.dumps(drives), origin_lon=frame.lon0, origin_lat=frame.lat0, origin_h=frame.h0,
+            model_to_local=json.dumps(T.tolist()), report=json.dumps(_jsonable(report)), **blobs)])
+        w.replace_all("reference_features", refs)
+        w.report = _jsonable(report)
+    return report

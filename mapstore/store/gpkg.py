@@ -1,0 +1,228 @@
+"""Everything about the OGC GeoPackage encoding, in one place.
+
+GeoPackage binary geometries (a small header, then ISO WKB), the R-tree spatial
+index extension with the spec's triggers, and the SQL functions those triggers
+call. GDAL and QGIS register the ST_* functions themselves; a plain sqlite3
+connection does not, so every connection mapstore opens registers them here.
+"""
+
+import re
+import sqlite3
+import struct
+
+import numpy as np
+import shapely
+
+GPKG_APPLICATION_ID = 0x47504B47  # "GPKG"
+
+
+GPKG_USER_VERSION = 10300  # the spec's version (1.3.0), not mapstore's
+
+
+SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+WGS84 = 4326
+
+
+_IDENT = re.compile(r"^[a-z_][a-z0-9_]*$")
+
+
+# envelope indicator -> number of doubles in the header envelope
+_ENVELOPE_DOUBLES = {0: 0, 1: 4, 2: 6, 3: 6, 4: 8}
+
+
+def check_identifier(name):
+    """Return ``name`` if it is a plain lower-case SQL identifier, else raise ValueError.
+
+    Every table or column name that mapstore puts into SQL text passes here
+    first, and is also checked against the schema by the caller.
+    """
+    if not isinstance(name, str) or not _IDENT.match(name):
+        raise ValueError(f"not a valid identifier: {name!r}")
+    return name
+
+
+def ddl(template, **identifiers):
+    """SQL text for a statement whose table and column names are ``identifiers``, each checked first.
+
+    SQLite binds values, not names; this is the one place where names enter SQL
+    text, and only names that pass :func:`check_identifier`.
+    """
+    return template.format(**{k: check_identifier(v) for k, v in identifiers.items()})
+
+
+def read_header(path):
+    """Return (is_sqlite, application_id, user_version) read from the file's first 100 bytes.
+
+    Reading the header directly, rather than through SQLite, guarantees that a
+    file we refuse is never touched (no journal, no lock, no rollback).
+    """
+    with open(path, "rb") as f:
+        head = f.read(100)
+    if len(head) < 100 or not head.startswith(SQLITE_MAGIC):
+        return False, None, None
+    user_version = struct.unpack(">I", head[60:64])[0]
+    application_id = struct.unpack(">I", head[68:72])[0]
+    return True, application_id, user_version
+
+
+def encode(geoms, srs_id=WGS84, z=False):
+    """Encode an array of shapely geometries as GeoPackage binary blobs.
+
+    Each blob carries an XY envelope so the R-tree triggers need no WKB parse.
+    ``None`` stays ``None`` (a NULL geometry).
+    """
+    geoms = np.asarray(geoms, dtype=object)
+    out = [None] * len(geoms)
+    if len(geoms) == 0:
+        return out
+    present = np.array([g is not None for g in geoms])
+    if not present.any():
+        return out
+    g = geoms[present]
+    if z:
+        g = shapely.force_3d(g, z=0.0)
+    else:
+        g = shapely.force_2d(g)
+    wkbs = shapely.to_wkb(g, output_dimension=3 if z else 2, flavor="iso", byte_order=1)
+    bounds = shapely.bounds(g)
+    empty = shapely.is_empty(g)
+    idx = np.flatnonzero(present)
+    head_env = struct.Struct("<2sBBi4d")
+    head_empty = struct.Struct("<2sBBi")
+    for i, wkb, b, e in zip(idx, wkbs, bounds, empty):
+        if e:
+            out[i] = head_empty.pack(b"GP", 0, 0b00010001, srs_id) + wkb
+        else:
+            out[i] = head_env.pack(b"GP", 0, 0b00000011, srs_id, b[0], b[2], b[1], b[3]) + wkb
+    return out
+
+
+def _split(blob):
+    """Return (flags, envelope tuple or None, wkb bytes) of a GeoPackage blob."""
+    if blob is None or len(blob) < 8 or blob[:2] != b"GP":
+        raise ValueError("not a GeoPackage geometry blob")
+    flags = blob[3]
+    n = _ENVELOPE_DOUBLES.get((flags >> 1) & 0b111)
+    if n is None:
+        raise ValueError("bad envelope indicator in GeoPackage geometry blob")
+    order = "<" if flags & 1 else ">"
+    env = struct.unpack_from(f"{order}{n}d", blob, 8) if n else None
+    return flags, env, bytes(blob[8 + 8 * n:])
+
+
+def decode(blobs):
+    """Decode GeoPackage binary blobs to an array of shapely geometries (None for NULL)."""
+    wkbs = [None if b is None else _split(b)[2] for b in blobs]
+    return shapely.from_wkb(wkbs)
+
+
+def _envelope(blob):
+    flags, env, wkb = _split(blob)
+    if flags & 0b10000:
+        return None
+    if env is None:
+        env_xy = shapely.bounds(shapely.from_wkb(wkb))
+        return (env_xy[0], env_xy[2], env_xy[1], env_xy[3])
+    return env[:4]
+
+
+def _st(i):
+    def f(blob):
+        if blob is None:
+            return None
+        env = _envelope(blob)
+        return None if env is None else env[i]
+    return f
+
+
+def _st_is_empty(blob):
+    if blob is None:
+        return None
+    flags, _, _ = _split(blob)
+    return 1 if flags & 0b10000 else 0
+
+
+def register_functions(conn):
+    """Register the SQL functions the GeoPackage R-tree triggers call."""
+    for name, i in (("ST_MinX", 0), ("ST_MaxX", 1), ("ST_MinY", 2), ("ST_MaxY", 3)):
+        conn.create_function(name, 1, _st(i), deterministic=True)
+    conn.create_function("ST_IsEmpty", 1, _st_is_empty, deterministic=True)
+
+
+_RTREE_TRIGGERS = """
+CREATE TRIGGER rtree_{t}_{c}_insert AFTER INSERT ON {t}
+WHEN (new.{c} NOT NULL AND NOT ST_IsEmpty(NEW.{c}))
+BEGIN
+  INSERT OR REPLACE INTO rtree_{t}_{c} VALUES (
+    NEW.{i}, ST_MinX(NEW.{c}), ST_MaxX(NEW.{c}), ST_MinY(NEW.{c}), ST_MaxY(NEW.{c}));
+END;
+CREATE TRIGGER rtree_{t}_{c}_update1 AFTER UPDATE OF {c} ON {t}
+WHEN OLD.{i} = NEW.{i} AND (NEW.{c} NOTNULL AND NOT ST_IsEmpty(NEW.{c}))
+BEGIN
+  INSERT OR REPLACE INTO rtree_{t}_{c} VALUES (
+    NEW.{i}, ST_MinX(NEW.{c}), ST_MaxX(NEW.{c}), ST_MinY(NEW.{c}), ST_MaxY(NEW.{c}));
+END;
+CREATE TRIGGER rtree_{t}_{c}_update2 AFTER UPDATE OF {c} ON {t}
+WHEN OLD.{i} = NEW.{i} AND (NEW.{c} ISNULL OR ST_IsEmpty(NEW.{c}))
+BEGIN
+  DELETE FROM rtree_{t}_{c} WHERE id = OLD.{i};
+END;
+CREATE TRIGGER rtree_{t}_{c}_update3 AFTER UPDATE ON {t}
+WHEN OLD.{i} != NEW.{i} AND (NEW.{c} NOTNULL AND NOT ST_IsEmpty(NEW.{c}))
+BEGIN
+  DELETE FROM rtree_{t}_{c} WHERE id = OLD.{i};
+  INSERT OR REPLACE INTO rtree_{t}_{c} VALUES (
+    NEW.{i}, ST_MinX(NEW.{c}), ST_MaxX(NEW.{c}), ST_MinY(NEW.{c}), ST_MaxY(NEW.{c}));
+END;
+CREATE TRIGGER rtree_{t}_{c}_update4 AFTER UPDATE ON {t}
+WHEN OLD.{i} != NEW.{i} AND (NEW.{c} ISNULL OR ST_IsEmpty(NEW.{c}))
+BEGIN
+  DELETE FROM rtree_{t}_{c} WHERE id IN (OLD.{i}, NEW.{i});
+END;
+CREATE TRIGGER rtree_{t}_{c}_delete AFTER DELETE ON {t}
+WHEN old.{c} NOT NULL
+BEGIN
+  DELETE FROM rtree_{t}_{c} WHERE id = OLD.{i};
+END;
+"""
+
+
+def create_rtree(conn, table, column, id_column="fid"):
+    """Add the spec's R-tree index, its triggers and its extension row to a feature table.
+
+    Created when the table is created, before any bulk write, so that every
+    feature mapstore writes is indexed by the same triggers GDAL would use.
+    """
+    names = dict(t=table, c=column, i=id_column)
+    conn.execute(ddl("CREATE VIRTUAL TABLE rtree_{t}_{c} USING rtree(id, minx, maxx, miny, maxy)", **names))
+    for stmt in ddl(_RTREE_TRIGGERS, **names).split("END;"):
+        if stmt.strip():
+            conn.execute(stmt + "END;")
+    t, c = check_identifier(table), check_identifier(column)
+    conn.execute(
+        "INSERT INTO gpkg_extensions (table_name, column_name, extension_name, definition, scope)"
+        " VALUES (?, ?, 'gpkg_rtree_index', 'http://www.geopackage.org/spec120/#extension_rtree',"
+        " 'write-only')",
+        (t, c),
+    )
+
+
+def connect(path, readonly=False, timeout=30.0):
+    """Open a SQLite connection to a GeoPackage with the ST_* functions registered.
+
+    Autocommit mode: mapstore issues BEGIN IMMEDIATE / COMMIT itself, so a
+    stage's writes are exactly one transaction.
+    """
+    if readonly:
+        uri = "file:" + str(path).replace("?", "%3f").replace("#", "%23") + "?mode=ro"
+        conn = sqlite3.connect(uri, uri=True, timeout=timeout, isolation_level=None)
+    else:
+        conn = sqlite3.connect(str(path), timeout=timeout, isolation_level=None)
+    register_functions(conn)
+    # A stage's transaction can be large; a bigger page cache keeps SQLite from
+    # spilling dirty pages (and taking the exclusive lock) before COMMIT, so
+    # readers keep reading the previous version while a stage writes.
+    conn.execute("PRAGMA cache_size = -262144")
+    return conn

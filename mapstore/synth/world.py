@@ -1,0 +1,153 @@
+"""``mapstore synth``: a street world with known truth, rendered day by day.
+"""
+
+import csv
+import datetime as dt
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mapstore.errors import BadInput
+from mapstore.geo import LocalFrame
+from mapstore.synth.drive import _quat_from_matrix, day_configs, drive_poses, gps_track
+from mapstore.synth.render import Renderer, sign_box
+from mapstore.synth.scene import (
+    CHANGE_RADIUS,
+    build_static_scene,
+    ground_texture,
+    make_changes,
+    place_signs,
+    pole_quads,
+    route_polyline,
+    sign_quads,
+)
+from mapstore.synth.textures import solid_texture
+from mapstore.synth.writers import _changes_geojson, _open_video, _signs_geojson, write_gpx, write_nmea
+from mapstore.taxonomy import SEG_CLASSES
+
+
+def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10, progress=None,
+          overwrite=False, labels_every=5):
+    """Write a synthetic world to ``outdir`` (layout in the module docstring). Returns world.json's dict.
+
+    ``progress(step, done, total)`` is called as frames are rendered. Every
+    ``labels_every``-th frame's class map (``SEG_CLASSES``, quarter resolution,
+    PNG) goes to ``truth/labels_dayN/`` (0: none).
+    """
+    import av
+
+    outdir = Path(outdir)
+    if outdir.exists() and any(outdir.iterdir()) and not overwrite:
+        raise BadInput(f"{outdir} exists and is not empty; choose another folder or pass --overwrite")
+    if days < 1:
+        raise BadInput("--days must be at least 1")
+    if length_m < 60:
+        raise BadInput("--length-m must be at least 60 metres")
+    if width < 160 or height < 90:
+        raise BadInput("the image size must be at least 160x90")
+    rng = np.random.default_rng(seed)
+    frame = LocalFrame(lon0=float(13.40 + rng.uniform(-0.05, 0.05)), lat0=float(52.50 + rng.uniform(-0.05, 0.05)),
+                       h0=float(rng.uniform(30, 60)))
+    xy, s = route_polyline(length_m)
+    scene = build_static_scene(rng, xy, s)
+    pad = 40.0
+    bounds = (xy[:, 0].min() - pad, xy[:, 1].min() - pad, xy[:, 0].max() + pad, xy[:, 1].max() + pad)
+    scene.ground_ppm = 20.0
+    scene.ground, scene.ground_labels = ground_texture(rng, xy, bounds, scene.ground_ppm)
+    scene.ground_bounds = bounds
+    n_signs = max(6, int(s[-1] / 18))
+    signs_by_day = {1: place_signs(rng, xy, s, n_signs)}
+    changes = []
+    for d in range(2, days + 1):
+        signs_by_day[d], ch = make_changes(rng, signs_by_day[d - 1], xy, s)
+        if d == 2:
+            changes = ch
+    configs = day_configs(rng, days, width)
+    back_tex = scene.add_texture(solid_texture((140, 140, 140), 16, 16))
+    pole_tex = scene.add_texture(solid_texture((150, 150, 150)))
+    (outdir / "truth").mkdir(parents=True, exist_ok=True)
+    world = dict(seed=seed, length_m=length_m, seg_classes=SEG_CLASSES, labels_every=labels_every, route_length_m=float(s[-1]), days=days, fps=fps,
+                 width=width, height=height, origin=frame.as_dict(),
+                 quaternion_convention="camera-to-local-ENU; camera x right, y down, z forward",
+                 gps=dict(rate_hz=1, noise_m=1.5, bias_m=1.5, vertical_noise_m=2.0),
+                 change_radius_m=CHANGE_RADIUS, cameras={})
+    total = 0
+    plans = []
+    for cfg in configs:
+        times, C, Rs, _ = drive_poses(xy, s, cfg, fps)
+        plans.append((cfg, times, C, Rs))
+        total += len(times)
+    done = 0
+    for cfg, times, C, Rs in plans:
+        day_dir = outdir / f"day{cfg.day}"
+        day_dir.mkdir(parents=True, exist_ok=True)
+        K = np.array([[cfg.focal, 0, width / 2 + rng.uniform(-4, 4)], [0, cfg.focal, height / 2 + rng.uniform(-4, 4)],
+                      [0, 0, 1.0]])
+        world["cameras"][f"day{cfg.day}"] = dict(model="PINHOLE", width=width, height=height,
+                                                 fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]),
+                                                 cy=float(K[1, 2]), start_time=cfg.start.isoformat().replace("+00:00", "Z"),
+                                                 frames=len(times), mount_pitch_deg=cfg.pitch_deg,
+                                                 mount_yaw_deg=cfg.yaw_deg, mount_height_m=cfg.cam_height)
+        signs = signs_by_day[cfg.day]
+        tex_cache = {}
+        extra = []
+        for c in signs:
+            extra += sign_quads(scene, c, tex_cache, back_tex)
+            extra += pole_quads(np.array([c["e"], c["n"]]) - np.array(c["facing"]) * 0.08,
+                                c["z"] - c["size"] / 2 + 0.05, 0.04, pole_tex)
+        renderer = Renderer(scene, K, width, height)
+        video, stream = _open_video(day_dir / "video.mp4", width, height, fps, cfg.start)
+        boxes = []
+        poses_rows = []
+        noise_rng = np.random.default_rng(seed * 100 + cfg.day)
+        try:
+            lab_dir = outdir / "truth" / f"labels_day{cfg.day}"
+            if labels_every:
+                lab_dir.mkdir(parents=True, exist_ok=True)
+            for i, (t, Ci, Ri) in enumerate(zip(times, C, Rs)):
+                want = bool(labels_every) and i % labels_every == 0
+                img = renderer.render(Ri, Ci, extra=extra, labels=want)
+                if want:
+                    img, lab = img
+                    small = cv2.resize(lab, (width // 4, height // 4), interpolation=cv2.INTER_NEAREST)
+                    cv2.imwrite(str(lab_dir / f"{i:06d}.png"), small)
+                img = img * cfg.brightness * np.array(cfg.tint) + noise_rng.normal(0, 2.5, img.shape)
+                frame_img = np.clip(img, 0, 255).astype(np.uint8)
+                for p in stream.encode(av.VideoFrame.from_ndarray(frame_img, format="bgr24")):
+                    video.mux(p)
+                when = cfg.start + dt.timedelta(seconds=float(t))
+                lon, lat, h = frame.to_wgs84(Ci[0], Ci[1], Ci[2])
+                q = _quat_from_matrix(Ri.T)
+                poses_rows.append([when.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+                                   f"{float(lat):.9f}", f"{float(lon):.9f}", f"{float(h):.4f}",
+                                   *(f"{v:.9f}" for v in q)])
+                for c in signs:
+                    b = sign_box(c, Ri, Ci, K, width, height)
+                    if b is not None and (b[2] - b[0]) >= 4:
+                        boxes.append(dict(frame=i, time=poses_rows[-1][0], sign_id=c["id"],
+                                          sign_class=c["sign_class"], box=[round(v, 1) for v in b],
+                                          distance_m=float(np.linalg.norm(np.array([c["e"], c["n"], c["z"]]) - Ci))))
+                done += 1
+                if progress:
+                    progress("render", done, total)
+            for p in stream.encode():
+                video.mux(p)
+        finally:
+            video.close()
+        with open(outdir / "truth" / f"poses_day{cfg.day}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["time", "lat", "lon", "height", "qw", "qx", "qy", "qz"])
+            w.writerows(poses_rows)
+        (outdir / "truth" / f"boxes_day{cfg.day}.json").write_text(json.dumps(boxes))
+        track = gps_track(rng, times, C, frame, cfg.start)
+        write_gpx(track, day_dir / "track.gpx")
+        write_nmea(track, day_dir / "track.nmea")
+        (outdir / "truth" / f"signs_day{cfg.day}.geojson").write_text(
+            json.dumps(_signs_geojson(signs_by_day[cfg.day], frame), indent=1))
+    (outdir / "truth" / "changes.geojson").write_text(json.dumps(_changes_geojson(changes, frame), indent=1))
+    lon, lat, _ = frame.to_wgs84(xy[:, 0], xy[:, 1], 0.0)
+    world["route_wgs84"] = [[round(float(a), 7), round(float(b), 7)] for a, b in zip(lon[::10], lat[::10])]
+    (outdir / "world.json").write_text(json.dumps(world, indent=1))
+    return world

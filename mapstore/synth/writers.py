@@ -1,0 +1,75 @@
+"""What a synthetic world writes: GPX, NMEA, truth GeoJSON, and the video.
+"""
+
+from pathlib import Path
+
+import gpxpy.gpx
+from pynmeagps import GET, NMEAMessage
+
+from mapstore.taxonomy import SIGN_COLORS
+
+
+def write_gpx(track, path):
+    gpx = gpxpy.gpx.GPX()
+    gpx.creator = "mapstore synth"
+    trk = gpxpy.gpx.GPXTrack(name="drive")
+    seg = gpxpy.gpx.GPXTrackSegment()
+    for t, lon, lat, h in zip(track["time"], track["lon"], track["lat"], track["h"]):
+        seg.points.append(gpxpy.gpx.GPXTrackPoint(latitude=round(float(lat), 8), longitude=round(float(lon), 8),
+                                                  elevation=round(float(h), 2), time=t))
+    trk.segments.append(seg)
+    gpx.tracks.append(trk)
+    Path(path).write_text(gpx.to_xml(version="1.1"), encoding="utf-8")
+
+
+def write_nmea(track, path, geoid_sep=40.0):
+    lines = []
+    for t, lon, lat, h, spd, cog in zip(track["time"], track["lon"], track["lat"], track["h"],
+                                          track["speed"], track["course"]):
+        tm = t.time().replace(tzinfo=None)
+        common = dict(lat=float(lat), NS="N" if lat >= 0 else "S", lon=float(lon), EW="E" if lon >= 0 else "W")
+        rmc = NMEAMessage("GP", "RMC", GET, time=tm, date=t.date(), status="A", spd=round(float(spd) * 1.943844, 2),
+                          cog=round(float(cog), 1), posMode="A", **common)
+        gga = NMEAMessage("GP", "GGA", GET, time=tm, quality=1, numSV=9, HDOP=0.9, alt=round(float(h) - geoid_sep, 2),
+                          altUnit="M", sep=geoid_sep, sepUnit="M", **common)
+        lines += [rmc.serialize(), gga.serialize()]
+    Path(path).write_bytes(b"".join(lines))
+
+
+def _signs_geojson(signs, frame):
+    feats = []
+    for c in signs:
+        lon, lat, h = frame.to_wgs84(c["e"], c["n"], c["z"])
+        feats.append({"type": "Feature", "id": c["id"],
+                      "geometry": {"type": "Point", "coordinates": [float(lon), float(lat), float(h)]},
+                      "properties": {"sign_class": c["sign_class"], "color": SIGN_COLORS[c["sign_class"]],
+                                     "height_above_ground": round(c["z"], 3)}})
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def _changes_geojson(changes, frame):
+    feats = []
+    for i, ch in enumerate(changes, 1):
+        lon, lat, h = frame.to_wgs84(ch["e"], ch["n"], ch["z"])
+        props = {"change_type": ch["change_type"], "sign_class": ch["sign_class"]}
+        if "old_class" in ch:
+            props["old_class"] = ch["old_class"]
+        if "from_e" in ch:
+            flon, flat, _ = frame.to_wgs84(ch["from_e"], ch["from_n"], ch["z"])
+            props["from_lon"], props["from_lat"] = float(flon), float(flat)
+        feats.append({"type": "Feature", "id": i,
+                      "geometry": {"type": "Point", "coordinates": [float(lon), float(lat), float(h)]},
+                      "properties": props})
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def _open_video(path, width, height, fps, start):
+    import av
+
+    out = av.open(str(path), "w")
+    # the container's creation time is how ingest learns when the video started, as for a real dashcam
+    out.metadata["creation_time"] = start.strftime("%Y-%m-%dT%H:%M:%S.000000Z")
+    stream = out.add_stream("libx264", rate=int(fps))
+    stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+    stream.options = {"crf": "24", "preset": "medium"}
+    return out, stream
