@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import torch
 
-from mapstore.geometry.registration import PoseEstimator, Reference, _quiet_colmap
+from mapstore.geometry.registration import PoseEstimator, Reference, quiet_colmap
 from mapstore.perception import localizer as loc
 from mapstore.perception.detector import Detector
 from mapstore.perception.nets import for_inference
@@ -39,7 +39,7 @@ def main():
     ap.add_argument("--every", type=int, default=10)
     ap.add_argument("--fast", action="store_true", help="the detector's fast proposals (mapstore detect --fast)")
     a = ap.parse_args()
-    _quiet_colmap()
+    quiet_colmap()
     with Store.open(a.store) as s:
         ref = Reference(s)
         net, card = loc.load(s)

@@ -6,6 +6,7 @@ import click
 
 from mapstore.pipeline import run_demo
 
+from .options import quiet_opt
 from .progress import progress_bar
 
 
@@ -14,7 +15,7 @@ from .progress import progress_bar
 @click.option("--world", type=click.Path(file_okay=False, path_type=Path), default=Path("sample_data/world"),
               show_default=True, help="A world written by mapstore synth.")
 @click.option("--overwrite", is_flag=True, help="Replace OUTDIR's contents.")
-@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+@quiet_opt
 def demo(outdir, world, overwrite, quiet):
     """Run every pipeline stage on WORLD into OUTDIR (a store, exports, pictures, evaluation)."""
     with progress_bar(quiet) as cb:

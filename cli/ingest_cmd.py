@@ -7,7 +7,7 @@ import click
 from mapstore.stages import ingest as ingest_mod
 from mapstore.store.store import Store
 
-from .options import store_arg
+from .options import quiet_opt, store_arg
 from .progress import progress_bar
 
 
@@ -23,7 +23,7 @@ from .progress import progress_bar
 @click.option("--start-time", default=None, help="UTC start of the video (ISO 8601) when the file has none.")
 @click.option("--camera", default=None, help="Camera id (several cameras of one vehicle).")
 @click.option("--replace", is_flag=True, help="Replace a drive of the same name.")
-@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+@quiet_opt
 def ingest(store, source, gps, drive, vehicle, fps, gps_offset, start_time, camera, replace, quiet):
     """Ingest SOURCE (a video file or a folder of images) as drive NAME."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:

@@ -10,7 +10,7 @@ from mapstore.stages import build_map as semantic
 from mapstore.stages import observe as observe_stage
 from mapstore.store.store import Store
 
-from .options import store_arg
+from .options import engine_opt, json_opt, quiet_opt, scheduler_opt, store_arg
 from .progress import progress_bar
 
 
@@ -38,7 +38,7 @@ def echo_truth(t, what):
 @click.option("--png", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write a map of the signs (against the truth, if given) to this PNG.")
 @click.option("--force", is_flag=True, help="Rebuild even if the map already has change events.")
-@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+@quiet_opt
 def build_map(store, td, min_points, min_images, truth, png, force, quiet):
     """Label the point cloud, cluster sign points (T_D rule) and write the semantic layer."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
@@ -61,7 +61,7 @@ def build_map(store, td, min_points, min_images, truth, png, force, quiet):
 @store_arg
 @click.option("--epochs", type=click.IntRange(min=1), default=20, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+@quiet_opt
 def train_localizer(store, epochs, seed, quiet):
     """Train the 3D localization network on the store's geometric layer (weights stored in the store)."""
     from mapstore.stages import train_localizer as train_localizer_mod
@@ -118,15 +118,13 @@ def eval_localizer(store):
 @click.option("--no-tracking", is_flag=True,
               help="Between registrations use only the paper's method 2 (GPS + propagated orientation), not KLT tracking.")
 @click.option("--focal-px", type=float, default=None, help="The drive's focal length, if known (else refined).")
-@click.option("--engine", type=click.Choice(["local", "dask"]), default="local", show_default=True,
-              help="dask: observe runs of frames as Dask tasks (a local cluster, or --scheduler).")
-@click.option("--scheduler", default=None, help="Dask scheduler address (with --engine dask); the store must be on "
-                                                "a disk the workers share.")
+@engine_opt(["local", "dask"], "local", "dask: observe runs of frames as Dask tasks (a local cluster, or --scheduler).")
+@scheduler_opt
 @click.option("--run-frames", type=click.IntRange(min=2), default=100, show_default=True,
               help="Frames per Dask task (with --engine dask); each run starts with a registration.")
 @click.option("--truth", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="A synthetic world's folder: report pose errors and signs found against its truth.")
-@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+@quiet_opt
 def observe(store, drive, register_every, min_distance, max_distance, group_radius, min_frames, no_tracking, focal_px,
             engine, scheduler, run_frames, truth, quiet):
     """Camera poses, 3D sign positions and tracked sign observations of a drive: the real-time layer."""
@@ -160,9 +158,9 @@ def observe(store, drive, register_every, min_distance, max_distance, group_radi
               help="R: an observation matches a map sign of its type within this distance (m).")
 @click.option("--move-radius", type=click.FloatRange(min=0, min_open=True), default=None,
               help="A removal and an addition of one type within this distance (m) are one moved sign; default 5 R.")
-@click.option("--engine", type=click.Choice(["gpkg", "geopandas", "dask"]), default="gpkg", show_default=True,
-              help="Spatial join: the GeoPackage's R-tree, geopandas sjoin, or dask-geopandas.")
-@click.option("--scheduler", default=None, help="Dask scheduler address (with --engine dask); default: a local cluster.")
+@engine_opt(["gpkg", "geopandas", "dask"], "gpkg", "Spatial join: the GeoPackage's R-tree, geopandas sjoin, or "
+                                                   "dask-geopandas.")
+@scheduler_opt
 def detect_changes(store, drive, radius, move_radius, engine, scheduler):
     """Compare a drive's observations with the temporary layer: added, removed, replaced, moved, confirmed."""
     from mapstore.stages import detect_changes as detect_changes_mod
@@ -202,7 +200,7 @@ def promote(store, min_vehicles, min_days):
 @store_arg
 @click.option("--truth", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True,
               help="A synthetic world's folder (its truth/ is read here only).")
-@click.option("--json", "as_json", is_flag=True, help="Print the measures as JSON.")
+@json_opt
 def evaluate(store, truth, as_json):
     """The paper's measures: change detection confusion matrix, accuracy, P/R/F1; localization errors."""
     import json

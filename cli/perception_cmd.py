@@ -7,6 +7,7 @@ import click
 from mapstore.evaluation import perception as perception_mod
 from mapstore.perception import training as perception
 
+from .options import quiet_opt
 from .progress import progress_bar
 
 
@@ -34,7 +35,7 @@ def _train_cmd(kind):
                   help="Detector only: a COCO detection file of real images with Mapillary class names.")
     @click.option("--mtsd", multiple=True, type=click.Path(file_okay=False, path_type=Path),
                   help="Detector only: a folder in the Mapillary Traffic Sign Dataset layout.")
-    @click.option("-q", "--quiet", is_flag=True)
+    @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, quiet):
         with progress_bar(quiet) as cb:
             card, out = perception.train(kind, work, out=output, epochs=epochs, worlds=worlds, progress=cb, seed=seed,
@@ -82,7 +83,7 @@ for _k in ("detector", "segmenter"):
 @click.option("--every", type=int, default=1, show_default=True, help="Every N-th frame.")
 @click.option("--fast", is_flag=True,
               help="Sign proposals at half resolution: about twice as quick, fewer far signs (see README).")
-@click.option("-q", "--quiet", is_flag=True)
+@quiet_opt
 def detect(store, drive, detector, segmenter, every, fast, quiet):
     """Detect traffic signs and segment the frames of a drive (one version)."""
     from mapstore.stages import detect as detect_mod

@@ -10,7 +10,7 @@ from mapstore.stages import georegister as geo_mod
 from mapstore.stages import reconstruct as reconstruct_mod
 from mapstore.store.store import Store
 
-from .options import store_arg
+from .options import quiet_opt, store_arg
 from .progress import progress_bar
 
 
@@ -28,7 +28,7 @@ from .progress import progress_bar
               help="Keep reference frames at least this far apart (0: every frame).")
 @click.option("--truth", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="A synthetic world's folder: report the camera position error against its true poses.")
-@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+@quiet_opt
 def reconstruct(store, drives, matching, camera_model, focal_px, max_features, refine_distortion, mapper,
                 min_baseline_m, truth, quiet):
     """Reconstruct drives with COLMAP, geo-register to WGS84, write the geometric layer."""
@@ -74,7 +74,7 @@ def export_colmap(store, outdir, fmt):
               help="Register every N-th frame of each drive into the model.")
 @click.option("--truth", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="A synthetic world's folder: report the camera position error before and after.")
-@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+@quiet_opt
 def georegister(store, drives, every, truth, quiet):
     """Geo-register the geometric layer with several drives' GPS (their independent biases average out)."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:

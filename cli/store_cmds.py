@@ -11,7 +11,7 @@ from mapstore.outputs import diff as diff_mod
 from mapstore.outputs.export import export as export_layer
 from mapstore.store.store import Store
 
-from .options import store_arg
+from .options import json_opt, store_arg
 
 
 @click.command()
@@ -24,7 +24,7 @@ def init(store):
 
 @click.command()
 @store_arg
-@click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
+@json_opt
 @click.option("--check", is_flag=True, help="Also check that every frame row names the image that holds its frame.")
 @click.option("--repair", is_flag=True, help="With --check: point misnamed frame rows at their own images (one version).")
 def info(store, as_json, check, repair):
@@ -60,7 +60,7 @@ def _print_summary(summary):
 
 @click.command()
 @store_arg
-@click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
+@json_opt
 def log(store, as_json):
     """List the store's versions, newest first."""
     with Store.open(store) as s:

@@ -6,6 +6,7 @@ import click
 
 from mapstore.pipeline import synth_world
 
+from .options import quiet_opt
 from .progress import progress_bar
 
 
@@ -20,7 +21,7 @@ from .progress import progress_bar
 @click.option("--labels-every", default=5, show_default=True, type=int,
               help="Write every N-th frame's semantic class map to truth/labels_dayN/ (0: none).")
 @click.option("--overwrite", is_flag=True, help="Write into a non-empty folder.")
-@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+@quiet_opt
 def synth(outdir, seed, length_m, days, width, height, fps, labels_every, overwrite, quiet):
     """Write a synthetic world to OUTDIR: day videos, GPX/NMEA tracks and the truth."""
     with progress_bar(quiet) as cb:

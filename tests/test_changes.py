@@ -150,16 +150,16 @@ def test_bad_inputs_leave_the_store_as_it_was(tmp_path, run_cli):
     p = str(tmp_path / "m.gpkg")
     for args, msg in ((["--radius", "0"], "--radius"), (["--radius", "-5"], "--radius")):
         r = run_cli("detect-changes", p, "--drive", "a", *args)
-        assert r.exit_code != 0 and msg in r.output and "Traceback" not in r.output
+        assert r.exit_code == 2 and msg in r.output and "Traceback" not in r.output   # a usage error
     r = run_cli("detect-changes", p, "--drive", "b")
-    assert r.exit_code != 0 and "not been observed" in r.output
+    assert r.exit_code == 8 and "not been observed" in r.output
     r = run_cli("detect-changes", p, "--drive", "zz")
-    assert r.exit_code != 0 and "no drive" in r.output
+    assert r.exit_code == 8 and "Error: no drive 'zz' in m.gpkg; ingest it first" in r.output
     empty = Store.create(tmp_path / "e.gpkg")
     _drive(empty, "a", "v1", "2026-02-01", [])
     empty.close()
     r = run_cli("detect-changes", str(tmp_path / "e.gpkg"), "--drive", "a")
-    assert r.exit_code != 0 and "empty" in r.output
+    assert r.exit_code == 8 and "the map of e.gpkg is empty; run mapstore build-map first" in r.output
     with Store.open(p) as s:
         assert s.head() == head
 

@@ -65,9 +65,9 @@ def test_georegister_bad_input_leaves_the_store_unchanged(with_day2, mapped, tmp
     with Store.open(path) as s:
         head = s.head()
     r = run_cli("georegister", path, "--drive", "day1")
-    assert r.exit_code != 0 and "reconstructed from" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 8 and "reconstructed from" in r.output and "Traceback" not in r.output
     r = run_cli("georegister", path, "--drive", "day9")
-    assert r.exit_code != 0 and "no drive 'day9'" in r.output
+    assert r.exit_code == 8 and "no drive 'day9'" in r.output
     r = run_cli("georegister", path, "--drive", "day2", "--every", "0")
     assert r.exit_code == 2 and "--every" in r.output
     with Store.open(path) as s:
@@ -76,6 +76,6 @@ def test_georegister_bad_input_leaves_the_store_unchanged(with_day2, mapped, tmp
     with Store.open(built) as s:
         head = s.head()
     r = run_cli("georegister", built, "--drive", "day2")
-    assert r.exit_code != 0 and "before mapstore build-map" in r.output
+    assert r.exit_code == 8 and "before mapstore build-map" in r.output
     with Store.open(built) as s:
         assert s.head() == head

@@ -156,7 +156,7 @@ def test_coco_and_mtsd_annotations_become_training_crops(tmp_path):
 
 def test_training_with_real_crops_runs(heldout_world, tmp_path):
     imgs = _annotated_images(tmp_path, n=1)
-    crops = np.stack([detector_mod._crop(__import__("cv2").imread(str(imgs[0][0])), (b[1], b[2], b[1] + b[3], b[2] + b[4]))
+    crops = np.stack([detector_mod.crop_box(__import__("cv2").imread(str(imgs[0][0])), (b[1], b[2], b[1] + b[3], b[2] + b[4]))
                       for b in imgs[0][1][:2]])
     net, card = training_mod.train_detector([heldout_world], epochs=1, n_per_class=4,
                                           extra=(crops, [b[0] for b in imgs[0][1][:2]]))

@@ -25,7 +25,7 @@ def test_whole_pipeline_walks_every_stage_on_a_small_world(small_world, tmp_path
     assert ev["semantic"]["found"] >= ev["semantic"]["true"] - 1 and ev["semantic"]["false"] <= 1, ev["semantic"]
     assert ev["semantic"]["error_median_m"] < 1.5
     assert ev["changes"]["f1"] >= 0.8, ev["changes"]
-    assert ev["realtime_poses"]["day2"]["method1"]["position_error_median_m"] < 2.0
+    assert ev["realtime_poses"]["day2"]["registered"]["position_error_median_m"] < 2.0
     with Store.open(out["store"]) as s:
         drives = s.read("drives")
         assert sorted(drives["drive"]) == ["day1", "day2"]

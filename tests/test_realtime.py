@@ -1,5 +1,7 @@
 """The real-time layer: poses of a later drive, the 3D localization network, and tracked sign observations."""
 
+import json
+
 import numpy as np
 import pytest
 from conftest import copy_store
@@ -40,7 +42,7 @@ def test_corrupt_stored_weights_are_a_clear_error(observed, tmp_path):
             localizer.load(s)
 
 
-def test_poses_of_the_later_drive(observed):
+def test_poses_of_the_later_drive(observed, small_world):
     _, r, _ = observed
     assert r["frames_posed"] == r["frames"]
     c = r["pose_counts"]
@@ -49,7 +51,9 @@ def test_poses_of_the_later_drive(observed):
     assert pose["registered"]["position_error_median_m"] < 3.0       # paper: 7.79 m and 6.22 m
     assert pose["registered"]["orientation_error_median_deg"] < 3.0  # paper: 6.18 degrees
     # the second camera's focal length is found while registering (it differs from the first drive's)
-    assert r["focal_px"] > 0
+    cams = json.loads((small_world / "world.json").read_text())["cameras"]
+    f1, f2 = cams["day1"]["fx"], cams["day2"]["fx"]
+    assert abs(r["focal_px"] - f2) / f2 < 0.03 and abs(r["focal_px"] - f1) > abs(r["focal_px"] - f2), (r["focal_px"], f1, f2)
 
 
 def test_signs_observed_against_truth(observed):
@@ -102,15 +106,15 @@ def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
 def test_observe_bad_inputs(observed, mapped, tmp_path, run_cli):
     path = copy_store(observed[0], tmp_path / "b")
     r = run_cli("observe", str(path), "--drive", "nope", "-q")
-    assert r.exit_code != 0 and "no drive 'nope'" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 8 and "no drive 'nope'" in r.output and "Traceback" not in r.output
     r = run_cli("observe", str(path), "--drive", "day2", "--register-every", "0")
     assert r.exit_code == 2
     r = run_cli("observe", str(path), "--drive", "day2", "--engine", "dask", "--run-frames", "10", "-q")
-    assert r.exit_code != 0 and "--run-frames" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 8 and "--run-frames" in r.output and "Traceback" not in r.output
     fresh = copy_store(mapped[0], tmp_path / "nol")
     with Store.open(fresh) as s:
         head = s.head()
     r = run_cli("observe", str(fresh), "--drive", "day1", "-q")
-    assert r.exit_code != 0 and "train localizer" in r.output
+    assert r.exit_code == 8 and "train localizer" in r.output
     with Store.open(fresh) as s:
         assert s.head() == head

@@ -4,13 +4,12 @@
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 from mapstore.errors import BadInput
-from mapstore.perception.datasets import seg_training_data
-from mapstore.perception.detector import _iou, load_detector
+from mapstore.perception.datasets import seg_training_data, video_frames
+from mapstore.perception.detector import box_iou, load_detector
 from mapstore.perception.nets import MODELS_DIR, to_tensor
 from mapstore.perception.segmenter import Segmenter
 from mapstore.taxonomy import SEG_CLASSES, SIGN_CLASSES
@@ -44,7 +43,7 @@ def average_precision(dets, truths, iou_thr=0.4):
     for f, score, box in sorted(dets, key=lambda d: -d[1]):
         best, bj = 0.0, -1
         for j, t in enumerate(truths.get(f, [])):
-            o = _iou(box, t)
+            o = box_iou(box, t)
             if o > best:
                 best, bj = o, j
         if best >= iou_thr and not used[f][bj]:
@@ -82,20 +81,15 @@ def eval_detector(detector, world, day=2, min_box_px=10, every=1, segmenter=None
         if b["box"][3] - b["box"][1] < min_box_px:
             small.setdefault(b["frame"], []).append(b["box"])
     dets = {}
-    cap = cv2.VideoCapture(str(world / f"day{day}" / "video.mp4"))
-    i = 0
-    while True:
-        ok, img = cap.read()
-        if not ok:
-            break
+    n_frames = 0
+    for i, img in video_frames(world / f"day{day}" / "video.mp4"):
+        n_frames = i + 1
         if i % every == 0:
             prob = segmenter.probabilities([img])[0][SEG_CLASSES.index("traffic-sign")] if segmenter else None
             for d in detector.detect(img, prob):
-                if any(_iou(d.box, s) > 0.3 for s in small.get(i, [])):
+                if any(box_iou(d.box, s) > 0.3 for s in small.get(i, [])):
                     continue  # a sign too far to be scored either way
                 dets.setdefault(d.sign_class, []).append((i, d.score, d.box))
-        i += 1
-    cap.release()
     per_class = {}
     aps = []
     for cls in SIGN_CLASSES:
@@ -106,7 +100,7 @@ def eval_detector(detector, world, day=2, min_box_px=10, every=1, segmenter=None
         if n or nd:
             per_class[cls] = dict(ap=ap, recall=(tp / n) if n else None, precision=(tp / nd) if nd else None,
                                   true=n, detected=nd)
-    return dict(frames=i, mAP=float(np.mean(aps)) if aps else 0.0, iou=0.4, per_class=per_class)
+    return dict(frames=n_frames, mAP=float(np.mean(aps)) if aps else 0.0, iou=0.4, per_class=per_class)
 
 
 def evaluate(kind, worlds, weights=None, record=False):

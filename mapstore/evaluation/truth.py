@@ -10,7 +10,7 @@ from mapstore.errors import BadInput
 
 
 def read_signs(path):
-    """The true signs of a ``signs_dayN.geojson`` that ``_signs_geojson`` wrote (evaluation only):
+    """The true signs of a ``signs_dayN.geojson`` that ``signs_geojson`` wrote (evaluation only):
     dicts of id, sign_class, lon, lat, h."""
     feats = json.loads(Path(path).read_text())["features"]
     return [dict(id=f.get("id"), sign_class=f["properties"]["sign_class"], lon=f["geometry"]["coordinates"][0],

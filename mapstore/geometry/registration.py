@@ -189,5 +189,5 @@ class PoseEstimator:
         return R, C, "propagated", 0
 
 
-def _quiet_colmap():
+def quiet_colmap():
     pycolmap.logging.minloglevel = 2

@@ -68,7 +68,7 @@ def keyframes(frames, min_baseline_m, turn_deg_per_m=1.5):
     return frames.loc[keep].reset_index(drop=True)
 
 
-def _extract(db, root, names, camera_model, max_features, max_image_size):
+def extract(db, root, names, camera_model, max_features, max_image_size):
     eo = pycolmap.FeatureExtractionOptions()
     eo.sift.max_num_features = max_features
     eo.sift.first_octave = 0  # 4096 features at octave 0 registered as well as the default at a fifth of the time
@@ -95,7 +95,7 @@ def _gps_pairs(frames, enu, max_dist=30.0, k=12):
     return [(names[i], names[j]) for i, j in sorted(pairs)]
 
 
-def _match(db, matching, frames, enu, workdir):
+def match_pairs(db, matching, frames, enu, workdir):
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = -1
     if matching == "sequential":
@@ -139,7 +139,7 @@ def _match(db, matching, frames, enu, workdir):
         raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
 
 
-def _mapping_options(refine_distortion, names=None):
+def mapping_options(refine_distortion, names=None):
     opts = pycolmap.IncrementalPipelineOptions()
     # refining distortion from an uncalibrated forward-moving camera runs away (shared/notes/pycolmap.md)
     opts.ba_refine_extra_params = refine_distortion
@@ -155,14 +155,14 @@ def _mapping_options(refine_distortion, names=None):
     return opts
 
 
-def _best(recs):
+def best_model(recs):
     if not recs:
         return None, []
     ranked = sorted(recs.values(), key=lambda r: r.num_reg_images(), reverse=True)
     return ranked[0], [r.num_reg_images() for r in ranked[1:]]
 
 
-def _sanity(rec, cams, min_images=3):
+def sanity_check(rec, cams, min_images=3):
     """A model whose focal ran away (COLMAP can return a junk model beside the good one) is not usable."""
     if rec.num_reg_images() < min_images:
         return False
@@ -226,7 +226,7 @@ def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion
         out = Path(workdir) / f"sweep_{drive}_{fov}"
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir()
-        opts = _mapping_options(refine_distortion, names)
+        opts = mapping_options(refine_distortion, names)
         opts.multiple_models = False
         # a trial field of view that gives no model is an expected outcome, not an error to print
         level = pycolmap.logging.minloglevel
@@ -235,8 +235,8 @@ def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion
             recs = pycolmap.incremental_mapping(trial_db, root, out, options=opts)
         finally:
             pycolmap.logging.minloglevel = level
-        rec, _ = _best(recs)
-        if rec is not None and _sanity(rec, cams, min_images=len(names) // 2):
+        rec, _ = best_model(recs)
+        if rec is not None and sanity_check(rec, cams, min_images=len(names) // 2):
             c = rec.cameras[cam_id] if cam_id in rec.cameras else next(iter(rec.cameras.values()))
             trials.append(dict(fov_deg=fov, start_px=f, registered=rec.num_reg_images(),
                                error_px=rec.compute_mean_reprojection_error(), focal_px=c.mean_focal_length()))
@@ -248,7 +248,7 @@ def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion
     return trials
 
 
-def _estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, progress):
+def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, progress):
     """Initial focal of every camera: hint, EXIF, or the best of a field-of-view sweep. Returns {drive: how}."""
     d = pycolmap.Database.open(str(db))
     try:
@@ -323,7 +323,7 @@ def gravity_aligned_sim3(centres, downs, enu, threshold_m=6.0):
     return np.column_stack([A, t]), inl
 
 
-def _reference_features(db, rec, frames, by_name):
+def reference_features(db, rec, frames, by_name):
     """Each registered image's triangulated keypoints with descriptors and 3D point ids."""
     d = pycolmap.Database.open(str(db))
     rows = []
@@ -351,7 +351,7 @@ def _reference_features(db, rec, frames, by_name):
     return rows
 
 
-def _layer_rows(rec, imgs, frames, by_name, frame):
+def layer_rows(rec, imgs, frames, by_name, frame):
     cams = []
     C = np.array([im.projection_center() for im in imgs])
     lon, lat, h = frame.to_wgs84(C[:, 0], C[:, 1], C[:, 2])

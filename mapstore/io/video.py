@@ -52,7 +52,7 @@ def video_start_time(path, track_hint=None):
     return None, None
 
 
-def _decode_video(path, fps, start, tmp, progress):
+def decode_video(path, fps, start, tmp, progress):
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise BadInput(f"{Path(path).name}: OpenCV cannot open this video (corrupt, or an unsupported codec)")
@@ -92,7 +92,7 @@ def _decode_video(path, fps, start, tmp, progress):
     return frames, size, src_fps, fps, warnings
 
 
-def _read_images(folder, tmp, start_time, fps, progress):
+def read_images(folder, tmp, start_time, fps, progress):
     files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS)
     if not files:
         raise BadInput(f"{folder}: no images (jpg, png, tif) in this folder")
@@ -124,7 +124,7 @@ def _read_images(folder, tmp, start_time, fps, progress):
     return frames, size, exifs, how
 
 
-def _exif_track(folder, exifs, frames):
+def exif_track(folder, exifs, frames):
     fixes = [(t, e["lat"], e["lon"], e["h"], None, None) for (_, t), e in zip(frames, exifs) if e["lat"] is not None]
     if not fixes:
         raise BadInput(f"{folder}: the images carry no EXIF GPS; pass --gps with a track")

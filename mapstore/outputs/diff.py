@@ -11,6 +11,8 @@ import math
 import shapely
 from pyproj import Geod
 
+from mapstore.store.blobs import json_default
+
 _GEOD = Geod(ellps="WGS84")
 
 
@@ -39,7 +41,7 @@ def _geometry(row):
     return None if g is None else shapely.geometry.mapping(g)
 
 
-def _feature(row, fid):
+def geojson_feature(row, fid):
     return {"type": "Feature", "id": fid, "geometry": _geometry(row), "properties": _properties(row)}
 
 
@@ -50,11 +52,11 @@ def to_json(since_id, until_id, diffs):
         if not len(d):
             continue
         layers[name] = {
-            "added": [_feature(r, r["feature_id"]) for r in d.added],
-            "removed": [_feature(r, r["feature_id"]) for r in d.removed],
+            "added": [geojson_feature(r, r["feature_id"]) for r in d.added],
+            "removed": [geojson_feature(r, r["feature_id"]) for r in d.removed],
             "modified": [
-                {"feature_id": o["feature_id"], "old": _feature(o, o["feature_id"]),
-                 "new": _feature(n, n["feature_id"])}
+                {"feature_id": o["feature_id"], "old": geojson_feature(o, o["feature_id"]),
+                 "new": geojson_feature(n, n["feature_id"])}
                 for o, n in d.modified
             ],
         }
@@ -66,12 +68,12 @@ def to_geojson(since_id, until_id, diffs):
     features = []
     for name, d in diffs.items():
         for r in d.added:
-            features.append(_feature(r, f"{name}:feature:{r['feature_id']}:I"))
+            features.append(geojson_feature(r, f"{name}:feature:{r['feature_id']}:I"))
         for r in d.removed:
-            features.append(_feature(r, f"{name}:feature:{r['feature_id']}:D"))
+            features.append(geojson_feature(r, f"{name}:feature:{r['feature_id']}:D"))
         for o, n in d.modified:
-            features.append(_feature(o, f"{name}:feature:{o['feature_id']}:U-"))
-            features.append(_feature(n, f"{name}:feature:{n['feature_id']}:U+"))
+            features.append(geojson_feature(o, f"{name}:feature:{o['feature_id']}:U-"))
+            features.append(geojson_feature(n, f"{name}:feature:{n['feature_id']}:U+"))
     return {"type": "FeatureCollection", "features": features}
 
 
@@ -123,17 +125,4 @@ def to_text(since_id, until_id, diffs, limit=50):
 
 def dumps(obj):
     """JSON text with NaN written as null (RFC 8259 has no NaN)."""
-    return json.dumps(obj, indent=1, default=_default, allow_nan=False)
-
-
-def _default(o):
-    try:
-        import numpy as np
-
-        if isinstance(o, np.integer):
-            return int(o)
-        if isinstance(o, np.floating):
-            return None if np.isnan(o) else float(o)
-    except ImportError:  # pragma: no cover
-        pass
-    return str(o)
+    return json.dumps(obj, indent=1, default=json_default, allow_nan=False)

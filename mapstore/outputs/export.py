@@ -5,7 +5,7 @@ import os
 from pathlib import Path
 
 from mapstore.errors import BadInput, StoreExists
-from mapstore.outputs.diff import _feature, dumps
+from mapstore.outputs.diff import dumps, geojson_feature
 
 FORMATS = ("geojson",)
 
@@ -28,7 +28,7 @@ def export(store, layer, out_path, fmt="geojson", at=None, overwrite=False):
     doc = {
         "type": "FeatureCollection",
         "name": lay.name,
-        "features": [_feature(r, int(r["feature_id"])) for r in rows],
+        "features": [geojson_feature(r, int(r["feature_id"])) for r in rows],
     }
     # write beside the target and rename, so a failed export never leaves half a file
     tmp = out_path.with_name(f".{out_path.name}.tmp-{os.getpid()}")

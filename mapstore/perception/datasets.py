@@ -1,6 +1,7 @@
 """Labelled data in: a synthetic world's label maps and videos, COCO detection files, the MTSD layout.
 """
 
+import itertools
 import json
 from pathlib import Path
 
@@ -8,7 +9,7 @@ import cv2
 import numpy as np
 
 from mapstore.errors import BadInput
-from mapstore.perception.detector import _crop
+from mapstore.perception.detector import crop_box
 from mapstore.perception.nets import CROP, SEG_INPUT
 from mapstore.taxonomy import SIGN_CLASSES
 
@@ -20,37 +21,36 @@ def seg_training_data(worlds, every=1):
         w = Path(w)
         for labdir in sorted((w / "truth").glob("labels_day*")):
             day = labdir.name.split("_")[-1]
-            cap = cv2.VideoCapture(str(w / day / "video.mp4"))
-            idx = 0
             wanted = {int(p.stem): p for p in labdir.glob("*.png")}
-            while True:
-                ok, img = cap.read()
-                if not ok:
-                    break
+            for idx, img in video_frames(w / day / "video.mp4"):
                 if idx in wanted and (idx // max(1, every)) * every == idx:
                     lab = cv2.imread(str(wanted[idx]), cv2.IMREAD_GRAYSCALE)
                     xs.append(cv2.resize(img, SEG_INPUT, interpolation=cv2.INTER_AREA))
                     ys.append(cv2.resize(lab, (SEG_INPUT[0] // 2, SEG_INPUT[1] // 2), interpolation=cv2.INTER_NEAREST))
-                idx += 1
-            cap.release()
     if not xs:
         raise BadInput("no labelled frames found (worlds need truth/labels_dayN, see mapstore synth --labels-every)")
     return np.stack(xs), np.stack(ys).astype(np.int64)
 
 
-def _video_frames(path, every=1, max_frames=10**6):
-    out = []
+def video_frames(path, every=1):
+    """(index, BGR frame) of every ``every``-th frame of a video, decoded with OpenCV in order."""
     cap = cv2.VideoCapture(str(path))
-    i = 0
-    while len(out) < max_frames:
-        ok, img = cap.read()
-        if not ok:
-            break
-        if i % every == 0:
-            out.append(img)
-        i += 1
-    cap.release()
-    return out
+    try:
+        i = 0
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                return
+            if i % every == 0:
+                yield i, img
+            i += 1
+    finally:
+        cap.release()
+
+
+def video_frame_list(path, every=1, max_frames=10**6):
+    """The first ``max_frames`` of :func:`video_frames`, as a list of frames."""
+    return [img for _, img in itertools.islice(video_frames(path, every), max_frames)]
 
 
 def _crops_from(image_path, boxes, cache):
@@ -61,7 +61,7 @@ def _crops_from(image_path, boxes, cache):
             raise BadInput(f"cannot read annotated image {image_path}")
         cache.clear()
         cache[image_path] = img
-    return [_crop(img, b) for b in boxes]
+    return [crop_box(img, b) for b in boxes]
 
 
 def crops_from_coco(json_path, images_dir=None):

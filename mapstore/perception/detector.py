@@ -74,7 +74,7 @@ def propose(frame_bgr, sign_prob=None, scale=PROPOSAL_SCALE, min_px=6, max_px=26
     return _nms_boxes(boxes, 0.6)
 
 
-def _iou(a, b):
+def box_iou(a, b):
     ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
     iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
     inter = ix * iy
@@ -94,7 +94,7 @@ def _nms_boxes(boxes, thr, scores=None):
     return [boxes[i] for i in keep] if scores is None else keep
 
 
-def _crop(frame, box):
+def crop_box(frame, box):
     x0, y0, x1, y1 = (int(round(v)) for v in box)
     c = frame[max(0, y0):max(y0 + 1, y1), max(0, x0):max(x0 + 1, x1)]
     return cv2.resize(c, (CROP, CROP), interpolation=cv2.INTER_AREA if c.shape[0] > CROP else cv2.INTER_LINEAR)
@@ -103,13 +103,12 @@ def _crop(frame, box):
 class Detector:
     """Boxes with a Mapillary class and a score; scores under SCORE_THRESHOLD are dropped."""
 
-    def __init__(self, weights=None, segmenter=None, threshold=SCORE_THRESHOLD, fast=False):
+    def __init__(self, weights=None, threshold=SCORE_THRESHOLD, fast=False):
         # fast: proposals at half resolution with padded boxes, about twice as quick, misses more far signs
         self.proposal = dict(scale=0.5, pad=0.12) if fast else {}
         self.net = SignNet()
         self.card = load_weights(self.net, weights or MODELS_DIR / "detector")
         self.infer_net = for_inference(self.net)
-        self.segmenter = segmenter
         self.threshold = threshold
 
     @torch.no_grad()
@@ -117,7 +116,7 @@ class Detector:
         boxes = propose(frame_bgr, sign_prob, **self.proposal)
         if not boxes:
             return []
-        x = to_tensor([_crop(frame_bgr, b) for b in boxes]).contiguous(memory_format=torch.channels_last)
+        x = to_tensor([crop_box(frame_bgr, b) for b in boxes]).contiguous(memory_format=torch.channels_last)
         p = torch.softmax(self.infer_net(x), 1).numpy()
         out = []
         for b, row in zip(boxes, p):

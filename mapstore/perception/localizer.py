@@ -15,12 +15,11 @@ import math
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from mapstore.errors import BadInput
 from mapstore.geometry.sfm import load_model
 from mapstore.perception.nets import MODELS_DIR, SEG_INPUT, SegNet, load_weights, to_tensor
-from mapstore.perception.training import _fit
+from mapstore.perception.training import fit_net
 
 OUT_SIZE = (SEG_INPUT[0] // 2, SEG_INPUT[1] // 2)   # (w, h) of the output map
 
@@ -45,14 +44,7 @@ class LocNet(SegNet):
         self.head = torch.nn.Conv2d(self.head.in_channels + 2, 3, 1)
 
     def forward(self, x):
-        e1 = self.e1(x)
-        e2 = self.e2(e1)
-        e3 = self.e3(e2)
-        e4 = self.e4(e3)
-        up = lambda a, b: F.interpolate(a, size=b.shape[-2:], mode="bilinear", align_corners=False)  # noqa: E731
-        d3 = self.d3(torch.cat([up(e4, e3), e3], 1))
-        d2 = self.d2(torch.cat([up(d3, e2), e2], 1))
-        d1 = self.d1(torch.cat([up(d2, e1), e1], 1))
+        d1 = self.trunk(x)
         n, _, h, w = d1.shape
         gy, gx = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
         o = self.head(torch.cat([d1, gx.expand(n, 1, h, w), gy.expand(n, 1, h, w)], 1))
@@ -137,7 +129,7 @@ def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
         return to_tensor(xb), (t[:, :3], t[:, 3])
 
     class _Frozen(torch.nn.Module):
-        # _fit puts the whole net in train mode each epoch; the frozen stages keep their statistics
+        # fit_net puts the whole net in train mode each epoch; the frozen stages keep their statistics
         def __init__(self, net):
             super().__init__()
             self.net = net
@@ -152,7 +144,7 @@ def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
             return self.net(x)
 
     params_net = _Frozen(net)
-    _fit(params_net, x[tr], ym[tr], epochs, batch, 2e-3, rng, batch_fn, _loss, progress)
+    fit_net(params_net, x[tr], ym[tr], epochs, batch, 2e-3, rng, batch_fn, _loss, progress)
     net.eval()
     table = evaluate(net, x[te], y[te], m[te])
     card = dict(model="LocNet", input_size=SEG_INPUT, output_size=OUT_SIZE, channels=["lateral", "height", "depth"],

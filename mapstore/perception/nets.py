@@ -42,15 +42,18 @@ class SegNet(nn.Module):
         self.d1 = _block(2 * w + w, w)
         self.head = nn.Conv2d(w, n_classes, 1)
 
-    def forward(self, x):
+    def trunk(self, x):
+        """The encoder-decoder's last features (before the head), at half the input's resolution."""
         e1 = self.e1(x)
         e2 = self.e2(e1)
         e3 = self.e3(e2)
         e4 = self.e4(e3)
         d3 = self.d3(torch.cat([F.interpolate(e4, size=e3.shape[-2:], mode="bilinear", align_corners=False), e3], 1))
         d2 = self.d2(torch.cat([F.interpolate(d3, size=e2.shape[-2:], mode="bilinear", align_corners=False), e2], 1))
-        d1 = self.d1(torch.cat([F.interpolate(d2, size=e1.shape[-2:], mode="bilinear", align_corners=False), e1], 1))
-        return self.head(d1)
+        return self.d1(torch.cat([F.interpolate(d2, size=e1.shape[-2:], mode="bilinear", align_corners=False), e1], 1))
+
+    def forward(self, x):
+        return self.head(self.trunk(x))
 
 
 class SignNet(nn.Module):

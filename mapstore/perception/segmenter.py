@@ -23,9 +23,14 @@ class Segmenter:
         return torch.softmax(self.infer_net(x.contiguous(memory_format=torch.channels_last)), 1).contiguous().numpy()
 
 
-def box_support(sign_prob, box, width, height):
-    """Share of a box's cells that the segmenter calls sign (a red car read as a stop sign is a vehicle)."""
-    h, w = sign_prob.shape
+def box_support(sign_mask, box, width, height):
+    """Share of a box's cells that the segmenter calls sign (a red car read as a stop sign is a vehicle).
+
+    ``sign_mask``: a boolean map of sign cells at the segmenter's resolution, ``box`` in the frame's pixels
+    (``width`` x ``height``). build-map, which has every class, takes the cells whose most probable class
+    is sign; observe, which keeps only the sign channel, the cells over 0.5 (a stricter rule, same meaning).
+    """
+    h, w = sign_mask.shape
     x0, x1 = int(box[0] * w / width), int(np.ceil(box[2] * w / width))
     y0, y1 = int(box[1] * h / height), int(np.ceil(box[3] * h / height))
-    return float((sign_prob[y0:max(y1, y0 + 1), x0:max(x1, x0 + 1)] > 0.5).mean())
+    return float(sign_mask[y0:max(y1, y0 + 1), x0:max(x1, x0 + 1)].mean())

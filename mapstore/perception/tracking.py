@@ -7,7 +7,7 @@ import numpy as np
 
 
 @dataclass
-class Track:
+class DetectionTrack:
     """Detections of one sign in consecutive frames (same class, boxes that follow each other)."""
 
     sign_class: str
@@ -34,6 +34,12 @@ def _distinct(dets):
         if not any(k["box"][0] <= c[0] <= k["box"][2] and k["box"][1] <= c[1] <= k["box"][3] for k in keep):
             keep.append(d)
     return keep
+
+
+# a sign's track may miss this many frames (a missed detection, a passing car) and go on
+TRACK_MAX_GAP = 4
+# a track is a sign when its best three boxes are at least this much sign by the segmenter
+MIN_BOX_SUPPORT = 0.15
 
 
 def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
@@ -71,7 +77,7 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
             used_t.add(j)
         for i, d in enumerate(here):
             if i not in used_d:
-                t = Track(d["sign_class"], [d])
+                t = DetectionTrack(d["sign_class"], [d])
                 tracks.append(t)
                 open_.append(t)
     for t in tracks:

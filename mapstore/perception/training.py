@@ -11,8 +11,8 @@ import torch
 from torch.nn import functional as F
 
 from mapstore.errors import BadInput
-from mapstore.perception.datasets import _video_frames, crops_from_coco, crops_from_mtsd, seg_training_data
-from mapstore.perception.detector import SCORE_THRESHOLD, _crop, _iou, propose
+from mapstore.perception.datasets import crops_from_coco, crops_from_mtsd, seg_training_data, video_frame_list
+from mapstore.perception.detector import SCORE_THRESHOLD, box_iou, crop_box, propose
 from mapstore.perception.nets import CROP, MODELS_DIR, SEG_INPUT, SegNet, SignNet, save_model, to_tensor
 from mapstore.synth.signs import draw_sign
 from mapstore.synth.world import synth
@@ -27,7 +27,7 @@ def _augment_frames(rng, x):
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
-def _fit(net, x, y, epochs, batch, lr, rng, batch_fn, loss_fn, progress=None):
+def fit_net(net, x, y, epochs, batch, lr, rng, batch_fn, loss_fn, progress=None):
     """Train ``net`` on arrays (x, y): AdamW with a one-cycle schedule, shuffled minibatches.
 
     ``batch_fn(xb, yb)`` turns a minibatch into tensors (augmentation goes there), ``loss_fn(out, target)``.
@@ -69,7 +69,7 @@ def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None
             xt, yt = torch.flip(xt, [3]), torch.flip(yt, [2])
         return xt, yt
 
-    net = _fit(SegNet(), x, y, epochs, batch, 3e-3, rng, batch_fn, lambda out, t: F.cross_entropy(out, t, weight=weight),
+    net = fit_net(SegNet(), x, y, epochs, batch, 3e-3, rng, batch_fn, lambda out, t: F.cross_entropy(out, t, weight=weight),
                progress)
     card = dict(model="SegNet", classes=SEG_CLASSES, input_size=SEG_INPUT, output_size=(SEG_INPUT[0] // 2, SEG_INPUT[1] // 2),
                 training=dict(worlds=[str(w) for w in worlds], frames=len(x), epochs=epochs, batch=batch, seed=seed,
@@ -117,7 +117,7 @@ def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
             roi[:] = (sign[..., :3] * a + roi * (1 - a)).astype(np.uint8)
             jitter = rng.uniform(-0.08, 0.08, 4) * size
             box = (ox + jitter[0], oy + jitter[1], ox + size + jitter[2], oy + size + jitter[3])
-            xs.append(_crop(patch, box))
+            xs.append(crop_box(patch, box))
             ys.append(k)
     n_neg = int(neg_per_class * n_per_class * len(SIGN_CLASSES) / 4)
     for _ in range(n_neg):
@@ -125,7 +125,7 @@ def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
         H, W = bg.shape[:2]
         size = int(rng.integers(8, 90))
         y, x = int(rng.integers(0, H - size - 1)), int(rng.integers(0, W - size - 1))
-        xs.append(_crop(bg, (x, y, x + size, y + size)))
+        xs.append(crop_box(bg, (x, y, x + size, y + size)))
         ys.append(len(SIGN_CLASSES))
     return np.stack(xs), np.array(ys, np.int64)
 
@@ -135,7 +135,7 @@ def background_frames(worlds, every=7, max_frames=200):
     out = []
     for w in worlds:
         for day in sorted(Path(w).glob("day*/video.mp4")):
-            out += _video_frames(day, every, max_frames - len(out))
+            out += video_frame_list(day, every, max_frames - len(out))
     if not out:
         raise BadInput("no background frames: the training worlds have no videos")
     return out
@@ -147,8 +147,8 @@ def proposal_negatives(frames, boxes_by_frame):
     for i, f in enumerate(frames):
         truth = boxes_by_frame.get(i, [])
         for b in propose(f):
-            if all(_iou(b, t) < 0.2 for t in truth):
-                xs.append(_crop(f, b))
+            if all(box_iou(b, t) < 0.2 for t in truth):
+                xs.append(crop_box(f, b))
     return xs
 
 
@@ -169,7 +169,7 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
             for b in json.loads(bp.read_text()):
                 boxes.setdefault(b["frame"], []).append(b["box"])
             # every third frame: red cars, facades and shop signs are what the proposals wrongly find
-            day_frames = _video_frames(Path(w) / bp.stem.split("_")[-1] / "video.mp4", every=3)
+            day_frames = video_frame_list(Path(w) / bp.stem.split("_")[-1] / "video.mp4", every=3)
             hard += proposal_negatives(day_frames, {j: boxes.get(j * 3, []) for j in range(len(day_frames))})
     if hard:
         x = np.concatenate([x, np.stack(hard)])
@@ -178,7 +178,7 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
         ex, names = extra
         ey = np.array([DET_CLASSES.index(n) for n in names], np.int64)
         x, y = np.concatenate([x, ex]), np.concatenate([y, ey])
-    net = _fit(SignNet(), x, y, epochs, batch, 2e-3, rng,
+    net = fit_net(SignNet(), x, y, epochs, batch, 2e-3, rng,
                lambda xb, yb: (to_tensor(_augment_frames(rng, xb)), torch.from_numpy(yb)),
                lambda out, t: F.cross_entropy(out, t, label_smoothing=0.05), progress)
     card = dict(model="SignNet + colour/segment proposals", classes=DET_CLASSES, crop=CROP, threshold=SCORE_THRESHOLD,

@@ -23,7 +23,8 @@ from sklearn.cluster import KMeans
 from mapstore.errors import BadInput
 from mapstore.geometry.sfm import load_model
 from mapstore.geometry.triangulation import triangulate
-from mapstore.perception.tracking import track_detections
+from mapstore.perception.segmenter import box_support
+from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, track_detections
 from mapstore.store.blobs import unpack_probs
 from mapstore.taxonomy import SEG_CLASSES, SIGN_COLORS
 
@@ -126,10 +127,7 @@ def label_points(store, obs, point_ids, progress=None):
         on_sign = vals.argmax(axis=1) == SIGN
         seg_sign = p.argmax(axis=0) == SIGN
         for fid, _, cls, score, x0, y0, x1, y1 in dets.get(image, ()):
-            # how much of the box the segmenter calls sign (red cars read as stop signs are vehicles)
-            bx0, bx1 = int(x0 * p.shape[2] / width), int(np.ceil(x1 * p.shape[2] / width))
-            by0, by1 = int(y0 * p.shape[1] / height), int(np.ceil(y1 * p.shape[1] / height))
-            support[int(fid)] = float(seg_sign[by0:max(by1, by0 + 1), bx0:max(bx1, bx0 + 1)].mean())
+            support[int(fid)] = box_support(seg_sign, (x0, y0, x1, y1), width, height)
             inside = on_sign & (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
             for i in idx[inside]:
                 votes.append((int(i), int(fid), cls, float(score), image))
@@ -192,7 +190,7 @@ def sign_clusters(X, votes, is_sign, td, min_points, min_images):
     return signs
 
 
-def triangulated_signs(store, rec, signs, td, min_images, box_support, max_range_m=40.0, min_support=0.15):
+def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=40.0, min_support=MIN_BOX_SUPPORT):
     """Signs the detector tracks across reference frames but no point cluster explains: triangulate their boxes.
 
     A sign of plain colour can give SfM almost no keypoints on its face, so
@@ -211,11 +209,11 @@ def triangulated_signs(store, rec, signs, td, min_images, box_support, max_range
     for d in dets:
         by_image[d["image"]].append(d)
     out = []
-    for t in track_detections(dets, max_gap=4):
+    for t in track_detections(dets, max_gap=TRACK_MAX_GAP):
         if len(t.items) < max(min_images, 3):
             continue
         # far boxes are a cell or two of the probability map, so ask for agreement in the nearest few frames
-        if np.mean(sorted(box_support.get(d["fid"], 0.0) for d in t.items)[-3:]) < min_support:
+        if np.mean(sorted(supports.get(d["fid"], 0.0) for d in t.items)[-3:]) < min_support:
             continue
         pts = [((d["box"][0] + d["box"][2]) / 2, (d["box"][1] + d["box"][3]) / 2) for d in t.items]
         ims = [images[d["image"]] for d in t.items]

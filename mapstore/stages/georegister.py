@@ -30,7 +30,7 @@ from shapely.geometry import Point
 
 from mapstore.errors import BadInput
 from mapstore.geo import lon_lat_h
-from mapstore.geometry.registration import PoseEstimator, Reference, _quiet_colmap
+from mapstore.geometry.registration import PoseEstimator, Reference, quiet_colmap
 from mapstore.geometry.sfm import model_columns
 from mapstore.io import frames as frames_mod
 
@@ -71,7 +71,7 @@ def run(store, drives, every=10, progress=None):
     if store.count("semantic_signs"):
         raise BadInput("the semantic layer is already built on the current geo-registration; run "
                        "mapstore georegister before mapstore build-map (or in a new store)")
-    _quiet_colmap()
+    quiet_colmap()
     ref = Reference(store)
     model = store.read("geometric_models").iloc[-1]
     built_from = json.loads(model["drives"])

@@ -20,7 +20,7 @@ from shapely.geometry import Point
 from mapstore.errors import BadInput, StoreExists
 from mapstore.io import gps as tracks
 from mapstore.io.frames import frame_image_name, frames_dir
-from mapstore.io.video import VIDEO_EXTS, _decode_video, _exif_track, _read_images, video_start_time
+from mapstore.io.video import VIDEO_EXTS, decode_video, exif_track, read_images, video_start_time
 
 _DRIVE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -74,14 +74,14 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
                                    f"pass --start-time")
             else:
                 how = "--start-time"
-            frames, size, src_fps, used_fps, w = _decode_video(source, fps, start_time, tmp, progress)
+            frames, size, src_fps, used_fps, w = decode_video(source, fps, start_time, tmp, progress)
             warnings += w
             source_kind = "video"
         else:
-            frames, size, exifs, how = _read_images(source, tmp, start_time, fps, progress)
+            frames, size, exifs, how = read_images(source, tmp, start_time, fps, progress)
             src_fps = used_fps = None
             if track is None:
-                track = _exif_track(source, exifs, frames)
+                track = exif_track(source, exifs, frames)
             source_kind = "images"
         if gps_offset:
             track = track.shifted(gps_offset)

@@ -28,14 +28,14 @@ from shapely.geometry import Point
 from mapstore.cluster import dask_client
 from mapstore.errors import BadInput
 from mapstore.geo import lon_lat_h
-from mapstore.geometry.registration import POSE_ANGLE_SIGMA_DEG, PoseEstimator, Reference, _quiet_colmap
+from mapstore.geometry.registration import POSE_ANGLE_SIGMA_DEG, PoseEstimator, Reference, quiet_colmap
 from mapstore.geometry.triangulation import triangulate, triangulation_error
 from mapstore.io import frames as frames_mod
 from mapstore.perception import localizer as loc
 from mapstore.perception.localizer import box_offset
 from mapstore.perception.nets import for_inference
 from mapstore.perception.segmenter import box_support
-from mapstore.perception.tracking import track_detections
+from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, track_detections
 from mapstore.store.blobs import unpack_probs
 from mapstore.store.store import Store
 from mapstore.taxonomy import SEG_CLASSES
@@ -95,7 +95,7 @@ def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, trackin
         timings["localize_s"] += time.perf_counter() - t3
         for _, cls, score, x0, y0, x1, y1 in fd:
             b = box_offset(B, (x0, y0, x1, y1), width, height, sp)
-            support = box_support(sp, (x0, y0, x1, y1), width, height) if sp is not None else 1.0
+            support = box_support(sp > 0.5, (x0, y0, x1, y1), width, height) if sp is not None else 1.0
             dist = float(np.linalg.norm(b))
             P = R.T @ b + C       # P = R^T B + C
             per_frame.append(dict(frame_index=fi, time=r["time"], sign_class=cls, score=float(score),
@@ -110,7 +110,7 @@ def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, trackin
 def _observe_run(path, drive, lo, hi, kw):
     """One Dask task: a run of frames, read from the store at ``path`` (on a disk the workers share)."""
 
-    _quiet_colmap()
+    quiet_colmap()
     with Store.open(path) as s:
         return _observe_frames(s, drive, lo, hi, **kw)
 
@@ -146,7 +146,7 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, progre
         raise BadInput(f"unknown --engine {engine!r}; use local or dask")
     if engine == "dask" and run_frames < 2 * every:
         raise BadInput("--run-frames must be at least twice --register-every (each run starts by registering)")
-    _quiet_colmap()
+    quiet_colmap()
     frames = frames_mod.read(store, drive)
     ref = Reference(store)
     net, card = loc.load(store)
@@ -247,10 +247,10 @@ def merge(obs, radius):
     return merged
 
 
-def group(per_frame, poses, camera, card, radius, min_frames=5, min_support=0.15):
+def group(per_frame, poses, camera, card, radius, min_frames=5, min_support=MIN_BOX_SUPPORT):
     """One observation a sign: tracks of detections, averaged within ``radius``, or triangulated."""
     out = []
-    for t in track_detections(per_frame, max_gap=4):
+    for t in track_detections(per_frame, max_gap=TRACK_MAX_GAP):
         if len(t.items) < min_frames:
             continue
         # as in build-map: the segmenter must agree, in the nearest few frames, that the boxes hold a sign

@@ -15,21 +15,21 @@ from mapstore.geo import LocalFrame, lon_lat_h
 from mapstore.geometry.sfm import (
     MATCHING,
     MIN_FRAMES,
-    _best,
-    _estimate_focals,
-    _extract,
-    _layer_rows,
-    _mapping_options,
-    _match,
-    _reference_features,
-    _sanity,
+    best_model,
+    estimate_focals,
+    extract,
     gravity_aligned_sim3,
     keyframes,
+    layer_rows,
     log,
+    mapping_options,
+    match_pairs,
     model_columns,
+    reference_features,
+    sanity_check,
 )
 from mapstore.io import frames as frames_mod
-from mapstore.store.blobs import _jsonable
+from mapstore.store.blobs import jsonable
 
 
 def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", focal_px=None, max_features=4096,
@@ -66,13 +66,13 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
         t0 = time.perf_counter()
         if progress:
             progress("extract", 0, 1)
-        _extract(db, store.root, frames["image"], camera_model, max_features, max_image_size)
+        extract(db, store.root, frames["image"], camera_model, max_features, max_image_size)
         timings["extract_s"] = time.perf_counter() - t0
         if progress:
             progress("extract", 1, 1)
             progress("match", 0, 1)
         t0 = time.perf_counter()
-        _match(db, matching, frames, enu, workdir)
+        match_pairs(db, matching, frames, enu, workdir)
         timings["match_s"] = time.perf_counter() - t0
         d = pycolmap.Database.open(str(db))
         report["matched_pairs"] = int(d.num_verified_image_pairs())
@@ -80,7 +80,7 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
         if progress:
             progress("match", 1, 1)
         t0 = time.perf_counter()
-        report["focal"] = _estimate_focals(db, store.root, frames, workdir, focal_px, refine_distortion, progress)
+        report["focal"] = estimate_focals(db, store.root, frames, workdir, focal_px, refine_distortion, progress)
         timings["focal_s"] = time.perf_counter() - t0
         out = Path(workdir) / "sparse"
         out.mkdir()
@@ -95,12 +95,12 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
         if mapper == "global":
             recs = pycolmap.global_mapping(db, store.root, out)
         else:
-            opts = _mapping_options(refine_distortion)
+            opts = mapping_options(refine_distortion)
             opts.multiple_models = True
             recs = pycolmap.incremental_mapping(db, store.root, out, options=opts, next_image_callback=tick)
         timings["map_s"] = time.perf_counter() - t0
-        recs = {k: r for k, r in recs.items() if _sanity(r, None)}
-        rec, _ = _best(recs)
+        recs = {k: r for k, r in recs.items() if sanity_check(r, None)}
+        rec, _ = best_model(recs)
         if rec is not None:
             # other models count only for the frames the kept model lacks
             kept = {im.name for im in rec.images.values() if im.has_pose}
@@ -152,8 +152,8 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
                 h["refined_focal_px"] = float(rec.cameras[cam_id].mean_focal_length())
 
         blobs = model_columns(rec)
-        refs = _reference_features(db, rec, frames, by_name)
-        cam_rows, point_rows = _layer_rows(rec, imgs, frames, by_name, frame)
+        refs = reference_features(db, rec, frames, by_name)
+        cam_rows, point_rows = layer_rows(rec, imgs, frames, by_name, frame)
 
     params = dict(drives=drives, matching=matching, camera_model=camera_model, focal_px=focal_px,
                   max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
@@ -163,7 +163,7 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
         w.replace_all("geometric_points", point_rows)
         w.replace_all("geometric_models", [dict(
             drives=json.dumps(drives), origin_lon=frame.lon0, origin_lat=frame.lat0, origin_h=frame.h0,
-            model_to_local=json.dumps(T.tolist()), report=json.dumps(_jsonable(report)), **blobs)])
+            model_to_local=json.dumps(T.tolist()), report=json.dumps(jsonable(report)), **blobs)])
         w.replace_all("reference_features", refs)
-        w.report = _jsonable(report)
+        w.report = jsonable(report)
     return report

@@ -5,6 +5,7 @@ user's file: data, never code).
 """
 
 import io
+import json
 import zlib
 
 import numpy as np
@@ -22,16 +23,20 @@ def npy_load(blob):
     return np.load(io.BytesIO(blob), allow_pickle=False)
 
 
-def _jsonable(o):
-    if isinstance(o, dict):
-        return {k: _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, (np.integer,)):
+def json_default(o):
+    """``json.dumps(default=...)`` for the numpy values reports carry: numbers, NaN as null, arrays as lists."""
+    if isinstance(o, np.integer):
         return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    return o
+    if isinstance(o, np.floating):
+        return None if np.isnan(o) else float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def jsonable(o):
+    """``o`` (dicts, lists, numpy values) as plain JSON values."""
+    return json.loads(json.dumps(o, default=json_default))
 
 
 def pack_probs(p):

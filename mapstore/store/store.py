@@ -36,6 +36,7 @@ from mapstore.errors import (
     StoreTooNew,
 )
 from mapstore.store import gpkg
+from mapstore.store.blobs import json_default
 from mapstore.store.styles import install
 
 VERSION_COLUMNS = ("fid", "feature_id", "v_added", "v_removed")
@@ -590,7 +591,7 @@ class Store:
             yield writer
             self._conn.execute(
                 "UPDATE versions SET report = ? WHERE id = ?",
-                (json.dumps(writer.report, sort_keys=True, default=_json_default), vid),
+                (json.dumps(writer.report, sort_keys=True, default=json_default), vid),
             )
             for name in writer.touched:
                 self._update_contents(self.layer(name))
@@ -775,13 +776,3 @@ def _dtype(sqltype):
     if "REAL" in sqltype or "DOUBLE" in sqltype or "FLOAT" in sqltype:
         return "float64"
     return "object"
-
-
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)

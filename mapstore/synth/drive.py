@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapstore.synth.render import look_rotation
-from mapstore.synth.scene import LANE_OFFSET, _tangent
+from mapstore.synth.scene import LANE_OFFSET, tangent
 
 
 @dataclass
@@ -56,7 +56,7 @@ def drive_poses(xy, s, cfg, fps):
     tt = tt[: len(arc)]
     px = np.interp(arc, s, xy[:, 0])
     py = np.interp(arc, s, xy[:, 1])
-    t = _tangent(xy)
+    t = tangent(xy)
     tx, ty = np.interp(arc, s, t[:, 0]), np.interp(arc, s, t[:, 1])
     nx, ny = ty, -tx
     wander = LANE_OFFSET + 0.25 * np.sin(2 * math.pi * arc / 37.0 + cfg.phase)
@@ -92,7 +92,7 @@ def gps_track(rng, times, C, frame, start, noise_m=1.5, bias_m=1.5):
     return dict(time=when, lon=lon, lat=lat, h=h, speed=speed, course=course)
 
 
-def _quat_from_matrix(M):
+def quat_from_matrix(M):
     """(w, x, y, z) of a rotation matrix (Shepperd's method)."""
     tr = np.trace(M)
     if tr > 0:

@@ -6,7 +6,7 @@ import math
 import cv2
 import numpy as np
 
-from mapstore.synth.scene import _KIND_CLASS
+from mapstore.synth.scene import KIND_CLASS
 from mapstore.taxonomy import SEG_CLASSES
 
 
@@ -127,7 +127,7 @@ class Renderer:
         roi *= (1 - a[..., None])
         roi += warped[..., :3].astype(np.float32) * a[..., None]
         if self._lab is not None:
-            self._lab[y0:y1, x0:x1][a > 0.5] = _KIND_CLASS.get(q.kind, 0)
+            self._lab[y0:y1, x0:x1][a > 0.5] = KIND_CLASS.get(q.kind, 0)
 
 
 def _clip_near(Xc, near):

@@ -10,7 +10,7 @@ import shapely
 from shapely.geometry import LineString, Point
 
 from mapstore.synth.signs import draw_sign
-from mapstore.synth.textures import _noise, facade_texture, fence_texture, solid_texture, tree_texture
+from mapstore.synth.textures import facade_texture, fence_texture, solid_texture, tree_texture, value_noise
 from mapstore.taxonomy import SEG_CLASSES, SIGN_CLASSES
 
 ROAD_HALF_WIDTH = 3.5
@@ -28,7 +28,7 @@ FACADE_OFFSET = 9.5
 CHANGE_RADIUS = 20.0  # the paper's R; a moved sign moves further than this
 
 
-_KIND_CLASS = {"facade": 3, "fence": 0, "tree": 4, "pole": 5, "sign": 6, "signback": 0, "vehicle": 7}
+KIND_CLASS = {"facade": 3, "fence": 0, "tree": 4, "pole": 5, "sign": 6, "signback": 0, "vehicle": 7}
 
 
 def route_polyline(length_m, corner_r=12.0, step=0.5):
@@ -67,7 +67,7 @@ def route_polyline(length_m, corner_r=12.0, step=0.5):
     return xy, s
 
 
-def _tangent(xy):
+def tangent(xy):
     d = np.gradient(xy, axis=0)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
@@ -118,7 +118,7 @@ def build_static_scene(rng, xy, s):
     """Facades, fences, trees and poles along both sides of the route (everything but signs)."""
     scene = Scene()
     route = LineString(xy)
-    t = _tangent(xy)
+    t = tangent(xy)
     nrm = np.stack([t[:, 1], -t[:, 0]], -1)  # to the right of travel
     pole_tex = scene.add_texture(solid_texture((150, 150, 150)))
     for side in (1, -1):
@@ -223,7 +223,7 @@ def sign_quads(scene, sign, tex_cache, back_tex):
 
 def place_signs(rng, xy, s, n_signs):
     """Signs on the right of travel, away from corners and the junction; one same-class pair close together."""
-    t = _tangent(xy)
+    t = tangent(xy)
     nrm = np.stack([t[:, 1], -t[:, 0]], -1)
     curv = np.abs(np.gradient(np.unwrap(np.arctan2(t[:, 1], t[:, 0]))))
     straight = np.convolve(curv < 1e-3, np.ones(21), mode="same") >= 21
@@ -275,7 +275,7 @@ def make_changes(rng, signs, xy, s):
         new = next(x for x in rng.permutation(SIGN_CLASSES) if x != c["sign_class"])
         changes.append(dict(change_type="replaced", sign_class=new, old_class=c["sign_class"], e=c["e"], n=c["n"], z=c["z"]))
         c["sign_class"] = new
-    t = _tangent(xy)
+    t = tangent(xy)
     nrm = np.stack([t[:, 1], -t[:, 0]], -1)
     route = LineString(xy)
 
@@ -327,7 +327,7 @@ def ground_texture(rng, xy, bounds, ppm):
     def px(p):
         return np.stack([(p[:, 0] - x0) * ppm, (y1 - p[:, 1]) * ppm], -1).astype(np.int32)
 
-    n = _noise(rng, h, w, scales=(3, 12, 48), amps=(0.5, 0.3, 0.2))
+    n = value_noise(rng, h, w, scales=(3, 12, 48), amps=(0.5, 0.3, 0.2))
     grass = np.stack([40 + 50 * n, 100 + 90 * n, 50 + 60 * n], -1)
     img = grass.astype(np.float32)
     line = px(xy)
@@ -346,7 +346,7 @@ def ground_texture(rng, xy, bounds, ppm):
     dash = int(3 / 0.5)
     for i in range(0, len(line) - dash, dash * 2):
         cv2.polylines(marks, [line[i:i + dash]], False, 255, max(1, int(0.15 * ppm)))
-    t = _tangent(xy)
+    t = tangent(xy)
     nrm = np.stack([t[:, 1], -t[:, 0]], -1)
     for side in (-1, 1):
         cv2.polylines(marks, [px(xy + side * nrm * (ROAD_HALF_WIDTH - 0.3))], False, 255, max(1, int(0.12 * ppm)))

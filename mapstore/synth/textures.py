@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 
 
-def _noise(rng, h, w, scales=(4, 16, 64), amps=(0.5, 0.3, 0.2)):
+def value_noise(rng, h, w, scales=(4, 16, 64), amps=(0.5, 0.3, 0.2)):
     out = np.zeros((h, w), np.float32)
     for sc, a in zip(scales, amps):
         small = rng.random((max(2, h // sc), max(2, w // sc))).astype(np.float32)
@@ -18,7 +18,7 @@ def facade_texture(rng, width_m, height_m, ppm=24):
     w, h = max(8, int(width_m * ppm)), max(8, int(height_m * ppm))
     base = np.array(rng.choice([(180, 190, 200), (120, 140, 170), (200, 200, 190), (90, 100, 140),
                                 (160, 120, 100), (210, 170, 140), (140, 160, 150)]), np.float32)
-    n = _noise(rng, h, w)[..., None]
+    n = value_noise(rng, h, w)[..., None]
     img = base * (0.65 + 0.7 * n) + rng.normal(0, 10, (h, w, 1)).astype(np.float32)
     # bricks or panels
     if rng.random() < 0.5:
@@ -66,7 +66,7 @@ def tree_texture(rng, ppm=24, width_m=4.0, height_m=6.0):
         cx, cy = rng.normal(w / 2, w / 6), rng.normal(h * 0.35, h / 8)
         r = rng.uniform(0.08, 0.2) * w
         cv2.circle(alpha, (int(cx), int(cy)), int(r), 255, -1)
-    leaf = _noise(rng, h, w, scales=(2, 6, 20), amps=(0.5, 0.3, 0.2))
+    leaf = value_noise(rng, h, w, scales=(2, 6, 20), amps=(0.5, 0.3, 0.2))
     green = np.stack([40 + 40 * leaf, 90 + 110 * leaf, 40 + 60 * leaf], -1)
     m = (alpha > 0) & (img.sum(-1) == 0)
     img[m] = green[m]

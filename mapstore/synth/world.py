@@ -11,7 +11,7 @@ import numpy as np
 
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame
-from mapstore.synth.drive import _quat_from_matrix, day_configs, drive_poses, gps_track
+from mapstore.synth.drive import day_configs, drive_poses, gps_track, quat_from_matrix
 from mapstore.synth.render import Renderer, sign_box
 from mapstore.synth.scene import (
     CHANGE_RADIUS,
@@ -24,7 +24,7 @@ from mapstore.synth.scene import (
     sign_quads,
 )
 from mapstore.synth.textures import solid_texture
-from mapstore.synth.writers import _changes_geojson, _open_video, _signs_geojson, write_gpx, write_nmea
+from mapstore.synth.writers import changes_geojson, open_video, signs_geojson, write_gpx, write_nmea
 from mapstore.taxonomy import SEG_CLASSES
 
 
@@ -98,7 +98,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
             extra += pole_quads(np.array([c["e"], c["n"]]) - np.array(c["facing"]) * 0.08,
                                 c["z"] - c["size"] / 2 + 0.05, 0.04, pole_tex)
         renderer = Renderer(scene, K, width, height)
-        video, stream = _open_video(day_dir / "video.mp4", width, height, fps, cfg.start)
+        video, stream = open_video(day_dir / "video.mp4", width, height, fps, cfg.start)
         boxes = []
         poses_rows = []
         noise_rng = np.random.default_rng(seed * 100 + cfg.day)
@@ -119,7 +119,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
                     video.mux(p)
                 when = cfg.start + dt.timedelta(seconds=float(t))
                 lon, lat, h = frame.to_wgs84(Ci[0], Ci[1], Ci[2])
-                q = _quat_from_matrix(Ri.T)
+                q = quat_from_matrix(Ri.T)
                 poses_rows.append([when.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
                                    f"{float(lat):.9f}", f"{float(lon):.9f}", f"{float(h):.4f}",
                                    *(f"{v:.9f}" for v in q)])
@@ -145,8 +145,8 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
         write_gpx(track, day_dir / "track.gpx")
         write_nmea(track, day_dir / "track.nmea")
         (outdir / "truth" / f"signs_day{cfg.day}.geojson").write_text(
-            json.dumps(_signs_geojson(signs_by_day[cfg.day], frame), indent=1))
-    (outdir / "truth" / "changes.geojson").write_text(json.dumps(_changes_geojson(changes, frame), indent=1))
+            json.dumps(signs_geojson(signs_by_day[cfg.day], frame), indent=1))
+    (outdir / "truth" / "changes.geojson").write_text(json.dumps(changes_geojson(changes, frame), indent=1))
     lon, lat, _ = frame.to_wgs84(xy[:, 0], xy[:, 1], 0.0)
     world["route_wgs84"] = [[round(float(a), 7), round(float(b), 7)] for a, b in zip(lon[::10], lat[::10])]
     (outdir / "world.json").write_text(json.dumps(world, indent=1))

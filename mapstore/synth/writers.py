@@ -36,7 +36,7 @@ def write_nmea(track, path, geoid_sep=40.0):
     Path(path).write_bytes(b"".join(lines))
 
 
-def _signs_geojson(signs, frame):
+def signs_geojson(signs, frame):
     feats = []
     for c in signs:
         lon, lat, h = frame.to_wgs84(c["e"], c["n"], c["z"])
@@ -47,7 +47,7 @@ def _signs_geojson(signs, frame):
     return {"type": "FeatureCollection", "features": feats}
 
 
-def _changes_geojson(changes, frame):
+def changes_geojson(changes, frame):
     feats = []
     for i, ch in enumerate(changes, 1):
         lon, lat, h = frame.to_wgs84(ch["e"], ch["n"], ch["z"])
@@ -63,7 +63,7 @@ def _changes_geojson(changes, frame):
     return {"type": "FeatureCollection", "features": feats}
 
 
-def _open_video(path, width, height, fps, start):
+def open_video(path, width, height, fps, start):
     import av
 
     out = av.open(str(path), "w")
