@@ -1,6 +1,6 @@
 """The change join's time as the map grows: 10,000 / 100,000 / 1,000,000 map signs against 10x as many observations.
 
-    python bench/changes.py [--sizes 10000,100000,1000000] [--radius 20]
+    python bench/joins.py [--sizes 10000,100000,1000000] [--radius 20]
 
 Three engines in one run, on the same data: the GeoPackage's own R-tree
 (``--engine gpkg``, the default of detect-changes), dask-geopandas on a
@@ -21,7 +21,7 @@ import numpy as np
 import shapely
 
 from mapstore.geo import LocalFrame
-from mapstore.geometry import joins as changes
+from mapstore.geometry import joins
 from mapstore.store.store import Store
 
 F = LocalFrame(13.4, 52.5, 40.0)
@@ -71,7 +71,7 @@ def main():
             found = {}
             for engine in engines:
                 t0 = time.perf_counter()
-                found[engine] = changes.candidate_pairs(s, obs, temp, a.radius, engine)
+                found[engine] = joins.candidate_pairs(s, obs, temp, a.radius, engine)
                 times[engine] = time.perf_counter() - t0
             s.close()
         agree = all(found[e] == found["geopandas"] for e in engines)

@@ -1,6 +1,6 @@
 """build-map's time and memory as the point cloud grows: 1x, 4x and 16x the points of a real store.
 
-    python bench/semantic.py [STORE]      (default out/demo/map.gpkg, made by `make demo`)
+    python bench/build_map.py [STORE]      (default out/demo/map.gpkg, made by `make demo`)
 
 The store's own model is the 1x case. For 4x and 16x every image's
 observations are repeated with new point ids (and the 3D points copied with
@@ -18,7 +18,7 @@ import tracemalloc
 import numpy as np
 
 from mapstore.geometry.sfm import load_model
-from mapstore.stages import build_map as semantic
+from mapstore.stages import build_map
 from mapstore.store.store import Store
 
 
@@ -36,10 +36,10 @@ def scaled(obs, X, pids, k, rng):
 def run(store, rec, obs, X, pids, td=3.0):
     tracemalloc.start()
     t0 = time.perf_counter()
-    lab = semantic.label_points(store, obs, pids)
+    lab = build_map.label_points(store, obs, pids)
     t1 = time.perf_counter()
-    is_sign = (lab["mean_probs"].argmax(axis=1) == semantic.SIGN) & (lab["n_obs"] > 0)
-    signs = semantic.sign_clusters(X, lab["votes"], is_sign, td, 3, 2)
+    is_sign = (lab["mean_probs"].argmax(axis=1) == build_map.SIGN) & (lab["n_obs"] > 0)
+    signs = build_map.sign_clusters(X, lab["votes"], is_sign, td, 3, 2)
     t2 = time.perf_counter()
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
@@ -56,7 +56,7 @@ def main():
         rec, _, _ = load_model(s)
         pids = np.array(sorted(rec.points3D.keys()), np.int64)
         X = np.array([rec.points3D[int(p)].xyz for p in pids])
-        obs = semantic.observations(rec)
+        obs = build_map.observations(rec)
         n_img = len(obs)
         n_obs = sum(len(v[1]) for v in obs.values())
         print(f"store {a.store}: {len(pids)} points, {n_img} images, {n_obs} observations")

@@ -6,7 +6,7 @@ import click
 
 from mapstore.evaluation import signs as eval_signs
 from mapstore.outputs.plots import plot_signs
-from mapstore.stages import build_map as semantic
+from mapstore.stages import build_map as build_map_stage
 from mapstore.stages import observe as observe_stage
 from mapstore.store.store import Store
 
@@ -42,7 +42,7 @@ def echo_truth(t, what):
 def build_map(store, td, min_points, min_images, truth, png, force, quiet):
     """Label the point cloud, cluster sign points (T_D rule) and write the semantic layer."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        r = semantic.run(s, td=td, min_points=min_points, min_images=min_images, force=force, progress=cb)
+        r = build_map_stage.run(s, td=td, min_points=min_points, min_images=min_images, force=force, progress=cb)
         v = s.head()
         t = eval_signs.semantic_layer(s, truth) if truth else {}
         if png:

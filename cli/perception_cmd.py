@@ -4,8 +4,8 @@ from pathlib import Path
 
 import click
 
-from mapstore.evaluation import perception as perception_mod
-from mapstore.perception import training as perception
+from mapstore.evaluation import perception as eval_perception
+from mapstore.perception import training as training_mod
 
 from .options import quiet_opt
 from .progress import progress_bar
@@ -38,7 +38,7 @@ def _train_cmd(kind):
     @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, quiet):
         with progress_bar(quiet) as cb:
-            card, out = perception.train(kind, work, out=output, epochs=epochs, worlds=worlds, progress=cb, seed=seed,
+            card, out = training_mod.train(kind, work, out=output, epochs=epochs, worlds=worlds, progress=cb, seed=seed,
                                          coco=coco, mtsd=mtsd)
         click.echo(f"trained the {kind} on {card['training'].get('frames', card['training'].get('samples'))} "
                    f"samples; weights in {out.with_suffix('.safetensors')}")
@@ -53,7 +53,7 @@ def _eval_cmd(kind):
     @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None)
     @click.option("--record", is_flag=True, help="Write the figures into the model's card.")
     def cmd(worlds, weights, record):
-        res = perception_mod.evaluate(kind, worlds, weights=weights, record=record)
+        res = eval_perception.evaluate(kind, worlds, weights=weights, record=record)
         for w, r in res.items():
             if kind == "segmenter":
                 ious = ", ".join(f"{c} {v:.2f}" for c, v in r["iou"].items() if v is not None)

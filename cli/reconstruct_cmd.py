@@ -5,7 +5,7 @@ from pathlib import Path
 import click
 
 from mapstore.evaluation import geometric as eval_geometric
-from mapstore.geometry import sfm as rec_mod
+from mapstore.geometry import sfm
 from mapstore.stages import georegister as geo_mod
 from mapstore.stages import reconstruct as reconstruct_mod
 from mapstore.store.store import Store
@@ -17,7 +17,7 @@ from .progress import progress_bar
 @click.command()
 @store_arg
 @click.option("--drive", "drives", multiple=True, required=True, help="Drive(s) to reconstruct into one model.")
-@click.option("--matching", type=click.Choice(rec_mod.MATCHING), default="sequential", show_default=True,
+@click.option("--matching", type=click.Choice(sfm.MATCHING), default="sequential", show_default=True,
               help="Image pairs to match: video order, GPS neighbours (spatial, custom), all pairs, or a vocabulary tree.")
 @click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True, help="COLMAP camera model.")
 @click.option("--focal-px", type=float, default=None, help="Focal length hint in pixels (else EXIF, else estimated).")
@@ -62,7 +62,7 @@ def reconstruct(store, drives, matching, camera_model, focal_px, max_features, r
 def export_colmap(store, outdir, fmt):
     """Write the store's COLMAP model (local ENU frame) to OUTDIR as a COLMAP model."""
     with Store.open(store) as s:
-        n_img, n_pts = rec_mod.export_colmap(s, outdir, fmt)
+        n_img, n_pts = sfm.export_colmap(s, outdir, fmt)
     click.echo(f"wrote a COLMAP {fmt} model with {n_img} images and {n_pts} points to {outdir}")
 
 

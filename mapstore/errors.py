@@ -24,34 +24,50 @@ class MapstoreError(Exception):
 
 
 class StoreNotFound(MapstoreError, FileNotFoundError):
+    """No store at the given path."""
+
     exit_code = EXIT_NOT_FOUND
 
 
 class StoreExists(MapstoreError, FileExistsError):
+    """Something would be overwritten (a store, a drive, an output folder) without --replace/--overwrite."""
+
     exit_code = EXIT_USAGE
 
 
 class NotAGeoPackage(MapstoreError, ValueError):
+    """The file is not an SQLite GeoPackage."""
+
     exit_code = EXIT_BAD_STORE
 
 
 class NotAMapstore(MapstoreError, ValueError):
+    """A GeoPackage made by another tool (no mapstore tables)."""
+
     exit_code = EXIT_BAD_STORE
 
 
 class StoreTooNew(MapstoreError, RuntimeError):
+    """A store written by a newer mapstore, with migrations this one does not know."""
+
     exit_code = EXIT_STORE_TOO_NEW
 
 
 class StoreLocked(MapstoreError, TimeoutError):
+    """Another process kept writing the store longer than MAPSTORE_LOCK_TIMEOUT."""
+
     exit_code = EXIT_LOCKED
 
 
 class ReadOnlyStore(MapstoreError, PermissionError):
+    """A write to a store that is read-only (file mode, or opened for reading)."""
+
     exit_code = EXIT_READ_ONLY
 
 
 class NoSuchLayer(MapstoreError, KeyError):
+    """A layer name that the store does not have."""
+
     exit_code = EXIT_NOT_FOUND
 
     def __str__(self):  # KeyError would quote the message
@@ -59,6 +75,8 @@ class NoSuchLayer(MapstoreError, KeyError):
 
 
 class NoSuchVersion(MapstoreError, LookupError):
+    """A version number or date that the store does not have (see mapstore log)."""
+
     exit_code = EXIT_NOT_FOUND
 
 

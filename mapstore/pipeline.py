@@ -62,6 +62,10 @@ class Walk:
     def has(self, day):
         return (self.world / day / "video.mp4").exists()
 
+    def measure(self, evaluation):
+        """``evaluation()`` against the world's truth, or {} when the walk does not evaluate."""
+        return evaluation() if self.evaluate else {}
+
 
 @dataclass(frozen=True)
 class Stage:
@@ -84,21 +88,19 @@ def _ingest(day):
 
 
 def _after_reconstruct(w, r):
-    if w.evaluate:
-        t = eval_geometric.cameras(w.store, w.world)
-        if t.get("matched"):
-            w.say(f"evaluate: camera position error median {t['position_error_median_m']:.2f} m, "
-                  f"90th percentile {t['position_error_p90_m']:.2f} m")
+    t = w.measure(lambda: eval_geometric.cameras(w.store, w.world))
+    if t.get("matched"):
+        w.say(f"evaluate: camera position error median {t['position_error_median_m']:.2f} m, "
+              f"90th percentile {t['position_error_p90_m']:.2f} m")
     w.geometric_version = w.store.head()
 
 
 def _after_georegister(w, g):
-    if w.evaluate:
-        before = eval_geometric.cameras(w.store, w.world, at=w.geometric_version)
-        after = eval_geometric.cameras(w.store, w.world)
-        if after.get("matched"):
-            w.say(f"evaluate: camera position error median {before['position_error_median_m']:.2f} m -> "
-                  f"{after['position_error_median_m']:.2f} m")
+    before = w.measure(lambda: eval_geometric.cameras(w.store, w.world, at=w.geometric_version))
+    after = w.measure(lambda: eval_geometric.cameras(w.store, w.world))
+    if after.get("matched"):
+        w.say(f"evaluate: camera position error median {before['position_error_median_m']:.2f} m -> "
+              f"{after['position_error_median_m']:.2f} m")
 
 
 def _geometric_picture(w):
@@ -107,11 +109,10 @@ def _geometric_picture(w):
 
 
 def _after_build_map(w, m):
-    if w.evaluate:
-        t = eval_signs.semantic_layer(w.store, w.world)
-        if t.get("true"):
-            w.say(f"evaluate: {t['found']}/{t['true']} signs found, {t['false']} false, localization error "
-                  f"median {t.get('error_median_m', float('nan')):.2f} m")
+    t = w.measure(lambda: eval_signs.semantic_layer(w.store, w.world))
+    if t.get("true"):
+        w.say(f"evaluate: {t['found']}/{t['true']} signs found, {t['false']} false, localization error "
+              f"median {t.get('error_median_m', float('nan')):.2f} m")
     plot_signs(w.store, w.outdir / "semantic.png", truth=w.world if w.evaluate else None,
                title=f"semantic layer after day 1: {m['signs']} signs")
     w.say(f"picture: {w.outdir / 'semantic.png'}")
@@ -119,12 +120,10 @@ def _after_build_map(w, m):
 
 
 def _after_observe(w, o):
-    if w.evaluate:
-        t = eval_signs.observed(w.products, w.world, "day2")
-        w.out["observe_truth"] = t
-        for m, e in t.get("pose", {}).items():
-            w.say(f"evaluate: day2 pose {m}: position error median {e['position_error_median_m']:.2f} m, "
-                  f"orientation {e['orientation_error_median_deg']:.2f} deg ({e['frames']} frames)")
+    t = w.out["observe_truth"] = w.measure(lambda: eval_signs.observed(w.products, w.world, "day2"))
+    for m, e in t.get("pose", {}).items():
+        w.say(f"evaluate: day2 pose {m}: position error median {e['position_error_median_m']:.2f} m, "
+              f"orientation {e['orientation_error_median_deg']:.2f} deg ({e['frames']} frames)")
 
 
 def _after_promote(w, p):
@@ -141,11 +140,14 @@ def _day2(w):
     return w.has("day2")
 
 
+def _ingested(r):
+    return f"ingest {r['drive']}: {r['frames']} frames, start {r['start_time']} ({r['start_time_from']}), " \
+           f"GPS {r['gps_source']}"
+
+
 STAGES = [
-    Stage("ingest_day1", _ingest("day1"), lambda r: f"ingest day1: {r['frames']} frames, start {r['start_time']} "
-          f"({r['start_time_from']}), GPS {r['gps_source']}", when=lambda w: w.has("day1")),
-    Stage("ingest_day2", _ingest("day2"), lambda r: f"ingest day2: {r['frames']} frames, start {r['start_time']} "
-          f"({r['start_time_from']}), GPS {r['gps_source']}", when=_day2),
+    Stage("ingest_day1", _ingest("day1"), _ingested, when=lambda w: w.has("day1")),
+    Stage("ingest_day2", _ingest("day2"), _ingested, when=_day2),
     Stage("reconstruct", lambda w: reconstruct.run(w.store, ["day1"], progress=w.progress),
           lambda r: f"reconstruct day1: {r['frames_registered']}/{r['frames_total']} reference frames, "
           f"{r['points']} points, {r['mean_reprojection_error_px']:.2f} px, focal {_focal(r)}, "
@@ -229,7 +231,7 @@ def _outputs(w, out):
             say(f"export: {n} {layer} to {outdir / (layer + '.geojson')}")
         if w.evaluate and w.has("day2"):
             r = eval_report.evaluate(store, w.world)
-            if "observe_truth" in w.out:
+            if w.out.get("observe_truth"):
                 r["realtime_poses"] = {"day2": w.out["observe_truth"].get("pose", {})}
             (outdir / "evaluation.txt").write_text(eval_report.to_text(r) + "\n")
             (outdir / "evaluation.json").write_text(dumps(r))

@@ -68,6 +68,13 @@ def sign(i, cls="regulatory--stop--g1", lon=13.4, lat=52.5):
                 geometry=Point(lon + i * 1e-4, lat + (i % 7) * 1e-4, 40.0 + i % 3))
 
 
+def assert_signs_found(t, recall, false, error_m):
+    """An evaluation of signs against truth (evaluation.signs) reaches these figures."""
+    assert t["recall"] >= recall, t
+    assert t["false"] <= false, t
+    assert t["error_median_m"] < error_m, t
+
+
 def file_digest(path):
     import hashlib
 

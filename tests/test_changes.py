@@ -7,9 +7,9 @@ from conftest import copy_store
 from shapely.geometry import Point
 
 from mapstore.errors import BadInput
-from mapstore.evaluation import report as evaluation
+from mapstore.evaluation import report as eval_report
 from mapstore.geo import LocalFrame
-from mapstore.geometry import joins as changes
+from mapstore.geometry import joins
 from mapstore.stages import detect_changes as detect_changes_mod
 from mapstore.stages import promote as promote_mod
 from mapstore.store.store import Store
@@ -123,9 +123,9 @@ def test_join_engines_agree_with_the_geopackage_rtree(tmp_path, engine):
         w.add("temporary_signs", signs)
     temp = s.read("temporary_signs")
     obs = gpd.GeoDataFrame(geometry=[_p(*rng.uniform(-520, 520, 2)) for _ in range(3000)], crs="EPSG:4326")
-    ref = changes.candidate_pairs(s, obs, temp, 20.0, "gpkg")
+    ref = joins.candidate_pairs(s, obs, temp, 20.0, "gpkg")
     assert len(ref) > 100
-    assert changes.candidate_pairs(s, obs, temp, 20.0, engine) == ref
+    assert joins.candidate_pairs(s, obs, temp, 20.0, engine) == ref
     # and a brute-force check of the radius itself
     d = np.array([p[2] for p in ref])
     assert d.max() <= 20.0
@@ -135,7 +135,7 @@ def test_join_engines_agree_with_the_geopackage_rtree(tmp_path, engine):
         from distributed import LocalCluster
 
         with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
-            got = changes.join_dask(obs, temp, 20.0, scheduler=cluster.scheduler_address, rows_per_partition=400)
+            got = joins.join_dask(obs, temp, 20.0, scheduler=cluster.scheduler_address, rows_per_partition=400)
         assert got == ref
 
 
@@ -171,7 +171,7 @@ def test_whole_pipeline_changes_against_truth(observed, small_world, tmp_path, r
     r = run_cli("promote", str(path), "--min-vehicles", "1", "--min-days", "1")
     assert r.exit_code == 0, r.output
     with Store.open(path) as s:
-        ev = evaluation.evaluate(s, small_world)
+        ev = eval_report.evaluate(s, small_world)
     c = ev["changes"]
     assert c["f1"] >= 0.95, c
     r = run_cli("evaluate", str(path), "--truth", str(small_world))

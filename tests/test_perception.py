@@ -7,18 +7,18 @@ import pytest
 import torch
 
 from mapstore.errors import BadInput
-from mapstore.evaluation import perception as perception_mod
+from mapstore.evaluation import perception as eval_perception
 from mapstore.perception import datasets as datasets_mod
 from mapstore.perception import detector as detector_mod
-from mapstore.perception import nets as perception
+from mapstore.perception import nets
 from mapstore.perception import segmenter as segmenter_mod
 from mapstore.perception import training as training_mod
 from mapstore.stages import detect as detect_mod
-from mapstore.store import blobs as detect
+from mapstore.store import blobs
 from mapstore.synth.world import synth
 from mapstore.taxonomy import SEG_CLASSES, SIGN_CLASSES
 
-MODELS = perception.MODELS_DIR
+MODELS = nets.MODELS_DIR
 
 
 @pytest.fixture(scope="module")
@@ -54,14 +54,14 @@ def test_corrupt_or_foreign_weights_are_clear_errors(tmp_path):
 
 
 def test_segmenter_on_heldout_frames(heldout_world):
-    r = perception_mod.eval_segmenter(segmenter_mod.Segmenter().net, [heldout_world])
+    r = eval_perception.eval_segmenter(segmenter_mod.Segmenter().net, [heldout_world])
     assert r["frames"] > 20
     assert r["iou"]["road"] > 0.8 and r["iou"]["sky"] > 0.8 and r["iou"]["building"] > 0.6
     assert r["mean_iou"] > 0.5
 
 
 def test_detector_on_heldout_frames(heldout_world):
-    r = perception_mod.eval_detector(detector_mod.Detector(), heldout_world, day=1, segmenter=segmenter_mod.Segmenter())
+    r = eval_perception.eval_detector(detector_mod.Detector(), heldout_world, day=1, segmenter=segmenter_mod.Segmenter())
     assert r["mAP"] > 0.5, r
     found = sum(v["detected"] for v in r["per_class"].values())
     right = sum(round(v["recall"] * v["true"]) for v in r["per_class"].values() if v["recall"] is not None)
@@ -73,7 +73,7 @@ def test_detector_on_heldout_frames(heldout_world):
 def test_average_precision_by_hand():
     truths = {0: [(0, 0, 10, 10)], 1: [(0, 0, 10, 10)]}
     dets = [(0, 0.9, (0, 0, 10, 10)), (1, 0.8, (50, 50, 60, 60)), (1, 0.7, (1, 1, 10, 10))]
-    ap, tp, n = perception_mod.average_precision(dets, truths, 0.4)
+    ap, tp, n = eval_perception.average_precision(dets, truths, 0.4)
     # precision 1 at recall 0.5, then 2/3 at recall 1
     assert (tp, n) == (2, 2) and ap == pytest.approx(0.5 * 1 + 0.5 * (2 / 3))
 
@@ -81,8 +81,8 @@ def test_average_precision_by_hand():
 def test_probability_maps_pack_compactly():
     rng = np.random.default_rng(0)
     p = rng.dirichlet(np.ones(len(SEG_CLASSES)), (90, 160)).transpose(2, 0, 1)
-    blob = detect.pack_probs(p)
-    back = detect.unpack_probs(blob)
+    blob = blobs.pack_probs(p)
+    back = blobs.unpack_probs(blob)
     assert back.shape == p.shape and np.abs(back - p).max() <= 1 / 255 + 1e-6
 
 
@@ -98,7 +98,7 @@ def test_detect_stage_writes_one_version(heldout_world, tmp_path):
     dets = s.read("frame_detections")
     assert set(dets["sign_class"]) <= set(SIGN_CLASSES) and (dets["score"] >= 0.4).all()
     seg = s.read("frame_segmentations")
-    assert detect.unpack_probs(seg["probs"].iloc[0]).shape == (len(SEG_CLASSES), 90, 160)
+    assert blobs.unpack_probs(seg["probs"].iloc[0]).shape == (len(SEG_CLASSES), 90, 160)
     s.close()
 
 
@@ -161,7 +161,7 @@ def test_training_with_real_crops_runs(heldout_world, tmp_path):
     net, card = training_mod.train_detector([heldout_world], epochs=1, n_per_class=4,
                                           extra=(crops, [b[0] for b in imgs[0][1][:2]]))
     assert card["training"]["real_samples"] == 2
-    out = net(perception.to_tensor(crops))
+    out = net(nets.to_tensor(crops))
     assert out.shape == (2, len(detector_mod.DET_CLASSES)) and torch.isfinite(out).all()
 
 
@@ -211,15 +211,15 @@ def test_user_onnx_detector_plugs_in(tmp_path, heldout_world):
 def test_segmenter_training_runs(heldout_world):
     net, card = training_mod.train_segmenter([heldout_world], epochs=1, batch=8)
     assert card["training"]["frames"] > 20 and not net.training
-    r = perception_mod.eval_segmenter(net, [heldout_world])
+    r = eval_perception.eval_segmenter(net, [heldout_world])
     assert 0.0 <= r["mean_iou"] <= 1.0
 
 
 def test_inference_copies_give_the_trained_models_outputs():
     torch.manual_seed(0)
-    for net, x in ((perception.SignNet(), torch.rand(7, 3, 32, 32)), (perception.SegNet(), torch.rand(2, 3, 96, 160))):
-        perception.load_weights(net, MODELS / ("detector" if isinstance(net, perception.SignNet) else "segmenter"))
-        fast = perception.for_inference(net)
+    for net, x in ((nets.SignNet(), torch.rand(7, 3, 32, 32)), (nets.SegNet(), torch.rand(2, 3, 96, 160))):
+        nets.load_weights(net, MODELS / ("detector" if isinstance(net, nets.SignNet) else "segmenter"))
+        fast = nets.for_inference(net)
         assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
         assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())  # the original is left as trained
         with torch.no_grad():

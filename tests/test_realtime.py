@@ -4,12 +4,12 @@ import json
 
 import numpy as np
 import pytest
-from conftest import copy_store
+from conftest import assert_signs_found, copy_store
 
 from mapstore.errors import BadInput
 from mapstore.evaluation import signs as eval_signs
 from mapstore.perception import localizer
-from mapstore.stages import observe as realtime
+from mapstore.stages import observe as observe_stage
 from mapstore.store.store import Store
 
 
@@ -58,10 +58,7 @@ def test_poses_of_the_later_drive(observed, small_world):
 
 def test_signs_observed_against_truth(observed):
     path, r, _ = observed
-    t = r["truth"]["signs"]
-    assert t["recall"] >= 0.75, t
-    assert t["false"] <= 1, t
-    assert t["error_median_m"] < 3.0, t
+    assert_signs_found(r["truth"]["signs"], recall=0.75, false=1, error_m=3.0)
     with Store.open(path) as s:
         obs = s.read("realtime_observations")
         det = s.read("realtime_detections")
@@ -79,7 +76,7 @@ def test_paper_method_two_alone(observed, tmp_path):
     """Without KLT tracking, frames between registrations get the paper's GPS + propagated orientation."""
     path = copy_store(observed[0], tmp_path / "m2")
     with Store.open(path, write=True) as s:
-        r = realtime.run(s, "day2", tracking=False, every=10)
+        r = observe_stage.run(s, "day2", tracking=False, every=10)
     assert r["pose_counts"].get("tracked", 0) == 0
     assert r["pose_counts"]["method2"] > r["pose_counts"]["method1"]
 
@@ -90,7 +87,7 @@ def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
     path = copy_store(path, tmp_path / "dask")
     with Store.open(path, write=True) as s:
         products = {}
-        r = realtime.run(s, "day2", engine="dask", run_frames=60, products=products)
+        r = observe_stage.run(s, "day2", engine="dask", run_frames=60, products=products)
         r["truth"] = eval_signs.observed(products, small_world, "day2")
         assert s.versions()[-1]["params"]["engine"] == "dask"
         obs = s.read("realtime_observations")

@@ -11,7 +11,7 @@ from mapstore.errors import StageFailed
 from mapstore.evaluation import geometric as eval_geometric
 from mapstore.stages import ingest
 from mapstore.stages import reconstruct as reconstruct_mod
-from mapstore.store import blobs as reconstruct
+from mapstore.store import blobs
 from mapstore.store.store import Store
 
 
@@ -42,9 +42,9 @@ def test_geometric_layer_in_the_store(reconstructed):
         assert (pts.geometry.y.between(cams.geometry.y.min() - 0.001, cams.geometry.y.max() + 0.001)).mean() > 0.9
         refs = s.read("reference_features")
         assert len(refs) == len(cams)
-        kp = reconstruct.npy_load(refs["keypoints"].iloc[0])
-        desc = reconstruct.npy_load(refs["descriptors"].iloc[0])
-        ids = reconstruct.npy_load(refs["point3d_ids"].iloc[0])
+        kp = blobs.npy_load(refs["keypoints"].iloc[0])
+        desc = blobs.npy_load(refs["descriptors"].iloc[0])
+        ids = blobs.npy_load(refs["point3d_ids"].iloc[0])
         assert kp.shape[1] == 2 and desc.shape == (len(kp), 128) and desc.dtype == np.uint8 and len(ids) == len(kp)
         assert set(ids) <= set(pts["feature_id"])
         model = s.read("geometric_models")

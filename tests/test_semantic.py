@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
-from conftest import copy_store
+from conftest import assert_signs_found, copy_store
 
 from mapstore.errors import BadInput
 from mapstore.perception.tracking import track_detections
-from mapstore.stages import build_map as semantic
+from mapstore.stages import build_map
 from mapstore.store.store import Store
 
 
@@ -14,11 +14,11 @@ def test_kmeans_takes_the_smallest_k_with_every_radius_under_td():
     rng = np.random.default_rng(0)
     a = rng.normal([0, 0, 2], 0.3, (40, 3))
     b = rng.normal([5, 0, 2], 0.3, (40, 3))
-    labels, centres = semantic.kmeans_td(np.vstack([a, b]), td=3.0)
+    labels, centres = build_map.kmeans_td(np.vstack([a, b]), td=3.0)
     assert len(centres) == 2
     assert sorted(np.round(centres[:, 0]).tolist()) == [0.0, 5.0]
     # the same two signs with a T_D wider than their distance merge into one, as the paper reports
-    _, centres = semantic.kmeans_td(np.vstack([a, b]), td=6.0)
+    _, centres = build_map.kmeans_td(np.vstack([a, b]), td=6.0)
     assert len(centres) == 1
     r = np.linalg.norm(np.vstack([a, b]) - centres[0], axis=1).max()
     assert r < 6.0
@@ -44,11 +44,8 @@ def test_tracks_follow_boxes_of_one_class():
 
 def test_build_map_finds_the_signs_of_the_world(mapped):
     path, r = mapped
-    t = r["truth"]
-    assert t["recall"] >= 0.9, t
-    assert t["false"] <= 1, t
     # the geo-registration inherits the GPS's slow bias (about 1.5 m); the signs' relative geometry is tighter
-    assert t["error_median_m"] < 3.0, t
+    assert_signs_found(r["truth"], recall=0.9, false=1, error_m=3.0)
     with Store.open(path) as s:
         signs = s.read("semantic_signs")
         temp = s.read("temporary_signs")
@@ -82,10 +79,10 @@ def test_build_map_cli_writes_a_picture_and_one_version(mapped, small_world, tmp
 
 def test_build_map_needs_a_model_and_segmentation(store_path, reconstructed, tmp_path):
     with Store.open(store_path, write=True) as s, pytest.raises(BadInput, match="reconstruct"):
-        semantic.run(s)
+        build_map.run(s)
     path = copy_store(reconstructed[0], tmp_path / "r")
     with Store.open(path, write=True) as s:
         head = s.head()
         with pytest.raises(BadInput, match="mapstore detect"):
-            semantic.run(s)
+            build_map.run(s)
         assert s.head() == head

@@ -10,14 +10,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mapstore.errors import BadInput
-from mapstore.io import gps as tracks
+from mapstore.io import gps as gps_io
 
 DATA = Path(__file__).parent / "data"
 UTC = dt.timezone.utc
 
 
 def test_garmin_gpx_11_with_extensions_and_empty_segment():
-    t = tracks.read_track(DATA / "garmin_edge.gpx")
+    t = gps_io.read_track(DATA / "garmin_edge.gpx")
     assert len(t) == 5
     assert t.start == dt.datetime(2024, 5, 1, 8, 30, tzinfo=UTC)
     assert np.allclose(t.lon, [13.4, 13.40008, 13.40016, 13.40024, 13.40032])
@@ -25,13 +25,13 @@ def test_garmin_gpx_11_with_extensions_and_empty_segment():
 
 
 def test_gpx_10_with_offsets_speed_and_course():
-    t = tracks.read_track(DATA / "gpx10_with_speed.gpx")
+    t = gps_io.read_track(DATA / "gpx10_with_speed.gpx")
     assert t.start == dt.datetime(2024, 5, 1, 6, 30, tzinfo=UTC)  # +02:00 to UTC
     assert t.speed[0] == pytest.approx(2.7) and t.heading[0] == pytest.approx(270.0)
 
 
 def test_blackvue_nmea_lost_fix_and_bad_checksum():
-    t = tracks.read_track(DATA / "blackvue_20240501_083000.nmea")
+    t = gps_io.read_track(DATA / "blackvue_20240501_083000.nmea")
     secs = [round(x - t.t[0]) for x in t.t]
     assert secs == [0, 1, 3, 4]  # second 2 had no fix (RMC V, GGA quality 0)
     assert t.start == dt.datetime(2024, 5, 1, 8, 30, tzinfo=UTC)
@@ -45,7 +45,7 @@ def test_blackvue_nmea_lost_fix_and_bad_checksum():
 
 
 def test_ublox_nmea_across_midnight():
-    t = tracks.read_track(DATA / "ublox_midnight.nmea")
+    t = gps_io.read_track(DATA / "ublox_midnight.nmea")
     assert len(t) == 4
     assert [x.isoformat() for x in (t.start, t.end)] == ["2024-12-31T23:59:58+00:00", "2025-01-01T00:00:01+00:00"]
     assert t.lat[0] == pytest.approx(48 + 7.038 / 60)
@@ -53,13 +53,13 @@ def test_ublox_nmea_across_midnight():
 
 
 def test_csv_with_mixed_time_formats():
-    t = tracks.read_track(DATA / "phone_export.csv")
+    t = gps_io.read_track(DATA / "phone_export.csv")
     assert len(t) == 3 and t.warnings == ["skipped 1 unreadable CSV rows"]
     assert np.allclose(np.diff(t.t), 1.0)
 
 
 def test_interpolation_in_metres():
-    t = tracks.read_track(DATA / "garmin_edge.gpx")
+    t = gps_io.read_track(DATA / "garmin_edge.gpx")
     pos = t.interpolate([t.t[0] + 0.5])
     assert pos["lon"][0] == pytest.approx(13.40004, abs=1e-9)
     assert pos["speed"][0] == pytest.approx(5.43, abs=0.05)  # 0.00008 deg lon at 52.5 N per second
@@ -69,18 +69,18 @@ def test_interpolation_in_metres():
 def test_clear_errors(tmp_path):
     with pytest.raises(BadInput, match="unknown GPS track format"):
         (tmp_path / "x.txt").write_text("hello\nworld\n")
-        tracks.read_track(tmp_path / "x.txt")
+        gps_io.read_track(tmp_path / "x.txt")
     with pytest.raises(BadInput, match="no timestamps"):
         (tmp_path / "r.gpx").write_text('<gpx version="1.1"><rte><rtept lat="1" lon="2"/></rte></gpx>')
-        tracks.read_track(tmp_path / "r.gpx")
+        gps_io.read_track(tmp_path / "r.gpx")
     with pytest.raises(BadInput, match="not a readable GPX"):
         (tmp_path / "b.gpx").write_text("<gpx><trk>")
-        tracks.read_track(tmp_path / "b.gpx")
+        gps_io.read_track(tmp_path / "b.gpx")
     with pytest.raises(BadInput, match="does not exist"):
-        tracks.read_track(tmp_path / "missing.gpx")
+        gps_io.read_track(tmp_path / "missing.gpx")
     with pytest.raises(BadInput, match="needs columns time, lat, lon"):
         (tmp_path / "c.csv").write_text("a,b\n1,2\n")
-        tracks.read_track(tmp_path / "c.csv")
+        gps_io.read_track(tmp_path / "c.csv")
 
 
 def test_every_real_log_parses_or_says_why():
@@ -90,7 +90,7 @@ def test_every_real_log_parses_or_says_why():
         if p.is_dir() or p.name.startswith("LICENSE"):
             continue
         try:
-            results[p.name] = len(tracks.read_track(p))
+            results[p.name] = len(gps_io.read_track(p))
         except BadInput as e:
             results[p.name] = str(e)
             assert p.name in str(e)  # the message names the file
@@ -104,16 +104,16 @@ def test_every_real_log_parses_or_says_why():
 
 def test_gopro_gpmf_track():
     need_realdata()
-    t = tracks.read_gpmf(REALDATA / "gopro_gpmf" / "max-heromode.mp4")
+    t = gps_io.read_gpmf(REALDATA / "gopro_gpmf" / "max-heromode.mp4")
     assert len(t) == 191
     assert t.video_start == dt.datetime(2019, 11, 18, 23, 45, 14, tzinfo=UTC)
     assert t.lat[0] == pytest.approx(33.12677, abs=1e-4) and t.lon[0] == pytest.approx(-117.32734, abs=1e-4)
-    assert tracks.read_gpmf(REALDATA / "gopro_gpmf" / "karma.mp4") is None  # GPMF without GPS
+    assert gps_io.read_gpmf(REALDATA / "gopro_gpmf" / "karma.mp4") is None  # GPMF without GPS
 
 
 def test_exif_gps_of_action_camera():
     need_realdata()
-    e = tracks.read_exif(REALDATA / "mapillary_tools_samples" / "DSC00001.JPG")
+    e = gps_io.read_exif(REALDATA / "mapillary_tools_samples" / "DSC00001.JPG")
     assert e["time"] == dt.datetime(2018, 6, 8, 20, 24, 11, tzinfo=UTC)
     assert e["lat"] == pytest.approx(45.5169, abs=1e-4) and e["lon"] == pytest.approx(-122.5728, abs=1e-4)
 
@@ -132,7 +132,7 @@ def test_fuzz_nmea(tmp_path, lines):
     p = tmp_path / "f.nmea"
     p.write_bytes(b"\n".join(lines))
     try:
-        tracks.read_nmea(p)
+        gps_io.read_nmea(p)
     except BadInput:
         pass
 
@@ -143,7 +143,7 @@ def test_fuzz_gpx(tmp_path, body, prefix):
     p = tmp_path / "f.gpx"
     p.write_text(prefix + body, encoding="utf-8", errors="replace")
     try:
-        tracks.read_gpx(p)
+        gps_io.read_gpx(p)
     except BadInput:
         pass
 
@@ -154,6 +154,6 @@ def test_fuzz_csv(tmp_path, rows):
     p = tmp_path / "f.csv"
     p.write_text("time,lat,lon,alt\n" + "\n".join(",".join(r) for r in rows), encoding="utf-8", errors="replace")
     try:
-        tracks.read_csv(p)
+        gps_io.read_csv(p)
     except BadInput:
         pass

@@ -163,20 +163,9 @@ def read_nmea(path):
     undated = 0
     other = set()
     for lineno, raw in enumerate(data.splitlines(), 1):
-        raw = raw.strip()
-        if not raw:
+        raw, unix_ms = _nmea_sentence(raw)
+        if raw is None:
             continue
-        unix_ms = None
-        m = _BLACKVUE.match(raw)
-        if m:
-            unix_ms = int(m.group(1))
-            if len(m.group(1)) <= 10:
-                unix_ms *= 1000
-            raw = raw[m.end():]
-        start = raw.find(b"$")
-        if start < 0:
-            continue
-        raw = raw[start:]
         if raw[3:6] not in (b"RMC", b"GGA"):  # also Unicore's RMCH/GGAH
             other.add(raw[1:raw.find(b",")].decode("ascii", "replace") if b"," in raw else "?")
             continue
@@ -226,6 +215,30 @@ def read_nmea(path):
             if alt != "":
                 fix["h"] = float(alt) + (float(sep) if sep != "" else 0.0)  # ellipsoidal = MSL + geoid separation
             fix["lat"], fix["lon"] = float(lat), float(lon)
+    warnings = _nmea_checked(path, by_time, corrupt, invalid, n_sentences, undated, other)
+    fixes = [(k, v["lat"], v["lon"], v["h"], v["speed"], v["heading"]) for k, v in by_time.items()]
+    return Track.from_fixes(fixes, f"nmea:{path.name}", warnings)
+
+
+def _nmea_sentence(raw):
+    """A log line's NMEA sentence (from its ``$``) and the BlackVue prefix's Unix time in ms, if any;
+    (None, None) for a line without a sentence."""
+    raw = raw.strip()
+    unix_ms = None
+    m = _BLACKVUE.match(raw)
+    if m:
+        unix_ms = int(m.group(1))
+        if len(m.group(1)) <= 10:
+            unix_ms *= 1000
+        raw = raw[m.end():]
+    start = raw.find(b"$")
+    if start < 0:
+        return None, None
+    return raw[start:], unix_ms
+
+
+def _nmea_checked(path, by_time, corrupt, invalid, n_sentences, undated, other):
+    """The warnings of an NMEA read, or the reason (BadInput) why it gave no fix."""
     warnings = []
     if corrupt:
         where = ", ".join(str(l) for l, _ in corrupt[:5]) + (" ..." if len(corrupt) > 5 else "")
@@ -245,8 +258,7 @@ def read_nmea(path):
         if corrupt and len(corrupt) == n_sentences:
             raise BadInput(f"{path.name}: every NMEA sentence is corrupt (bad checksums); nothing to use")
         raise BadInput(f"{path.name}: no valid NMEA fix with a date (RMC) and time; the receiver had no fix")
-    fixes = [(k, v["lat"], v["lon"], v["h"], v["speed"], v["heading"]) for k, v in by_time.items()]
-    return Track.from_fixes(fixes, f"nmea:{path.name}", warnings)
+    return warnings
 
 
 _CSV_COLUMNS = {

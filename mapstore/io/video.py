@@ -10,7 +10,7 @@ import av
 import cv2
 
 from mapstore.errors import BadInput
-from mapstore.io import gps as tracks
+from mapstore.io import gps as gps_io
 from mapstore.io.frames import frame_image_name
 
 log = logging.getLogger(__name__)
@@ -96,7 +96,7 @@ def read_images(folder, tmp, start_time, fps, progress):
     files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS)
     if not files:
         raise BadInput(f"{folder}: no images (jpg, png, tif) in this folder")
-    exifs = [tracks.read_exif(p) for p in files]
+    exifs = [gps_io.read_exif(p) for p in files]
     times = [e["time"] for e in exifs]
     if start_time is not None:
         times = [start_time + dt.timedelta(seconds=k / fps) for k in range(len(files))]
@@ -128,4 +128,4 @@ def exif_track(folder, exifs, frames):
     fixes = [(t, e["lat"], e["lon"], e["h"], None, None) for (_, t), e in zip(frames, exifs) if e["lat"] is not None]
     if not fixes:
         raise BadInput(f"{folder}: the images carry no EXIF GPS; pass --gps with a track")
-    return tracks.Track.from_fixes(fixes, f"exif:{Path(folder).name}")
+    return gps_io.Track.from_fixes(fixes, f"exif:{Path(folder).name}")

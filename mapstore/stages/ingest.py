@@ -18,7 +18,7 @@ import numpy as np
 from shapely.geometry import Point
 
 from mapstore.errors import BadInput, StoreExists
-from mapstore.io import gps as tracks
+from mapstore.io import gps as gps_io
 from mapstore.io.frames import frame_image_name, frames_dir
 from mapstore.io.video import VIDEO_EXTS, decode_video, exif_track, read_images, video_start_time
 
@@ -47,117 +47,131 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
     if len(existing) and not replace:
         raise StoreExists(f"drive {drive!r} is already in {store.path.name}; pass --replace to ingest it again")
     if isinstance(start_time, str):
-        start_time = tracks.parse_time(start_time, "--start-time")
+        start_time = gps_io.parse_time(start_time, "--start-time")
     is_video = source.is_file() and source.suffix.lower() in VIDEO_EXTS
     if source.is_file() and not is_video:
         raise BadInput(f"{source.name}: unknown source format; give a video ({', '.join(sorted(VIDEO_EXTS))}) "
                        f"or a folder of images")
-    track = tracks.read_track(gps) if gps else None
+    track = gps_io.read_track(gps) if gps else None
     rel_dir = frames_dir(store, drive)
     final = store.root / rel_dir
     tmp = final.parent / f".{drive}.ingest-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    warnings = []
     try:
-        if is_video:
-            embedded = tracks.read_gpmf(source)
-            if track is None:
-                if embedded is None:
-                    raise BadInput(f"{source.name} carries no GPS of its own; pass --gps with a GPX, NMEA or CSV track")
-                track = embedded
-            if start_time is None:
-                start_time, how = video_start_time(source, embedded)
-                if start_time is None:
-                    raise BadInput(f"{source.name}: no start time in the video (no creation time, no time in its name); "
-                                   f"pass --start-time")
-            else:
-                how = "--start-time"
-            frames, size, src_fps, used_fps, w = decode_video(source, fps, start_time, tmp, progress)
-            warnings += w
-            source_kind = "video"
-        else:
-            frames, size, exifs, how = read_images(source, tmp, start_time, fps, progress)
-            src_fps = used_fps = None
-            if track is None:
-                track = exif_track(source, exifs, frames)
-            source_kind = "images"
-        if gps_offset:
-            track = track.shifted(gps_offset)
-        warnings += track.warnings
-        times = np.array([t.timestamp() for _, t in frames])
-        pos = track.interpolate(times)
-        keep = np.flatnonzero(pos["valid"])
-        dropped = len(frames) - len(keep)
-        if len(keep) == 0:
-            raise BadInput(
-                f"the GPS track ({track.start:%Y-%m-%d %H:%M:%S} to {track.end:%H:%M:%S} UTC) covers none of the "
-                f"{len(frames)} frames ({frames[0][1]:%Y-%m-%d %H:%M:%S} to {frames[-1][1]:%H:%M:%S} UTC); "
-                f"check the track, or shift it with --gps-offset SECONDS"
-            )
-        if dropped:
-            warnings.append(f"dropped {dropped} of {len(frames)} frames outside the GPS track or in gaps of its fixes")
-        # The kept images are renamed to follow frame_index, and each row names the file it
-        # will find after the renaming (the decoded name is only the image's place in the source).
-        kept_names = {frames[k][0]: frame_image_name(i) for i, k in enumerate(keep)}
-        rows = []
-        for new_idx, k in enumerate(keep):
-            name, t = frames[k]
-            h = pos["h"][k]
-            rows.append(dict(
-                drive=drive, frame_index=new_idx, time=_iso(t), image=str(rel_dir / kept_names[name]),
-                speed_mps=float(pos["speed"][k]), heading_deg=None if np.isnan(pos["heading"][k]) else float(pos["heading"][k]),
-                geometry=Point(float(pos["lon"][k]), float(pos["lat"][k]), 0.0 if np.isnan(h) else float(h)),
-            ))
-        # renumber: new names never exceed old ones, so renaming in ascending order never
-        # overwrites a kept image that has not been moved yet
-        for p in tmp.iterdir():
-            if p.name not in kept_names:
-                p.unlink()
-        for old, new in sorted(kept_names.items()):
-            if old != new:
-                os.replace(tmp / old, tmp / new)
+        src = _decode(source, is_video, track, start_time, fps, tmp, progress)
+        track = src["track"].shifted(gps_offset) if gps_offset else src["track"]
+        frames, size = src["frames"], src["size"]
+        warnings = src["warnings"] + track.warnings
+        rows, dropped = _place(frames, track, drive, rel_dir, tmp, warnings)
         report = dict(
-            drive=drive, vehicle=vehicle, source=str(source), source_kind=source_kind, frames=len(rows),
-            dropped=dropped, source_fps=src_fps, fps=used_fps, start_time=_iso(frames[0][1]), start_time_from=how,
-            gps_source=track.source, gps_fixes=len(track), width=size[0], height=size[1], warnings=warnings,
-            frames_dir=str(rel_dir),
+            drive=drive, vehicle=vehicle, source=str(source), source_kind=src["kind"], frames=len(rows),
+            dropped=dropped, source_fps=src["source_fps"], fps=src["fps"], start_time=_iso(frames[0][1]),
+            start_time_from=src["how"], gps_source=track.source, gps_fixes=len(track), width=size[0],
+            height=size[1], warnings=warnings, frames_dir=str(rel_dir),
         )
         params = dict(source=str(source), drive=drive, vehicle=vehicle, gps=str(gps) if gps else None, fps=fps,
                       gps_offset=gps_offset, start_time=_iso(start_time) if start_time else None, replace=replace)
-        trash = None
-        moved = False
-        try:
-            with store.stage("ingest", params) as w:
-                if len(existing):
-                    w.remove("drives", existing["feature_id"].tolist())
-                    w.remove_where("frames", "drive = ?", (drive,))
-                w.add("drives", [dict(drive=drive, vehicle=vehicle, camera=camera or "camera0", source=str(source),
-                                      gps_source=track.source, start_time=rows[0]["time"], end_time=rows[-1]["time"],
-                                      fps=used_fps, n_frames=len(rows), n_dropped=dropped, width=size[0],
-                                      height=size[1], frames_dir=str(rel_dir))])
-                w.add("frames", rows)
-                w.report = report
-                # move the images into place last; if the commit fails they are moved back
-                if final.exists():
-                    trash = final.parent / f".{drive}.old-{os.getpid()}"
-                    os.replace(final, trash)
-                os.replace(tmp, final)
-                moved = True
-        except BaseException:
-            if moved:
-                os.replace(final, tmp)
-            if trash is not None and trash.exists():
-                os.replace(trash, final)
-            raise
-        if trash is not None:
-            shutil.rmtree(trash, ignore_errors=True)
+        drive_row = dict(drive=drive, vehicle=vehicle, camera=camera or "camera0", source=str(source),
+                         gps_source=track.source, start_time=rows[0]["time"], end_time=rows[-1]["time"],
+                         fps=src["fps"], n_frames=len(rows), n_dropped=dropped, width=size[0], height=size[1],
+                         frames_dir=str(rel_dir))
+        _commit(store, params, existing, drive_row, rows, report, tmp, final)
         return report
     except BaseException:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _decode(source, is_video, track, start_time, fps, tmp, progress):
+    """Decode the source's frames into ``tmp``: frames (decoded name, UTC time), size, rates, the track
+    (``track``, else the video's GPMF or the images' EXIF GPS) and how the start time was found."""
+    if not is_video:
+        frames, size, exifs, how = read_images(source, tmp, start_time, fps, progress)
+        return dict(frames=frames, size=size, source_fps=None, fps=None, how=how, kind="images", warnings=[],
+                    track=track if track is not None else exif_track(source, exifs, frames))
+    embedded = gps_io.read_gpmf(source)
+    if track is None:
+        if embedded is None:
+            raise BadInput(f"{source.name} carries no GPS of its own; pass --gps with a GPX, NMEA or CSV track")
+        track = embedded
+    how = "--start-time"
+    if start_time is None:
+        start_time, how = video_start_time(source, embedded)
+        if start_time is None:
+            raise BadInput(f"{source.name}: no start time in the video (no creation time, no time in its name); "
+                           f"pass --start-time")
+    frames, size, src_fps, used_fps, warnings = decode_video(source, fps, start_time, tmp, progress)
+    return dict(frames=frames, size=size, source_fps=src_fps, fps=used_fps, how=how, kind="video",
+                warnings=list(warnings), track=track)
+
+
+def _place(frames, track, drive, rel_dir, tmp, warnings):
+    """The frames the track places, as rows of the frames layer; the others' images are deleted and the
+    kept images renamed after their frame_index. Returns (rows, how many were dropped)."""
+    times = np.array([t.timestamp() for _, t in frames])
+    pos = track.interpolate(times)
+    keep = np.flatnonzero(pos["valid"])
+    dropped = len(frames) - len(keep)
+    if len(keep) == 0:
+        raise BadInput(
+            f"the GPS track ({track.start:%Y-%m-%d %H:%M:%S} to {track.end:%H:%M:%S} UTC) covers none of the "
+            f"{len(frames)} frames ({frames[0][1]:%Y-%m-%d %H:%M:%S} to {frames[-1][1]:%H:%M:%S} UTC); "
+            f"check the track, or shift it with --gps-offset SECONDS"
+        )
+    if dropped:
+        warnings.append(f"dropped {dropped} of {len(frames)} frames outside the GPS track or in gaps of its fixes")
+    # The kept images are renamed to follow frame_index, and each row names the file it
+    # will find after the renaming (the decoded name is only the image's place in the source).
+    kept_names = {frames[k][0]: frame_image_name(i) for i, k in enumerate(keep)}
+    rows = []
+    for new_idx, k in enumerate(keep):
+        name, t = frames[k]
+        h = pos["h"][k]
+        rows.append(dict(
+            drive=drive, frame_index=new_idx, time=_iso(t), image=str(rel_dir / kept_names[name]),
+            speed_mps=float(pos["speed"][k]), heading_deg=None if np.isnan(pos["heading"][k]) else float(pos["heading"][k]),
+            geometry=Point(float(pos["lon"][k]), float(pos["lat"][k]), 0.0 if np.isnan(h) else float(h)),
+        ))
+    # renumber: new names never exceed old ones, so renaming in ascending order never
+    # overwrites a kept image that has not been moved yet
+    for p in tmp.iterdir():
+        if p.name not in kept_names:
+            p.unlink()
+    for old, new in sorted(kept_names.items()):
+        if old != new:
+            os.replace(tmp / old, tmp / new)
+    return rows, dropped
+
+
+def _commit(store, params, existing, drive_row, rows, report, tmp, final):
+    """One version: the drive and its frames (replacing an earlier ingest of it); the images from ``tmp``
+    move into ``final`` as the last step of the transaction and back if the commit fails."""
+    trash = None
+    moved = False
+    try:
+        with store.stage("ingest", params) as w:
+            if len(existing):
+                w.remove("drives", existing["feature_id"].tolist())
+                w.remove_where("frames", "drive = ?", (drive_row["drive"],))
+            w.add("drives", [drive_row])
+            w.add("frames", rows)
+            w.report = report
+            if final.exists():
+                trash = final.parent / f".{drive_row['drive']}.old-{os.getpid()}"
+                os.replace(final, trash)
+            os.replace(tmp, final)
+            moved = True
+    except BaseException:
+        if moved:
+            os.replace(final, tmp)
+        if trash is not None and trash.exists():
+            os.replace(trash, final)
+        raise
+    if trash is not None:
+        shutil.rmtree(trash, ignore_errors=True)
 
 
 def _iso(t):

@@ -184,6 +184,17 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, progre
                   timings={k: round(v, 3) for k, v in timings.items()})
     if products is not None:   # what the stage computed beyond the store, for evaluation after it
         products.update(frame=frame, frames=frames, poses=poses, obs=obs)
+    model_id = int(store.read("geometric_models")["feature_id"].iloc[-1])
+    params = dict(drive=drive, every=every, u_min=u_min, u_max=u_max, group_radius=group_radius,
+                  min_frames=min_frames, tracking=tracking, model=model_id, engine=engine,
+                  run_frames=run_frames if engine == "dask" else None)
+    _write(store, params, vehicle, frame, obs, per_frame, report)
+    return report
+
+
+def _write(store, params, vehicle, frame, obs, per_frame, report):
+    """The drive's observations and detections (with their poses, in WGS84) as one version."""
+    drive, (u_min, u_max) = params["drive"], (params["u_min"], params["u_max"])
     det_rows, obs_rows = [], []
     for o in obs:
         lon_, lat_, h_ = frame.to_wgs84(*o["P"])
@@ -191,10 +202,7 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, progre
                              time=o["time"], sign_class=o["sign_class"], score=o["score"],
                              camera_distance=o["distance"], method=o["method"], n_frames=o["n_frames"],
                              distance_min=u_min, distance_max=u_max, expected_error_m=o["expected_error_m"]))
-    model_id = int(store.read("geometric_models")["feature_id"].iloc[-1])
-    with store.stage("observe", dict(drive=drive, every=every, u_min=u_min, u_max=u_max, group_radius=group_radius,
-                                     min_frames=min_frames, tracking=tracking, model=model_id, engine=engine,
-                                     run_frames=run_frames if engine == "dask" else None)) as w:
+    with store.stage("observe", params) as w:
         w.remove_where("realtime_observations", "drive = ?", (drive,))
         w.remove_where("realtime_detections", "drive = ?", (drive,))
         ids = w.add("realtime_observations", obs_rows)
@@ -215,7 +223,6 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, progre
                                  observation_id=obs_id.get(id(d))))
         w.add("realtime_detections", det_rows)
         w.report = report
-    return report
 
 
 def merge(obs, radius):

@@ -32,6 +32,60 @@ from mapstore.io import frames as frames_mod
 from mapstore.store.blobs import jsonable
 
 
+def _map(db, root, out, mapper, refine_distortion, n_frames, progress):
+    """Mapping with bundle adjustment: the largest sane model, and the frames the other models hold
+    that it lacks (a split drive). Raises StageFailed when no model could be built."""
+    out.mkdir()
+    registered = [0]
+
+    def tick():
+        registered[0] += 1
+        if progress:
+            progress("map", min(registered[0], n_frames), n_frames)
+
+    if mapper == "global":
+        recs = pycolmap.global_mapping(db, root, out)
+    else:
+        opts = mapping_options(refine_distortion)
+        opts.multiple_models = True
+        recs = pycolmap.incremental_mapping(db, root, out, options=opts, next_image_callback=tick)
+    recs = {k: r for k, r in recs.items() if sanity_check(r, None)}
+    rec, _ = best_model(recs)
+    if rec is None:
+        raise StageFailed(
+            "no model could be built: the frames do not overlap or have too little texture "
+            "(try --matching exhaustive, or --focal-px if the camera's focal length is known)"
+        )
+    # other models count only for the frames the kept model lacks
+    kept = {im.name for im in rec.images.values() if im.has_pose}
+    others = sorted((n for n in (len({im.name for im in r.images.values() if im.has_pose} - kept)
+                                 for r in recs.values() if r is not rec) if n), reverse=True)
+    return rec, others
+
+
+def _georegister(rec, imgs, gps):
+    """Move ``rec`` into the local ENU frame of the GPS (``gps``: the registered images' positions there)
+    by the gravity-constrained similarity; returns the 4x4 transform and the residual figures."""
+    centres = np.array([im.projection_center() for im in imgs])
+    downs = np.array([im.cam_from_world().rotation.matrix().T @ np.array([0.0, 1.0, 0.0]) for im in imgs])
+    if len(imgs) < 3:
+        raise StageFailed("fewer than 3 registered frames: too few to geo-register the model")
+    T, inl = gravity_aligned_sim3(centres, downs, gps)
+    if inl.mean() < 0.5:
+        raise StageFailed(
+            f"the GPS is too noisy to align the model: only {inl.sum()} of {len(inl)} frames agree "
+            f"within 6 m; check the track or its --gps-offset"
+        )
+    rec.transform(pycolmap.Sim3d(T))
+    aligned = np.array([im.projection_center() for im in imgs])
+    res = np.linalg.norm(aligned - gps, axis=1)
+    res_h = np.linalg.norm(aligned[:, :2] - gps[:, :2], axis=1)
+    return T, dict(method="gravity-constrained 2D similarity (RANSAC) + height offset",
+                   inliers=int(inl.sum()), scale=float(np.cbrt(abs(np.linalg.det(T[:, :3])))),
+                   residual_median_m=float(np.median(res)), residual_p90_m=float(np.percentile(res, 90)),
+                   horizontal_median_m=float(np.median(res_h)))
+
+
 def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", focal_px=None, max_features=4096,
         max_image_size=None, refine_distortion=False, mapper="incremental", progress=None,
         min_baseline_m=1.0):
@@ -82,35 +136,9 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
         t0 = time.perf_counter()
         report["focal"] = estimate_focals(db, store.root, frames, workdir, focal_px, refine_distortion, progress)
         timings["focal_s"] = time.perf_counter() - t0
-        out = Path(workdir) / "sparse"
-        out.mkdir()
         t0 = time.perf_counter()
-        registered = [0]
-
-        def tick():
-            registered[0] += 1
-            if progress:
-                progress("map", min(registered[0], len(frames)), len(frames))
-
-        if mapper == "global":
-            recs = pycolmap.global_mapping(db, store.root, out)
-        else:
-            opts = mapping_options(refine_distortion)
-            opts.multiple_models = True
-            recs = pycolmap.incremental_mapping(db, store.root, out, options=opts, next_image_callback=tick)
+        rec, others = _map(db, store.root, Path(workdir) / "sparse", mapper, refine_distortion, len(frames), progress)
         timings["map_s"] = time.perf_counter() - t0
-        recs = {k: r for k, r in recs.items() if sanity_check(r, None)}
-        rec, _ = best_model(recs)
-        if rec is not None:
-            # other models count only for the frames the kept model lacks
-            kept = {im.name for im in rec.images.values() if im.has_pose}
-            others = sorted((n for n in (len({im.name for im in r.images.values() if im.has_pose} - kept)
-                                         for r in recs.values() if r is not rec) if n), reverse=True)
-        if rec is None:
-            raise StageFailed(
-                "no model could be built: the frames do not overlap or have too little texture "
-                "(try --matching exhaustive, or --focal-px if the camera's focal length is known)"
-            )
         if others:
             report["warnings"].append(
                 f"the frames split into {len(others) + 1} models; kept the largest ({rec.num_reg_images()} frames), "
@@ -121,30 +149,9 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
         report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())
         report["points"] = rec.num_points3D()
         report["timings"] = timings
-
-        # geo-register: model -> local ENU
         by_name = {n: i for i, n in enumerate(frames["image"])}
         imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
-        centres = np.array([im.projection_center() for im in imgs])
-        downs = np.array([im.cam_from_world().rotation.matrix().T @ np.array([0.0, 1.0, 0.0]) for im in imgs])
-        gps = enu[[by_name[im.name] for im in imgs]]
-        if len(imgs) < 3:
-            raise StageFailed("fewer than 3 registered frames: too few to geo-register the model")
-        T, inl = gravity_aligned_sim3(centres, downs, gps)
-        if inl.mean() < 0.5:
-            raise StageFailed(
-                f"the GPS is too noisy to align the model: only {inl.sum()} of {len(inl)} frames agree "
-                f"within 6 m; check the track or its --gps-offset"
-            )
-        rec.transform(pycolmap.Sim3d(T))
-        aligned = np.array([im.projection_center() for im in imgs])
-        res = np.linalg.norm(aligned - gps, axis=1)
-        res_h = np.linalg.norm(aligned[:, :2] - gps[:, :2], axis=1)
-        report["georegistration"] = dict(method="gravity-constrained 2D similarity (RANSAC) + height offset",
-                                         inliers=int(inl.sum()), scale=float(np.cbrt(abs(np.linalg.det(T[:, :3])))),
-                                         residual_median_m=float(np.median(res)),
-                                         residual_p90_m=float(np.percentile(res, 90)),
-                                         horizontal_median_m=float(np.median(res_h)))
+        T, report["georegistration"] = _georegister(rec, imgs, enu[[by_name[im.name] for im in imgs]])
         for drive, h in report["focal"].items():
             cam_id = next(im.camera_id for im in imgs if frames["drive"].iloc[by_name[im.name]] == drive) \
                 if any(frames["drive"].iloc[by_name[im.name]] == drive for im in imgs) else None

@@ -35,6 +35,17 @@ def _text(img, text, scale, color, t, cy=None):
     cv2.putText(img, text, ((s - w) // 2, y), cv2.FONT_HERSHEY_SIMPLEX, scale, color, t, cv2.LINE_AA)
 
 
+def _walker_and_bicycle(img, s, walker, wheels, colour):
+    """A pedestrian (head and body at x, head y, body from y0 to y1) and a bicycle's two wheels
+    (x0, x1, y, size divisor), in fractions of the sign's size ``s``."""
+    x, hy, y0, y1 = walker
+    cv2.circle(img, (int(s * x), int(s * hy)), max(2, s // 16), colour, -1)
+    cv2.line(img, (int(s * x), int(s * y0)), (int(s * x), int(s * y1)), colour, max(2, s // 18))
+    wx0, wx1, wy, div = wheels
+    for wx in (wx0, wx1):
+        cv2.circle(img, (int(s * wx), int(s * wy)), max(3, s // div), colour, max(1, s // 40))
+
+
 def draw_sign(sign_class, size=128):
     """Draw a sign face: a (size, size, 4) BGRA image, alpha 0 outside the plate."""
     if sign_class not in SIGN_CLASSES:
@@ -96,10 +107,7 @@ def draw_sign(sign_class, size=128):
             cv2.circle(img, (int(s * x), int(s * .63)), max(2, s // 14), BLACK, -1)
     elif name == "no-pedestrians-or-bicycles":
         circle(WHITE, RED)
-        cv2.circle(img, (int(s * .38), int(s * .32)), max(2, s // 16), BLACK, -1)
-        cv2.line(img, (int(s * .38), int(s * .38)), (int(s * .38), int(s * .62)), BLACK, max(2, s // 18))
-        for x in (0.55, 0.72):
-            cv2.circle(img, (int(s * x), int(s * .62)), max(3, s // 11), BLACK, max(1, s // 40))
+        _walker_and_bicycle(img, s, (.38, .32, .38, .62), (0.55, 0.72, .62, 11), BLACK)
     elif name == "roundabout":
         circle(BLUE)
         for a in (90, 210, 330):
@@ -124,10 +132,7 @@ def draw_sign(sign_class, size=128):
     elif name == "shared-path-pedestrians-and-bicycles":
         circle(BLUE)
         cv2.line(img, (int(s * .5), int(s * .15)), (int(s * .5), int(s * .85)), WHITE, max(1, s // 40))
-        cv2.circle(img, (int(s * .3), int(s * .35)), max(2, s // 16), WHITE, -1)
-        cv2.line(img, (int(s * .3), int(s * .4)), (int(s * .3), int(s * .68)), WHITE, max(2, s // 18))
-        for x in (0.62, 0.8):
-            cv2.circle(img, (int(s * x), int(s * .6)), max(3, s // 12), WHITE, max(1, s // 40))
+        _walker_and_bicycle(img, s, (.3, .35, .4, .68), (0.62, 0.8, .6, 12), WHITE)
     elif name == "pedestrians-crossing":
         square(BLUE)
         poly([(0.5, 0.15), (0.85, 0.8), (0.15, 0.8)], WHITE)

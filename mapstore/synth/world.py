@@ -1,7 +1,6 @@
 """``mapstore synth``: a street world with known truth, rendered day by day.
 """
 
-import csv
 import datetime as dt
 import json
 from pathlib import Path
@@ -24,7 +23,7 @@ from mapstore.synth.scene import (
     sign_quads,
 )
 from mapstore.synth.textures import solid_texture
-from mapstore.synth.writers import changes_geojson, open_video, signs_geojson, write_gpx, write_nmea
+from mapstore.synth.writers import changes_geojson, open_video, signs_geojson, write_day_truth, write_gpx, write_nmea
 from mapstore.taxonomy import SEG_CLASSES
 
 
@@ -36,8 +35,6 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     ``labels_every``-th frame's class map (``SEG_CLASSES``, quarter resolution,
     PNG) goes to ``truth/labels_dayN/`` (0: none).
     """
-    import av
-
     outdir = Path(outdir)
     if outdir.exists() and any(outdir.iterdir()) and not overwrite:
         raise BadInput(f"{outdir} exists and is not empty; choose another folder or pass --overwrite")
@@ -97,57 +94,63 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
             extra += sign_quads(scene, c, tex_cache, back_tex)
             extra += pole_quads(np.array([c["e"], c["n"]]) - np.array(c["facing"]) * 0.08,
                                 c["z"] - c["size"] / 2 + 0.05, 0.04, pole_tex)
-        renderer = Renderer(scene, K, width, height)
-        video, stream = open_video(day_dir / "video.mp4", width, height, fps, cfg.start)
-        boxes = []
-        poses_rows = []
-        noise_rng = np.random.default_rng(seed * 100 + cfg.day)
-        try:
-            lab_dir = outdir / "truth" / f"labels_day{cfg.day}"
-            if labels_every:
-                lab_dir.mkdir(parents=True, exist_ok=True)
-            for i, (t, Ci, Ri) in enumerate(zip(times, C, Rs)):
-                want = bool(labels_every) and i % labels_every == 0
-                img = renderer.render(Ri, Ci, extra=extra, labels=want)
-                if want:
-                    img, lab = img
-                    small = cv2.resize(lab, (width // 4, height // 4), interpolation=cv2.INTER_NEAREST)
-                    cv2.imwrite(str(lab_dir / f"{i:06d}.png"), small)
-                img = img * cfg.brightness * np.array(cfg.tint) + noise_rng.normal(0, 2.5, img.shape)
-                frame_img = np.clip(img, 0, 255).astype(np.uint8)
-                for p in stream.encode(av.VideoFrame.from_ndarray(frame_img, format="bgr24")):
-                    video.mux(p)
-                when = cfg.start + dt.timedelta(seconds=float(t))
-                lon, lat, h = frame.to_wgs84(Ci[0], Ci[1], Ci[2])
-                q = quat_from_matrix(Ri.T)
-                poses_rows.append([when.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
-                                   f"{float(lat):.9f}", f"{float(lon):.9f}", f"{float(h):.4f}",
-                                   *(f"{v:.9f}" for v in q)])
-                for c in signs:
-                    b = sign_box(c, Ri, Ci, K, width, height)
-                    if b is not None and (b[2] - b[0]) >= 4:
-                        boxes.append(dict(frame=i, time=poses_rows[-1][0], sign_id=c["id"],
-                                          sign_class=c["sign_class"], box=[round(v, 1) for v in b],
-                                          distance_m=float(np.linalg.norm(np.array([c["e"], c["n"], c["z"]]) - Ci))))
-                done += 1
-                if progress:
-                    progress("render", done, total)
-            for p in stream.encode():
-                video.mux(p)
-        finally:
-            video.close()
-        with open(outdir / "truth" / f"poses_day{cfg.day}.csv", "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(["time", "lat", "lon", "height", "qw", "qx", "qy", "qz"])
-            w.writerows(poses_rows)
-        (outdir / "truth" / f"boxes_day{cfg.day}.json").write_text(json.dumps(boxes))
+        poses_rows, boxes, done = _render_day(outdir, cfg, times, C, Rs, K, (width, height), scene, extra, signs, frame, fps,
+                                              labels_every, seed, (done, total, progress))
+        write_day_truth(outdir / "truth", cfg.day, poses_rows, boxes, signs_geojson(signs, frame))
         track = gps_track(rng, times, C, frame, cfg.start)
         write_gpx(track, day_dir / "track.gpx")
         write_nmea(track, day_dir / "track.nmea")
-        (outdir / "truth" / f"signs_day{cfg.day}.geojson").write_text(
-            json.dumps(signs_geojson(signs_by_day[cfg.day], frame), indent=1))
     (outdir / "truth" / "changes.geojson").write_text(json.dumps(changes_geojson(changes, frame), indent=1))
     lon, lat, _ = frame.to_wgs84(xy[:, 0], xy[:, 1], 0.0)
     world["route_wgs84"] = [[round(float(a), 7), round(float(b), 7)] for a, b in zip(lon[::10], lat[::10])]
     (outdir / "world.json").write_text(json.dumps(world, indent=1))
     return world
+
+
+def _render_day(outdir, cfg, times, C, Rs, K, size, scene, extra, signs, frame, fps, labels_every, seed, counter):
+    """Render one day's drive into its video (and every ``labels_every``-th class map); returns the true poses'
+    rows, the signs' true boxes and the frames rendered so far (``counter``: done, total, progress)."""
+    import av
+
+    done, total, progress = counter
+    width, height = size
+    renderer = Renderer(scene, K, width, height)
+    video, stream = open_video(outdir / f"day{cfg.day}" / "video.mp4", width, height, fps, cfg.start)
+    boxes = []
+    poses_rows = []
+    noise_rng = np.random.default_rng(seed * 100 + cfg.day)
+    try:
+        lab_dir = outdir / "truth" / f"labels_day{cfg.day}"
+        if labels_every:
+            lab_dir.mkdir(parents=True, exist_ok=True)
+        for i, (t, Ci, Ri) in enumerate(zip(times, C, Rs)):
+            want = bool(labels_every) and i % labels_every == 0
+            img = renderer.render(Ri, Ci, extra=extra, labels=want)
+            if want:
+                img, lab = img
+                small = cv2.resize(lab, (width // 4, height // 4), interpolation=cv2.INTER_NEAREST)
+                cv2.imwrite(str(lab_dir / f"{i:06d}.png"), small)
+            img = img * cfg.brightness * np.array(cfg.tint) + noise_rng.normal(0, 2.5, img.shape)
+            frame_img = np.clip(img, 0, 255).astype(np.uint8)
+            for p in stream.encode(av.VideoFrame.from_ndarray(frame_img, format="bgr24")):
+                video.mux(p)
+            when = cfg.start + dt.timedelta(seconds=float(t))
+            lon, lat, h = frame.to_wgs84(Ci[0], Ci[1], Ci[2])
+            q = quat_from_matrix(Ri.T)
+            poses_rows.append([when.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+                               f"{float(lat):.9f}", f"{float(lon):.9f}", f"{float(h):.4f}",
+                               *(f"{v:.9f}" for v in q)])
+            for c in signs:
+                b = sign_box(c, Ri, Ci, K, width, height)
+                if b is not None and (b[2] - b[0]) >= 4:
+                    boxes.append(dict(frame=i, time=poses_rows[-1][0], sign_id=c["id"],
+                                      sign_class=c["sign_class"], box=[round(v, 1) for v in b],
+                                      distance_m=float(np.linalg.norm(np.array([c["e"], c["n"], c["z"]]) - Ci))))
+            done += 1
+            if progress:
+                progress("render", done, total)
+        for p in stream.encode():
+            video.mux(p)
+    finally:
+        video.close()
+    return poses_rows, boxes, done

@@ -1,6 +1,8 @@
 """What a synthetic world writes: GPX, NMEA, truth GeoJSON, and the video.
 """
 
+import csv
+import json
 from pathlib import Path
 
 import gpxpy.gpx
@@ -73,3 +75,14 @@ def open_video(path, width, height, fps, start):
     stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
     stream.options = {"crf": "24", "preset": "medium"}
     return out, stream
+
+
+def write_day_truth(truth_dir, day, poses_rows, boxes, signs):
+    """One day's truth: ``poses_dayN.csv`` (time, lat, lon, height, qw, qx, qy, qz), ``boxes_dayN.json``
+    (every sign's box in every frame) and ``signs_dayN.geojson``."""
+    with open(truth_dir / f"poses_day{day}.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["time", "lat", "lon", "height", "qw", "qx", "qy", "qz"])
+        w.writerows(poses_rows)
+    (truth_dir / f"boxes_day{day}.json").write_text(json.dumps(boxes))
+    (truth_dir / f"signs_day{day}.geojson").write_text(json.dumps(signs, indent=1))
