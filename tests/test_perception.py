@@ -209,10 +209,13 @@ def test_user_onnx_detector_plugs_in(tmp_path, heldout_world):
 
 
 def test_segmenter_training_runs(heldout_world):
+    torch.manual_seed(0)
+    untrained = eval_perception.eval_segmenter(nets.SegNet(), [heldout_world])["mean_iou"]
     net, card = training_mod.train_segmenter([heldout_world], epochs=1, batch=8)
     assert card["training"]["frames"] > 20 and not net.training
     r = eval_perception.eval_segmenter(net, [heldout_world])
-    assert 0.0 <= r["mean_iou"] <= 1.0
+    # one epoch already learns the street: measured 0.065 against 0.013 for the same net untrained
+    assert r["mean_iou"] > max(0.04, 3 * untrained), (r["mean_iou"], untrained)
 
 
 def test_inference_copies_give_the_trained_models_outputs():
