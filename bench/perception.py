@@ -16,7 +16,7 @@ import torch
 
 from mapstore.perception.detector import Detector, propose
 from mapstore.perception.segmenter import Segmenter
-from mapstore.taxonomy import SEG_CLASSES
+from mapstore.taxonomy import SEG_SIGN
 
 
 def frames(world, n):
@@ -37,7 +37,7 @@ def main():
     args = ap.parse_args()
     imgs = frames(args.world, args.frames)
     seg, det = Segmenter(), Detector()
-    k = SEG_CLASSES.index("traffic-sign")
+    k = SEG_SIGN
     seg.probabilities(imgs[:2])  # warm up
     rows = []
 

@@ -26,9 +26,7 @@ from mapstore.perception.detector import Detector
 from mapstore.perception.nets import for_inference
 from mapstore.perception.segmenter import Segmenter
 from mapstore.store.store import Store
-from mapstore.taxonomy import SEG_CLASSES
-
-SIGN = SEG_CLASSES.index("traffic-sign")
+from mapstore.taxonomy import SEG_SIGN
 
 
 def main():
@@ -67,7 +65,7 @@ def main():
         def perceive_step(img):
             t0 = time.perf_counter()
             p = seg.probabilities([img])[0]
-            d = det.detect(img, p[SIGN])
+            d = det.detect(img, p[SEG_SIGN])
             t["perceive"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             if d:

@@ -67,7 +67,7 @@ def train_localizer(store, epochs, seed, quiet):
     from mapstore.stages import train_localizer as train_localizer_mod
 
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        card = train_localizer_mod.run_train(s, epochs=epochs, seed=seed, progress=cb)
+        card = train_localizer_mod.run(s, epochs=epochs, seed=seed, progress=cb)
         v = s.head()
     t = card["training"]
     click.echo(f"trained the localizer on {t['images']} reference images ({t['held_out']} held out), {epochs} epochs")

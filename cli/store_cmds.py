@@ -46,6 +46,11 @@ def info(store, as_json, check, repair):
     if checked is not None:
         for line in checked["problems"]:
             click.echo(f"check: {line}", err=True)
+        if not checked["problems"]:
+            click.echo(f"check: {checked['frames']} frames of {checked['drives']} drives, each names the image "
+                       f"that holds it; every image is there")
+        if checked["version"] is not None:
+            click.echo(f"version {checked['version']}")
         if checked["unresolved"]:
             sys.exit(EXIT_BAD_INPUT)
 

@@ -161,7 +161,7 @@ STAGES = [
     Stage("build_map", lambda w: build_map.run(w.store, progress=w.progress),
           lambda m: f"build-map: {m['signs']} signs from {m['sign_points']} sign points of {m['points']}",
           then=_after_build_map),
-    Stage("train_localizer", lambda w: train_localizer.run_train(w.store, epochs=w.localizer_epochs, progress=w.progress),
+    Stage("train_localizer", lambda w: train_localizer.run(w.store, epochs=w.localizer_epochs, progress=w.progress),
           lambda c: "train localizer: " + ", ".join(f"{row['range']} depth {row['depth_rel']:.0%}"
                                                     for row in c["evaluation"] if row["n"])),
     Stage("detect_day2", lambda w: detect.run(w.store, "day2", progress=w.progress),

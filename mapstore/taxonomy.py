@@ -47,6 +47,7 @@ SIGN_COLORS["regulatory--no-parking--g1"] = "red"
 
 # semantic classes of the rendered label maps (and of the segmenter)
 SEG_CLASSES = ["other", "road", "sky", "building", "vegetation", "pole", "traffic-sign", "vehicle"]
+SEG_SIGN = SEG_CLASSES.index("traffic-sign")   # the segmenter's channel of signs
 
 
 # colours the plots, the web map and the QGIS styles draw them in

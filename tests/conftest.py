@@ -118,13 +118,12 @@ def copy_store(path, dst_dir):
 @pytest.fixture(scope="session")
 def mapped(reconstructed, small_world, tmp_path_factory):
     """The small world's store after detect and build-map on day 1 (a copy, shared read-only)."""
-    from mapstore.stages import build_map as semantic
-    from mapstore.stages import detect
+    from mapstore.stages import build_map, detect
 
     path = copy_store(reconstructed[0], tmp_path_factory.mktemp("mapped"))
     with Store.open(path, write=True) as s:
         detect.run(s, "day1")
-        report = semantic.run(s)
+        report = build_map.run(s)
         report["truth"] = eval_signs.semantic_layer(s, small_world)
     return path, report
 
@@ -132,16 +131,14 @@ def mapped(reconstructed, small_world, tmp_path_factory):
 @pytest.fixture(scope="session")
 def observed(mapped, small_world, tmp_path_factory):
     """The mapped store after day 2 is ingested, the localizer trained, and day 2 detected and observed."""
-    from mapstore.stages import detect, ingest
-    from mapstore.stages import observe as realtime
-    from mapstore.stages import train_localizer as localizer
+    from mapstore.stages import detect, ingest, observe, train_localizer
 
     path = copy_store(mapped[0], tmp_path_factory.mktemp("observed"))
     with Store.open(path, write=True) as s:
         ingest.run(s, small_world / "day2" / "video.mp4", "day2", "v2", gps=small_world / "day2" / "track.nmea")
-        card = localizer.run_train(s, epochs=12)
+        card = train_localizer.run(s, epochs=12)
         detect.run(s, "day2")
         products = {}
-        report = realtime.run(s, "day2", products=products)
+        report = observe.run(s, "day2", products=products)
         report["truth"] = eval_signs.observed(products, small_world, "day2")
     return path, report, card

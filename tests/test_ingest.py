@@ -260,7 +260,7 @@ def test_store_with_misnamed_frames_is_refused_then_repaired(tiny_world, tmp_pat
         fixed = frames_mod.read(store, "d1")
         assert list(fixed["image"]) == list(good["image"])
     res = run_cli("info", s, "--check")
-    assert res.exit_code == 0 and "check:" not in res.output
+    assert res.exit_code == 0 and "check: " in res.output and "each names the image that holds it" in res.output
 
 
 def test_gopro_video_with_embedded_gps(tmp_path):

@@ -1,0 +1,1 @@
+"""Evaluation against a synthetic world's truth, after the stages and outside them; evaluation.truth is its one reader."""

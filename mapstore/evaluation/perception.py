@@ -12,7 +12,7 @@ from mapstore.perception.datasets import seg_training_data, video_frames
 from mapstore.perception.detector import box_iou, load_detector
 from mapstore.perception.nets import MODELS_DIR, to_tensor
 from mapstore.perception.segmenter import Segmenter
-from mapstore.taxonomy import SEG_CLASSES, SIGN_CLASSES
+from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
 
 
 @torch.no_grad()
@@ -85,7 +85,7 @@ def eval_detector(detector, world, day=2, min_box_px=10, every=1, segmenter=None
     for i, img in video_frames(world / f"day{day}" / "video.mp4"):
         n_frames = i + 1
         if i % every == 0:
-            prob = segmenter.probabilities([img])[0][SEG_CLASSES.index("traffic-sign")] if segmenter else None
+            prob = segmenter.probabilities([img])[0][SEG_SIGN] if segmenter else None
             for d in detector.detect(img, prob):
                 if any(box_iou(d.box, s) > 0.3 for s in small.get(i, [])):
                     continue  # a sign too far to be scored either way

@@ -1,0 +1,1 @@
+"""Geometry: structure from motion (sfm), registration of later frames (registration), triangulation, change joins."""

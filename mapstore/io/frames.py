@@ -80,7 +80,7 @@ def check(store, repair=False):
     frames = store.read("frames")
     problems, fixes, repaired = [], [], []
     if not len(frames):
-        return dict(problems=problems, repaired=repaired, unresolved=0, version=None)
+        return dict(problems=problems, repaired=repaired, unresolved=0, version=None, frames=0, drives=0)
     for drive, rows in frames.sort_values(["drive", "frame_index"]).groupby("drive", sort=True):
         bad = _misnamed(rows)
         absent = [p for p in rows["image"] if not (store.root / p).exists()]
@@ -115,4 +115,5 @@ def check(store, repair=False):
                 w.update("frames", fix)
             w.report = dict(repaired=repaired, problems=problems)
             version = w.version
-    return dict(problems=problems, repaired=repaired, unresolved=len(problems) - len(repaired), version=version)
+    return dict(problems=problems, repaired=repaired, unresolved=len(problems) - len(repaired), version=version,
+                frames=len(frames), drives=int(frames["drive"].nunique()))

@@ -26,9 +26,7 @@ from mapstore.geometry.triangulation import triangulate
 from mapstore.perception.segmenter import box_support
 from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, track_detections
 from mapstore.store.blobs import unpack_probs
-from mapstore.taxonomy import SEG_CLASSES, SIGN_COLORS
-
-SIGN = SEG_CLASSES.index("traffic-sign")
+from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_COLORS
 
 
 def kmeans_td(X, td, max_k=None, seed=0):
@@ -124,8 +122,8 @@ def label_points(store, obs, point_ids, progress=None):
         np.add.at(n_obs, idx, 1)
         # the box intersected with the sign segment: a box pixel that the segmenter calls background
         # (the building behind a sign) gives no vote
-        on_sign = vals.argmax(axis=1) == SIGN
-        seg_sign = p.argmax(axis=0) == SIGN
+        on_sign = vals.argmax(axis=1) == SEG_SIGN
+        seg_sign = p.argmax(axis=0) == SEG_SIGN
         for fid, _, cls, score, x0, y0, x1, y1 in dets.get(image, ()):
             support[int(fid)] = box_support(seg_sign, (x0, y0, x1, y1), width, height)
             inside = on_sign & (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
@@ -279,7 +277,7 @@ def run(store, td=3.0, min_points=3, min_images=2, force=False, progress=None):
     X = np.array([rec.points3D[int(p)].xyz for p in pids]).reshape(-1, 3)
     cls_idx = lab["mean_probs"].argmax(axis=1)
     observed = lab["n_obs"] > 0
-    is_sign = (cls_idx == SIGN) & observed
+    is_sign = (cls_idx == SEG_SIGN) & observed
     signs = sign_clusters(X, lab["votes"], is_sign, td, min_points, min_images)
     for s in signs:
         s["method"] = "points"

@@ -14,7 +14,7 @@ from mapstore.io import frames as frames_mod
 from mapstore.perception.detector import Detector, OnnxDetector, load_detector
 from mapstore.perception.segmenter import Segmenter
 from mapstore.store.blobs import pack_probs
-from mapstore.taxonomy import SEG_CLASSES
+from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN
 
 
 def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=None, fast=False):
@@ -35,7 +35,7 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
             imgs.append(img)
         probs = seg.probabilities(imgs)
         for r, img, p in zip(chunk, imgs, probs):
-            for d in det.detect(img, p[SEG_CLASSES.index("traffic-sign")]):
+            for d in det.detect(img, p[SEG_SIGN]):
                 det_rows.append(dict(drive=drive, frame_index=int(r.frame_index), image=r.image, sign_class=d.sign_class,
                                      score=d.score, box_x0=d.box[0], box_y0=d.box[1], box_x1=d.box[2],
                                      box_y1=d.box[3], model="default" if detector is None else str(detector)))

@@ -38,9 +38,7 @@ from mapstore.perception.segmenter import box_support
 from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, track_detections
 from mapstore.store.blobs import unpack_probs
 from mapstore.store.store import Store
-from mapstore.taxonomy import SEG_CLASSES
-
-SIGN = SEG_CLASSES.index("traffic-sign")
+from mapstore.taxonomy import SEG_SIGN
 
 
 def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, tracking, ctx=None, progress=None):
@@ -91,7 +89,7 @@ def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, trackin
             continue
         t3 = time.perf_counter()
         B = loc.predict(net, [img])[0]
-        sp = unpack_probs(segs[fi])[SIGN] if fi in segs else None
+        sp = unpack_probs(segs[fi])[SEG_SIGN] if fi in segs else None
         timings["localize_s"] += time.perf_counter() - t3
         for _, cls, score, x0, y0, x1, y1 in fd:
             b = box_offset(B, (x0, y0, x1, y1), width, height, sp)

@@ -21,7 +21,6 @@ from mapstore.geometry.sfm import (
     gravity_aligned_sim3,
     keyframes,
     layer_rows,
-    log,
     mapping_options,
     match_pairs,
     model_columns,
@@ -30,6 +29,8 @@ from mapstore.geometry.sfm import (
 )
 from mapstore.io import frames as frames_mod
 from mapstore.store.blobs import jsonable
+
+log = logging.getLogger(__name__)
 
 
 def _map(db, root, out, mapper, refine_distortion, n_frames, progress):

@@ -1,10 +1,11 @@
 """Stage ``train localizer``: the pixel-wise 3D localization network, fine-tuned on the store's own
 geometric layer and kept in the store.
 """
+
 from mapstore.perception.localizer import save, train
 
 
-def run_train(store, epochs=20, seed=0, progress=None):
+def run(store, epochs=20, seed=0, progress=None):
     """``mapstore train localizer``: train and store the weights as one version; returns the card."""
     net, card = train(store, epochs=epochs, seed=seed, progress=progress)
     blob, text = save(net, card)

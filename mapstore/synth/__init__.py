@@ -1,0 +1,1 @@
+"""The synthetic street world with known truth (mapstore synth): scene, textures, render, drive, writers, world."""
