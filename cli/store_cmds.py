@@ -8,6 +8,8 @@ import click
 from mapstore.errors import EXIT_BAD_INPUT
 from mapstore.io import frames as frames_mod
 from mapstore.outputs import diff as diff_mod
+from mapstore.outputs.export import DRIVERS, export_diff
+from mapstore.outputs.export import FORMATS as EXPORT_FORMATS
 from mapstore.outputs.export import export as export_layer
 from mapstore.store.store import Store
 
@@ -83,12 +85,21 @@ def log(store, as_json):
 @click.option("--since", required=True, help="A version number (0: since the store was created) or an ISO date.")
 @click.option("--until", default=None, help="Compare against this version instead of the current one.")
 @click.option("--layer", default=None, help="Only this layer.")
-@click.option("--format", "fmt", type=click.Choice(["text", "json", "geojson"]), default="text", show_default=True)
+@click.option("--format", "fmt", type=click.Choice(["text", "json", "geojson", "gpkg"]), default="text",
+              show_default=True, help="gpkg: a GeoPackage with <layer>_inserted, _updated and _deleted layers (needs -o).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write to a file instead of stdout.")
-def diff(store, since, until, layer, fmt, output):
+@click.option("--overwrite", is_flag=True, help="With --format gpkg: replace the output file if it exists.")
+def diff(store, since, until, layer, fmt, output, overwrite):
     """List what was added, removed and modified since a version or date."""
+    if fmt == "gpkg" and not output:
+        raise click.UsageError("--format gpkg writes a file: give it with -o FILE.gpkg")
     with Store.open(store) as s:
         since_id, until_id, diffs = diff_mod.diff(s, since, layer=layer, until=until)
+    if fmt == "gpkg":
+        written = export_diff(diffs, output, overwrite=overwrite)
+        click.echo(f"wrote {len(written)} layers of the diff {since_id}..{until_id} to {output}: "
+                   f"{', '.join(written)}", err=True)
+        return
     if fmt == "text":
         text = diff_mod.to_text(since_id, until_id, diffs)
     elif fmt == "json":
@@ -105,12 +116,15 @@ def diff(store, since, until, layer, fmt, output):
 @click.command()
 @store_arg
 @click.option("--layer", required=True, help="The layer to export, e.g. semantic_signs.")
-@click.option("--format", "fmt", type=click.Choice(["geojson"]), default="geojson", show_default=True)
+@click.option("--format", "fmt", type=click.Choice(list(EXPORT_FORMATS) + list(DRIVERS.values()), case_sensitive=False),
+              default="geojson", show_default=True,
+              help="geojson (RFC 7946, mapstore's own writer), or through GDAL: gpkg, fgb (FlatGeobuf), "
+                   "shp (ESRI Shapefile), csv (WKT geometry), kml; GDAL's driver names work too.")
 @click.option("--at", default=None, help="Export the layer as it was at this version or date.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output file.")
 @click.option("--overwrite", is_flag=True, help="Replace the output file if it exists.")
 def export(store, layer, fmt, at, output, overwrite):
-    """Write a layer as RFC 7946 GeoJSON (lon, lat, stable feature ids)."""
+    """Write a layer as RFC 7946 GeoJSON (lon, lat, stable feature ids) or any of GDAL's formats listed."""
     with Store.open(store) as s:
         n = export_layer(s, layer, output, fmt=fmt, at=at, overwrite=overwrite)
     click.echo(f"wrote {n} features of {layer} to {output}", err=True)

@@ -1,0 +1,126 @@
+"""Exports to GDAL's vector formats, read back by GDAL's own ogrinfo (the system's, not the one in pyogrio)."""
+
+import json
+import re
+import shutil
+import subprocess
+
+import pytest
+from conftest import need, sign
+from shapely.geometry import Point
+
+from mapstore.errors import BadInput, StoreExists
+from mapstore.outputs.export import DRIVERS, export, format_name
+from mapstore.store.store import Store
+
+
+@pytest.fixture
+def signs_store(tmp_path):
+    """Three signs at version 1; at version 2 one moved, one removed, one added; an area and a model blob."""
+    s = Store.create(tmp_path / "m.gpkg")
+    with s.stage("build-map", {}) as w:
+        ids = w.add("semantic_signs", [dict(sign(i), color="red", date_detected="2026-05-01", method="points")
+                                       for i in range(3)])
+        w.add("cautionary_areas", [dict(geometry=Point(13.4, 52.5).buffer(1e-4), change_type="added",
+                                        status="pending", sign_class="regulatory--stop--g1", radius_m=5.0)])
+        w.add("store_models", [dict(name="localizer", weights=b"\x00" * 1234, card="{}")])
+    with s.stage("promote", {}) as w:
+        w.update("semantic_signs", [dict(sign(0), feature_id=ids[0], geometry=Point(13.41, 52.51, 41.0),
+                                         color="red", date_detected="2026-05-01", method="points")])
+        w.remove("semantic_signs", [ids[1]])
+        w.add("semantic_signs", [dict(sign(7, "regulatory--yield--g1"), color="red", date_detected="2026-05-02",
+                                      method="triangulated")])
+    yield s
+    s.close()
+
+
+def _layers(path):
+    """Layer names and feature counts as GDAL's ogrinfo lists them."""
+    need(shutil.which("ogrinfo"), "GDAL's ogrinfo (gdal-bin)")
+    r = subprocess.run(["ogrinfo", "-ro", "-so", "-al", str(path)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    names = re.findall(r"^Layer name: (.+)$", r.stdout, re.M)
+    counts = [int(n) for n in re.findall(r"^Feature Count: (\d+)$", r.stdout, re.M)]
+    return dict(zip(names, counts))
+
+
+def _features(path, layer=None):
+    """The features of a layer as GDAL reads them (ogr2ogr to GeoJSON)."""
+    need(shutil.which("ogr2ogr"), "GDAL's ogr2ogr (gdal-bin)")
+    r = subprocess.run(["ogr2ogr", "-f", "GeoJSON", "/vsistdout/", str(path)] + ([layer] if layer else []),
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)["features"]
+
+
+@pytest.mark.parametrize("fmt", ["gpkg", "fgb", "shp", "csv", "kml", "geojson"])
+def test_every_format_round_trips_through_gdal(signs_store, tmp_path, fmt):
+    out = tmp_path / f"signs.{fmt}"
+    n = export(signs_store, "semantic_signs", out, fmt=fmt)
+    assert n == 3
+    assert list(_layers(out).values()) == [3], _layers(out)
+    feats = _features(out)
+    assert len(feats) == 3, (fmt, feats)
+    classes = sorted(f["properties"].get("sign_class") or f["properties"].get("Name") for f in feats)
+    if fmt != "kml":   # KML keeps its own Name/Description fields
+        assert classes == sorted(["regulatory--stop--g1", "regulatory--stop--g1", "regulatory--yield--g1"])
+    if fmt == "geojson":   # mapstore's own writer: the stable feature_id is the feature's id (RFC 7946)
+        ids = sorted(f["id"] for f in json.loads(out.read_text())["features"])
+    else:
+        ids = sorted(int(f["properties"]["feature_id"]) for f in feats if "feature_id" in f["properties"])
+    assert fmt == "kml" or ids == [1, 3, 4], ids
+    xs = sorted(round(f["geometry"]["coordinates"][0], 5) for f in feats)
+    assert 13.41 in xs, xs                        # the moved sign at its new place
+    assert not list(tmp_path.glob(".signs*"))      # no staging folder left behind
+
+
+def test_export_at_an_earlier_version_and_gdal_driver_names(signs_store, tmp_path):
+    out = tmp_path / "v1.fgb"
+    assert export(signs_store, "semantic_signs", out, fmt="FlatGeobuf", at=1) == 3
+    feats = _features(out)
+    assert sorted(int(f["properties"]["feature_id"]) for f in feats) == [1, 2, 3]
+    assert format_name("ESRI Shapefile") == "shp" and format_name("GPKG") == "gpkg"
+    with pytest.raises(BadInput, match="unknown format 'dxf'; use one of: geojson, gpkg"):
+        export(signs_store, "semantic_signs", tmp_path / "x.dxf", fmt="dxf")
+    with pytest.raises(StoreExists, match="exists; pass --overwrite"):
+        export(signs_store, "semantic_signs", out, fmt="fgb")
+
+
+def test_polygons_and_tables(signs_store, tmp_path):
+    assert export(signs_store, "cautionary_areas", tmp_path / "a.shp", fmt="shp") == 1
+    assert _features(tmp_path / "a.shp")[0]["geometry"]["type"] == "Polygon"
+    assert {p.suffix for p in tmp_path.glob("a.*")} >= {".shp", ".shx", ".dbf", ".prj"}
+    assert export(signs_store, "store_models", tmp_path / "models.csv", fmt="csv") == 1
+    text = (tmp_path / "models.csv").read_text()
+    assert "weights_bytes" in text and "1234" in text   # a blob is kept as its size
+    with pytest.raises(BadInput, match="table without geometry; export it as gpkg or csv"):
+        export(signs_store, "store_models", tmp_path / "models.kml", fmt="kml")
+
+
+def test_diff_as_a_geopackage_of_inserted_updated_deleted(signs_store, tmp_path, run_cli):
+    out = tmp_path / "diff.gpkg"
+    r = run_cli("diff", signs_store.path, "--since", "1", "--layer", "semantic_signs", "--format", "gpkg", "-o", out)
+    assert r.exit_code == 0, r.output
+    assert "semantic_signs_inserted, semantic_signs_updated, semantic_signs_deleted" in r.output
+    assert _layers(out) == {"semantic_signs_inserted": 1, "semantic_signs_updated": 1, "semantic_signs_deleted": 1}
+    by_layer = {name: _features(out, name) for name in _layers(out)}
+    assert [f["properties"]["feature_id"] for f in by_layer["semantic_signs_inserted"]] == [4]
+    assert [f["properties"]["feature_id"] for f in by_layer["semantic_signs_deleted"]] == [2]
+    upd = by_layer["semantic_signs_updated"]
+    assert [f["properties"]["feature_id"] for f in upd] == [1]
+    assert round(upd[0]["geometry"]["coordinates"][0], 5) == 13.41
+    r = run_cli("diff", signs_store.path, "--since", "1", "--format", "gpkg", "-o", out)
+    assert r.exit_code == 2 and "exists; pass --overwrite" in r.output
+    r = run_cli("diff", signs_store.path, "--since", "1", "--format", "gpkg")
+    assert r.exit_code == 2 and "give it with -o FILE.gpkg" in r.output
+    r = run_cli("diff", signs_store.path, "--since", "2", "--format", "gpkg", "-o", tmp_path / "none.gpkg")
+    assert r.exit_code == 8 and "nothing changed" in r.output and not (tmp_path / "none.gpkg").exists()
+
+
+def test_cli_export_formats(signs_store, tmp_path, run_cli):
+    for fmt in list(DRIVERS) + ["ESRI Shapefile"]:
+        out = tmp_path / f"s_{fmt.replace(' ', '_')}.{format_name(fmt)}"
+        r = run_cli("export", signs_store.path, "--layer", "semantic_signs", "--format", fmt, "-o", out)
+        assert r.exit_code == 0 and f"wrote 3 features of semantic_signs to {out}" in r.output, r.output
+    r = run_cli("export", signs_store.path, "--layer", "semantic_signs", "--format", "dxf", "-o", tmp_path / "x")
+    assert r.exit_code == 2 and "dxf" in r.output
