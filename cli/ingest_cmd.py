@@ -32,5 +32,7 @@ def ingest(store, source, gps, drive, vehicle, fps, gps_offset, start_time, came
         v = s.head()
     for w in r["warnings"]:
         click.echo(f"Warning: {w}", err=True)
-    click.echo(f"ingested drive {r['drive']}: {r['frames']} frames ({r['dropped']} dropped), start "
-               f"{r['start_time']} from the {r['start_time_from']}, GPS {r['gps_source']}; version {v}")
+    when = (f"start {r['start_time']} from the {r['start_time_from']}" if r["start_time"] else
+            "no capture times (each image placed by its own EXIF position)")
+    click.echo(f"ingested drive {r['drive']}: {r['frames']} frames ({r['dropped']} dropped), {when}, "
+               f"GPS {r['gps_source']}; version {v}")

@@ -17,8 +17,10 @@ from .progress import progress_bar
 @click.command()
 @store_arg
 @click.option("--drive", "drives", multiple=True, required=True, help="Drive(s) to reconstruct into one model.")
-@click.option("--matching", type=click.Choice(sfm.MATCHING), default="sequential", show_default=True,
-              help="Image pairs to match: video order, GPS neighbours (spatial, custom), all pairs, or a vocabulary tree.")
+@click.option("--matching", type=click.Choice(sfm.MATCHING), default="auto", show_default=True,
+              help="Image pairs to match: auto (video order for a video, all pairs for a photo folder of up to 300 "
+                   "images, GPS neighbours for a larger one), sequential (video order), spatial or custom (GPS "
+                   "neighbours), exhaustive (all pairs), vocabtree (refused offline).")
 @click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True, help="COLMAP camera model.")
 @click.option("--focal-px", type=float, default=None, help="Focal length hint in pixels (else EXIF, else estimated).")
 @click.option("--max-features", type=int, default=4096, show_default=True, help="SIFT features per image.")

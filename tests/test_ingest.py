@@ -4,6 +4,7 @@ import csv
 import datetime as dt
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -19,6 +20,7 @@ from conftest import REALDATA, mapstore_exe, need_realdata
 from mapstore.errors import BadInput, StoreExists
 from mapstore.geo import distance_m
 from mapstore.io import video as video_mod
+from mapstore.io.gps import read_exif
 from mapstore.stages import ingest
 from mapstore.store.store import Store
 from mapstore.synth.world import synth
@@ -292,8 +294,6 @@ def test_image_folders_with_exif_gps(tmp_path):
     need_realdata()
     store = Store.create(tmp_path / "m.gpkg")
     lund = REALDATA / "opensfm_lund" / "images"
-    with pytest.raises(BadInput, match="no UTC capture time in EXIF; pass --start-time"):
-        ingest.run(store, lund, "lund", "phone")
     r = ingest.run(store, lund, "lund", "phone", start_time="2020-01-01T10:00:00Z", fps=1)
     assert r["frames"] == 29 and r["gps_source"] == "exif:images"
     sony = tmp_path / "sony"
@@ -302,6 +302,52 @@ def test_image_folders_with_exif_gps(tmp_path):
         shutil.copy(REALDATA / "mapillary_tools_samples" / n, sony / n)
     r = ingest.run(store, sony, "sony", "action-cam")
     assert r["frames"] == 2 and r["start_time"] == "2018-06-08T20:24:11.000Z" and r["start_time_from"] == "EXIF GPS time"
+    store.close()
+
+
+@pytest.mark.slow
+def test_photos_without_capture_times_are_placed_by_their_own_gps_and_reconstruct(tmp_path, run_cli):
+    """Issue 19: 29 real phone photos (EXIF GPS, no capture time) ingest as they are and reconstruct."""
+    need_realdata()
+    s = tmp_path / "m.gpkg"
+    run_cli("init", s)
+    lund = REALDATA / "opensfm_lund" / "images"
+    r = run_cli("ingest", s, lund, "--drive", "lund", "--vehicle", "phone", "-q")
+    assert r.exit_code == 0, r.output
+    assert "29 frames (0 dropped), no capture times (each image placed by its own EXIF position)" in r.output
+    with Store.open(s) as store:
+        f = store.read("frames").sort_values("frame_index")
+        assert f["time"].isna().all() and store.read("drives")["start_time"].isna().all()
+        # each frame at its image's own EXIF position, with the heading Mapillary's app recorded
+        first = read_exif(sorted(lund.iterdir())[0])
+        assert f.geometry.iloc[0].x == pytest.approx(first["lon"]) and f.geometry.iloc[0].y == pytest.approx(first["lat"])
+        assert f["heading_deg"].iloc[0] == pytest.approx(first["heading"]) and f["heading_deg"].notna().all()
+        # the camera's own JPEG, EXIF and all (COLMAP reads its focal length)
+        assert (store.root / f["image"].iloc[0]).read_bytes() == sorted(lund.iterdir())[0].read_bytes()
+    r = run_cli("reconstruct", s, "--drive", "lund", "-q")
+    assert r.exit_code == 0, r.output
+    m = re.search(r"registered (\d+)/29 reference frames", r.output)
+    assert m and int(m.group(1)) >= 27, r.output
+    assert "from the EXIF focal length" in r.output
+    res = re.search(r"geo-registration residual: median ([\d.]+) m", r.output)
+    assert res and float(res.group(1)) < 10.0, r.output   # phone GPS, 10 m accuracy in its EXIF
+
+
+def test_image_folders_that_nothing_places_are_refused(tmp_path, tiny_world):
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    cap = cv2.VideoCapture(str(tiny_world / "day1" / "video.mp4"))
+    for k in range(3):
+        ok, img = cap.read()
+        cv2.imwrite(str(bare / f"{k:03d}.png"), img)   # no EXIF at all
+    cap.release()
+    store = Store.create(tmp_path / "m.gpkg")
+    with pytest.raises(BadInput, match="carry neither a capture time nor a GPS position in EXIF"):
+        ingest.run(store, bare, "bare", "v")
+    need_realdata()
+    with pytest.raises(BadInput, match="carry no capture time, so a --gps track cannot place them"):
+        ingest.run(store, REALDATA / "opensfm_lund" / "images", "lund", "p", gps=tiny_world / "day1" / "track.gpx")
+    assert store.head() == 0 and not (tmp_path / "m_frames" / "lund").exists()
     store.close()
 
 

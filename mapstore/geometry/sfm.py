@@ -21,7 +21,9 @@ from mapstore.store.blobs import npy_bytes
 log = logging.getLogger(__name__)
 
 
-MATCHING = ("sequential", "spatial", "custom", "exhaustive", "vocabtree")
+MATCHING = ("sequential", "spatial", "custom", "exhaustive", "vocabtree", "auto")
+# auto: a photo folder (images, not a video) of at most this many frames is matched exhaustively
+EXHAUSTIVE_PHOTOS = 300
 
 
 CANDIDATE_FOV_DEG = (50, 62, 75, 90, 105)
@@ -49,9 +51,12 @@ def keyframes(frames, min_baseline_m, turn_deg_per_m=1.5):
     for _, g in frames.groupby("drive", sort=False):
         lon, lat = g.geometry.x.to_numpy(), g.geometry.y.to_numpy()
         e, n, _ = LocalFrame(float(lon[0]), float(lat[0])).to_local(lon, lat, 0.0)
-        t = np.array([np.datetime64(x.rstrip("Z")) for x in g["time"]]).astype("datetime64[ms]").astype(float) / 1000
-        dt_med = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-        w = max(1, int(round(2.0 / max(dt_med, 1e-3))))
+        if g["time"].notna().all():
+            t = np.array([np.datetime64(x.rstrip("Z")) for x in g["time"]]).astype("datetime64[ms]").astype(float) / 1000
+            dt_med = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+            w = max(1, int(round(2.0 / max(dt_med, 1e-3))))
+        else:   # images without times (placed by their own GPS): their neighbours in file order
+            w = 1
         idx = np.arange(len(g))
         a, b = np.clip(idx - w, 0, len(g) - 1), np.clip(idx + w, 0, len(g) - 1)
         heading = np.unwrap(np.arctan2(n[b] - n[a], e[b] - e[a]))
@@ -68,10 +73,16 @@ def keyframes(frames, min_baseline_m, turn_deg_per_m=1.5):
     return frames.loc[keep].reset_index(drop=True)
 
 
-def extract(db, root, names, camera_model, max_features, max_image_size):
+def extract(db, root, names, camera_model, max_features, max_image_size, first_octave=0):
+    """SIFT features of the frames into the database, one camera per drive folder.
+
+    ``first_octave`` 0: on video frames 4096 features at octave 0 registered as well as the default (-1,
+    the image upsampled) at a fifth of the time. Real photographs a few metres apart need the finer scale:
+    the 29 Lund phone photos gave no model at octave 0 and 27 registered at -1.
+    """
     eo = pycolmap.FeatureExtractionOptions()
     eo.sift.max_num_features = max_features
-    eo.sift.first_octave = 0  # 4096 features at octave 0 registered as well as the default at a fifth of the time
+    eo.sift.first_octave = first_octave
     eo.num_threads = -1
     if max_image_size:
         eo.max_image_size = max_image_size
@@ -110,6 +121,7 @@ def match_pairs(db, matching, frames, enu, workdir):
         d = pycolmap.Database.open(str(db))
         try:
             by_name = {im.name: im for im in d.read_all_images()}
+            d.clear_pose_priors()   # the reader's EXIF GPS priors (WGS84) give way to the drive's GPS in ENU
             for name, (e, n, u) in zip(frames["image"], enu):
                 im = by_name[name]
                 prior = pycolmap.PosePrior(position=np.array([e, n, u]),

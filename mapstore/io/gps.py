@@ -8,6 +8,7 @@ becomes a :class:`~mapstore.errors.BadInput` that says what was wrong.
 import csv
 import datetime as dt
 import io
+import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -352,7 +353,11 @@ def _dms(values, ref):
 
 
 def read_exif(path):
-    """EXIF GPS and capture time of one image: dict(time or None, lat, lon, h) or None without GPS."""
+    """EXIF GPS and capture time of one image: dict(time, lat, lon, h, heading, ...), each None where absent.
+
+    ``heading`` (degrees from true north) is EXIF's GPSImgDirection, else the compass heading Mapillary's
+    apps write into the image description (``MAPCompassHeading.TrueHeading``).
+    """
     from PIL import ExifTags, Image, UnidentifiedImageError
 
     try:
@@ -363,7 +368,8 @@ def read_exif(path):
         raise BadInput(f"{Path(path).name}: not a readable image ({e})") from None
     gps = exif.get_ifd(ExifTags.IFD.GPSInfo)
     sub = exif.get_ifd(ExifTags.IFD.Exif)
-    out = dict(time=None, lat=None, lon=None, h=None, width=size[0], height=size[1],
+    out = dict(time=None, lat=None, lon=None, h=None, heading=None, width=size[0], height=size[1],
+               orientation=exif.get(ExifTags.Base.Orientation),
                focal_35mm=sub.get(ExifTags.Base.FocalLengthIn35mmFilm), make=exif.get(ExifTags.Base.Make),
                model=exif.get(ExifTags.Base.Model))
     G = ExifTags.GPS
@@ -377,6 +383,7 @@ def read_exif(path):
                 out["h"] = -alt if ref in (1, b"\x01") else alt
     except (TypeError, ValueError, ZeroDivisionError, IndexError):
         out["lat"] = out["lon"] = None
+    out["heading"] = _exif_heading(gps, exif.get(ExifTags.Base.ImageDescription))
     # capture time: GPS time is UTC; DateTimeOriginal is local unless an offset is given
     try:
         if G.GPSDateStamp in gps and G.GPSTimeStamp in gps:
@@ -399,6 +406,23 @@ def read_exif(path):
     except (ValueError, TypeError, IndexError, ZeroDivisionError):
         pass
     return out
+
+
+def _exif_heading(gps, description):
+    from PIL import ExifTags
+
+    try:
+        if ExifTags.GPS.GPSImgDirection in gps:
+            return float(_ratio(gps[ExifTags.GPS.GPSImgDirection])) % 360.0
+    except (TypeError, ValueError, ZeroDivisionError):
+        pass
+    if isinstance(description, (str, bytes)) and "MAPCompassHeading" in str(description):
+        try:   # Mapillary's image description: a JSON object of MAP* keys
+            h = json.loads(description)["MAPCompassHeading"]["TrueHeading"]
+            return float(h) % 360.0
+        except (ValueError, KeyError, TypeError):
+            pass
+    return None
 
 
 def read_gpmf(path):

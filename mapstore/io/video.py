@@ -4,6 +4,7 @@
 import datetime as dt
 import logging
 import re
+import shutil
 from pathlib import Path
 
 import av
@@ -93,6 +94,12 @@ def decode_video(path, fps, start, tmp, progress):
 
 
 def read_images(folder, tmp, start_time, fps, progress):
+    """A folder's images in file-name order, copied into ``tmp`` as frames (name, UTC time or None).
+
+    Times: ``start_time`` + k / ``fps`` when given, else each image's EXIF time. When not every image has
+    a time, the images are placed by their own EXIF positions (ingest); a folder whose images have neither
+    a time nor a position is refused. Returns (frames, size, exifs, how the times were found).
+    """
     files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS)
     if not files:
         raise BadInput(f"{folder}: no images (jpg, png, tif) in this folder")
@@ -103,11 +110,12 @@ def read_images(folder, tmp, start_time, fps, progress):
         how = "--start-time and --fps"
     elif all(t is not None for t in times):
         how = "EXIF GPS time"
+    elif any(e["lat"] is not None for e in exifs):
+        how = "none: each image placed by its own EXIF position"
     else:
-        missing = sum(t is None for t in times)
         raise BadInput(
-            f"{folder}: {missing} of {len(files)} images carry no UTC capture time in EXIF; "
-            f"pass --start-time (and --fps for their rate)"
+            f"{folder}: its {len(files)} images carry neither a capture time nor a GPS position in EXIF, so "
+            f"nothing places them; pass --gps with a track and --start-time (and --fps for their rate)"
         )
     frames = []
     size = None
@@ -116,7 +124,11 @@ def read_images(folder, tmp, start_time, fps, progress):
         if img is None:
             raise BadInput(f"{p.name}: OpenCV cannot read this image")
         name = frame_image_name(k)
-        cv2.imwrite(str(tmp / name), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        if p.suffix.lower() in (".jpg", ".jpeg") and exifs[k].get("orientation") in (None, 1):
+            # the camera's own file: no second JPEG loss, and its EXIF (focal length) reaches COLMAP
+            shutil.copyfile(p, tmp / name)
+        else:   # PNG/TIFF, or a rotated JPEG: the upright pixels OpenCV decoded
+            cv2.imwrite(str(tmp / name), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
         size = img.shape[1], img.shape[0]
         frames.append((name, t))
         if progress:
@@ -125,7 +137,9 @@ def read_images(folder, tmp, start_time, fps, progress):
 
 
 def exif_track(folder, exifs, frames):
-    fixes = [(t, e["lat"], e["lon"], e["h"], None, None) for (_, t), e in zip(frames, exifs) if e["lat"] is not None]
+    """The track of the images' own EXIF positions at their times."""
+    fixes = [(t, e["lat"], e["lon"], e["h"], None, e["heading"]) for (_, t), e in zip(frames, exifs)
+             if e["lat"] is not None]
     if not fixes:
         raise BadInput(f"{folder}: the images carry no EXIF GPS; pass --gps with a track")
     return gps_io.Track.from_fixes(fixes, f"exif:{Path(folder).name}")

@@ -18,6 +18,7 @@ import numpy as np
 from shapely.geometry import Point
 
 from mapstore.errors import BadInput, StoreExists
+from mapstore.geo import bearing_deg
 from mapstore.io import gps as gps_io
 from mapstore.io.frames import frame_image_name, frames_dir
 from mapstore.io.video import VIDEO_EXTS, decode_video, exif_track, read_images, video_start_time
@@ -61,20 +62,26 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
     tmp.mkdir(parents=True)
     try:
         src = _decode(source, is_video, track, start_time, fps, tmp, progress)
-        track = src["track"].shifted(gps_offset) if gps_offset else src["track"]
-        frames, size = src["frames"], src["size"]
-        warnings = src["warnings"] + track.warnings
-        rows, dropped = _place(frames, track, drive, rel_dir, tmp, warnings)
+        frames, size, warnings = src["frames"], src["size"], src["warnings"]
+        if src["track"] is None:   # images without capture times: each where its own EXIF puts it
+            rows, dropped = _place_by_exif(frames, src["exifs"], drive, rel_dir, tmp, warnings)
+            gps_source, gps_fixes = f"exif:{source.name}", sum(e["lat"] is not None for e in src["exifs"])
+        else:
+            track = src["track"].shifted(gps_offset) if gps_offset else src["track"]
+            warnings += track.warnings
+            rows, dropped = _place(frames, track, drive, rel_dir, tmp, warnings)
+            gps_source, gps_fixes = track.source, len(track)
         report = dict(
             drive=drive, vehicle=vehicle, source=str(source), source_kind=src["kind"], frames=len(rows),
-            dropped=dropped, source_fps=src["source_fps"], fps=src["fps"], start_time=_iso(frames[0][1]),
-            start_time_from=src["how"], gps_source=track.source, gps_fixes=len(track), width=size[0],
+            dropped=dropped, source_fps=src["source_fps"], fps=src["fps"],
+            start_time=_iso(frames[0][1]) if frames[0][1] is not None else None,
+            start_time_from=src["how"], gps_source=gps_source, gps_fixes=gps_fixes, width=size[0],
             height=size[1], warnings=warnings, frames_dir=str(rel_dir),
         )
         params = dict(source=str(source), drive=drive, vehicle=vehicle, gps=str(gps) if gps else None, fps=fps,
                       gps_offset=gps_offset, start_time=_iso(start_time) if start_time else None, replace=replace)
         drive_row = dict(drive=drive, vehicle=vehicle, camera=camera or "camera0", source=str(source),
-                         gps_source=track.source, start_time=rows[0]["time"], end_time=rows[-1]["time"],
+                         gps_source=gps_source, start_time=rows[0]["time"], end_time=rows[-1]["time"],
                          fps=src["fps"], n_frames=len(rows), n_dropped=dropped, width=size[0], height=size[1],
                          frames_dir=str(rel_dir))
         _commit(store, params, existing, drive_row, rows, report, tmp, final)
@@ -90,8 +97,14 @@ def _decode(source, is_video, track, start_time, fps, tmp, progress):
     (``track``, else the video's GPMF or the images' EXIF GPS) and how the start time was found."""
     if not is_video:
         frames, size, exifs, how = read_images(source, tmp, start_time, fps, progress)
+        timed = all(t is not None for _, t in frames)
+        if track is not None and not timed:
+            raise BadInput(f"{source.name}: its images carry no capture time, so a --gps track cannot place them; "
+                           f"leave out --gps to place each image by its own EXIF position, or pass --start-time")
+        if track is None and timed:
+            track = exif_track(source, exifs, frames)
         return dict(frames=frames, size=size, source_fps=None, fps=None, how=how, kind="images", warnings=[],
-                    track=track if track is not None else exif_track(source, exifs, frames))
+                    track=track, exifs=exifs)
     embedded = gps_io.read_gpmf(source)
     if track is None:
         if embedded is None:
@@ -125,7 +138,7 @@ def _place(frames, track, drive, rel_dir, tmp, warnings):
         warnings.append(f"dropped {dropped} of {len(frames)} frames outside the GPS track or in gaps of its fixes")
     # The kept images are renamed to follow frame_index, and each row names the file it
     # will find after the renaming (the decoded name is only the image's place in the source).
-    kept_names = {frames[k][0]: frame_image_name(i) for i, k in enumerate(keep)}
+    kept_names = _renumber(tmp, [frames[k][0] for k in keep])
     rows = []
     for new_idx, k in enumerate(keep):
         name, t = frames[k]
@@ -135,15 +148,46 @@ def _place(frames, track, drive, rel_dir, tmp, warnings):
             speed_mps=float(pos["speed"][k]), heading_deg=None if np.isnan(pos["heading"][k]) else float(pos["heading"][k]),
             geometry=Point(float(pos["lon"][k]), float(pos["lat"][k]), 0.0 if np.isnan(h) else float(h)),
         ))
-    # renumber: new names never exceed old ones, so renaming in ascending order never
-    # overwrites a kept image that has not been moved yet
+    return rows, dropped
+
+
+def _place_by_exif(frames, exifs, drive, rel_dir, tmp, warnings):
+    """Rows of the images that carry their own EXIF position (the others' images are deleted), renamed after
+    their frame_index. Heading: the image's own (EXIF, Mapillary), else the bearing from the previous to the
+    next placed image. Returns (rows, how many were dropped)."""
+    keep = [k for k, e in enumerate(exifs) if e["lat"] is not None]
+    dropped = len(frames) - len(keep)
+    if dropped:
+        warnings.append(f"dropped {dropped} of {len(frames)} images without an EXIF GPS position")
+    lon = np.array([exifs[k]["lon"] for k in keep], float)
+    lat = np.array([exifs[k]["lat"] for k in keep], float)
+    prev, nxt = np.r_[0, np.arange(len(keep) - 1)], np.r_[np.arange(1, len(keep)), len(keep) - 1]
+    moved = (lon[prev] != lon[nxt]) | (lat[prev] != lat[nxt])
+    along = np.where(moved, bearing_deg(lon[prev], lat[prev], lon[nxt], lat[nxt]), np.nan)
+    kept_names = _renumber(tmp, [frames[k][0] for k in keep])
+    rows = []
+    for i, k in enumerate(keep):
+        e, (name, t) = exifs[k], frames[k]
+        heading = e["heading"] if e["heading"] is not None else (None if np.isnan(along[i]) else float(along[i]))
+        rows.append(dict(drive=drive, frame_index=i, time=_iso(t) if t is not None else None,
+                         image=str(rel_dir / kept_names[name]), speed_mps=None, heading_deg=heading,
+                         geometry=Point(float(e["lon"]), float(e["lat"]), float(e["h"] or 0.0))))
+    return rows, dropped
+
+
+def _renumber(tmp, kept):
+    """Delete the images in ``tmp`` that are not ``kept`` and rename the kept ones after their new
+    frame_index (their order in ``kept``); returns {decoded name: new name}."""
+    kept_names = {name: frame_image_name(i) for i, name in enumerate(kept)}
     for p in tmp.iterdir():
         if p.name not in kept_names:
             p.unlink()
+    # new names never exceed old ones, so renaming in ascending order never overwrites a kept image
+    # that has not been moved yet
     for old, new in sorted(kept_names.items()):
         if old != new:
             os.replace(tmp / old, tmp / new)
-    return rows, dropped
+    return kept_names
 
 
 def _commit(store, params, existing, drive_row, rows, report, tmp, final):

@@ -248,7 +248,7 @@ def merge(obs, radius):
         m["n_frames"] = w0 + w1
         m["members"] += o["members"]
         m["score"] = (m["score"] * w0 + o["score"] * w1) / (w0 + w1)
-        m["time"] = min(m["time"], o["time"])
+        m["time"] = min((t for t in (m["time"], o["time"]) if t is not None), default=None)   # photos may have none
     return merged
 
 

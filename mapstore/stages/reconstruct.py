@@ -13,6 +13,7 @@ import pycolmap
 from mapstore.errors import BadInput, StageFailed
 from mapstore.geo import LocalFrame, lon_lat_h
 from mapstore.geometry.sfm import (
+    EXHAUSTIVE_PHOTOS,
     MATCHING,
     MIN_FRAMES,
     best_model,
@@ -87,7 +88,7 @@ def _georegister(rec, imgs, gps):
                    horizontal_median_m=float(np.median(res_h)))
 
 
-def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", focal_px=None, max_features=4096,
+def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=None, max_features=4096,
         max_image_size=None, refine_distortion=False, mapper="incremental", progress=None,
         min_baseline_m=1.0):
     """Reconstruct ``drives`` into one model and write it as one new version of the geometric layer.
@@ -113,6 +114,11 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
     lon, lat, hgt = lon_lat_h(frames.geometry)
     frame = LocalFrame(float(np.mean(lon)), float(np.mean(lat)), float(np.mean(hgt)))
     enu = np.column_stack(frame.to_local(lon, lat, hgt))
+    # photo folders (no frame rate: images, not a video) are few frames far apart
+    photos = all(r["fps"] is None for r in store.rows("drives") if r["drive"] in drives)
+    asked = matching
+    if matching == "auto":
+        matching = ("exhaustive" if len(frames) <= EXHAUSTIVE_PHOTOS else "spatial") if photos else "sequential"
     report = dict(drives=drives, matching=matching, mapper=mapper, frames_ingested=len(all_frames),
                   frames_total=len(frames), min_baseline_m=min_baseline_m, warnings=[])
     timings = {}
@@ -121,7 +127,8 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
         t0 = time.perf_counter()
         if progress:
             progress("extract", 0, 1)
-        extract(db, store.root, frames["image"], camera_model, max_features, max_image_size)
+        extract(db, store.root, frames["image"], camera_model, max_features, max_image_size,
+                first_octave=-1 if photos else 0)
         timings["extract_s"] = time.perf_counter() - t0
         if progress:
             progress("extract", 1, 1)
@@ -163,7 +170,7 @@ def run(store, drives, matching="sequential", camera_model="SIMPLE_RADIAL", foca
         refs = reference_features(db, rec, frames, by_name)
         cam_rows, point_rows = layer_rows(rec, imgs, frames, by_name, frame)
 
-    params = dict(drives=drives, matching=matching, camera_model=camera_model, focal_px=focal_px,
+    params = dict(drives=drives, matching=asked, camera_model=camera_model, focal_px=focal_px,
                   max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
                   min_baseline_m=min_baseline_m)
     with store.stage("reconstruct", params) as w:

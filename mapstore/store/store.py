@@ -49,12 +49,26 @@ _LOCK_TIMEOUT_ENV = "MAPSTORE_LOCK_TIMEOUT"
 
 
 def _install_styles(conn):
-
     install(conn)
 
 
-# rows a migration needs that are easier to build in Python than to write in SQL
-_POST_STEPS = {"0007_layer_styles": _install_styles}
+def _frame_time_optional(conn):
+    """Migration 0008: drop frames.time's NOT NULL by SQLite's documented procedure for removing a constraint."""
+    (sql,) = conn.execute("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = 'frames'").fetchone()
+    new = sql.replace("time TEXT NOT NULL,", "time TEXT,", 1)
+    if new == sql:
+        raise ValueError("migration 0008: frames.time is not declared as this migration expects")
+    (version,) = conn.execute("PRAGMA schema_version").fetchone()
+    conn.execute("PRAGMA writable_schema = ON")
+    try:
+        conn.execute("UPDATE sqlite_master SET sql = ? WHERE type = 'table' AND name = 'frames'", (new,))
+        conn.execute(f"PRAGMA schema_version = {int(version) + 1}")   # an int read above, not user text
+    finally:
+        conn.execute("PRAGMA writable_schema = OFF")
+
+
+# what a migration needs that is easier to do in Python than to write in SQL
+_POST_STEPS = {"0007_layer_styles": _install_styles, "0008_frame_time_optional": _frame_time_optional}
 
 
 def utc_now():

@@ -1,0 +1,9 @@
+-- mapstore schema 0008: a frame's capture time may be unknown. Image folders
+-- whose images carry their own GPS position but no capture time (exported
+-- frames, phone photos, Mapillary downloads) are placed by each image's
+-- position, so frames.time becomes optional. SQLite cannot drop a NOT NULL
+-- constraint with ALTER TABLE; its documented procedure for removing one
+-- (lang_altertable.html, "making other kinds of table schema changes")
+-- rewrites the table's CREATE statement in sqlite_schema and bumps the
+-- schema version, which mapstore does in Python (store._frame_time_optional)
+-- inside this migration's transaction. Existing rows satisfy the looser rule.
