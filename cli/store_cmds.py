@@ -11,9 +11,13 @@ from mapstore.outputs import diff as diff_mod
 from mapstore.outputs.export import DRIVERS, export_diff
 from mapstore.outputs.export import FORMATS as EXPORT_FORMATS
 from mapstore.outputs.export import export as export_layer
+from mapstore.outputs.osm import export_osc
 from mapstore.store.store import Store
 
 from .options import json_opt, store_arg
+
+# the short names, and GDAL's driver names that differ from them by more than case
+EXPORT_CHOICES = list(EXPORT_FORMATS) + [d for d in DRIVERS.values() if d.lower() not in EXPORT_FORMATS]
 
 
 @click.command()
@@ -115,19 +119,34 @@ def diff(store, since, until, layer, fmt, output, overwrite):
 
 @click.command()
 @store_arg
-@click.option("--layer", required=True, help="The layer to export, e.g. semantic_signs.")
-@click.option("--format", "fmt", type=click.Choice(list(EXPORT_FORMATS) + list(DRIVERS.values()), case_sensitive=False),
+@click.option("--layer", default=None, help="The layer to export, e.g. semantic_signs (mapillary-json: the map's signs).")
+@click.option("--format", "fmt", type=click.Choice(EXPORT_CHOICES, case_sensitive=False),
               default="geojson", show_default=True,
               help="geojson (RFC 7946, mapstore's own writer), or through GDAL: gpkg, fgb (FlatGeobuf), "
-                   "shp (ESRI Shapefile), csv (WKT geometry), kml; GDAL's driver names work too.")
+                   "shp (ESRI Shapefile), csv (WKT geometry), kml; GDAL's driver names work too. mapillary-json: "
+                   "the map's signs as Mapillary-style map features with their supporting detections; osc: the "
+                   "map's changes since --since as an OpenStreetMap osmChange file.")
 @click.option("--at", default=None, help="Export the layer as it was at this version or date.")
+@click.option("--since", default=None, help="With --format osc: the changes of the map since this version or date.")
+@click.option("--country", default=None, help="With --format osc: traffic_sign values of this country (DE); "
+                                              "default: the generic values.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output file.")
 @click.option("--overwrite", is_flag=True, help="Replace the output file if it exists.")
-def export(store, layer, fmt, at, output, overwrite):
+def export(store, layer, fmt, at, since, country, output, overwrite):
     """Write a layer as RFC 7946 GeoJSON (lon, lat, stable feature ids) or any of GDAL's formats listed."""
+    if fmt.lower() == "osc":
+        if since is None:
+            raise click.UsageError("--format osc writes the map's changes: give --since VERSION|DATE")
+        with Store.open(store) as s:
+            c = export_osc(s, output, since, country=country, overwrite=overwrite)
+        left = f"; left out {c['unknown_class']} signs of classes with no OSM traffic_sign value" \
+            if c["unknown_class"] else ""
+        click.echo(f"wrote the map's changes {c['since']}..{c['until']} to {output}: {c['create']} create, "
+                   f"{c['modify']} modify, {c['delete']} delete{left}", err=True)
+        return
     with Store.open(store) as s:
         n = export_layer(s, layer, output, fmt=fmt, at=at, overwrite=overwrite)
-    click.echo(f"wrote {n} features of {layer} to {output}", err=True)
+    click.echo(f"wrote {n} features of {layer or 'semantic_signs'} to {output}", err=True)
 
 
 COMMANDS = [init, info, log, diff, export]

@@ -10,8 +10,10 @@ from conftest import need, sign
 from shapely.geometry import Point
 
 from mapstore.errors import BadInput, StoreExists
+from mapstore.outputs import mapillary
 from mapstore.outputs.export import DRIVERS, export, format_name
 from mapstore.store.store import Store
+from mapstore.taxonomy import SIGN_CLASSES
 
 
 @pytest.fixture
@@ -124,3 +126,82 @@ def test_cli_export_formats(signs_store, tmp_path, run_cli):
         assert r.exit_code == 0 and f"wrote 3 features of semantic_signs to {out}" in r.output, r.output
     r = run_cli("export", signs_store.path, "--layer", "semantic_signs", "--format", "dxf", "-o", tmp_path / "x")
     assert r.exit_code == 2 and "dxf" in r.output
+
+
+def test_mapillary_style_map_features_with_their_detections(observed, tmp_path, run_cli):
+    path = observed[0]
+    out = tmp_path / "features.json"
+    r = run_cli("export", path, "--format", "mapillary-json", "-o", out)
+    assert r.exit_code == 0, r.output
+    feats = mapillary.read(out)
+    with Store.open(path) as s:
+        signs = s.read("semantic_signs")
+    assert sorted(int(f["id"]) for f in feats) == sorted(signs["feature_id"])
+    for f in feats:
+        assert f["object_value"] in SIGN_CLASSES and f["object_type"] == "trafficsign"
+        assert f["geometry"]["type"] == "Point" and len(f["geometry"]["coordinates"]) == 2
+        assert f["first_seen_at"] <= f["last_seen_at"]
+        for d in f["detections"]["data"]:
+            assert d["value"] == f["object_value"] and len(d["bbox"]) == 4
+    # every sign was clustered from boxes in several reference images, and day 2 saw most of them again
+    refs = [sum(d["source"] == "reference" for d in f["detections"]["data"]) for f in feats]
+    later = [sum(d["source"] == "later drive" for d in f["detections"]["data"]) for f in feats]
+    assert sum(n >= 2 for n in refs) >= 0.8 * len(feats), refs
+    assert sum(n >= 1 for n in later) >= 0.5 * len(feats), later
+    seen_later = [f for f, n in zip(feats, later) if n]
+    assert all(f["last_seen_at"] > f["first_seen_at"] for f in seen_later)   # day 2 comes after day 1
+    r = run_cli("export", path, "--layer", "changes", "--format", "mapillary-json", "-o", tmp_path / "x.json")
+    assert r.exit_code == 8 and "writes the map's signs (semantic_signs), not changes" in r.output
+    r = run_cli("export", path, "--format", "gpkg", "-o", tmp_path / "x.gpkg")
+    assert r.exit_code == 8 and "name the layer to export as gpkg with --layer" in r.output
+
+
+def test_osmchange_of_the_maps_changes_reads_in_osmium(signs_store, tmp_path, run_cli):
+    import xml.etree.ElementTree as ET
+
+    import osmium
+
+    s = signs_store
+    with s.stage("ingest", {"drive": "d"}) as w:   # a drive north towards the added yield sign
+        w.add("frames", [dict(geometry=Point(13.4007, 52.5 - 0.0004 + k * 0.00003), drive="d", frame_index=k,
+                              time=f"2026-05-02T10:00:{k:02d}.000Z", image=f"x/{k}.jpg", heading_deg=0.0)
+                         for k in range(10)])
+    with s.stage("promote", {}) as w:
+        w.add("semantic_signs", [dict(sign(9, "warning--t-roads--g1"), color="red", date_detected="2026-05-02",
+                                      method="points")])
+    out = tmp_path / "changes.osc"
+    r = run_cli("export", s.path, "--format", "osc", "--since", "1", "--country", "DE", "-o", out)
+    assert r.exit_code == 0, r.output
+    assert "1 create, 1 modify, 1 delete; left out 1 signs of classes with no OSM traffic_sign value" in r.output
+    root = ET.parse(out).getroot()
+    assert root.tag == "osmChange" and root.get("version") == "0.6"
+    assert [c.tag for c in root] == ["create", "modify", "delete"]
+    nodes = {c.tag: c.findall("node") for c in root}
+    assert all(len(v) == 1 for v in nodes.values())
+    created = nodes["create"][0]
+    tags = {t.get("k"): t.get("v") for t in created.findall("tag")}
+    assert tags == {"traffic_sign": "DE:205", "direction": "180", "source": "survey", "survey:date": "2026-05-02"}
+    assert int(created.get("id")) < 0 and created.get("version") is None
+    assert {t.get("k"): t.get("v") for t in nodes["modify"][0].findall("tag")}["traffic_sign"] == "DE:206"
+    assert nodes["modify"][0].get("version") and float(nodes["modify"][0].get("lon")) == pytest.approx(13.41)
+
+    class Nodes(osmium.SimpleHandler):
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+
+        def node(self, n):
+            self.seen.append((n.id, n.deleted, dict(n.tags)))
+
+    h = Nodes()
+    h.apply_file(str(out))
+    assert sorted(d for _, d, _ in h.seen) == [False, False, True]
+    assert {t.get("traffic_sign") for _, d, t in h.seen if not d} == {"DE:205", "DE:206"}
+    generic = tmp_path / "generic.osc"
+    assert run_cli("export", s.path, "--format", "osc", "--since", "1", "-o", generic).exit_code == 0
+    gtags = [{t.get("k"): t.get("v") for t in n.findall("tag")} for n in ET.parse(generic).getroot().iter("node")]
+    assert {t.get("traffic_sign") for t in gtags if t} == {"give_way", "stop"}
+    r = run_cli("export", s.path, "--format", "osc", "-o", tmp_path / "x.osc")
+    assert r.exit_code == 2 and "give --since" in r.output
+    r = run_cli("export", s.path, "--format", "osc", "--since", "1", "--country", "XX", "-o", tmp_path / "y.osc")
+    assert r.exit_code == 8 and "no traffic_sign table for --country 'XX'" in r.output

@@ -31,6 +31,8 @@ def _imports(path, name):
                 parts = package.split(".")
                 base = ".".join(parts[: len(parts) - n.level + 1] + ([n.module] if n.module else []))
             if base == "mapstore" or base.startswith("mapstore."):
+                if base != "mapstore" and (LIB.parent / base.replace(".", "/")).is_dir():
+                    out.append((base, n.lineno, id(n) in inside))   # the package's __init__ runs too
                 for a in n.names:
                     sub = f"{base}.{a.name}"
                     out.append((sub if (LIB.parent / (sub.replace(".", "/") + ".py")).exists()

@@ -4,6 +4,7 @@ import json
 import shutil
 import subprocess
 
+import cv2
 from conftest import copy_store, need
 
 from mapstore.outputs.export import export
@@ -43,6 +44,26 @@ def test_html_map_opens_in_headless_chromium(observed, tmp_path):
     assert "leaflet-control-layers" in dom
     # one SVG path a sign, change and area, plus the route (observations start hidden)
     assert dom.count("<path") >= n_signs + n_changes + n_areas + 1
+    # OSM's tiles are asked for (no network here: they stay empty) under OSM's attribution; a legend;
+    # a popup bound to every sign and change, signs with their best detection's thumbnail
+    assert 'class="leaflet-tile' in dom and "OpenStreetMap</a> contributors" in dom
+    assert "mapstore-legend" in dom and all(t in dom for t in ("added", "removed", "replaced", "moved"))
+    assert text.count(".bindPopup(") == n_signs + n_changes
+    assert text.count("data:image/jpeg;base64,") >= 0.8 * n_signs
+    # a screenshot: the layers are drawn (sign and change colours on the blank canvas)
+    shot = tmp_path / "map.png"
+    r = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--window-size=1000,800",
+                        "--virtual-time-budget=5000", f"--screenshot={shot}", html.as_uri()],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and shot.exists(), r.stderr[-2000:]
+    img = cv2.imread(str(shot))
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    coloured = int(((hsv[..., 1] > 120) & (hsv[..., 2] > 80)).sum())
+    assert coloured > 2000, coloured   # saturated pixels: markers, not an empty map
+    offline = tmp_path / "blank.html"
+    with Store.open(path) as s:
+        web_map(s, offline, tiles=None)
+    assert "tile.openstreetmap.org" not in offline.read_text() and "mapstore-legend" in offline.read_text()
 
 
 def test_before_after_picture_and_vendor_geojson(observed, tmp_path):

@@ -66,7 +66,7 @@ def test_second_writer_waits_then_fails_clearly_and_reading_works(store_path, tm
         t0 = time.time()
         r = subprocess.run(
             [sys.executable, "-c",
-             "import sys; from mapstore.store import Store\n"
+             "import sys; from mapstore.store.store import Store\n"
              "from mapstore.errors import StoreLocked\n"
              "s = Store.open(sys.argv[1], write=True)\n"
              "try:\n"

@@ -18,12 +18,15 @@ import pandas as pd
 import pyogrio
 
 from mapstore.errors import BadInput, StoreExists
+from mapstore.outputs import mapillary
 from mapstore.outputs.diff import dumps, geojson_feature
 
 # GDAL's driver of each format mapstore writes; the short names are their usual file extensions
 DRIVERS = {"geojson": "GeoJSON", "gpkg": "GPKG", "fgb": "FlatGeobuf", "shp": "ESRI Shapefile", "csv": "CSV",
            "kml": "KML"}
-FORMATS = tuple(DRIVERS)
+# formats of the map itself (the semantic layer) in another community's convention
+MAP_FORMATS = ("mapillary-json", "osc")
+FORMATS = tuple(DRIVERS) + MAP_FORMATS
 # a layer-creation option a driver needs for mapstore's layers
 _LAYER_OPTIONS = {"CSV": {"GEOMETRY": "AS_WKT"}, "ESRI Shapefile": {"ENCODING": "UTF-8"}}
 # formats that hold several layers in one file (a diff's inserted/updated/deleted)
@@ -33,6 +36,8 @@ MULTI_LAYER = ("gpkg",)
 def format_name(fmt):
     """The short name of ``fmt``, given as a short name or as GDAL's driver name (any case)."""
     f = str(fmt).strip().lower()
+    if f in MAP_FORMATS:
+        return f
     for short, driver in DRIVERS.items():
         if f in (short, driver.lower()):
             return short
@@ -46,6 +51,15 @@ def export(store, layer, out_path, fmt="geojson", at=None, overwrite=False):
     Returns the number of features written.
     """
     fmt = format_name(fmt)
+    if fmt in MAP_FORMATS:
+        if layer not in (None, "semantic_signs"):
+            raise BadInput(f"{fmt} writes the map's signs (semantic_signs), not {layer}")
+        if fmt == "osc":
+            raise BadInput("osc writes the map's changes since a version: mapstore export MAP --format osc "
+                           "--since VERSION [--country DE] -o FILE.osc")
+        return mapillary.export(store, out_path, at=at, overwrite=overwrite)
+    if layer is None:
+        raise BadInput(f"name the layer to export as {fmt} with --layer")
     lay = store.layer(layer)
     at_id = None if at is None else store.resolve_version(at)
     out_path = Path(out_path)
