@@ -143,10 +143,12 @@ def test_mapillary_style_map_features_with_their_detections(observed, tmp_path, 
         assert f["first_seen_at"] <= f["last_seen_at"]
         for d in f["detections"]["data"]:
             assert d["value"] == f["object_value"] and len(d["bbox"]) == 4
-    # every sign was clustered from boxes in several reference images, and day 2 saw most of them again
-    refs = [sum(d["source"] == "reference" for d in f["detections"]["data"]) for f in feats]
+    # build-map clustered each sign from boxes in several reference images, and day 2 saw most again
+    built = set(signs.loc[signs["source"] == "build-map", "feature_id"].astype(str))
+    refs = [sum(d["source"] == "reference" for d in f["detections"]["data"]) for f in feats if f["id"] in built]
     later = [sum(d["source"] == "later drive" for d in f["detections"]["data"]) for f in feats]
-    assert sum(n >= 2 for n in refs) >= 0.8 * len(feats), refs
+    assert built and sum(n >= 2 for n in refs) >= 0.8 * len(refs), refs
+    assert all(f["detections"]["data"] for f in feats)
     assert sum(n >= 1 for n in later) >= 0.5 * len(feats), later
     seen_later = [f for f, n in zip(feats, later) if n]
     assert all(f["last_seen_at"] > f["first_seen_at"] for f in seen_later)   # day 2 comes after day 1

@@ -31,7 +31,7 @@ def map_features(store, at=None):
     """The semantic layer (at version ``at``) as a list of Mapillary-style map features."""
     signs = store.read("semantic_signs", at=at)
     support = reference_support(store, signs) if len(signs) else {}
-    later = _later_support(store, signs) if len(signs) else {}
+    later = later_support(store, signs) if len(signs) else {}
     temp = {int(r["semantic_feature_id"]): r for r in store.rows("temporary_signs")
             if r.get("semantic_feature_id") is not None}
     out = []
@@ -42,10 +42,11 @@ def map_features(store, at=None):
         t = temp.get(fid, {})
         first = times[0] if times else t.get("first_seen") or s.date_detected
         last = times[-1] if times else t.get("last_seen") or s.date_detected
+        confidence = None if s.confidence is None or s.confidence != s.confidence else float(s.confidence)
         out.append(dict(id=str(fid), object_value=s.sign_class, object_type="trafficsign",
                         geometry=dict(type="Point", coordinates=[round(float(s.geometry.x), 8),
                                                                  round(float(s.geometry.y), 8)]),
-                        first_seen_at=first, last_seen_at=last, confidence=s.confidence,
+                        first_seen_at=first, last_seen_at=last, confidence=confidence,
                         detections=dict(data=dets)))
     return out
 
@@ -97,12 +98,14 @@ def reference_support(store, signs):
     return out
 
 
-def _later_support(store, signs):
+def later_support(store, signs):
     """{sign feature_id: detections} of later drives, of its class, within SUPPORT_RADIUS_M of it."""
     dets = store.read("realtime_detections")
     out = defaultdict(list)
     if not len(dets):
         return out
+    images = {(r["drive"], int(r["frame_index"])): r["image"] for r in store.rows("frames")}
+    dets["image"] = [images.get((d, int(k))) for d, k in zip(dets["drive"], dets["frame_index"])]
     for s in signs.itertuples():
         same = dets[dets["sign_class"] == s.sign_class]
         if not len(same):

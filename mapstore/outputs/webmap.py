@@ -22,7 +22,7 @@ import folium
 from branca.element import Element, MacroElement
 from jinja2 import Template
 
-from mapstore.outputs.mapillary import reference_support
+from mapstore.outputs.mapillary import later_support, reference_support
 from mapstore.taxonomy import CHANGE_MARKERS, SIGN_COLOURS_HEX
 
 OSM_TILES = "https://tile.openstreetmap.org/{z}/{x}/{y}.png"
@@ -101,6 +101,7 @@ def web_map(store, out, tiles="openstreetmap"):
     route.add_to(m)
     g = folium.FeatureGroup(name=f"map signs ({len(signs)})")
     support = reference_support(store, signs) if len(signs) else {}
+    later = later_support(store, signs) if len(signs) else {}
     temp = {int(t["semantic_feature_id"]): t for t in store.rows("temporary_signs")
             if t.get("semantic_feature_id") is not None}
     for r in signs.itertuples():
@@ -110,12 +111,14 @@ def web_map(store, out, tiles="openstreetmap"):
                                      tooltip=tip)
         t = temp.get(int(r.feature_id), {})
         dets = support.get(int(r.feature_id), [])
-        best = max(dets, key=lambda d: d["score"]) if dets else None
+        seen = dets + later.get(int(r.feature_id), [])
+        best = max(seen, key=lambda d: d["score"]) if seen else None
         thumb = _thumbnail(store, best) if best else None
         content = _table(r.sign_class, [("feature", r.feature_id), ("how", r.method or r.source),
                                         ("detected", r.date_detected), ("last seen", t.get("last_seen")),
                                         ("status", t.get("status")), ("confidence", r.confidence),
-                                        ("evidence", r.evidence_count), ("reference detections", len(dets))])
+                                        ("evidence", r.evidence_count), ("reference detections", len(dets)),
+                                        ("later detections", len(seen) - len(dets))])
         if thumb:
             content += f"<img src='{thumb}' alt='best detection' style='margin-top:4px'>"
         marker.add_child(_Popup(content))
