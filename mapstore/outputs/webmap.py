@@ -76,7 +76,7 @@ def _legend():
                     for n, c in SIGN_COLOURS_HEX.items())
     changes = "".join(f"<div><span style='display:inline-block;width:10px;height:10px;border-radius:5px;"
                       f"border:3px solid {c}'></span> {html.escape(t)}</div>" for t, (_, c) in CHANGE_MARKERS.items())
-    return Element("<div class='mapstore-legend' style='position:absolute;bottom:24px;left:10px;z-index:1000;"
+    return Element("<div class='mapstore-legend' style='position:absolute;bottom:28px;right:10px;z-index:1000;"
                    "background:rgba(255,255,255,0.9);padding:6px 8px;border-radius:4px;font:12px sans-serif'>"
                    f"<b>signs</b>{signs}<b>changes</b>{changes}</div>")
 
