@@ -151,8 +151,15 @@ def match_pairs(db, matching, frames, enu, workdir):
         raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
 
 
-def mapping_options(refine_distortion, names=None):
+def mapping_options(refine_distortion, names=None, photos=False):
+    """COLMAP's incremental mapping as mapstore runs it; ``photos``: a folder of photos metres apart."""
     opts = pycolmap.IncrementalPipelineOptions()
+    if photos:
+        # the 29 Lund phone photos (a walk down a street): COLMAP's defaults gave 2 to 29 frames from run to
+        # run, its initial pair often a degenerate forward step (it allows 0.95) and the photos a few metres
+        # apart sharing fewer than its 30 inliers; with these, 29/29 in each of three runs
+        opts.mapper.init_max_forward_motion = 0.8
+        opts.mapper.abs_pose_min_num_inliers = 15
     # refining distortion from an uncalibrated forward-moving camera runs away (shared/notes/pycolmap.md)
     opts.ba_refine_extra_params = refine_distortion
     opts.mapper.abs_pose_refine_extra_params = refine_distortion

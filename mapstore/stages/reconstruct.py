@@ -34,7 +34,7 @@ from mapstore.store.blobs import jsonable
 log = logging.getLogger(__name__)
 
 
-def _map(db, root, out, mapper, refine_distortion, n_frames, progress):
+def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False):
     """Mapping with bundle adjustment: the largest sane model, and the frames the other models hold
     that it lacks (a split drive). Raises StageFailed when no model could be built."""
     out.mkdir()
@@ -48,7 +48,7 @@ def _map(db, root, out, mapper, refine_distortion, n_frames, progress):
     if mapper == "global":
         recs = pycolmap.global_mapping(db, root, out)
     else:
-        opts = mapping_options(refine_distortion)
+        opts = mapping_options(refine_distortion, photos=photos)
         opts.multiple_models = True
         recs = pycolmap.incremental_mapping(db, root, out, options=opts, next_image_callback=tick)
     recs = {k: r for k, r in recs.items() if sanity_check(r, None)}
@@ -145,7 +145,8 @@ def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=N
         report["focal"] = estimate_focals(db, store.root, frames, workdir, focal_px, refine_distortion, progress)
         timings["focal_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        rec, others = _map(db, store.root, Path(workdir) / "sparse", mapper, refine_distortion, len(frames), progress)
+        rec, others = _map(db, store.root, Path(workdir) / "sparse", mapper, refine_distortion, len(frames), progress,
+                           photos=photos)
         timings["map_s"] = time.perf_counter() - t0
         if others:
             report["warnings"].append(
