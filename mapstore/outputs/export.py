@@ -100,7 +100,7 @@ def export_diff(diffs, out_path, fmt="gpkg", overwrite=False):
 
 
 def _frame(rows):
-    df = pd.DataFrame.from_records([{k: v for k, v in r.items()} for r in rows])
+    df = pd.DataFrame.from_records(list(rows))
     if "geometry" in df.columns:
         return gpd.GeoDataFrame(df, geometry="geometry", crs="EPSG:4326")
     return df

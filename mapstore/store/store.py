@@ -58,13 +58,15 @@ def _frame_time_optional(conn):
     new = sql.replace("time TEXT NOT NULL,", "time TEXT,", 1)
     if new == sql:
         raise ValueError("migration 0008: frames.time is not declared as this migration expects")
-    (version,) = conn.execute("PRAGMA schema_version").fetchone()
     conn.execute("PRAGMA writable_schema = ON")
     try:
         conn.execute("UPDATE sqlite_master SET sql = ? WHERE type = 'table' AND name = 'frames'", (new,))
-        conn.execute(f"PRAGMA schema_version = {int(version) + 1}")   # an int read above, not user text
     finally:
         conn.execute("PRAGMA writable_schema = OFF")
+    # the procedure's last step bumps the schema cookie so every connection re-reads the schema; a real
+    # DDL statement bumps it as SQLite always does (PRAGMA schema_version = N would need N spliced into SQL)
+    conn.execute("CREATE TABLE mapstore_schema_bump (x INTEGER)")
+    conn.execute("DROP TABLE mapstore_schema_bump")
 
 
 # what a migration needs that is easier to do in Python than to write in SQL
