@@ -4,8 +4,7 @@
 runs them on a synthetic world: each entry calls one stage's ``run`` (one
 version each) and says one line of its report. Evaluation against the world's
 truth and the pictures come after a stage, outside it (``Stage.then``), so the
-stages themselves never see the truth. ``UPDATE_STAGES`` names the stages a
-later drive goes through (ingest, detect, observe, detect-changes, promote).
+stages themselves never see the truth.
 """
 
 import shutil
@@ -179,10 +178,6 @@ STAGES = [
           lambda p: "promote (1 vehicle, 1 day): " + (", ".join(f"{n} {k}" for k, n in sorted(p["promoted"].items()))
                                                       or "nothing"), when=_day2, then=_after_promote),
 ]
-
-# the stages a later drive of the fleet goes through, in order
-UPDATE_STAGES = ("ingest", "detect", "observe", "detect-changes", "promote")
-
 
 def run_demo(outdir, world, overwrite=False, progress=None, say=None, evaluate=True, localizer_epochs=20):
     """Walk ``STAGES`` on ``world`` into ``outdir``; returns a dict of what was made.
