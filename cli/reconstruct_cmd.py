@@ -1,5 +1,6 @@
 """mapstore reconstruct and export-colmap: the geometric layer."""
 
+import json
 from pathlib import Path
 
 import click
@@ -8,9 +9,10 @@ from mapstore.evaluation import geometric as eval_geometric
 from mapstore.geometry import sfm
 from mapstore.stages import georegister as geo_mod
 from mapstore.stages import reconstruct as reconstruct_mod
+from mapstore.store.blobs import jsonable
 from mapstore.store.store import Store
 
-from .options import quiet_opt, store_arg
+from .options import json_opt, quiet_opt, store_arg
 from .progress import progress_bar
 
 
@@ -31,8 +33,9 @@ from .progress import progress_bar
 @click.option("--truth", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="A synthetic world's folder: report the camera position error against its true poses.")
 @quiet_opt
+@json_opt
 def reconstruct(store, drives, matching, camera_model, focal_px, max_features, refine_distortion, mapper,
-                min_baseline_m, truth, quiet):
+                min_baseline_m, truth, quiet, as_json):
     """Reconstruct drives with COLMAP, geo-register to WGS84, write the geometric layer."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
         r = reconstruct_mod.run(s, list(drives), matching=matching, camera_model=camera_model, focal_px=focal_px,
@@ -42,6 +45,9 @@ def reconstruct(store, drives, matching, camera_model, focal_px, max_features, r
         t = eval_geometric.cameras(s, truth) if truth else {}
     for w in r["warnings"]:
         click.echo(f"Warning: {w}", err=True)
+    if as_json:
+        click.echo(json.dumps(jsonable(dict(r, version=v, truth=t)), indent=1))
+        return
     g = r["georegistration"]
     click.echo(f"registered {r['frames_registered']}/{r['frames_total']} reference frames (of {r['frames_ingested']} "
                f"ingested), {r['points']} points, "

@@ -57,6 +57,76 @@ CHANGE_MARKERS = {"added": ("P", "#2ca02c"), "removed": ("X", "#d62728"), "repla
 SEG_COLOURS_HEX = {"road": "#bbbbbb", "building": "#c49c94", "vegetation": "#98df8a", "sky": "#aec7e8",
                    "pole": "#222222", "traffic-sign": "#ff00ff", "vehicle": "#17becf", "other": "#dddddd"}
 
-# the detector's outputs: the sign classes and one for "no sign here"
+# The 43 classes of the German benchmarks (GTSRB, GTSDB; ids as in their gt.txt) in Mapillary's
+# taxonomy. Where a class is one of the paper's 24, the name is the same string, so a real German
+# 30 limit and the synthetic one are one class of the map.
+GTSRB_CLASSES = {
+    0: "regulatory--maximum-speed-limit-20--g1",
+    1: "regulatory--maximum-speed-limit-30--g1",
+    2: "regulatory--maximum-speed-limit-50--g1",
+    3: "regulatory--maximum-speed-limit-60--g1",
+    4: "regulatory--maximum-speed-limit-70--g1",
+    5: "regulatory--maximum-speed-limit-80--g1",
+    6: "regulatory--end-of-maximum-speed-limit-80--g1",
+    7: "regulatory--maximum-speed-limit-100--g1",
+    8: "regulatory--maximum-speed-limit-120--g1",
+    9: "regulatory--no-overtaking--g2",
+    10: "regulatory--no-overtaking-by-heavy-goods-vehicles--g1",
+    11: "warning--crossroads-with-priority-to-the-right--g1",
+    12: "regulatory--priority-road--g4",
+    13: "regulatory--yield--g1",
+    14: "regulatory--stop--g1",
+    15: "regulatory--road-closed-to-vehicles--g3",
+    16: "regulatory--no-heavy-goods-vehicles--g2",
+    17: "regulatory--no-entry--g1",
+    18: "warning--other-danger--g1",
+    19: "warning--curve-left--g2",
+    20: "warning--curve-right--g2",
+    21: "warning--double-curve-first-left--g2",
+    22: "warning--uneven-road--g2",
+    23: "warning--slippery-road-surface--g1",
+    24: "warning--road-narrows-right--g1",
+    25: "warning--roadworks--g1",
+    26: "warning--traffic-signals--g3",
+    27: "warning--pedestrians-crossing--g4",
+    28: "warning--children--g2",
+    29: "warning--bicycles-crossing--g2",
+    30: "warning--icy-road--g1",
+    31: "warning--wild-animals--g4",
+    32: "regulatory--end-of-prohibition--g1",
+    33: "regulatory--turn-right-ahead--g1",
+    34: "regulatory--turn-left-ahead--g1",
+    35: "regulatory--go-straight--g1",
+    36: "regulatory--go-straight-or-turn-right--g1",
+    37: "regulatory--go-straight-or-turn-left--g1",
+    38: "regulatory--keep-right--g1",
+    39: "regulatory--keep-left--g1",
+    40: "regulatory--roundabout--g1",
+    41: "regulatory--end-of-no-overtaking--g1",
+    42: "regulatory--end-of-no-overtaking-by-heavy-goods-vehicles--g1",
+}
+
+# a sign whose class the detector does not know: never a wrong name
+OTHER_SIGN = "other-sign"
+
+# every class a layer may hold: the paper's, then the German benchmarks' not among them, then other-sign
+MAP_CLASSES = SIGN_CLASSES + [c for c in GTSRB_CLASSES.values() if c not in SIGN_CLASSES] + [OTHER_SIGN]
+
+for _c in MAP_CLASSES[len(SIGN_CLASSES):]:
+    # the German signs by their look: blue mandatory discs, yellow priority diamond, grey end-of signs
+    SIGN_COLORS[_c] = ("blue" if any(k in _c for k in ("turn-", "go-straight", "keep-", "roundabout"))
+                       else "yellow" if "priority-road" in _c
+                       else "white" if "end-of" in _c or _c == OTHER_SIGN else "red")
+
+
+def map_class(name):
+    """A class name as the map keeps it: a known Mapillary name, a GTSRB id (int or digit string),
+    or anything else as other-sign."""
+    if isinstance(name, (int,)) or (isinstance(name, str) and name.isdigit()):
+        return GTSRB_CLASSES.get(int(name), OTHER_SIGN)
+    return name if name in MAP_CLASSES else OTHER_SIGN
+
+
+# the detector's outputs: every map class and one for "no sign here"
 BACKGROUND = "background"
-DET_CLASSES = SIGN_CLASSES + [BACKGROUND]
+DET_CLASSES = MAP_CLASSES + [BACKGROUND]

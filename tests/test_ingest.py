@@ -305,10 +305,10 @@ def test_image_folders_with_exif_gps(tmp_path):
 
 
 def test_photos_without_capture_times_are_placed_by_their_own_gps(tmp_path, run_cli):
-    """Issue 19: 29 real phone photos (EXIF GPS, no capture time) ingest as they are.
+    """Issue 19: 29 real phone photos (EXIF GPS, no capture time) ingest as they are and reconstruct.
 
-    Their reconstruction is not asserted here: COLMAP's randomised, multi-threaded mapping of these photos
-    registered 29/29 in 7 of 10 runs and failed in 3 (README, Measured); a test must not be that flaky.
+    One mapping run of these photos registered 29/29 in 7 of 10 runs; with reconstruct's retries on other
+    seeds, 8 of 8 runs registered 29/29 (README, Measured).
     """
     need_realdata()
     s = tmp_path / "m.gpkg"
@@ -326,6 +326,12 @@ def test_photos_without_capture_times_are_placed_by_their_own_gps(tmp_path, run_
         assert f["heading_deg"].iloc[0] == pytest.approx(first["heading"]) and f["heading_deg"].notna().all()
         # the camera's own JPEG, EXIF and all (COLMAP reads its focal length)
         assert (store.root / f["image"].iloc[0]).read_bytes() == sorted(lund.iterdir())[0].read_bytes()
+    r = run_cli("reconstruct", s, "--drive", "lund", "-q", "--json")
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.stdout)
+    assert rep["frames_registered"] >= 27 and rep["matching"] == "exhaustive"
+    # phone GPS (EXIF GPSDOP 10): the residual is printed, and is of the GPS's order, not the street's
+    assert 0 < rep["georegistration"]["residual_median_m"] < 25
 
 
 def test_image_folders_that_nothing_places_are_refused(tmp_path, tiny_world):

@@ -151,7 +151,7 @@ def match_pairs(db, matching, frames, enu, workdir):
         raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
 
 
-def mapping_options(refine_distortion, names=None, photos=False):
+def mapping_options(refine_distortion, names=None, photos=False, seed=0):
     """COLMAP's incremental mapping as mapstore runs it; ``photos``: a folder of photos metres apart."""
     opts = pycolmap.IncrementalPipelineOptions()
     if photos:
@@ -168,7 +168,7 @@ def mapping_options(refine_distortion, names=None, photos=False):
     opts.ba_global_frames_ratio = 1.5
     opts.ba_global_points_ratio = 1.5
     opts.num_threads = -1
-    opts.random_seed = 0
+    opts.random_seed = seed
     if names is not None:
         opts.image_names = list(names)
     return opts

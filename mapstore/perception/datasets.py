@@ -11,7 +11,7 @@ import numpy as np
 from mapstore.errors import BadInput
 from mapstore.perception.detector import crop_box
 from mapstore.perception.nets import CROP, SEG_INPUT
-from mapstore.taxonomy import SIGN_CLASSES
+from mapstore.taxonomy import SIGN_CLASSES, map_class
 
 
 def seg_training_data(worlds, every=1):
@@ -114,3 +114,39 @@ def crops_from_mtsd(root):
             crops += _crops_from(root / "images" / f"{p.stem}.jpg", [(b["xmin"], b["ymin"], b["xmax"], b["ymax"])], cache)
             names.append(o["label"])
     return np.array(crops).reshape(-1, CROP, CROP, 3), names, skipped
+
+
+def read_gtsdb(root, first=None, last=None):
+    """Frames of a folder in the GTSDB layout with their boxes: [(image path, [(box, map class)])].
+
+    ``root/gt.txt`` holds ``name;x0;y0;x1;y1;class`` (GTSRB class ids, mapped through the taxonomy);
+    every image of the folder is a frame, those without a line in gt.txt have no sign (negatives).
+    The names in gt.txt may say ``.ppm`` where the files are ``.jpg``: the stem is what counts.
+    ``first``/``last`` keep frames whose number is in that range (GTSDB's split is by number).
+    """
+    root = Path(root)
+    gt = root / "gt.txt"
+    if not gt.is_file():
+        raise BadInput(f"{root}: no gt.txt; the GTSDB layout is gt.txt (name;x0;y0;x1;y1;class) beside the images")
+    boxes = {}
+    for n, line in enumerate(gt.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        parts = line.strip().split(";")
+        try:
+            box, cls = tuple(float(v) for v in parts[1:5]), int(parts[5])
+        except (ValueError, IndexError):
+            raise BadInput(f"{gt}:{n}: expected name;x0;y0;x1;y1;class, found {line.strip()[:80]!r}") from None
+        boxes.setdefault(Path(parts[0]).stem, []).append((box, map_class(cls)))
+    images = sorted(p for p in root.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".ppm"))
+    out = []
+    for p in images:
+        num = int(p.stem) if p.stem.isdigit() else None
+        if (first is not None or last is not None) and num is None:
+            continue
+        if (first is not None and num < first) or (last is not None and num > last):
+            continue
+        out.append((p, boxes.get(p.stem, [])))
+    if not out:
+        raise BadInput(f"{root}: no images{' in the range asked' if first is not None or last is not None else ''}")
+    return out

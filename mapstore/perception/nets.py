@@ -56,6 +56,44 @@ class SegNet(nn.Module):
         return self.head(self.trunk(x))
 
 
+def _conv(cin, cout, k=3, stride=1):
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
+
+
+SPOT_WIDTH = 640   # frames are scaled to this width for the spotter: a 1280x720 dashcam at half size
+SPOT_STRIDE = 4    # one heat-map cell every 4 pixels of the scaled frame
+
+
+class SpotNet(nn.Module):
+    """A small anchor-free sign spotter (CenterNet's design: a heat map of sign centres, a box size and a
+    sub-cell offset at each cell), 1/4 of the scaled frame out; about 0.2 M parameters.
+
+    It learns what a sign looks like from real frames, where the colour thresholds of the old proposals
+    found a third of GTSDB's signs (dim, washed-out and grey signs)."""
+
+    def __init__(self, width=16):
+        super().__init__()
+        w = width
+        self.e1 = _conv(3, w, stride=2)                                               # 1/2
+        self.e2 = nn.Sequential(_conv(w, 2 * w, stride=2), _conv(2 * w, 2 * w))        # 1/4
+        self.e3 = nn.Sequential(_conv(2 * w, 4 * w, stride=2), _conv(4 * w, 4 * w))    # 1/8
+        self.e4 = nn.Sequential(_conv(4 * w, 6 * w, stride=2), _conv(6 * w, 6 * w))    # 1/16
+        self.d3 = _conv(6 * w + 4 * w, 4 * w, k=1)
+        self.d2 = nn.Sequential(_conv(4 * w + 2 * w, 2 * w, k=1), _conv(2 * w, 2 * w))
+        self.heat = nn.Conv2d(2 * w, 1, 1)
+        self.box = nn.Conv2d(2 * w, 4, 1)   # log width, log height (in cells), x and y offsets in the cell
+        nn.init.constant_(self.heat.bias, -4.0)   # CenterNet's prior: almost every cell is no sign centre
+
+    def forward(self, x):
+        e2 = self.e2(self.e1(x))
+        e3 = self.e3(e2)
+        e4 = self.e4(e3)
+        d3 = self.d3(torch.cat([F.interpolate(e4, size=e3.shape[-2:], mode="nearest"), e3], 1))
+        d2 = self.d2(torch.cat([F.interpolate(d3, size=e2.shape[-2:], mode="nearest"), e2], 1))
+        return torch.cat([self.heat(d2), self.box(d2)], 1)
+
+
 class SignNet(nn.Module):
     """A small CNN classifying 32x32 crops into the sign classes and background."""
 

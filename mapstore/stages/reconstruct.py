@@ -34,7 +34,7 @@ from mapstore.store.blobs import jsonable
 log = logging.getLogger(__name__)
 
 
-def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False):
+def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0):
     """Mapping with bundle adjustment: the largest sane model, and the frames the other models hold
     that it lacks (a split drive). Raises StageFailed when no model could be built."""
     out.mkdir()
@@ -48,7 +48,7 @@ def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=Fa
     if mapper == "global":
         recs = pycolmap.global_mapping(db, root, out)
     else:
-        opts = mapping_options(refine_distortion, photos=photos)
+        opts = mapping_options(refine_distortion, photos=photos, seed=seed)
         opts.multiple_models = True
         recs = pycolmap.incremental_mapping(db, root, out, options=opts, next_image_callback=tick)
     recs = {k: r for k, r in recs.items() if sanity_check(r, None)}
@@ -86,6 +86,48 @@ def _georegister(rec, imgs, gps):
                    inliers=int(inl.sum()), scale=float(np.cbrt(abs(np.linalg.det(T[:, :3])))),
                    residual_median_m=float(np.median(res)), residual_p90_m=float(np.percentile(res, 90)),
                    horizontal_median_m=float(np.median(res_h)))
+
+
+# Seeds of the mapper's RANSAC and initial-pair choice. One seed is not one model: COLMAP's threads
+# make runs differ, and one run in several of a short forward-moving clip (the GoPro) or a photo walk
+# (Lund) keeps a third of the frames or folds the track so the GPS cannot align it. A retry costs one
+# mapping run, far less than a user finding out downstream.
+MAPPING_SEEDS = (0, 1, 2)
+GOOD_SHARE = 0.9
+
+
+def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu, progress, photos):
+    """Map and geo-register, retrying with the next seed until a model holds GOOD_SHARE of the frames
+    and aligns with the GPS; the best attempt wins (aligned first, then frames registered).
+    Returns (rec, others, (T, georegistration report), attempts)."""
+    by_name = {n: i for i, n in enumerate(frames["image"])}
+    n = len(frames)
+    tried, attempts, error = [], [], None
+    for seed in MAPPING_SEEDS if mapper == "incremental" else (0,):
+        try:
+            rec, others = _map(db, root, workdir / f"sparse{seed}", mapper, refine_distortion, n, progress,
+                               photos=photos, seed=seed)
+        except StageFailed as e:
+            attempts.append(dict(seed=seed, registered=0, outcome=f"seed {seed}: no model"))
+            error = error or e
+            continue
+        imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
+        try:
+            geo = _georegister(rec, imgs, enu[[by_name[im.name] for im in imgs]])
+        except StageFailed as e:
+            attempts.append(dict(seed=seed, registered=rec.num_reg_images(),
+                                 outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames, not aligned to the GPS"))
+            error = e
+            continue
+        attempts.append(dict(seed=seed, registered=rec.num_reg_images(),
+                             outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames"))
+        tried.append((rec.num_reg_images(), -seed, (rec, others, geo)))
+        if rec.num_reg_images() >= GOOD_SHARE * n:
+            break
+    if not tried:
+        raise error
+    rec, others, geo = max(tried, key=lambda t: t[:2])[2]
+    return rec, others, geo, attempts
 
 
 def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=None, max_features=4096,
@@ -145,9 +187,13 @@ def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=N
         report["focal"] = estimate_focals(db, store.root, frames, workdir, focal_px, refine_distortion, progress)
         timings["focal_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        rec, others = _map(db, store.root, Path(workdir) / "sparse", mapper, refine_distortion, len(frames), progress,
-                           photos=photos)
+        rec, others, geo, attempts = _map_and_register(db, store.root, Path(workdir), mapper, refine_distortion,
+                                                       frames, enu, progress, photos)
         timings["map_s"] = time.perf_counter() - t0
+        if len(attempts) > 1:
+            report["warnings"].append("mapping was retried with other seeds: " +
+                                      "; ".join(a["outcome"] for a in attempts))
+        report["mapping_attempts"] = attempts
         if others:
             report["warnings"].append(
                 f"the frames split into {len(others) + 1} models; kept the largest ({rec.num_reg_images()} frames), "
@@ -160,7 +206,7 @@ def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=N
         report["timings"] = timings
         by_name = {n: i for i, n in enumerate(frames["image"])}
         imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
-        T, report["georegistration"] = _georegister(rec, imgs, enu[[by_name[im.name] for im in imgs]])
+        T, report["georegistration"] = geo
         for drive, h in report["focal"].items():
             cam_id = next(im.camera_id for im in imgs if frames["drive"].iloc[by_name[im.name]] == drive) \
                 if any(frames["drive"].iloc[by_name[im.name]] == drive for im in imgs) else None
