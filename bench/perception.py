@@ -1,10 +1,12 @@
-"""Perception speed on this machine: milliseconds per 1280x720 frame, and frames/s with batching.
+"""Perception speed on this machine: milliseconds per 1280x720 frame, the shipped detector and segmenter
+beside the baseline pair (the colour-proposal detector and the segmenter of before the real-data models),
+in one run, so the ratio holds whatever the machine.
 
     python bench/perception.py [--world sample_data/world] [--frames 40]
 
-Times the segmenter alone (batch 1 and batch 8), the detector's proposals and
-classifier given the segmenter's sign map, and both together, on real frames
-of the sample world. The paper's detector took 60 ms a frame on an RTX 3070.
+Each pair: the segmenter (batch 1), the detector given the segmenter's sign map, and both. The paper's
+detector took 60 ms a frame on an RTX 3070. The last line is for scripts:
+``result: pair_ms=... baseline_pair_ms=... pair_vs_baseline=...`` (a time ratio, under 1 is quicker).
 """
 
 import argparse
@@ -14,7 +16,8 @@ from pathlib import Path
 import cv2
 import torch
 
-from mapstore.perception.detector import Detector, propose
+from mapstore.perception.detector import Detector
+from mapstore.perception.nets import MODELS_DIR
 from mapstore.perception.segmenter import Segmenter
 from mapstore.taxonomy import SEG_SIGN
 
@@ -36,39 +39,33 @@ def main():
     ap.add_argument("--frames", type=int, default=40)
     args = ap.parse_args()
     imgs = frames(args.world, args.frames)
-    seg, det = Segmenter(), Detector()
+    pairs = {"shipped": (Segmenter(), Detector()),
+             "baseline": (Segmenter(MODELS_DIR / "baseline" / "segmenter"), Detector(MODELS_DIR / "baseline" / "detector"))}
     k = SEG_SIGN
-    seg.probabilities(imgs[:2])  # warm up
-    rows = []
+    rows, per = [], {}
+    for name, (seg, det) in pairs.items():
+        seg.probabilities(imgs[:2])  # warm up
+        det.detect(imgs[0], seg.probabilities(imgs[:1])[0][k])
 
-    def timed(name, fn, n):
-        t = time.perf_counter()
-        fn()
-        dt = time.perf_counter() - t
-        rows.append((name, 1000 * dt / n, n / dt))
+        def timed(step, fn):
+            t = time.perf_counter()
+            fn()
+            dt = time.perf_counter() - t
+            rows.append((f"{name}: {step}", 1000 * dt / len(imgs)))
+            return 1000 * dt / len(imgs)
 
-    timed("segmenter, batch 1", lambda: [seg.probabilities([f]) for f in imgs], len(imgs))
-    probs = []
-    timed("segmenter, batch 8", lambda: [probs.extend(seg.probabilities(imgs[i:i + 8])) for i in range(0, len(imgs), 8)],
-          len(imgs))
-    timed("proposals only", lambda: [propose(f, p[k]) for f, p in zip(imgs, probs)], len(imgs))
-    timed("detector (proposals + classifier)", lambda: [det.detect(f, p[k]) for f, p in zip(imgs, probs)], len(imgs))
-    fast = Detector(fast=True)
-    timed("detector --fast (half-res proposals)", lambda: [fast.detect(f, p[k]) for f, p in zip(imgs, probs)],
-          len(imgs))
-
-    def both():
-        for i in range(0, len(imgs), 8):
-            for f, p in zip(imgs[i:i + 8], seg.probabilities(imgs[i:i + 8])):
-                det.detect(f, p[k])
-
-    timed("segmenter + detector, batch 8", both, len(imgs))
+        probs = []
+        timed("segmenter", lambda: [probs.extend(seg.probabilities([f])) for f in imgs])
+        timed(f"detector ({det.card.get('model', '?')})", lambda: [det.detect(f, p[k]) for f, p in zip(imgs, probs)])
+        per[name] = timed("segmenter + detector", lambda: [det.detect(f, seg.probabilities([f])[0][k]) for f in imgs])
     h, w = imgs[0].shape[:2]
     print(f"perception benchmark: {len(imgs)} frames {w}x{h}, torch {torch.__version__}, {torch.get_num_threads()} threads")
-    print(f"{'step':<36}{'ms/frame':>10}{'frames/s':>10}")
-    for name, ms, fps in rows:
-        print(f"{name:<36}{ms:>10.1f}{fps:>10.1f}")
-    print(f"detector vs the paper's 60 ms/frame (RTX 3070): {rows[3][1] / 60:.2f}x")
+    print(f"{'step':<72}{'ms/frame':>10}")
+    for step, ms in rows:
+        print(f"{step:<72}{ms:>10.1f}")
+    ratio = per["shipped"] / per["baseline"]
+    print(f"shipped pair vs baseline pair: {ratio:.2f}x the time; vs the paper's 60 ms detector: {per['shipped'] / 60:.2f}x")
+    print(f"result: pair_ms={per['shipped']:.1f} baseline_pair_ms={per['baseline']:.1f} pair_vs_baseline={ratio:.3f}")
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 """mapstore train and eval: the perception models."""
 
+import json
 from pathlib import Path
 
 import click
@@ -7,7 +8,7 @@ import click
 from mapstore.evaluation import perception as eval_perception
 from mapstore.perception import training as training_mod
 
-from .options import quiet_opt
+from .options import json_opt, quiet_opt
 from .progress import progress_bar
 
 
@@ -35,37 +36,102 @@ def _train_cmd(kind):
                   help="Detector only: a COCO detection file of real images with Mapillary class names.")
     @click.option("--mtsd", multiple=True, type=click.Path(file_okay=False, path_type=Path),
                   help="Detector only: a folder in the Mapillary Traffic Sign Dataset layout.")
+    @click.option("--gtsdb", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+                  help="Detector only: real frames in the GTSDB layout (gt.txt beside the images).")
+    @click.option("--gtsdb-frames", default="100-699", show_default=True,
+                  help="Detector only: the GTSDB frame numbers to train on (hold the rest out).")
+    @click.option("--gtsrb", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+                  help="Detector only: real sign crops in the GTSRB training layout.")
+    @click.option("--spot-steps", type=click.IntRange(min=1), default=3000, show_default=True,
+                  help="Detector only: training steps of the sign spotter.")
+    @click.option("--camvid", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+                  help="Segmenter only: CamVid as SegNet splits it (its train split is used).")
     @quiet_opt
-    def cmd(work, worlds, output, epochs, seed, coco, mtsd, quiet):
+    def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, camvid, quiet):
+        rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
             card, out = training_mod.train(kind, work, out=output, epochs=epochs, worlds=worlds, progress=cb, seed=seed,
-                                         coco=coco, mtsd=mtsd)
-        click.echo(f"trained the {kind} on {card['training'].get('frames', card['training'].get('samples'))} "
-                   f"samples; weights in {out.with_suffix('.safetensors')}")
+                                           coco=coco, mtsd=mtsd, gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb,
+                                           camvid=camvid, spot_steps=spot_steps)
+        held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
+        t = card["training"]
+        click.echo(f"trained the {kind} on {t.get('frames', t.get('samples'))} samples in {t['seconds']:.0f} s "
+                   f"({t['threads']} threads); weights in {out.with_suffix('.safetensors')}, card beside them")
+        for label, r in held.items():
+            _echo_frames_result(label, r)
 
-    cmd.help = f"Train the {kind} on synthetic training worlds (generated into --work if not given)."
+    cmd.help = (f"Train the {kind} on synthetic training worlds (generated into --work if not given) and the "
+                f"real labelled sets given.")
     return cmd
+
+
+def _frame_range(text):
+    try:
+        a, b = (int(v) for v in text.split("-"))
+    except ValueError:
+        raise click.BadParameter(f"{text!r}: give a range of frame numbers such as 100-699") from None
+    return a, b
+
+
+def _echo_frames_result(label, r):
+    if "ap_any" in r:
+        prop = "" if r["proposal_recall"] is None else f", proposal recall {r['proposal_recall']:.3f}"
+        mp = "-" if r["mAP"] is None else f"{r['mAP']:.3f}"
+        click.echo(f"{label}: {r['frames']} frames, {r['boxes']} signs: AP@{r['iou']} (any class) {r['ap_any']:.3f}, "
+                   f"recall {r['recall_any']:.3f}{prop}; mAP@{r['iou']} {mp} over the {r['mAP_classes']} classes "
+                   f"with at least {r['min_class_boxes']} signs")
+        for c, v in r["per_class"].items():
+            ap = "-" if v["ap"] is None else f"{v['ap']:.2f}"
+            click.echo(f"  {c:<62} AP {ap:>5} recall {v['recall']:.2f} ({v['true']} true, {v['detected']} found)")
+    else:
+        ious = ", ".join(f"{c} {v:.2f}" for c, v in r["iou"].items() if v is not None)
+        click.echo(f"{label}: mean IoU {r['mean_iou']:.3f} on {r['frames']} frames ({ious})")
 
 
 def _eval_cmd(kind):
     @click.command(kind)
-    @click.argument("worlds", nargs=-1, required=True, type=click.Path(file_okay=False, path_type=Path))
+    @click.argument("worlds", nargs=-1, type=click.Path(file_okay=False, path_type=Path))
     @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None)
     @click.option("--record", is_flag=True, help="Write the figures into the model's card.")
-    def cmd(worlds, weights, record):
-        res = eval_perception.evaluate(kind, worlds, weights=weights, record=record)
+    @json_opt
+    def cmd(worlds, weights, record, as_json, **real):
+        if not worlds and not any(v for v in real.values() if not isinstance(v, str)):
+            raise click.UsageError("give synthetic WORLDS or a real labelled set (see --help)")
+        res = eval_perception.evaluate(kind, worlds, weights=weights, record=record, **real)
+        if as_json:
+            click.echo(json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "curve"} for k, v in res.items()},
+                                  indent=1, default=float))
+            return
         for w, r in res.items():
-            if kind == "segmenter":
-                ious = ", ".join(f"{c} {v:.2f}" for c, v in r["iou"].items() if v is not None)
-                click.echo(f"{w}: mean IoU {r['mean_iou']:.3f} on {r['frames']} frames ({ious})")
+            if "ap_any" in r or kind == "segmenter":
+                _echo_frames_result(w, r)
             else:
                 click.echo(f"{w}: mAP@0.4 {r['mAP']:.3f} over {r['frames']} frames")
                 for c, v in r["per_class"].items():
                     rec = "-" if v["recall"] is None else f"{v['recall']:.2f}"
                     pre = "-" if v["precision"] is None else f"{v['precision']:.2f}"
                     click.echo(f"  {c:<58} recall {rec:>5} precision {pre:>5} ({v['true']} true, {v['detected']} found)")
+        if real.get("plot"):
+            click.echo(f"precision-recall plot: {real['plot']}")
 
-    cmd.help = f"Evaluate the {kind} on WORLDS (synthetic worlds' labelled truth)."
+    if kind == "detector":
+        cmd = click.option("--gtsdb", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+                           help="Real frames in the GTSDB layout (gt.txt beside the images).")(cmd)
+        cmd = click.option("--gtsdb-frames", default="700-799", show_default=True,
+                           help="The GTSDB frame numbers to evaluate on.")(cmd)
+        cmd = click.option("--coco", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+                           help="Real frames of a COCO detection file (Mapillary class names).")(cmd)
+        cmd = click.option("--images", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+                           help="The COCO file's images (default: beside it).")(cmd)
+        cmd = click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                           help="Write a precision-recall PNG of the real-frame evaluation here.")(cmd)
+    else:
+        cmd = click.option("--camvid", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+                           help="Real frames of CamVid as SegNet splits it.")(cmd)
+        cmd = click.option("--split", default="val", show_default=True, help="The CamVid split to evaluate on.")(cmd)
+    cmd.help = (f"Evaluate the {kind} on WORLDS (synthetic worlds' labelled truth) and on real labelled frames: "
+                + ("--gtsdb DIR or --coco FILE; per-class AP, a precision-recall PNG with --plot."
+                   if kind == "detector" else "--camvid DIR [--split val]; per-class IoU."))
     return cmd
 
 
@@ -82,7 +148,8 @@ for _k in ("detector", "segmenter"):
 @click.option("--segmenter", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Segmenter weights.")
 @click.option("--every", type=int, default=1, show_default=True, help="Every N-th frame.")
 @click.option("--fast", is_flag=True,
-              help="Sign proposals at half resolution: about twice as quick, fewer far signs (see README).")
+              help="The sign spotter on a frame 3/4 as wide (the colour baseline: proposals at half size): "
+                   "quicker, fewer far signs (see README).")
 @quiet_opt
 def detect(store, drive, detector, segmenter, every, fast, quiet):
     """Detect traffic signs and segment the frames of a drive (one version)."""

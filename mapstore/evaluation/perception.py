@@ -4,6 +4,7 @@
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -103,13 +104,20 @@ def eval_detector(detector, world, day=2, min_box_px=10, every=1, segmenter=None
     return dict(frames=n_frames, mAP=float(np.mean(aps)) if aps else 0.0, iou=0.4, per_class=per_class)
 
 
-def evaluate(kind, worlds, weights=None, record=False):
-    """``mapstore eval detector|segmenter`` on held-out worlds; with ``record`` the figures go into the model card."""
+def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames="700-799", coco=None, images=None,
+             plot=None, camvid=None, split="val"):
+    """``mapstore eval detector|segmenter`` on held-out synthetic worlds and real labelled frames (GTSDB,
+    COCO, CamVid); with ``record`` the figures go into the model card, with ``plot`` a precision-recall PNG."""
+    from mapstore.perception.datasets import read_camvid, read_coco_frames, read_gtsdb
+
     results = {}
     if kind == "segmenter":
         seg = Segmenter(weights)
         for w in worlds:
             results[str(w)] = eval_segmenter(seg.net, [w])
+        if camvid:
+            x, y = read_camvid(camvid, split)
+            results[f"camvid {split}"] = eval_segmenter_frames(seg, x, y)
         path = Path(weights) if weights else MODELS_DIR / "segmenter"
     elif kind == "detector":
         seg = Segmenter() if (MODELS_DIR / "segmenter.safetensors").exists() else None
@@ -117,12 +125,139 @@ def evaluate(kind, worlds, weights=None, record=False):
         for w in worlds:
             results[str(w)] = eval_detector(det, w, day=2 if (Path(w) / "truth" / "boxes_day2.json").exists() else 1,
                                             segmenter=seg)
+        if gtsdb:
+            try:
+                a, b = (int(v) for v in str(gtsdb_frames).split("-"))
+            except ValueError:
+                raise BadInput(f"--gtsdb-frames {gtsdb_frames!r}: give a range such as 700-799") from None
+            results[f"gtsdb {a}-{b}"] = eval_detector_frames(det, read_gtsdb(gtsdb, a, b))
+        if coco:
+            results[f"coco {Path(coco).name}"] = eval_detector_frames(det, read_coco_frames(coco, images))
+        real = {k: v for k, v in results.items() if "ap_any" in v}
+        if plot and real:
+            plot_pr(real, plot)
         path = Path(weights) if weights else MODELS_DIR / "detector"
     else:
         raise BadInput(f"unknown model {kind!r}; evaluate detector or segmenter")
     if record:
         card_path = path.with_suffix(".json")
         card = json.loads(card_path.read_text()) if card_path.exists() else {}
-        card["evaluation"] = results
+        card["evaluation"] = {k: {kk: vv for kk, vv in v.items() if kk != "curve"} for k, v in results.items()}
         card_path.write_text(json.dumps(card, indent=1, default=str))
     return results
+
+
+def eval_detector_frames(detector, frames, iou_thr=0.5, min_class_boxes=5):
+    """AP on real labelled frames ([(image path, [(box, map class)])], as the GTSDB and COCO readers give).
+
+    Returns class-agnostic AP and recall, the spotter's proposal recall (the boxes it offers the classifier:
+    where the loss is), per-class AP, and mAP over the classes with at least ``min_class_boxes`` true boxes;
+    ``curve`` holds the class-agnostic precision-recall points for a plot.
+    """
+    dets_any, dets_cls, truth_any, truth_cls = [], {}, {}, {}
+    proposed = n_true = 0
+    for i, (path, boxes) in enumerate(frames):
+        img = cv2.imread(str(path))
+        if img is None:
+            raise BadInput(f"cannot read {path}")
+        truth_any[i] = [b for b, _ in boxes]
+        for b, c in boxes:
+            truth_cls.setdefault(c, {}).setdefault(i, []).append(b)
+        if getattr(detector, "two_stage", False):
+            spots = detector.spot(img)[0]
+            n_true += len(boxes)
+            proposed += sum(max([box_iou(b, s) for s in spots] or [0]) >= iou_thr for b, _ in boxes)
+        for d in detector.detect(img):
+            dets_any.append((i, d.score, d.box))
+            dets_cls.setdefault(d.sign_class, []).append((i, d.score, d.box))
+    ap, tp, n = average_precision(dets_any, truth_any, iou_thr)
+    per_class = {}
+    for c, t in sorted(truth_cls.items()):
+        cap, ctp, cn = average_precision(dets_cls.get(c, []), t, iou_thr)
+        per_class[c] = dict(ap=cap, recall=ctp / cn if cn else None, true=cn, detected=len(dets_cls.get(c, [])))
+    counted = [v["ap"] for v in per_class.values() if v["true"] >= min_class_boxes]
+    return dict(frames=len(frames), iou=iou_thr, boxes=n, ap_any=ap, recall_any=tp / n if n else None,
+                proposal_recall=proposed / n_true if n_true else None, mAP=float(np.mean(counted)) if counted else None,
+                mAP_classes=len(counted), min_class_boxes=min_class_boxes, per_class=per_class,
+                curve=pr_curve(dets_any, truth_any, iou_thr))
+
+
+def pr_curve(dets, truths, iou_thr):
+    """(recall, precision) points of detections ranked by score, for a plot."""
+    n_true = sum(len(v) for v in truths.values())
+    used = {k: [False] * len(v) for k, v in truths.items()}
+    tp = []
+    for f, _, box in sorted(dets, key=lambda d: -d[1]):
+        ious = [box_iou(box, t) for t in truths.get(f, [])]
+        j = int(np.argmax(ious)) if ious else -1
+        hit = j >= 0 and ious[j] >= iou_thr and not used[f][j]
+        if hit:
+            used[f][j] = True
+        tp.append(hit)
+    c = np.cumsum(tp)
+    return [(float(r), float(p)) for r, p in zip(c / max(n_true, 1), c / np.arange(1, len(tp) + 1))]
+
+
+def plot_pr(results, out):
+    """A precision-recall PNG of :func:`eval_detector_frames` results ({label: result})."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4), dpi=120)
+    for label, r in results.items():
+        if r["curve"]:
+            rec, pre = zip(*r["curve"])
+            ax.plot(rec, pre, label=f"{label} (AP {r['ap_any']:.2f})")
+    ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02),
+           title=f"signs, any class, IoU {next(iter(results.values()))['iou']}")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+@torch.no_grad()
+def eval_segmenter_frames(segmenter, frames, labels):
+    """Per-class IoU (and mean over the classes present) on real frames with label maps (255 ignored),
+    scored at the label maps' own resolution: the segmenter's output is scaled up to it."""
+    from torch.nn import functional as F
+
+    inter = np.zeros(len(SEG_CLASSES))
+    union = np.zeros(len(SEG_CLASSES))
+    for f, y in zip(frames, labels):
+        prob = torch.from_numpy(segmenter.probabilities([f], keep_aspect=True))
+        pred = F.interpolate(prob, size=y.shape, mode="bilinear", align_corners=False).argmax(1)[0].numpy()
+        valid = y != 255
+        for c in range(len(SEG_CLASSES)):
+            p, g = (pred == c) & valid, (y == c) & valid
+            inter[c] += np.sum(p & g)
+            union[c] += np.sum(p | g)
+    iou = {c: (float(inter[k] / union[k]) if union[k] else None) for k, c in enumerate(SEG_CLASSES)}
+    present = [v for v in iou.values() if v is not None]
+    return dict(frames=len(frames), iou=iou, mean_iou=float(np.mean(present)))
+
+
+def held_out(kind, weights, gtsdb=None, gtsdb_range=(100, 699), camvid=None):
+    """The figures of freshly trained weights on the real frames their training did not see (GTSDB frames
+    outside the training range, CamVid's val split), written into the model's card; returns them."""
+    from mapstore.perception.datasets import read_camvid, read_gtsdb
+
+    res = {}
+    if kind == "detector" and gtsdb:
+        held = [f for f in read_gtsdb(gtsdb) if f[0].stem.isdigit()
+                and not gtsdb_range[0] <= int(f[0].stem) <= gtsdb_range[1]]
+        if held:
+            r = eval_detector_frames(load_detector(weights), held)
+            r.pop("curve")
+            res[f"gtsdb held out ({held[0][0].stem}-{held[-1][0].stem})"] = r
+    if kind == "segmenter" and camvid and (Path(camvid) / "val").is_dir():
+        res["camvid val"] = eval_segmenter_frames(Segmenter(weights), *read_camvid(camvid, "val"))
+    card_path = Path(weights).with_suffix(".json")
+    card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    card["evaluation"] = {**card.get("evaluation", {}), **res}
+    card_path.write_text(json.dumps(card, indent=1, default=str))
+    return res

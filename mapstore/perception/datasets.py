@@ -11,7 +11,7 @@ import numpy as np
 from mapstore.errors import BadInput
 from mapstore.perception.detector import crop_box
 from mapstore.perception.nets import CROP, SEG_INPUT
-from mapstore.taxonomy import SIGN_CLASSES, map_class
+from mapstore.taxonomy import SEG_CLASSES, SIGN_CLASSES, map_class
 
 
 def seg_training_data(worlds, every=1):
@@ -150,3 +150,80 @@ def read_gtsdb(root, first=None, last=None):
     if not out:
         raise BadInput(f"{root}: no images{' in the range asked' if first is not None or last is not None else ''}")
     return out
+
+
+def read_gtsrb(root):
+    """Sign crops of a folder in the GTSRB training layout: one folder a class, each with GT-NNNNN.csv
+    (``Filename;Width;Height;Roi.X1;Roi.Y1;Roi.X2;Roi.Y2;ClassId``). Returns (crops, map class names)."""
+    root = Path(root)
+    csvs = sorted(root.glob("*/GT-*.csv"))
+    if not csvs:
+        raise BadInput(f"{root}: no */GT-*.csv; the GTSRB layout is one folder a class with its GT-NNNNN.csv")
+    crops, names = [], []
+    for c in csvs:
+        lines = c.read_text().splitlines()
+        for line in lines[1:]:
+            p = line.strip().split(";")
+            if len(p) < 8:
+                continue
+            img = cv2.imread(str(c.parent / p[0]))
+            if img is None:
+                raise BadInput(f"cannot read {c.parent / p[0]}")
+            crops.append(crop_box(img, tuple(float(v) for v in p[3:7])))
+            names.append(map_class(int(p[7])))
+    return np.array(crops).reshape(-1, CROP, CROP, 3), names
+
+
+def read_coco_frames(json_path, images_dir=None):
+    """Frames of a COCO detection file with their boxes: [(image path, [(box, map class)])].
+
+    Category names go through the taxonomy: a Mapillary name stays, a name the map does not know is
+    other-sign (counted by the class-agnostic figures, never as a wrong class). Images without
+    annotations are frames without signs.
+    """
+    json_path = Path(json_path)
+    try:
+        doc = json.loads(json_path.read_text())
+        cats = {c["id"]: c["name"] for c in doc["categories"]}
+        images = {im["id"]: im["file_name"] for im in doc["images"]}
+        anns = doc["annotations"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise BadInput(f"{json_path.name}: not a COCO detection file ({e})") from None
+    root = Path(images_dir) if images_dir else json_path.parent
+    boxes = {k: [] for k in images}
+    for a in anns:
+        try:
+            x, y, w, h = (float(v) for v in a["bbox"])
+            boxes[a["image_id"]].append(((x, y, x + w, y + h), map_class(cats.get(a["category_id"], ""))))
+        except (KeyError, TypeError, ValueError) as e:
+            raise BadInput(f"{json_path.name}: annotation {a.get('id')} is not a COCO box ({e})") from None
+    return [(root / images[k], boxes[k]) for k in sorted(images)]
+
+
+# CamVid's 11 classes (SegNet's split: 0 sky, 1 building, 2 pole, 3 road, 4 pavement, 5 tree, 6 sign-symbol,
+# 7 fence, 8 car, 9 pedestrian, 10 bicyclist; 11 unlabelled) as the segmenter's classes; 255 is ignored
+CAMVID_TO_SEG = np.array([SEG_CLASSES.index(c) for c in (
+    "sky", "building", "pole", "road", "other", "vegetation", "traffic-sign", "other", "vehicle", "other", "other",
+)] + [255] * 245, np.uint8)
+
+
+def read_camvid(root, split="val"):
+    """Frames and label maps of a CamVid folder as SegNet splits it (``split/*.jpg|png`` with
+    ``splitannot/*.png``): (BGR frames, labels in the segmenter's classes, 255 unlabelled), full size."""
+    root = Path(root)
+    img_dir, lab_dir = root / split, root / f"{split}annot"
+    if not img_dir.is_dir() or not lab_dir.is_dir():
+        raise BadInput(f"{root}: no {split}/ and {split}annot/ folders (CamVid as SegNet splits it)")
+    xs, ys = [], []
+    for p in sorted(img_dir.iterdir()):
+        lab = lab_dir / f"{p.stem}.png"
+        if not lab.exists():
+            continue
+        img, y = cv2.imread(str(p)), cv2.imread(str(lab), cv2.IMREAD_GRAYSCALE)
+        if img is None or y is None:
+            raise BadInput(f"cannot read {p.name} or its label map")
+        xs.append(img)
+        ys.append(CAMVID_TO_SEG[y])
+    if not xs:
+        raise BadInput(f"{img_dir}: no frames with a label map in {lab_dir.name}/")
+    return xs, ys

@@ -1,5 +1,5 @@
-"""Sign detection (step A.2.2): colour and sign-segment proposals classified by a small CNN, or an
-ONNX detector of the user's own.
+"""Sign detection (step A.2.2): a learned sign spotter whose boxes a small CNN classifies, the older
+colour-proposal detector (kept as the benchmarks' baseline), or an ONNX detector of the user's own.
 """
 
 import json
@@ -12,8 +12,18 @@ import numpy as np
 import torch
 
 from mapstore.errors import BadInput
-from mapstore.perception.nets import CROP, MODELS_DIR, SignNet, for_inference, load_weights, to_tensor
-from mapstore.taxonomy import BACKGROUND, DET_CLASSES, SIGN_CLASSES
+from mapstore.perception.nets import (
+    CROP,
+    MODELS_DIR,
+    SPOT_WIDTH,
+    SignNet,
+    SpotNet,
+    for_inference,
+    load_weights,
+    read_card,
+    to_tensor,
+)
+from mapstore.taxonomy import BACKGROUND, DET_CLASSES, OTHER_SIGN, SIGN_CLASSES
 
 log = logging.getLogger(__name__)
 
@@ -24,8 +34,9 @@ SCORE_THRESHOLD = 0.4  # the paper's detection threshold
 SIGN_PROB_PROPOSAL = 0.3  # segmenter sign probability that makes a region a candidate
 
 
-
-
+SPOT_THRESHOLD = 0.05  # spotter heat under which a peak is not worth classifying
+CROP_PAD = 0.1         # the classifier sees each spotted box with this much context on each side
+KNOWN_SHARE = 0.5      # a sign whose best class holds less of its sign probability is other-sign
 
 
 @dataclass
@@ -100,29 +111,98 @@ def crop_box(frame, box):
     return cv2.resize(c, (CROP, CROP), interpolation=cv2.INTER_AREA if c.shape[0] > CROP else cv2.INTER_LINEAR)
 
 
+class DetectorNet(torch.nn.Module):
+    """The two-stage detector's networks in one weights file: the spotter and the box classifier."""
+
+    def __init__(self, n_classes=len(DET_CLASSES)):
+        super().__init__()
+        self.spot = SpotNet()
+        self.cls = SignNet(n_classes)
+
+
+def pad_box(box, pad=CROP_PAD):
+    x0, y0, x1, y1 = box
+    px, py = pad * (x1 - x0), pad * (y1 - y0)
+    return (x0 - px, y0 - py, x1 + px, y1 + py)
+
+
+def classify(probs, classes, threshold):
+    """(class, score) of one box from the classifier's probabilities, or None for background.
+
+    The score is the probability of a sign of any class; a sign none of whose known classes holds
+    KNOWN_SHARE of it is other-sign (a class the model never learned is never given a wrong name)."""
+    bg = classes.index(BACKGROUND)
+    sign = 1.0 - float(probs[bg])
+    if sign < threshold:
+        return None
+    p = probs.copy()
+    p[bg] = 0
+    k = int(np.argmax(p))
+    return (classes[k] if p[k] >= KNOWN_SHARE * sign else OTHER_SIGN), sign
+
+
 class Detector:
-    """Boxes with a Mapillary class and a score; scores under SCORE_THRESHOLD are dropped."""
+    """Boxes with a Mapillary class and a score; scores under SCORE_THRESHOLD are dropped.
+
+    The shipped model spots signs with a learned heat map (SpotNet) and classifies each spotted box
+    (SignNet); weights whose card names the colour proposals run the older detector (the baseline)."""
 
     def __init__(self, weights=None, threshold=SCORE_THRESHOLD, fast=False):
-        # fast: proposals at half resolution with padded boxes, about twice as quick, misses more far signs
+        path = Path(weights) if weights else MODELS_DIR / "detector"
+        card = read_card(path)
+        self.classes = card.get("classes", DET_CLASSES)
+        self.two_stage = "spotter" in card
+        # fast: colour proposals at half resolution with padded boxes, about twice as quick
         self.proposal = dict(scale=0.5, pad=0.12) if fast else {}
-        self.net = SignNet()
-        self.card = load_weights(self.net, weights or MODELS_DIR / "detector")
-        self.infer_net = for_inference(self.net)
+        if self.two_stage:
+            self.net = DetectorNet(len(self.classes))
+            self.card = load_weights(self.net, path)
+            self.spot_net, self.infer_net = for_inference(self.net.spot), for_inference(self.net.cls)
+            self.spot_width = int(card["spotter"].get("width", SPOT_WIDTH))
+            if fast:   # the spotter on a smaller frame: quicker, fewer far signs
+                self.spot_width = self.spot_width * 3 // 4 // 16 * 16
+        else:
+            self.net = SignNet(len(self.classes))
+            self.card = load_weights(self.net, path)
+            self.infer_net = for_inference(self.net)
         self.threshold = threshold
 
     @torch.no_grad()
+    def spot(self, frame_bgr):
+        """The spotter's candidate boxes (frame pixels) and heat scores."""
+        from mapstore.perception.spotting import decode, scaled
+
+        small, scale = scaled(frame_bgr, self.spot_width)
+        out = self.spot_net(to_tensor([small]).contiguous(memory_format=torch.channels_last))[0]
+        return decode(out, scale, threshold=SPOT_THRESHOLD)
+
+    @torch.no_grad()
     def detect(self, frame_bgr, sign_prob=None):
-        boxes = propose(frame_bgr, sign_prob, **self.proposal)
+        if self.two_stage:
+            boxes, heat = self.spot(frame_bgr)
+            boxes = [tuple(float(v) for v in b) for b in boxes]
+            crops = [crop_box(frame_bgr, pad_box(b)) for b in boxes]
+        else:
+            boxes = propose(frame_bgr, sign_prob, **self.proposal)
+            crops = [crop_box(frame_bgr, b) for b in boxes]
         if not boxes:
             return []
-        x = to_tensor([crop_box(frame_bgr, b) for b in boxes]).contiguous(memory_format=torch.channels_last)
+        x = to_tensor(crops).contiguous(memory_format=torch.channels_last)
         p = torch.softmax(self.infer_net(x), 1).numpy()
         out = []
-        for b, row in zip(boxes, p):
-            k = int(np.argmax(row))
-            if DET_CLASSES[k] != BACKGROUND and row[k] >= self.threshold:
-                out.append(Detection(tuple(float(v) for v in b), DET_CLASSES[k], float(row[k])))
+        for i, (b, row) in enumerate(zip(boxes, p)):
+            if self.two_stage:
+                c = classify(row, self.classes, 0.0)
+                if c is None:
+                    continue
+                # a box is a sign when the spotter saw one there and the classifier agrees
+                score = float(np.sqrt(heat[i] * c[1]))
+                if score >= self.threshold:
+                    out.append(Detection(b, c[0], score))
+            else:
+                k = int(np.argmax(row))
+                if self.classes[k] != BACKGROUND and row[k] >= self.threshold:
+                    out.append(Detection(b, self.classes[k], float(row[k])))
         keep = _nms_boxes([d.box for d in out], 0.4, [d.score for d in out])
         return [out[i] for i in keep]
 

@@ -124,6 +124,15 @@ def save_model(model, path, card):
     path.with_suffix(".json").write_text(json.dumps(card, indent=1, default=str))
 
 
+def read_card(path):
+    """The JSON card beside weights ``path`` (with or without suffix); {} when there is none."""
+    card = Path(path).with_suffix(".json")
+    try:
+        return json.loads(card.read_text()) if card.exists() else {}
+    except ValueError as e:
+        raise BadInput(f"{card.name} is not a readable model card ({e})") from None
+
+
 def load_weights(model, path):
     """Load safetensors weights into ``model``; a corrupt or foreign file is a clear BadInput."""
     from safetensors import SafetensorError
@@ -144,8 +153,7 @@ def load_weights(model, path):
         raise BadInput(f"{path.name} does not hold weights of a {type(model).__name__} "
                        f"({str(e).splitlines()[0][:160]})") from None
     model.eval()
-    card = path.with_suffix(".json")
-    return json.loads(card.read_text()) if card.exists() else {}
+    return read_card(path)
 
 
 def for_inference(model):

@@ -5,21 +5,37 @@ import cv2
 import numpy as np
 import torch
 
-from mapstore.perception.nets import MODELS_DIR, SEG_INPUT, SegNet, for_inference, load_weights, to_tensor
+from mapstore.perception.nets import (
+    MODELS_DIR,
+    SEG_INPUT,
+    SegNet,
+    for_inference,
+    load_weights,
+    read_card,
+    to_tensor,
+)
 
 
 class Segmenter:
     """Per-pixel class probabilities at a quarter of SEG_INPUT... of the frame (160x90)."""
 
     def __init__(self, weights=None):
-        self.net = SegNet()
-        self.card = load_weights(self.net, weights or MODELS_DIR / "segmenter")
+        path = weights or MODELS_DIR / "segmenter"
+        self.net = SegNet(width=int(read_card(path).get("width", 16)))
+        self.card = load_weights(self.net, path)
         self.infer_net = for_inference(self.net)
 
     @torch.no_grad()
-    def probabilities(self, frames_bgr):
-        """(N, C, 90, 160) float32 class probabilities for a batch of frames of any size."""
-        x = to_tensor([cv2.resize(f, SEG_INPUT, interpolation=cv2.INTER_AREA) for f in frames_bgr])
+    def probabilities(self, frames_bgr, keep_aspect=False):
+        """(N, C, 90, 160) float32 class probabilities for a batch of frames of any size.
+
+        ``keep_aspect``: the frames scaled to SEG_INPUT's width only (a 4:3 frame is not squeezed into
+        16:9), the output half that size; the stages keep 160x90 whatever the camera."""
+        size = SEG_INPUT
+        if keep_aspect:
+            h, w = frames_bgr[0].shape[:2]
+            size = (SEG_INPUT[0], int(round(SEG_INPUT[0] * h / w / 2)) * 2)
+        x = to_tensor([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames_bgr])
         return torch.softmax(self.infer_net(x.contiguous(memory_format=torch.channels_last)), 1).contiguous().numpy()
 
 

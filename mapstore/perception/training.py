@@ -3,6 +3,7 @@
 
 import json
 import math
+import time
 from pathlib import Path
 
 import cv2
@@ -11,12 +12,30 @@ import torch
 from torch.nn import functional as F
 
 from mapstore.errors import BadInput
-from mapstore.perception.datasets import crops_from_coco, crops_from_mtsd, seg_training_data, video_frame_list
-from mapstore.perception.detector import SCORE_THRESHOLD, box_iou, crop_box, propose
-from mapstore.perception.nets import CROP, MODELS_DIR, SEG_INPUT, SegNet, SignNet, save_model, to_tensor
+from mapstore.perception.datasets import (
+    crops_from_coco,
+    crops_from_mtsd,
+    seg_training_data,
+    video_frame_list,
+    video_frames,
+)
+from mapstore.perception.detector import CROP_PAD, SCORE_THRESHOLD, box_iou, crop_box
+from mapstore.perception.nets import (
+    CROP,
+    MODELS_DIR,
+    SEG_INPUT,
+    SPOT_STRIDE,
+    SPOT_WIDTH,
+    SegNet,
+    SignNet,
+    SpotNet,
+    for_inference,
+    save_model,
+    to_tensor,
+)
 from mapstore.synth.signs import draw_sign
 from mapstore.synth.world import synth
-from mapstore.taxonomy import DET_CLASSES, SEG_CLASSES, SIGN_CLASSES
+from mapstore.taxonomy import BACKGROUND, DET_CLASSES, SEG_CLASSES, SIGN_CLASSES
 
 
 def _augment_frames(rng, x):
@@ -54,25 +73,55 @@ def fit_net(net, x, y, epochs, batch, lr, rng, batch_fn, loss_fn, progress=None)
     return net
 
 
-def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None):
-    """Train the segmenter on labelled synthetic worlds; returns (model, card)."""
+def _real_seg_crops(rng, frames, labels, n):
+    """``n`` random crops of real frames at SEG_INPUT's aspect (16:9, scale-jittered), resized to SEG_INPUT
+    with labels at half that (255 unlabelled)."""
+    W, H = SEG_INPUT
+    xs, ys = [], []
+    for _ in range(n):
+        k = rng.integers(len(frames))
+        img, lab = frames[k], labels[k]
+        fh, fw = img.shape[:2]
+        cw = int(min(fw, fh * W / H) * rng.uniform(0.6, 1.0))
+        ch = int(cw * H / W)
+        x0, y0 = int(rng.integers(0, fw - cw + 1)), int(rng.integers(0, fh - ch + 1))
+        xs.append(cv2.resize(img[y0:y0 + ch, x0:x0 + cw], SEG_INPUT, interpolation=cv2.INTER_AREA))
+        ys.append(cv2.resize(lab[y0:y0 + ch, x0:x0 + cw], (W // 2, H // 2), interpolation=cv2.INTER_NEAREST))
+    return np.stack(xs), np.stack(ys).astype(np.int64)
+
+
+def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None, real=None, real_share=0.6,
+                    width=16):
+    """Train the segmenter on labelled synthetic worlds and, with ``real`` = (frames, label maps) such as
+    CamVid's, on real crops (``real_share`` of each batch); returns (model, card).
+
+    An epoch is one pass over the synthetic frames' count of samples, whatever the mix."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     x, y = seg_training_data(worlds)
-    freq = np.bincount(y.ravel(), minlength=len(SEG_CLASSES)).astype(np.float64) + 1
-    weight = torch.tensor((freq.sum() / freq) ** 0.5, dtype=torch.float32)
+    counts = np.bincount(y.ravel(), minlength=len(SEG_CLASSES)).astype(np.float64)
+    if real is not None:
+        for lab in real[1]:
+            counts += np.bincount(lab.ravel(), minlength=256)[:len(SEG_CLASSES)]
+    weight = torch.tensor(((counts.sum() + 1) / (counts + 1)) ** 0.5, dtype=torch.float32)
     weight = weight / weight.mean()
 
     def batch_fn(xb, yb):
+        if real is not None:
+            n_real = int(round(real_share * len(xb)))
+            rx, ry = _real_seg_crops(rng, real[0], real[1], n_real)
+            xb, yb = np.concatenate([xb[:len(xb) - n_real], rx]), np.concatenate([yb[:len(yb) - n_real], ry])
         xt, yt = to_tensor(_augment_frames(rng, xb)), torch.from_numpy(yb)
         if rng.random() < 0.5:  # a mirrored street is still a street (sign faces are not mirrored classes here)
             xt, yt = torch.flip(xt, [3]), torch.flip(yt, [2])
         return xt, yt
 
-    net = fit_net(SegNet(), x, y, epochs, batch, 3e-3, rng, batch_fn, lambda out, t: F.cross_entropy(out, t, weight=weight),
-               progress)
-    card = dict(model="SegNet", classes=SEG_CLASSES, input_size=SEG_INPUT, output_size=(SEG_INPUT[0] // 2, SEG_INPUT[1] // 2),
-                training=dict(worlds=[str(w) for w in worlds], frames=len(x), epochs=epochs, batch=batch, seed=seed,
+    net = fit_net(SegNet(width=width), x, y, epochs, batch, 3e-3, rng, batch_fn,
+                  lambda out, t: F.cross_entropy(out, t, weight=weight, ignore_index=255), progress)
+    card = dict(model="SegNet", classes=SEG_CLASSES, input_size=SEG_INPUT, width=width,
+                output_size=(SEG_INPUT[0] // 2, SEG_INPUT[1] // 2),
+                training=dict(worlds=[str(w) for w in worlds], frames=len(x), real_frames=0 if real is None else len(real[0]),
+                              real_share=real_share if real is not None else 0, epochs=epochs, batch=batch, seed=seed,
                               loss="class-weighted cross-entropy", optimizer="AdamW + one-cycle 3e-3"))
     if out:
         save_model(net, out, card)
@@ -126,7 +175,7 @@ def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
         size = int(rng.integers(8, 90))
         y, x = int(rng.integers(0, H - size - 1)), int(rng.integers(0, W - size - 1))
         xs.append(crop_box(bg, (x, y, x + size, y + size)))
-        ys.append(len(SIGN_CLASSES))
+        ys.append(DET_CLASSES.index(BACKGROUND))
     return np.stack(xs), np.array(ys, np.int64)
 
 
@@ -141,50 +190,123 @@ def background_frames(worlds, every=7, max_frames=200):
     return out
 
 
-def proposal_negatives(frames, boxes_by_frame):
-    """Crops of colour proposals that overlap no true sign: the detector's hard negatives."""
+def spotter_negatives(detector, frames, boxes_by_frame, every=1):
+    """Crops (with the classifier's context) of spotted boxes that overlap no true sign: hard negatives."""
+    from mapstore.perception.detector import pad_box
+
     xs = []
     for i, f in enumerate(frames):
+        if i % every:
+            continue
         truth = boxes_by_frame.get(i, [])
-        for b in propose(f):
+        for b in detector.spot(f)[0]:
             if all(box_iou(b, t) < 0.2 for t in truth):
-                xs.append(crop_box(f, b))
+                xs.append(crop_box(f, pad_box(b)))
     return xs
 
 
-def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=150, extra=None, progress=None):
-    """Train the sign classifier on synthetic composites (and optional real crops); returns (model, card).
+def _jittered_crops(rng, img, box, n, jitter=0.12):
+    """``n`` crops of one true box as the spotter would give it: shifted and resized by ``jitter``."""
+    from mapstore.perception.detector import pad_box
 
-    ``extra`` is (crops uint8 (N, 32, 32, 3), class names) from real annotated data (COCO or MTSD).
+    w, h = box[2] - box[0], box[3] - box[1]
+    out = []
+    for _ in range(n):
+        d = rng.uniform(-jitter, jitter, 4) * np.array([w, h, w, h])
+        out.append(crop_box(img, pad_box(tuple(np.asarray(box) + d))))
+    return out
+
+
+def real_training_crops(rng, gtsdb=(), gtsrb=None, copies=4):
+    """Classifier crops from real labelled data: GTSDB frames ([(path, [(box, class)])], each box
+    ``copies`` times jittered) and GTSRB crops (a folder). Returns (crops, class names)."""
+    from mapstore.perception.datasets import read_gtsrb
+
+    xs, names = [], []
+    for path, boxes in gtsdb:
+        if not boxes:
+            continue
+        img = cv2.imread(str(path))
+        for b, c in boxes:
+            xs += _jittered_crops(rng, img, b, copies)
+            names += [c] * copies
+    if gtsrb is not None:
+        gx, gn = read_gtsrb(gtsrb)
+        xs += list(gx)
+        names += gn
+    return (np.stack(xs) if xs else np.zeros((0, CROP, CROP, 3), np.uint8)), names
+
+
+def real_negatives(rng, gtsdb, n_random=4):
+    """Background crops of real frames: random boxes of sign sizes that overlap no true sign."""
+    xs = []
+    for path, boxes in gtsdb:
+        img = cv2.imread(str(path))
+        H, W = img.shape[:2]
+        truth = [b for b, _ in boxes]
+        for _ in range(n_random):
+            size = float(rng.uniform(12, 120))
+            x, y = float(rng.uniform(0, W - size)), float(rng.uniform(0, H - size))
+            if all(box_iou((x, y, x + size, y + size), t) < 0.2 for t in truth):
+                xs.append(crop_box(img, (x, y, x + size, y + size)))
+    return xs
+
+
+def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=150, extra=None, progress=None,
+                   gtsdb=(), gtsrb=None, spot_steps=3000, spotter=None):
+    """Train the two-stage detector; returns (DetectorNet, card).
+
+    1. The spotter (a heat map of sign centres) on GTSDB frames ``gtsdb`` ([(path, [(box, class)])]) and
+       the synthetic ``worlds``' labelled frames.
+    2. The box classifier on synthetic composites, real crops (GTSDB boxes jittered as the spotter gives
+       them, the GTSRB folder ``gtsrb``, ``extra`` = (crops, class names) from COCO or MTSD files) and
+       negatives: random real background boxes and what the trained spotter wrongly finds.
+    ``spotter``: a trained SpotNet to keep (step 1 is skipped).
     """
+    from mapstore.perception.detector import Detector, DetectorNet
+
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    frames = background_frames(worlds)
-    # backgrounds for pasting: frames with signs blurred away would be ideal; signs are small and rare
-    x, y = composites(rng, frames, n_per_class=n_per_class)
+    gtsdb = list(gtsdb)
+    spot = spotter or train_spotter(spot_frames(gtsdb, worlds), steps=spot_steps, seed=seed, progress=progress)
+    net = DetectorNet()
+    net.spot.load_state_dict(spot.state_dict())
+    # the spotter alone, to mine its false alarms
+    miner = Detector.__new__(Detector)
+    miner.spot_net, miner.spot_width = for_inference(spot), SPOT_WIDTH
+
+    x, y = composites(rng, background_frames(worlds), n_per_class=n_per_class)
     hard = []
     for w in worlds:
         for bp in sorted(Path(w).glob("truth/boxes_day*.json")):
             boxes = {}
             for b in json.loads(bp.read_text()):
                 boxes.setdefault(b["frame"], []).append(b["box"])
-            # every third frame: red cars, facades and shop signs are what the proposals wrongly find
+            # every third frame: red cars, facades and shop signs are what the spotter wrongly finds
             day_frames = video_frame_list(Path(w) / bp.stem.split("_")[-1] / "video.mp4", every=3)
-            hard += proposal_negatives(day_frames, {j: boxes.get(j * 3, []) for j in range(len(day_frames))})
-    if hard:
-        x = np.concatenate([x, np.stack(hard)])
-        y = np.concatenate([y, np.full(len(hard), len(SIGN_CLASSES), np.int64)])
+            hard += spotter_negatives(miner, day_frames, {j: boxes.get(j * 3, []) for j in range(len(day_frames))})
+    real_frames = [cv2.imread(str(p)) for p, _ in gtsdb]
+    hard += spotter_negatives(miner, real_frames, {i: [b for b, _ in bx] for i, (_, bx) in enumerate(gtsdb)})
+    hard += real_negatives(rng, gtsdb)
+    bg = DET_CLASSES.index(BACKGROUND)
+    rx, rn = real_training_crops(rng, gtsdb, gtsrb)
     if extra is not None and len(extra[0]):
-        ex, names = extra
-        ey = np.array([DET_CLASSES.index(n) for n in names], np.int64)
-        x, y = np.concatenate([x, ex]), np.concatenate([y, ey])
-    net = fit_net(SignNet(), x, y, epochs, batch, 2e-3, rng,
-               lambda xb, yb: (to_tensor(_augment_frames(rng, xb)), torch.from_numpy(yb)),
-               lambda out, t: F.cross_entropy(out, t, label_smoothing=0.05), progress)
-    card = dict(model="SignNet + colour/segment proposals", classes=DET_CLASSES, crop=CROP, threshold=SCORE_THRESHOLD,
-                training=dict(worlds=[str(w) for w in worlds], samples=len(x), hard_negatives=len(hard),
-                              real_samples=0 if extra is None else len(extra[0]), epochs=epochs, batch=batch,
-                              seed=seed, n_per_class=n_per_class))
+        rx, rn = np.concatenate([rx, extra[0]]), list(rn) + list(extra[1])
+    parts_x = [x] + ([np.stack(hard)] if hard else []) + ([rx] if len(rx) else [])
+    parts_y = [y] + ([np.full(len(hard), bg, np.int64)] if hard else []) + \
+        ([np.array([DET_CLASSES.index(n) for n in rn], np.int64)] if len(rx) else [])
+    x, y = np.concatenate(parts_x), np.concatenate(parts_y)
+    cls = fit_net(SignNet(), x, y, epochs, batch, 2e-3, rng,
+                  lambda xb, yb: (to_tensor(_augment_frames(rng, xb)), torch.from_numpy(yb)),
+                  lambda out, t: F.cross_entropy(out, t, label_smoothing=0.05), progress)
+    net.cls.load_state_dict(cls.state_dict())
+    net.eval()
+    card = dict(model="SpotNet spotter + SignNet classifier", classes=DET_CLASSES, crop=CROP, crop_pad=CROP_PAD,
+                threshold=SCORE_THRESHOLD, spotter=dict(width=SPOT_WIDTH, stride=SPOT_STRIDE, steps=spot_steps),
+                training=dict(worlds=[str(w) for w in worlds], gtsdb_frames=len(gtsdb),
+                              gtsdb_boxes=sum(len(b) for _, b in gtsdb), gtsrb=str(gtsrb) if gtsrb else None,
+                              samples=len(x), hard_negatives=len(hard), real_samples=len(rx), epochs=epochs,
+                              batch=batch, seed=seed, n_per_class=n_per_class))
     if out:
         save_model(net, out, card)
     return net, card
@@ -206,15 +328,24 @@ def training_worlds(workdir, seeds=TRAINING_SEEDS, length_m=200, progress=None):
     return out
 
 
-def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed=0, coco=(), mtsd=()):
-    """``mapstore train detector|segmenter``: train on training worlds, save safetensors + card; returns the card.
+def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed=0, coco=(), mtsd=(), gtsdb=None,
+          gtsdb_range=(100, 699), gtsrb=None, camvid=None, spot_steps=3000):
+    """``mapstore train detector|segmenter``: train on training worlds and the real labelled sets given,
+    save safetensors + card; returns the card.
 
-    ``coco`` (COCO json files) and ``mtsd`` (MTSD-layout folders) add real annotated crops to the detector.
+    Detector: ``gtsdb`` (a GTSDB-layout folder; frames numbered within ``gtsdb_range``), ``gtsrb`` (a GTSRB
+    folder), ``coco`` (COCO files) and ``mtsd`` (MTSD folders) add real frames and crops. Segmenter:
+    ``camvid`` (CamVid as SegNet splits it; its ``train`` split) adds real frames.
     """
+    from mapstore.perception.datasets import read_camvid, read_gtsdb
+
     worlds = [Path(w) for w in worlds] if worlds else training_worlds(workdir, progress=progress)
     out = Path(out) if out else MODELS_DIR / kind
+    t0 = time.perf_counter()
     if kind == "segmenter":
-        net, card = train_segmenter(worlds, epochs=epochs or 12, seed=seed, progress=progress)
+        real = read_camvid(camvid, "train") if camvid else None
+        net, card = train_segmenter(worlds, epochs=epochs or 12, seed=seed, progress=progress, real=real)
+        card["training"]["camvid"] = str(camvid) if camvid else None
     elif kind == "detector":
         extra_x, extra_n, skipped = [], [], 0
         for c in coco:
@@ -226,9 +357,110 @@ def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed
             extra_x.append(x), extra_n.extend(n)
             skipped += k
         extra = (np.concatenate(extra_x), extra_n) if extra_x else None
-        net, card = train_detector(worlds, epochs=epochs or 14, seed=seed, progress=progress, extra=extra)
+        frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
+        net, card = train_detector(worlds, epochs=epochs or 14, seed=seed, progress=progress, extra=extra,
+                                   gtsdb=frames, gtsrb=gtsrb, spot_steps=spot_steps)
         card["training"]["real_skipped_labels"] = skipped
+        card["training"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None
     else:
         raise BadInput(f"unknown model {kind!r}; train detector or segmenter")
+    card["training"]["seconds"] = round(time.perf_counter() - t0, 1)
+    card["training"]["threads"] = torch.get_num_threads()
+    card["licences"] = DATA_LICENCES
     save_model(net, out, card)
     return card, out
+
+
+# what each real set allows (their READMEs), written into the cards of models trained on them
+DATA_LICENCES = {
+    "gtsdb": "GTSDB (Houben et al., IJCNN 2013): free to use for any purpose (its ReadMe.txt)",
+    "gtsrb": "GTSRB (Stallkamp et al., IJCNN 2011): the benchmark's training set, as GTSDB",
+    "camvid": "CamVid (Brostow et al. 2009), SegNet's split: research use",
+    "synthetic": "mapstore synth worlds: the project's own",
+}
+
+
+SPOT_CROP = 256   # training crops of the scaled frames: four crops cost about one frame
+
+
+def _spot_batch(rng, frames, n, crop=SPOT_CROP, zoom=(0.7, 1.5)):
+    """A batch of spotter crops: (images uint8, heat, box, mask); most crops hold a sign (signs are rare)."""
+    from mapstore.perception.spotting import targets
+
+    xs, hs, bs, ms = [], [], [], []
+    out = crop // SPOT_STRIDE
+    for _ in range(n):
+        img, boxes = frames[rng.integers(len(frames))]
+        H, W = img.shape[:2]
+        z = rng.uniform(*zoom)
+        c = crop / z   # the crop's side in the scaled frame
+        if len(boxes) and rng.random() < 0.7:
+            b = boxes[rng.integers(len(boxes))]
+            cx, cy = (b[0] + b[2]) / 2 + rng.uniform(-0.4, 0.4) * c, (b[1] + b[3]) / 2 + rng.uniform(-0.4, 0.4) * c
+        else:
+            cx, cy = rng.uniform(0, W), rng.uniform(0, H)
+        x0, y0 = cx - c / 2, cy - c / 2
+        M = np.float32([[z, 0, -x0 * z], [0, z, -y0 * z]])
+        if rng.random() < 0.5:   # a mirrored sign is still a sign to the spotter (it has no classes)
+            M = np.float32([[-1, 0, crop], [0, 1, 0]]) @ np.vstack([M, [0, 0, 1]])
+        xs.append(cv2.warpAffine(img, M, (crop, crop), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
+        tb = []
+        for b in boxes:
+            p = np.array([[b[0], b[1], 1], [b[2], b[3], 1]]) @ M.T
+            tb.append((min(p[:, 0]), min(p[:, 1]), max(p[:, 0]), max(p[:, 1])))
+        h, bx, m = targets(tb, out, out)
+        hs.append(h), bs.append(bx), ms.append(m)
+    return (np.stack(xs), torch.from_numpy(np.stack(hs)), torch.from_numpy(np.stack(bs)),
+            torch.from_numpy(np.stack(ms)))
+
+
+def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH):
+    """Spotter training frames, scaled to ``width``: [(image, boxes in scaled pixels)].
+
+    ``real``: [(image path, [(box, class)])] as :func:`datasets.read_gtsdb` gives; ``worlds``:
+    synthetic worlds with truth/boxes_dayN.json (every ``every``-th frame).
+    """
+    from mapstore.perception.spotting import scaled
+
+    out = []
+    for path, boxes in real:
+        img = cv2.imread(str(path))
+        if img is None:
+            raise BadInput(f"cannot read training image {path}")
+        s, (sx, sy) = scaled(img, width)
+        out.append((s, [(b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy) for b, _ in boxes]))
+    for w in worlds:
+        for bp in sorted(Path(w).glob("truth/boxes_day*.json")):
+            by_frame = {}
+            for b in json.loads(bp.read_text()):
+                by_frame.setdefault(b["frame"], []).append(b["box"])
+            video = Path(w) / bp.stem.split("_")[-1] / "video.mp4"
+            for i, img in video_frames(video, every):
+                s, (sx, sy) = scaled(img, width)
+                out.append((s, [(b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy) for b in by_frame.get(i, [])]))
+    if not out:
+        raise BadInput("no spotter training frames")
+    return out
+
+
+def train_spotter(frames, steps=3000, batch=16, lr=3e-3, seed=0, progress=None):
+    """Train the sign spotter on :func:`spot_frames` crops (AdamW, one-cycle); returns the net."""
+    from mapstore.perception import spotting
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    net = SpotNet()
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
+    net.train()
+    for step in range(steps):
+        x, h, b, m = _spot_batch(rng, frames, batch)
+        loss = spotting.loss(net(to_tensor(_augment_frames(rng, x))), h, b, m)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if progress:
+            progress("train spotter", step + 1, steps)
+    net.eval()
+    return net

@@ -1,0 +1,150 @@
+"""Issue 14: perception on real labelled frames (GTSDB, GTSRB, CamVid, a real photo), the taxonomy
+that names their classes, and the readers and evaluation commands a user runs on their own data."""
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+from conftest import REALDATA, need_realdata
+
+from mapstore.errors import BadInput
+from mapstore.evaluation import perception as eval_perception
+from mapstore.perception import datasets, training
+from mapstore.perception import detector as detector_mod
+from mapstore.store.store import Store
+from mapstore.synth.world import synth
+from mapstore.taxonomy import (
+    DET_CLASSES,
+    GTSRB_CLASSES,
+    MAP_CLASSES,
+    OTHER_SIGN,
+    SEG_CLASSES,
+    SIGN_CLASSES,
+    SIGN_COLORS,
+    map_class,
+)
+
+GTSDB = REALDATA / "gtsdb_train"
+CAMVID = REALDATA / "camvid"
+
+
+def test_one_taxonomy_names_the_german_classes_in_mapillary_terms():
+    assert map_class(1) == "regulatory--maximum-speed-limit-30--g1"
+    assert map_class("14") == "regulatory--stop--g1" and map_class(13) == "regulatory--yield--g1"
+    # the paper's classes and the German ones are one vocabulary: a real 30 limit is the synthetic one
+    assert GTSRB_CLASSES[1] in SIGN_CLASSES and GTSRB_CLASSES[38] == "regulatory--keep-right--g1"
+    assert len(GTSRB_CLASSES) == 43 and set(GTSRB_CLASSES.values()) <= set(MAP_CLASSES)
+    # a class the map does not know is other-sign, never a wrong name
+    assert map_class(43) == OTHER_SIGN and map_class("warning--kangaroos--g1") == OTHER_SIGN
+    assert map_class("regulatory--no-entry--g1") == "regulatory--no-entry--g1"
+    assert MAP_CLASSES[:len(SIGN_CLASSES)] == SIGN_CLASSES and len(set(MAP_CLASSES)) == len(MAP_CLASSES)
+    assert DET_CLASSES[-1] == "background" and all(c in SIGN_COLORS for c in MAP_CLASSES)
+    assert SIGN_COLORS["regulatory--priority-road--g4"] == "yellow"
+    assert SIGN_COLORS["regulatory--go-straight--g1"] == "blue"
+
+
+def test_gtsdb_reader_keeps_the_split_and_every_frame(tmp_path):
+    need_realdata()
+    train = datasets.read_gtsdb(GTSDB, 100, 699)
+    held = datasets.read_gtsdb(GTSDB, 700, 799)
+    assert (len(train), sum(len(b) for _, b in train)) == (600, 811)
+    assert (len(held), sum(len(b) for _, b in held)) == (100, 120)
+    # frames without a sign are kept: they are the negatives
+    assert any(not b for _, b in held)
+    path, boxes = held[0]
+    assert path.name == "00700.jpg" and boxes == [((848.0, 348.0, 913.0, 406.0), "regulatory--yield--g1")]
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    shutil.copy(GTSDB / "00700.jpg", bad / "00700.jpg")
+    (bad / "gt.txt").write_text("00700.ppm;848;348;913\n")
+    with pytest.raises(BadInput, match=r"gt.txt:1: expected name;x0;y0;x1;y1;class"):
+        datasets.read_gtsdb(bad)
+    with pytest.raises(BadInput, match="no gt.txt"):
+        datasets.read_gtsdb(tmp_path)
+
+
+def test_gtsrb_and_camvid_readers():
+    need_realdata()
+    x, names = datasets.read_gtsrb(REALDATA / "gtsrb_subset")
+    assert x.shape == (1290, 32, 32, 3) and len(set(names)) == 43 and OTHER_SIGN not in names
+    frames, labels = datasets.read_camvid(CAMVID, "val")
+    assert len(frames) == 101 and frames[0].shape == (360, 480, 3) and labels[0].shape == (360, 480)
+    raw = cv2.imread(str(CAMVID / "valannot" / "0016E5_07959.png"), cv2.IMREAD_GRAYSCALE)
+    mapped = labels[[i for i, p in enumerate(sorted((CAMVID / "val").iterdir())) if p.stem == "0016E5_07959"][0]]
+    # sign-symbol (6) is the segmenter's traffic-sign, tree (5) its vegetation, unlabelled (11) ignored
+    assert np.all(mapped[raw == 6] == SEG_CLASSES.index("traffic-sign"))
+    assert np.all(mapped[raw == 5] == SEG_CLASSES.index("vegetation"))
+    assert np.all(mapped[raw == 11] == 255) and set(np.unique(mapped)) <= set(range(8)) | {255}
+
+
+def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, run_cli):
+    """The shipped weights on 20 of the held-out frames (the README's figure is all 100)."""
+    need_realdata()
+    frames = datasets.read_gtsdb(GTSDB, 700, 719)
+    det = detector_mod.load_detector()
+    r = eval_perception.eval_detector_frames(det, frames)
+    assert r["boxes"] >= 20 and r["proposal_recall"] >= 0.85 and r["ap_any"] >= 0.7, r
+    # the same frames through the user's COCO file
+    images = [{"id": i, "file_name": p.name, "width": 1360, "height": 800} for i, (p, _) in enumerate(frames)]
+    cats = sorted({c for _, b in frames for _, c in b})
+    anns = [{"id": k, "image_id": i, "category_id": cats.index(c), "bbox": [x0, y0, x1 - x0, y1 - y0]}
+            for k, (i, (x0, y0, x1, y1), c) in enumerate((i, b, c) for i, (_, bs) in enumerate(frames) for b, c in bs)]
+    coco = tmp_path / "gt.json"
+    coco.write_text(json.dumps(dict(images=images, annotations=anns,
+                                    categories=[{"id": k, "name": c} for k, c in enumerate(cats)])))
+    png = tmp_path / "pr.png"
+    res = run_cli("eval", "detector", "--coco", coco, "--images", GTSDB, "--plot", png, "--json")
+    assert res.exit_code == 0, res.output
+    got = json.loads(res.stdout)["coco gt.json"]
+    assert got["ap_any"] == pytest.approx(r["ap_any"]) and got["boxes"] == r["boxes"]
+    assert png.stat().st_size > 10_000 and cv2.imread(str(png)) is not None
+    res = run_cli("eval", "detector")
+    assert res.exit_code == 2 and "give synthetic WORLDS or a real labelled set" in res.output
+
+
+def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
+    need_realdata()
+    photos = tmp_path / "sony"
+    photos.mkdir()
+    for n in ("DSC00001.JPG", "DSC00497.JPG"):
+        shutil.copy(REALDATA / "mapillary_tools_samples" / n, photos / n)
+    s = tmp_path / "m.gpkg"
+    assert run_cli("init", s).exit_code == 0
+    r = run_cli("ingest", s, photos, "--drive", "sony", "--vehicle", "cam", "-q")
+    assert r.exit_code == 0, r.output
+    r = run_cli("detect", s, "--drive", "sony", "-q")
+    assert r.exit_code == 0, r.output
+    with Store.open(s) as store:
+        d = store.read("frame_detections")
+    d = d[d["frame_index"] == 0]   # DSC00001.JPG, the first by name
+    stop = d[d["sign_class"] == "regulatory--stop--g1"]
+    # the octagon stands at about x 2980-3110, y 1125-1255 of the 3840x2160 photo
+    assert len(stop) >= 1, d[["sign_class", "score"]]
+    b = stop.iloc[0]
+    assert 2900 < (b["box_x0"] + b["box_x1"]) / 2 < 3200 and 1050 < (b["box_y0"] + b["box_y1"]) / 2 < 1330
+
+
+def test_detector_training_on_real_and_synthetic_data_tiny(tmp_path):
+    """The training path runs on a few real frames and a tiny world, and its weights load (CI-sized)."""
+    need_realdata()
+    world = tmp_path / "w"
+    synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
+    frames = datasets.read_gtsdb(GTSDB, 100, 107)
+    net, card = training.train_detector([world], out=tmp_path / "det", epochs=1, n_per_class=4, gtsdb=frames,
+                                        gtsrb=None, spot_steps=3)
+    assert card["training"]["gtsdb_frames"] == 8 and card["spotter"]["steps"] == 3
+    det = detector_mod.Detector(tmp_path / "det")
+    assert det.two_stage and det.classes == DET_CLASSES
+    out = det.detect(cv2.imread(str(frames[0][0])))
+    assert all(d.sign_class in MAP_CLASSES for d in out)
+
+
+def test_segmenter_on_real_camvid_frames():
+    need_realdata()
+    frames, labels = datasets.read_camvid(CAMVID, "val")
+    from mapstore.perception.segmenter import Segmenter
+
+    r = eval_perception.eval_segmenter_frames(Segmenter(), frames[::10], labels[::10])
+    assert r["frames"] == 11 and r["mean_iou"] >= 0.45, r
