@@ -7,6 +7,7 @@ import click
 
 from mapstore.evaluation import perception as eval_perception
 from mapstore.perception import training as training_mod
+from mapstore.perception.nets import weights_file
 
 from .options import json_opt, quiet_opt
 from .progress import progress_bar
@@ -56,7 +57,7 @@ def _train_cmd(kind):
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
         t = card["training"]
         click.echo(f"trained the {kind} on {t.get('frames', t.get('samples'))} samples in {t['seconds']:.0f} s "
-                   f"({t['threads']} threads); weights in {out.with_suffix('.safetensors')}, card beside them")
+                   f"({t['threads']} threads); weights in {weights_file(out, '.safetensors')}, card beside them")
         for label, r in held.items():
             _echo_frames_result(label, r)
 

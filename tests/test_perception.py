@@ -228,3 +228,14 @@ def test_inference_copies_give_the_trained_models_outputs():
         with torch.no_grad():
             a, b = net(x), fast(x.contiguous(memory_format=torch.channels_last))
         assert torch.allclose(a, b, atol=1e-4), float((a - b).abs().max())
+
+
+def test_weights_with_a_dotted_name_keep_their_name(tmp_path):
+    """``-o detector.v2`` writes detector.v2.safetensors and .json, and loads back by either name."""
+    net = nets.SignNet(5)
+    nets.save_model(net, tmp_path / "detector.v2", dict(classes=list("abcd") + ["background"]))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["detector.v2.json", "detector.v2.safetensors"]
+    for name in ("detector.v2", "detector.v2.safetensors"):
+        other = nets.SignNet(5)
+        assert nets.load_weights(other, tmp_path / name)["classes"][-1] == "background"
+        assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), other.state_dict().values()))

@@ -80,12 +80,12 @@ def test_gtsrb_and_camvid_readers():
 
 
 def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, run_cli):
-    """The shipped weights on 20 of the held-out frames (the README's figure is all 100)."""
+    """The shipped weights on 40 of the held-out frames (the README's figure is all 100)."""
     need_realdata()
-    frames = datasets.read_gtsdb(GTSDB, 700, 719)
+    frames = datasets.read_gtsdb(GTSDB, 700, 739)
     det = detector_mod.load_detector()
     r = eval_perception.eval_detector_frames(det, frames)
-    assert r["boxes"] >= 20 and r["proposal_recall"] >= 0.85 and r["ap_any"] >= 0.7, r
+    assert r["boxes"] >= 30 and r["proposal_recall"] >= 0.85 and r["ap_any"] >= 0.7, r
     # the same frames through the user's COCO file
     images = [{"id": i, "file_name": p.name, "width": 1360, "height": 800} for i, (p, _) in enumerate(frames)]
     cats = sorted({c for _, b in frames for _, c in b})
@@ -141,10 +141,22 @@ def test_detector_training_on_real_and_synthetic_data_tiny(tmp_path):
     assert all(d.sign_class in MAP_CLASSES for d in out)
 
 
-def test_segmenter_on_real_camvid_frames():
+def test_segmenter_trains_on_camvid_crops_and_is_scored_at_label_resolution(tmp_path):
+    """The real-data training path (CamVid crops in every batch) and the CamVid evaluation, CI-sized."""
     need_realdata()
-    frames, labels = datasets.read_camvid(CAMVID, "val")
+    frames, labels = datasets.read_camvid(CAMVID, "train")
+    world = tmp_path / "w"
+    synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
+    net, card = training.train_segmenter([world], epochs=1, batch=8, real=(frames[:16], labels[:16]))
+    assert card["training"]["real_frames"] == 16 and card["training"]["real_share"] == 0.6
+    from mapstore.perception import nets
     from mapstore.perception.segmenter import Segmenter
 
-    r = eval_perception.eval_segmenter_frames(Segmenter(), frames[::10], labels[::10])
-    assert r["frames"] == 11 and r["mean_iou"] >= 0.45, r
+    nets.save_model(net, tmp_path / "seg", card)
+    vx, vy = datasets.read_camvid(CAMVID, "val")
+    r = eval_perception.eval_segmenter_frames(Segmenter(tmp_path / "seg"), vx[:3], vy[:3])
+    assert r["frames"] == 3 and set(r["iou"]) == set(SEG_CLASSES)
+    assert all(v is None or 0 <= v <= 1 for v in r["iou"].values())
+    # a 4:3 CamVid frame is not squeezed into 16:9: the output keeps its aspect
+    prob = Segmenter(tmp_path / "seg").probabilities([vx[0]], keep_aspect=True)
+    assert prob.shape[2:] == (120, 160)

@@ -11,7 +11,7 @@ import torch
 from mapstore.errors import BadInput
 from mapstore.perception.datasets import seg_training_data, video_frames
 from mapstore.perception.detector import box_iou, load_detector
-from mapstore.perception.nets import MODELS_DIR, to_tensor
+from mapstore.perception.nets import MODELS_DIR, to_tensor, weights_file
 from mapstore.perception.segmenter import Segmenter
 from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
 
@@ -140,7 +140,7 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
     else:
         raise BadInput(f"unknown model {kind!r}; evaluate detector or segmenter")
     if record:
-        card_path = path.with_suffix(".json")
+        card_path = weights_file(path, ".json")
         card = json.loads(card_path.read_text()) if card_path.exists() else {}
         card["evaluation"] = {k: {kk: vv for kk, vv in v.items() if kk != "curve"} for k, v in results.items()}
         card_path.write_text(json.dumps(card, indent=1, default=str))
@@ -256,7 +256,7 @@ def held_out(kind, weights, gtsdb=None, gtsdb_range=(100, 699), camvid=None):
             res[f"gtsdb held out ({held[0][0].stem}-{held[-1][0].stem})"] = r
     if kind == "segmenter" and camvid and (Path(camvid) / "val").is_dir():
         res["camvid val"] = eval_segmenter_frames(Segmenter(weights), *read_camvid(camvid, "val"))
-    card_path = Path(weights).with_suffix(".json")
+    card_path = weights_file(weights, ".json")
     card = json.loads(card_path.read_text()) if card_path.exists() else {}
     card["evaluation"] = {**card.get("evaluation", {}), **res}
     card_path.write_text(json.dumps(card, indent=1, default=str))

@@ -114,19 +114,27 @@ def to_tensor(bgr_images):
     return torch.from_numpy(arr).permute(0, 3, 1, 2).contiguous()
 
 
+def weights_file(path, suffix):
+    """``path``'s file of kind ``suffix`` (.safetensors or .json): ``model`` and ``model.safetensors`` both
+    name the pair ``model.safetensors`` / ``model.json``; a dotted name (``detector.v2``) keeps its dot."""
+    path = Path(path)
+    stem = path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
+    return stem.with_name(stem.name + suffix)
+
+
 def save_model(model, path, card):
     """Weights as safetensors and a JSON card beside them (``path`` without suffix)."""
     from safetensors.torch import save_file
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(path.with_suffix(".safetensors")))
-    path.with_suffix(".json").write_text(json.dumps(card, indent=1, default=str))
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(weights_file(path, ".safetensors")))
+    weights_file(path, ".json").write_text(json.dumps(card, indent=1, default=str))
 
 
 def read_card(path):
     """The JSON card beside weights ``path`` (with or without suffix); {} when there is none."""
-    card = Path(path).with_suffix(".json")
+    card = weights_file(path, ".json")
     try:
         return json.loads(card.read_text()) if card.exists() else {}
     except ValueError as e:
@@ -138,9 +146,7 @@ def load_weights(model, path):
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    path = Path(path)
-    if path.suffix != ".safetensors":
-        path = path.with_suffix(".safetensors")
+    path = weights_file(path, ".safetensors")
     if not path.exists():
         raise BadInput(f"no model weights at {path}; train them with mapstore train")
     try:

@@ -19,7 +19,7 @@ from mapstore.perception.datasets import (
     video_frame_list,
     video_frames,
 )
-from mapstore.perception.detector import CROP_PAD, SCORE_THRESHOLD, box_iou, crop_box
+from mapstore.perception.detector import CROP_PAD, SCORE_THRESHOLD, box_iou, crop_box, pad_box
 from mapstore.perception.nets import (
     CROP,
     MODELS_DIR,
@@ -164,9 +164,10 @@ def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
                 a[:, c0:c0 + max(1, size // 6)] = 0
             roi = patch[oy:oy + size, ox:ox + size]
             roi[:] = (sign[..., :3] * a + roi * (1 - a)).astype(np.uint8)
-            jitter = rng.uniform(-0.08, 0.08, 4) * size
+            # the box as the spotter gives it (shifted, resized), with the classifier's context around it
+            jitter = rng.uniform(-0.12, 0.12, 4) * size
             box = (ox + jitter[0], oy + jitter[1], ox + size + jitter[2], oy + size + jitter[3])
-            xs.append(crop_box(patch, box))
+            xs.append(crop_box(patch, pad_box(box)))
             ys.append(k)
     n_neg = int(neg_per_class * n_per_class * len(SIGN_CLASSES) / 4)
     for _ in range(n_neg):
@@ -192,8 +193,6 @@ def background_frames(worlds, every=7, max_frames=200):
 
 def spotter_negatives(detector, frames, boxes_by_frame, every=1):
     """Crops (with the classifier's context) of spotted boxes that overlap no true sign: hard negatives."""
-    from mapstore.perception.detector import pad_box
-
     xs = []
     for i, f in enumerate(frames):
         if i % every:
@@ -207,8 +206,6 @@ def spotter_negatives(detector, frames, boxes_by_frame, every=1):
 
 def _jittered_crops(rng, img, box, n, jitter=0.12):
     """``n`` crops of one true box as the spotter would give it: shifted and resized by ``jitter``."""
-    from mapstore.perception.detector import pad_box
-
     w, h = box[2] - box[0], box[3] - box[1]
     out = []
     for _ in range(n):
