@@ -1,6 +1,6 @@
-"""Perception speed on this machine: milliseconds per 1280x720 frame, the shipped detector and segmenter
-beside the baseline pair (the colour-proposal detector and the segmenter of before the real-data models),
-in one run, so the ratio holds whatever the machine.
+"""Perception speed on this machine: milliseconds per 1280x720 frame, the real-data detector (``real``:
+spotter + classifier) with the segmenter beside the baseline pair (the default colour-proposal detector
+and the same segmenter), in one run, so the ratio holds whatever the machine.
 
     python bench/perception.py [--world sample_data/world] [--frames 40]
 
@@ -16,8 +16,7 @@ from pathlib import Path
 import cv2
 import torch
 
-from mapstore.perception.detector import Detector
-from mapstore.perception.nets import MODELS_DIR
+from mapstore.perception.detector import load_detector
 from mapstore.perception.segmenter import Segmenter
 from mapstore.taxonomy import SEG_SIGN
 
@@ -39,8 +38,7 @@ def main():
     ap.add_argument("--frames", type=int, default=40)
     args = ap.parse_args()
     imgs = frames(args.world, args.frames)
-    pairs = {"shipped": (Segmenter(), Detector()),
-             "baseline": (Segmenter(MODELS_DIR / "baseline" / "segmenter"), Detector(MODELS_DIR / "baseline" / "detector"))}
+    pairs = {"real": (Segmenter(), load_detector("real")), "baseline": (Segmenter(), load_detector())}
     k = SEG_SIGN
     rows, per = [], {}
     for name, (seg, det) in pairs.items():
@@ -63,9 +61,9 @@ def main():
     print(f"{'step':<72}{'ms/frame':>10}")
     for step, ms in rows:
         print(f"{step:<72}{ms:>10.1f}")
-    ratio = per["shipped"] / per["baseline"]
-    print(f"shipped pair vs baseline pair: {ratio:.2f}x the time; vs the paper's 60 ms detector: {per['shipped'] / 60:.2f}x")
-    print(f"result: pair_ms={per['shipped']:.1f} baseline_pair_ms={per['baseline']:.1f} pair_vs_baseline={ratio:.3f}")
+    ratio = per["real"] / per["baseline"]
+    print(f"real-data pair vs baseline pair: {ratio:.2f}x the time; vs the paper's 60 ms detector: {per['real'] / 60:.2f}x")
+    print(f"result: pair_ms={per['real']:.1f} baseline_pair_ms={per['baseline']:.1f} pair_vs_baseline={ratio:.3f}")
 
 
 if __name__ == "__main__":

@@ -15,11 +15,14 @@ from .progress import progress_bar
 @click.option("--world", type=click.Path(file_okay=False, path_type=Path), default=Path("sample_data/world"),
               show_default=True, help="A world written by mapstore synth.")
 @click.option("--overwrite", is_flag=True, help="Replace OUTDIR's contents.")
+@click.option("--detector", default=None,
+              help="The detect stage's detector: 'real' (trained on real street frames), weights, or an .onnx model "
+                   "(default: the colour-proposal detector).")
 @quiet_opt
-def demo(outdir, world, overwrite, quiet):
+def demo(outdir, world, overwrite, detector, quiet):
     """Run every pipeline stage on WORLD into OUTDIR (a store, exports, pictures, evaluation)."""
     with progress_bar(quiet) as cb:
-        out = run_demo(outdir, world, overwrite=overwrite, progress=cb, say=click.echo)
+        out = run_demo(outdir, world, overwrite=overwrite, progress=cb, say=click.echo, detector=detector)
     click.echo(f"store: {out['store']}  versions: " + ", ".join(f"{i} {c}" for i, c in out["versions"]))
     for l in out["summary"]["layers"]:
         if l["count"]:

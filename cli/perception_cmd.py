@@ -145,7 +145,9 @@ for _k in ("detector", "segmenter"):
 @click.argument("store", type=click.Path(dir_okay=False, path_type=Path), metavar="MAP.gpkg")
 @click.option("--drive", required=True)
 @click.option("--detector", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Detector: .safetensors weights of mapstore's, or a user's .onnx model (layout in the README).")
+              help="Detector: 'real' (the shipped detector trained on real street frames), .safetensors weights "
+                   "of mapstore's, or a user's .onnx model (layout in the README). Default: the colour-proposal "
+                   "detector.")
 @click.option("--segmenter", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Segmenter weights.")
 @click.option("--every", type=int, default=1, show_default=True, help="Every N-th frame.")
 @click.option("--fast", is_flag=True,

@@ -80,10 +80,10 @@ def test_gtsrb_and_camvid_readers():
 
 
 def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, run_cli):
-    """The shipped weights on 40 of the held-out frames (the README's figure is all 100)."""
+    """The shipped real-data weights on 40 of the held-out frames (the README's figure is all 100)."""
     need_realdata()
     frames = datasets.read_gtsdb(GTSDB, 700, 739)
-    det = detector_mod.load_detector()
+    det = detector_mod.load_detector("real")
     r = eval_perception.eval_detector_frames(det, frames)
     assert r["boxes"] >= 30 and r["proposal_recall"] >= 0.85 and r["ap_any"] >= 0.7, r
     # the same frames through the user's COCO file
@@ -95,7 +95,7 @@ def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, ru
     coco.write_text(json.dumps(dict(images=images, annotations=anns,
                                     categories=[{"id": k, "name": c} for k, c in enumerate(cats)])))
     png = tmp_path / "pr.png"
-    res = run_cli("eval", "detector", "--coco", coco, "--images", GTSDB, "--plot", png, "--json")
+    res = run_cli("eval", "detector", "--weights", "real", "--coco", coco, "--images", GTSDB, "--plot", png, "--json")
     assert res.exit_code == 0, res.output
     got = json.loads(res.stdout)["coco gt.json"]
     assert got["ap_any"] == pytest.approx(r["ap_any"]) and got["boxes"] == r["boxes"]
@@ -114,7 +114,7 @@ def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
     assert run_cli("init", s).exit_code == 0
     r = run_cli("ingest", s, photos, "--drive", "sony", "--vehicle", "cam", "-q")
     assert r.exit_code == 0, r.output
-    r = run_cli("detect", s, "--drive", "sony", "-q")
+    r = run_cli("detect", s, "--drive", "sony", "--detector", "real", "-q")
     assert r.exit_code == 0, r.output
     with Store.open(s) as store:
         d = store.read("frame_detections")

@@ -10,7 +10,7 @@ import torch
 
 from mapstore.errors import BadInput
 from mapstore.perception.datasets import seg_training_data, video_frames
-from mapstore.perception.detector import box_iou, load_detector
+from mapstore.perception.detector import box_iou, load_detector, weights_path
 from mapstore.perception.nets import MODELS_DIR, to_tensor, weights_file
 from mapstore.perception.segmenter import Segmenter
 from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
@@ -136,7 +136,7 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
         real = {k: v for k, v in results.items() if "ap_any" in v}
         if plot and real:
             plot_pr(real, plot)
-        path = Path(weights) if weights else MODELS_DIR / "detector"
+        path = weights_path(weights)
     else:
         raise BadInput(f"unknown model {kind!r}; evaluate detector or segmenter")
     if record:

@@ -148,7 +148,7 @@ class Detector:
     (SignNet); weights whose card names the colour proposals run the older detector (the baseline)."""
 
     def __init__(self, weights=None, threshold=SCORE_THRESHOLD, fast=False):
-        path = Path(weights) if weights else MODELS_DIR / "detector"
+        path = weights_path(weights)
         card = read_card(path)
         self.classes = card.get("classes", DET_CLASSES)
         self.two_stage = "spotter" in card
@@ -180,7 +180,11 @@ class Detector:
     def detect(self, frame_bgr, sign_prob=None):
         if self.two_stage:
             boxes, heat = self.spot(frame_bgr)
-            boxes = [tuple(float(v) for v in b) for b in boxes]
+            # boxes of signs at the frame's edge reach past it: the stored box is the part in view
+            H, W = frame_bgr.shape[:2]
+            boxes = np.clip(boxes, 0, [W - 1, H - 1, W - 1, H - 1])
+            ok = (boxes[:, 2] - boxes[:, 0] >= 2) & (boxes[:, 3] - boxes[:, 1] >= 2)
+            boxes, heat = [tuple(float(v) for v in b) for b in boxes[ok]], heat[ok]
             crops = [crop_box(frame_bgr, pad_box(b)) for b in boxes]
         else:
             boxes = propose(frame_bgr, sign_prob, **self.proposal)
@@ -249,8 +253,22 @@ class OnnxDetector:
         return out
 
 
+# detectors shipped beside the default, by name: ``--detector real``
+NAMED = {"real": "detector-real"}
+
+
+def weights_path(weights):
+    """The weights a ``--detector`` value names: None (the default), a shipped name (NAMED), or a path."""
+    if weights is None:
+        return MODELS_DIR / "detector"
+    if str(weights) in NAMED:
+        return MODELS_DIR / NAMED[str(weights)]
+    return Path(weights)
+
+
 def load_detector(weights=None, fast=False):
-    """The default detector, a retrained one (``.safetensors``), or a user's ONNX model (``.onnx``)."""
+    """The default detector, a shipped one by name (``real``: the two-stage detector trained on real
+    frames), a retrained one (``.safetensors``), or a user's ONNX model (``.onnx``)."""
     if weights is not None and str(weights).endswith(".onnx"):
         return OnnxDetector(weights)
     return Detector(weights, fast=fast)
