@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from mapstore.errors import BadInput
-from mapstore.perception.datasets import seg_training_data, video_frames
+from mapstore.perception.datasets import read_camvid, read_coco_frames, read_gtsdb, seg_training_data, video_frames
 from mapstore.perception.detector import box_iou, load_detector, weights_path
 from mapstore.perception.nets import MODELS_DIR, to_tensor, weights_file
 from mapstore.perception.segmenter import Segmenter
@@ -108,8 +108,6 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
              plot=None, camvid=None, split="val"):
     """``mapstore eval detector|segmenter`` on held-out synthetic worlds and real labelled frames (GTSDB,
     COCO, CamVid); with ``record`` the figures go into the model card, with ``plot`` a precision-recall PNG."""
-    from mapstore.perception.datasets import read_camvid, read_coco_frames, read_gtsdb
-
     results = {}
     if kind == "segmenter":
         seg = Segmenter(weights)
@@ -244,8 +242,6 @@ def eval_segmenter_frames(segmenter, frames, labels):
 def held_out(kind, weights, gtsdb=None, gtsdb_range=(100, 699), camvid=None):
     """The figures of freshly trained weights on the real frames their training did not see (GTSDB frames
     outside the training range, CamVid's val split), written into the model's card; returns them."""
-    from mapstore.perception.datasets import read_camvid, read_gtsdb
-
     res = {}
     if kind == "detector" and gtsdb:
         held = [f for f in read_gtsdb(gtsdb) if f[0].stem.isdigit()

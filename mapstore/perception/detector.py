@@ -23,6 +23,7 @@ from mapstore.perception.nets import (
     read_card,
     to_tensor,
 )
+from mapstore.perception.spotting import decode, scaled
 from mapstore.taxonomy import BACKGROUND, DET_CLASSES, OTHER_SIGN, SIGN_CLASSES
 
 log = logging.getLogger(__name__)
@@ -170,8 +171,6 @@ class Detector:
     @torch.no_grad()
     def spot(self, frame_bgr):
         """The spotter's candidate boxes (frame pixels) and heat scores."""
-        from mapstore.perception.spotting import decode, scaled
-
         small, scale = scaled(frame_bgr, self.spot_width)
         out = self.spot_net(to_tensor([small]).contiguous(memory_format=torch.channels_last))[0]
         return decode(out, scale, threshold=SPOT_THRESHOLD)

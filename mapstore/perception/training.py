@@ -12,14 +12,18 @@ import torch
 from torch.nn import functional as F
 
 from mapstore.errors import BadInput
+from mapstore.perception import spotting
 from mapstore.perception.datasets import (
     crops_from_coco,
     crops_from_mtsd,
+    read_camvid,
+    read_gtsdb,
+    read_gtsrb,
     seg_training_data,
     video_frame_list,
     video_frames,
 )
-from mapstore.perception.detector import CROP_PAD, SCORE_THRESHOLD, box_iou, crop_box, pad_box
+from mapstore.perception.detector import CROP_PAD, SCORE_THRESHOLD, Detector, DetectorNet, box_iou, crop_box, pad_box
 from mapstore.perception.nets import (
     CROP,
     MODELS_DIR,
@@ -33,6 +37,7 @@ from mapstore.perception.nets import (
     save_model,
     to_tensor,
 )
+from mapstore.perception.spotting import scaled, targets
 from mapstore.synth.signs import draw_sign
 from mapstore.synth.world import synth
 from mapstore.taxonomy import BACKGROUND, DET_CLASSES, SEG_CLASSES, SIGN_CLASSES
@@ -217,8 +222,6 @@ def _jittered_crops(rng, img, box, n, jitter=0.12):
 def real_training_crops(rng, gtsdb=(), gtsrb=None, copies=4):
     """Classifier crops from real labelled data: GTSDB frames ([(path, [(box, class)])], each box
     ``copies`` times jittered) and GTSRB crops (a folder). Returns (crops, class names)."""
-    from mapstore.perception.datasets import read_gtsrb
-
     xs, names = [], []
     for path, boxes in gtsdb:
         if not boxes:
@@ -260,8 +263,6 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
        negatives: random real background boxes and what the trained spotter wrongly finds.
     ``spotter``: a trained SpotNet to keep (step 1 is skipped).
     """
-    from mapstore.perception.detector import Detector, DetectorNet
-
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     gtsdb = list(gtsdb)
@@ -334,8 +335,6 @@ def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed
     folder), ``coco`` (COCO files) and ``mtsd`` (MTSD folders) add real frames and crops. Segmenter:
     ``camvid`` (CamVid as SegNet splits it; its ``train`` split) adds real frames.
     """
-    from mapstore.perception.datasets import read_camvid, read_gtsdb
-
     worlds = [Path(w) for w in worlds] if worlds else training_worlds(workdir, progress=progress)
     out = Path(out) if out else MODELS_DIR / kind
     t0 = time.perf_counter()
@@ -382,8 +381,6 @@ SPOT_CROP = 256   # training crops of the scaled frames: four crops cost about o
 
 def _spot_batch(rng, frames, n, crop=SPOT_CROP, zoom=(0.7, 1.5)):
     """A batch of spotter crops: (images uint8, heat, box, mask); most crops hold a sign (signs are rare)."""
-    from mapstore.perception.spotting import targets
-
     xs, hs, bs, ms = [], [], [], []
     out = crop // SPOT_STRIDE
     for _ in range(n):
@@ -417,8 +414,6 @@ def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH):
     ``real``: [(image path, [(box, class)])] as :func:`datasets.read_gtsdb` gives; ``worlds``:
     synthetic worlds with truth/boxes_dayN.json (every ``every``-th frame).
     """
-    from mapstore.perception.spotting import scaled
-
     out = []
     for path, boxes in real:
         img = cv2.imread(str(path))
@@ -442,8 +437,6 @@ def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH):
 
 def train_spotter(frames, steps=3000, batch=16, lr=3e-3, seed=0, progress=None):
     """Train the sign spotter on :func:`spot_frames` crops (AdamW, one-cycle); returns the net."""
-    from mapstore.perception import spotting
-
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = SpotNet()
