@@ -158,10 +158,10 @@ def test_training_with_real_crops_runs(heldout_world, tmp_path):
     imgs = _annotated_images(tmp_path, n=1)
     crops = np.stack([detector_mod.crop_box(__import__("cv2").imread(str(imgs[0][0])), (b[1], b[2], b[1] + b[3], b[2] + b[4]))
                       for b in imgs[0][1][:2]])
-    net, card = training_mod.train_detector([heldout_world], epochs=1, n_per_class=4,
-                                          extra=(crops, [b[0] for b in imgs[0][1][:2]]))
+    net, card = training_mod.train_detector([heldout_world], epochs=1, n_per_class=4, spot_steps=3,
+                                            extra=(crops, [b[0] for b in imgs[0][1][:2]]))
     assert card["training"]["real_samples"] == 2
-    out = net(nets.to_tensor(crops))
+    out = net.cls(nets.to_tensor(crops))
     assert out.shape == (2, len(detector_mod.DET_CLASSES)) and torch.isfinite(out).all()
 
 
@@ -220,8 +220,14 @@ def test_segmenter_training_runs(heldout_world):
 
 def test_inference_copies_give_the_trained_models_outputs():
     torch.manual_seed(0)
-    for net, x in ((nets.SignNet(), torch.rand(7, 3, 32, 32)), (nets.SegNet(), torch.rand(2, 3, 96, 160))):
-        nets.load_weights(net, MODELS / ("detector" if isinstance(net, nets.SignNet) else "segmenter"))
+    n_classes = len(nets.read_card(MODELS / "detector")["classes"])   # the default detector's 24 + background
+    real = detector_mod.DetectorNet()
+    nets.load_weights(real, MODELS / "detector-real")
+    for net, x, name in ((nets.SignNet(n_classes), torch.rand(7, 3, 32, 32), "detector"),
+                         (nets.SegNet(), torch.rand(2, 3, 96, 160), "segmenter"),
+                         (real.spot, torch.rand(1, 3, 192, 320), None), (real.cls, torch.rand(7, 3, 32, 32), None)):
+        if name:
+            nets.load_weights(net, MODELS / name)
         fast = nets.for_inference(net)
         assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
         assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())  # the original is left as trained
