@@ -145,8 +145,9 @@ def classify(probs, classes, threshold):
 class Detector:
     """Boxes with a Mapillary class and a score; scores under SCORE_THRESHOLD are dropped.
 
-    The shipped model spots signs with a learned heat map (SpotNet) and classifies each spotted box
-    (SignNet); weights whose card names the colour proposals run the older detector (the baseline)."""
+    Weights whose card has a ``spotter`` (``real``, trained on real frames) spot signs with a learned heat
+    map (SpotNet) and classify each spotted box (SignNet); the default's card names the colour proposals,
+    whose boxes the same kind of classifier takes."""
 
     def __init__(self, weights=None, threshold=SCORE_THRESHOLD, fast=False):
         path = weights_path(weights)
