@@ -64,11 +64,9 @@ def _crops_from(image_path, boxes, cache):
     return [crop_box(img, b) for b in boxes]
 
 
-def crops_from_coco(json_path, images_dir=None):
-    """Classifier crops from a COCO detection file whose category names are Mapillary sign classes.
-
-    Returns (crops, class names, skipped): annotations of other categories are skipped and counted.
-    """
+def _read_coco(json_path, images_dir=None):
+    """A COCO detection file's parts: (path, {category id: name}, {image id: file name}, annotations,
+    the images' folder); a file that is not one is a BadInput."""
     json_path = Path(json_path)
     try:
         doc = json.loads(json_path.read_text())
@@ -77,7 +75,15 @@ def crops_from_coco(json_path, images_dir=None):
         anns = doc["annotations"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise BadInput(f"{json_path.name}: not a COCO detection file ({e})") from None
-    root = Path(images_dir) if images_dir else json_path.parent
+    return json_path, cats, images, anns, Path(images_dir) if images_dir else json_path.parent
+
+
+def crops_from_coco(json_path, images_dir=None):
+    """Classifier crops from a COCO detection file whose category names are Mapillary sign classes.
+
+    Returns (crops, class names, skipped): annotations of other categories are skipped and counted.
+    """
+    json_path, cats, images, anns, root = _read_coco(json_path, images_dir)
     crops, names, skipped, cache = [], [], 0, {}
     for a in sorted(anns, key=lambda a: a["image_id"]):
         name = cats.get(a.get("category_id"))
@@ -181,15 +187,7 @@ def read_coco_frames(json_path, images_dir=None):
     other-sign (counted by the class-agnostic figures, never as a wrong class). Images without
     annotations are frames without signs.
     """
-    json_path = Path(json_path)
-    try:
-        doc = json.loads(json_path.read_text())
-        cats = {c["id"]: c["name"] for c in doc["categories"]}
-        images = {im["id"]: im["file_name"] for im in doc["images"]}
-        anns = doc["annotations"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise BadInput(f"{json_path.name}: not a COCO detection file ({e})") from None
-    root = Path(images_dir) if images_dir else json_path.parent
+    json_path, cats, images, anns, root = _read_coco(json_path, images_dir)
     boxes = {k: [] for k in images}
     for a in anns:
         try:
