@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from mapstore.errors import BadInput
+from mapstore.perception import spotting
 from mapstore.perception.nets import (
     CROP,
     MODELS_DIR,
@@ -23,7 +24,6 @@ from mapstore.perception.nets import (
     read_card,
     to_tensor,
 )
-from mapstore.perception.spotting import decode, scaled
 from mapstore.taxonomy import BACKGROUND, DET_CLASSES, OTHER_SIGN, SIGN_CLASSES
 
 log = logging.getLogger(__name__)
@@ -172,9 +172,7 @@ class Detector:
     @torch.no_grad()
     def spot(self, frame_bgr):
         """The spotter's candidate boxes (frame pixels) and heat scores."""
-        small, scale = scaled(frame_bgr, self.spot_width)
-        out = self.spot_net(to_tensor([small]).contiguous(memory_format=torch.channels_last))[0]
-        return decode(out, scale, threshold=SPOT_THRESHOLD)
+        return spotting.spot(self.spot_net, frame_bgr, self.spot_width, SPOT_THRESHOLD)
 
     @torch.no_grad()
     def detect(self, frame_bgr, sign_prob=None):

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from mapstore.perception.nets import SPOT_STRIDE
+from mapstore.perception.nets import SPOT_STRIDE, to_tensor
 
 
 def targets(boxes, out_h, out_w):
@@ -71,3 +71,11 @@ def scaled(frame_bgr, width):
     H, W = frame_bgr.shape[:2]
     h = max(16, int(round(H * width / W / 16)) * 16)
     return cv2.resize(frame_bgr, (width, h), interpolation=cv2.INTER_AREA), (width / W, h / H)
+
+
+@torch.no_grad()
+def spot(net, frame_bgr, width, threshold):
+    """Candidate sign boxes (frame pixels) and heat scores of one frame: ``net`` (an inference copy of
+    a SpotNet) on the frame scaled to ``width``."""
+    small, scale = scaled(frame_bgr, width)
+    return decode(net(to_tensor([small]).contiguous(memory_format=torch.channels_last))[0], scale, threshold)

@@ -23,7 +23,15 @@ from mapstore.perception.datasets import (
     video_frame_list,
     video_frames,
 )
-from mapstore.perception.detector import CROP_PAD, SCORE_THRESHOLD, Detector, DetectorNet, box_iou, crop_box, pad_box
+from mapstore.perception.detector import (
+    CROP_PAD,
+    SCORE_THRESHOLD,
+    SPOT_THRESHOLD,
+    DetectorNet,
+    box_iou,
+    crop_box,
+    pad_box,
+)
 from mapstore.perception.nets import (
     CROP,
     MODELS_DIR,
@@ -196,14 +204,13 @@ def background_frames(worlds, every=7, max_frames=200):
     return out
 
 
-def spotter_negatives(detector, frames, boxes_by_frame, every=1):
-    """Crops (with the classifier's context) of spotted boxes that overlap no true sign: hard negatives."""
+def spotter_negatives(spot_net, frames, boxes_by_frame):
+    """Crops (with the classifier's context) of what ``spot_net`` (an inference copy) finds in ``frames``
+    (an iterable, read one at a time) that overlaps no true sign: the classifier's hard negatives."""
     xs = []
     for i, f in enumerate(frames):
-        if i % every:
-            continue
         truth = boxes_by_frame.get(i, [])
-        for b in detector.spot(f)[0]:
+        for b in spotting.spot(spot_net, f, SPOT_WIDTH, SPOT_THRESHOLD)[0]:
             if all(box_iou(b, t) < 0.2 for t in truth):
                 xs.append(crop_box(f, pad_box(b)))
     return xs
@@ -269,9 +276,7 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
     spot = spotter or train_spotter(spot_frames(gtsdb, worlds), steps=spot_steps, seed=seed, progress=progress)
     net = DetectorNet()
     net.spot.load_state_dict(spot.state_dict())
-    # the spotter alone, to mine its false alarms
-    miner = Detector.__new__(Detector)
-    miner.spot_net, miner.spot_width = for_inference(spot), SPOT_WIDTH
+    miner = for_inference(spot)   # the spotter alone, to mine its false alarms
 
     x, y = composites(rng, background_frames(worlds), n_per_class=n_per_class)
     hard = []
@@ -283,7 +288,7 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
             # every third frame: red cars, facades and shop signs are what the spotter wrongly finds
             day_frames = video_frame_list(Path(w) / bp.stem.split("_")[-1] / "video.mp4", every=3)
             hard += spotter_negatives(miner, day_frames, {j: boxes.get(j * 3, []) for j in range(len(day_frames))})
-    real_frames = [cv2.imread(str(p)) for p, _ in gtsdb]
+    real_frames = (cv2.imread(str(p)) for p, _ in gtsdb)
     hard += spotter_negatives(miner, real_frames, {i: [b for b, _ in bx] for i, (_, bx) in enumerate(gtsdb)})
     hard += real_negatives(rng, gtsdb)
     bg = DET_CLASSES.index(BACKGROUND)
