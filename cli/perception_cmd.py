@@ -96,8 +96,10 @@ def _eval_cmd(kind):
     @click.option("--record", is_flag=True, help="Write the figures into the model's card.")
     @json_opt
     def cmd(worlds, weights, record, as_json, **real):
-        if not worlds and not any(v for v in real.values() if not isinstance(v, str)):
+        if not worlds and not any(real.get(k) for k in ("gtsdb", "coco", "camvid")):
             raise click.UsageError("give synthetic WORLDS or a real labelled set (see --help)")
+        if "gtsdb_frames" in real:
+            real["gtsdb_frames"] = _frame_range(real["gtsdb_frames"])
         res = eval_perception.evaluate(kind, worlds, weights=weights, record=record, **real)
         if as_json:
             click.echo(json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "curve"} for k, v in res.items()},

@@ -102,6 +102,10 @@ def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, ru
     assert png.stat().st_size > 10_000 and cv2.imread(str(png)) is not None
     res = run_cli("eval", "detector")
     assert res.exit_code == 2 and "give synthetic WORLDS or a real labelled set" in res.output
+    res = run_cli("eval", "detector", "--weights", "real", "--gtsdb", GTSDB, "--gtsdb-frames", "700-704", "--json")
+    assert res.exit_code == 0 and json.loads(res.stdout)["gtsdb 700-704"]["frames"] == 5, res.output
+    res = run_cli("eval", "detector", "--gtsdb", GTSDB, "--gtsdb-frames", "700")
+    assert res.exit_code == 2 and "give a range of frame numbers such as 100-699" in res.output
 
 
 def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):

@@ -104,10 +104,11 @@ def eval_detector(detector, world, day=2, min_box_px=10, every=1, segmenter=None
     return dict(frames=n_frames, mAP=float(np.mean(aps)) if aps else 0.0, iou=0.4, per_class=per_class)
 
 
-def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames="700-799", coco=None, images=None,
+def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=(700, 799), coco=None, images=None,
              plot=None, camvid=None, split="val"):
     """``mapstore eval detector|segmenter`` on held-out synthetic worlds and real labelled frames (GTSDB,
-    COCO, CamVid); with ``record`` the figures go into the model card, with ``plot`` a precision-recall PNG."""
+    COCO, CamVid); ``gtsdb_frames`` is the (first, last) GTSDB frame number; with ``record`` the figures go
+    into the model card, with ``plot`` a precision-recall PNG."""
     results = {}
     if kind == "segmenter":
         seg = Segmenter(weights)
@@ -124,10 +125,7 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
             results[str(w)] = eval_detector(det, w, day=2 if (Path(w) / "truth" / "boxes_day2.json").exists() else 1,
                                             segmenter=seg)
         if gtsdb:
-            try:
-                a, b = (int(v) for v in str(gtsdb_frames).split("-"))
-            except ValueError:
-                raise BadInput(f"--gtsdb-frames {gtsdb_frames!r}: give a range such as 700-799") from None
+            a, b = gtsdb_frames
             results[f"gtsdb {a}-{b}"] = eval_detector_frames(det, read_gtsdb(gtsdb, a, b))
         if coco:
             results[f"coco {Path(coco).name}"] = eval_detector_frames(det, read_coco_frames(coco, images))
