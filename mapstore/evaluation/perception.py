@@ -34,24 +34,26 @@ def eval_segmenter(net, worlds):
     return dict(frames=len(x), iou=iou, mean_iou=float(np.mean(present)))
 
 
+def _true_positives(dets, truths, iou_thr):
+    """Whether each detection, best score first, matches a true box not matched before (VOC's rule)."""
+    used = {k: [False] * len(v) for k, v in truths.items()}
+    tp = []
+    for f, _, box in sorted(dets, key=lambda d: -d[1]):
+        ious = [box_iou(box, t) for t in truths.get(f, [])]
+        j = int(np.argmax(ious)) if ious else -1
+        hit = j >= 0 and ious[j] >= iou_thr and not used[f][j]
+        if hit:
+            used[f][j] = True
+        tp.append(hit)
+    return tp
+
+
 def average_precision(dets, truths, iou_thr=0.4):
     """VOC-style AP (all-point interpolation) of one class. dets: (frame, score, box); truths: {frame: [box]}."""
     n_true = sum(len(v) for v in truths.values())
     if n_true == 0:
         return None, 0, 0
-    used = {k: [False] * len(v) for k, v in truths.items()}
-    tp = []
-    for f, score, box in sorted(dets, key=lambda d: -d[1]):
-        best, bj = 0.0, -1
-        for j, t in enumerate(truths.get(f, [])):
-            o = box_iou(box, t)
-            if o > best:
-                best, bj = o, j
-        if best >= iou_thr and not used[f][bj]:
-            used[f][bj] = True
-            tp.append(1)
-        else:
-            tp.append(0)
+    tp = _true_positives(dets, truths, iou_thr)
     tp = np.array(tp, float)
     if len(tp) == 0:
         return 0.0, 0, n_true
@@ -136,11 +138,18 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
     else:
         raise BadInput(f"unknown model {kind!r}; evaluate detector or segmenter")
     if record:
-        card_path = weights_file(path, ".json")
-        card = json.loads(card_path.read_text()) if card_path.exists() else {}
-        card["evaluation"] = {k: {kk: vv for kk, vv in v.items() if kk != "curve"} for k, v in results.items()}
-        card_path.write_text(json.dumps(card, indent=1, default=str))
+        _record(path, results, keep=False)
     return results
+
+
+def _record(weights, results, keep=True):
+    """Write ``results`` (less their plot points) into the card of ``weights``; ``keep``: beside the
+    figures the card already holds."""
+    card_path = weights_file(weights, ".json")
+    card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    new = {k: {kk: vv for kk, vv in v.items() if kk != "curve"} for k, v in results.items()}
+    card["evaluation"] = {**card.get("evaluation", {}), **new} if keep else new
+    card_path.write_text(json.dumps(card, indent=1, default=str))
 
 
 def eval_detector_frames(detector, frames, iou_thr=0.5, min_class_boxes=5):
@@ -181,15 +190,7 @@ def eval_detector_frames(detector, frames, iou_thr=0.5, min_class_boxes=5):
 def pr_curve(dets, truths, iou_thr):
     """(recall, precision) points of detections ranked by score, for a plot."""
     n_true = sum(len(v) for v in truths.values())
-    used = {k: [False] * len(v) for k, v in truths.items()}
-    tp = []
-    for f, _, box in sorted(dets, key=lambda d: -d[1]):
-        ious = [box_iou(box, t) for t in truths.get(f, [])]
-        j = int(np.argmax(ious)) if ious else -1
-        hit = j >= 0 and ious[j] >= iou_thr and not used[f][j]
-        if hit:
-            used[f][j] = True
-        tp.append(hit)
+    tp = _true_positives(dets, truths, iou_thr)
     c = np.cumsum(tp)
     return [(float(r), float(p)) for r, p in zip(c / max(n_true, 1), c / np.arange(1, len(tp) + 1))]
 
@@ -245,13 +246,8 @@ def held_out(kind, weights, gtsdb=None, gtsdb_range=(100, 699), camvid=None):
         held = [f for f in read_gtsdb(gtsdb) if f[0].stem.isdigit()
                 and not gtsdb_range[0] <= int(f[0].stem) <= gtsdb_range[1]]
         if held:
-            r = eval_detector_frames(load_detector(weights), held)
-            r.pop("curve")
-            res[f"gtsdb held out ({held[0][0].stem}-{held[-1][0].stem})"] = r
+            res[f"gtsdb held out ({held[0][0].stem}-{held[-1][0].stem})"] = eval_detector_frames(load_detector(weights), held)
     if kind == "segmenter" and camvid and (Path(camvid) / "val").is_dir():
         res["camvid val"] = eval_segmenter_frames(Segmenter(weights), *read_camvid(camvid, "val"))
-    card_path = weights_file(weights, ".json")
-    card = json.loads(card_path.read_text()) if card_path.exists() else {}
-    card["evaluation"] = {**card.get("evaluation", {}), **res}
-    card_path.write_text(json.dumps(card, indent=1, default=str))
+    _record(weights, res)
     return res
