@@ -23,8 +23,15 @@ from .progress import progress_bar
               help="Image pairs to match: auto (video order for a video, all pairs for a photo folder of up to 300 "
                    "images, GPS neighbours for a larger one), sequential (video order), spatial or custom (GPS "
                    "neighbours), exhaustive (all pairs), vocabtree (refused offline).")
-@click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True, help="COLMAP camera model.")
-@click.option("--focal-px", type=float, default=None, help="Focal length hint in pixels (else EXIF, else estimated).")
+@click.option("--camera-model", type=click.Choice(sfm.CAMERA_MODELS), default="auto", show_default=True,
+              help="COLMAP camera model. auto: SIMPLE_RADIAL with no distortion, or RADIAL with its distortion "
+                   f"refined once the field of view is wider than {sfm.WIDE_FOV_DEG:.0f} degrees; RADIAL, OPENCV "
+                   "and OPENCV_FISHEYE have their distortion refined.")
+@click.option("--focal-px", type=float, default=None,
+              help="The camera's focal length in pixels, held fixed (else EXIF, else estimated from the drive).")
+@click.option("--refine-focal", is_flag=True,
+              help="Let bundle adjustment refine a given focal (--focal-px or EXIF); a move beyond 2 % is warned "
+                   "about and mapped again with it fixed.")
 @click.option("--max-features", type=int, default=4096, show_default=True, help="SIFT features per image.")
 @click.option("--refine-distortion", is_flag=True, help="Refine lens distortion (calibrated-looking cameras only).")
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental", show_default=True)
@@ -34,13 +41,13 @@ from .progress import progress_bar
               help="A synthetic world's folder: report the camera position error against its true poses.")
 @quiet_opt
 @json_opt
-def reconstruct(store, drives, matching, camera_model, focal_px, max_features, refine_distortion, mapper,
+def reconstruct(store, drives, matching, camera_model, focal_px, refine_focal, max_features, refine_distortion, mapper,
                 min_baseline_m, truth, quiet, as_json):
     """Reconstruct drives with COLMAP, geo-register to WGS84, write the geometric layer."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
         r = reconstruct_mod.run(s, list(drives), matching=matching, camera_model=camera_model, focal_px=focal_px,
                         max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
-                        progress=cb, min_baseline_m=min_baseline_m)
+                        progress=cb, min_baseline_m=min_baseline_m, refine_focal=refine_focal)
         v = s.head()
         t = eval_geometric.cameras(s, truth) if truth else {}
     for w in r["warnings"]:

@@ -20,12 +20,20 @@ from .progress import progress_bar
 @click.option("--fps", default=10, show_default=True, type=int, help="Video frame rate.")
 @click.option("--labels-every", default=5, show_default=True, type=int,
               help="Write every N-th frame's semantic class map to truth/labels_dayN/ (0: none).")
+@click.option("--route", type=click.Choice(["loop", "gentle"]), default="loop", show_default=True,
+              help="loop: a block with four corners; gentle: bends of at most 30 degrees over 20 m, no corner.")
+@click.option("--fov-deg", type=float, default=None,
+              help="Every day's horizontal field of view as a pinhole, degrees (default: each day its own, 66-78).")
+@click.option("--k1", type=float, default=0.0, show_default=True,
+              help="Radial distortion (COLMAP's RADIAL model; negative: a barrel, wide-angle lens).")
+@click.option("--k2", type=float, default=0.0, show_default=True, help="Second radial distortion term.")
 @click.option("--overwrite", is_flag=True, help="Write into a non-empty folder.")
 @quiet_opt
-def synth(outdir, seed, length_m, days, width, height, fps, labels_every, overwrite, quiet):
+def synth(outdir, seed, length_m, days, width, height, fps, labels_every, route, fov_deg, k1, k2, overwrite, quiet):
     """Write a synthetic world to OUTDIR: day videos, GPX/NMEA tracks and the truth."""
     with progress_bar(quiet) as cb:
         world = synth_world(outdir, seed=seed, length_m=length_m, days=days, width=width, height=height,
-                            fps=fps, progress=cb, overwrite=overwrite, labels_every=labels_every)
+                            fps=fps, progress=cb, overwrite=overwrite, labels_every=labels_every,
+                            route=route, fov_deg=fov_deg, k1=k1, k2=k2)
     frames = ", ".join(f"{k}: {v['frames']} frames" for k, v in world["cameras"].items())
     click.echo(f"wrote {outdir}: route {world['route_length_m']:.0f} m, {frames}")

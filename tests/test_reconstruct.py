@@ -83,10 +83,12 @@ def test_spatial_matching_with_a_focal_hint(small_world, tmp_path):
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.nmea", fps=5)
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
+    # a given focal is the camera's: held where it was given, even 5 % off the truth (issue 15)
     r = reconstruct_mod.run(s, ["day1"], matching="spatial", focal_px=true_f * 1.05)
     assert r["focal"]["day1"]["method"] == "hint (--focal-px)"
     assert r["frames_registered"] >= 0.9 * r["frames_total"]
-    assert abs(r["focal"]["day1"]["refined_focal_px"] - true_f) / true_f < 0.03
+    assert r["focal_fixed"] and r["focal"]["day1"]["refined_focal_px"] == pytest.approx(true_f * 1.05, rel=1e-6)
+    assert s.versions()[-1]["params"]["refine_focal"] is False
     s.close()
 
 

@@ -15,7 +15,7 @@ import pycolmap
 from shapely.geometry import Point
 
 from mapstore.errors import BadInput, StageFailed
-from mapstore.geo import LocalFrame
+from mapstore.geo import LocalFrame, lon_lat_h
 from mapstore.store.blobs import npy_bytes
 
 log = logging.getLogger(__name__)
@@ -27,6 +27,36 @@ EXHAUSTIVE_PHOTOS = 300
 
 
 CANDIDATE_FOV_DEG = (50, 62, 75, 90, 105)
+
+
+# COLMAP's camera models a user may ask for; ``auto`` is SIMPLE_RADIAL with its term held at zero, or
+# RADIAL with both terms refined once the estimated field of view is wider than WIDE_FOV_DEG (a dashcam's
+# barrel lens). The models with distortion terms, asked for by name, have them refined.
+CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE")
+DISTORTED_MODELS = ("RADIAL", "OPENCV", "OPENCV_FISHEYE")
+WIDE_FOV_DEG = 85.0
+
+
+def fov_deg(width, focal):
+    return math.degrees(2 * math.atan(width / 2 / focal))
+
+
+def widen_cameras(db, how):
+    """Make the cameras of the drives whose field of view is wide (``how``: estimate_focals' answer)
+    RADIAL, distortion zero to start; returns those drives."""
+    wide = [d for d, h in how.items() if fov_deg(h["width"], h["focal_px"]) > WIDE_FOV_DEG]
+    if not wide:
+        return wide
+    d = pycolmap.Database.open(str(db))
+    try:
+        for drive in wide:
+            cam = d.read_camera(how[drive]["camera_id"])
+            cam.model = "RADIAL"
+            cam.params = [how[drive]["focal_px"], cam.width / 2, cam.height / 2, 0.0, 0.0]
+            d.update_camera(cam)
+    finally:
+        d.close()
+    return wide
 
 
 SWEEP_FRAMES = 40
@@ -151,8 +181,9 @@ def match_pairs(db, matching, frames, enu, workdir):
         raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
 
 
-def mapping_options(refine_distortion, names=None, photos=False, seed=0):
-    """COLMAP's incremental mapping as mapstore runs it; ``photos``: a folder of photos metres apart."""
+def mapping_options(refine_distortion, names=None, photos=False, seed=0, refine_focal=True):
+    """COLMAP's incremental mapping as mapstore runs it; ``photos``: a folder of photos metres apart;
+    ``refine_focal``: False holds the focal where it was set (a given or already estimated one)."""
     opts = pycolmap.IncrementalPipelineOptions()
     if photos:
         # the 29 Lund phone photos (a walk down a street): COLMAP's defaults gave 2 to 29 frames from run to
@@ -163,7 +194,8 @@ def mapping_options(refine_distortion, names=None, photos=False, seed=0):
     # refining distortion from an uncalibrated forward-moving camera runs away (shared/notes/pycolmap.md)
     opts.ba_refine_extra_params = refine_distortion
     opts.mapper.abs_pose_refine_extra_params = refine_distortion
-    opts.ba_refine_focal_length = True
+    opts.ba_refine_focal_length = refine_focal
+    opts.mapper.abs_pose_refine_focal_length = refine_focal
     # global BA when the model grew by half (COLMAP's 10% made long drives take minutes per frame)
     opts.ba_global_frames_ratio = 1.5
     opts.ba_global_points_ratio = 1.5
@@ -192,8 +224,36 @@ def sanity_check(rec, cams, min_images=3):
     return rec.num_reg_images() >= 3
 
 
+# The heading a window's turn is measured on: the track's direction over this many metres either side
+# of a frame. A fix's own course (or the step to the next fix) wanders by tens of degrees with a 3 m GPS
+# and made a straight stretch look like the sharpest turn.
+HEADING_SPAN_M = 10.0
+
+
+def track_headings(group):
+    """Heading (radians, unwrapped) of each frame of one drive: the direction of its GPS track between
+    HEADING_SPAN_M before and after it; None without positions."""
+    lon, lat, _ = lon_lat_h(group.geometry)
+    if len(lon) < 3 or not np.all(np.isfinite(lon)):
+        return None
+    frame = LocalFrame(float(np.mean(lon)), float(np.mean(lat)), 0.0)
+    e, n, _ = frame.to_local(lon, lat, np.zeros_like(lon))
+    # arc length along chords of every m-th frame: frame-to-frame steps of a noisy track sum to far more
+    # than the street (each adds its noise)
+    m = max(1, len(e) // 20)
+    idx = np.unique(np.r_[np.arange(0, len(e), m), len(e) - 1])
+    arc = np.interp(np.arange(len(e)), idx, np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(e[idx]), np.diff(n[idx])))]))
+    if arc[-1] < 2 * HEADING_SPAN_M:
+        return None
+    ahead = np.clip(arc + HEADING_SPAN_M, 0, arc[-1])
+    behind = np.clip(arc - HEADING_SPAN_M, 0, arc[-1])
+    de = np.interp(ahead, arc, e) - np.interp(behind, arc, e)
+    dn = np.interp(ahead, arc, n) - np.interp(behind, arc, n)
+    return np.unwrap(np.arctan2(de, dn))
+
+
 def _sweep_windows(group, n_windows=3):
-    """Windows of SWEEP_FRAMES consecutive frames that turn the most (by GPS heading), sharpest first.
+    """Windows of SWEEP_FRAMES consecutive frames that turn the most (by the GPS track), sharpest first.
 
     Pure forward motion along a straight street gives COLMAP no initial pair
     and leaves the focal length weakly determined; a turn fixes both. The
@@ -203,13 +263,11 @@ def _sweep_windows(group, n_windows=3):
     names = group["image"].tolist()
     if len(names) <= SWEEP_FRAMES:
         return [names]
-    hd = group["heading_deg"].to_numpy(dtype=float)
-    hd = np.where(np.isfinite(hd), hd, np.nan)
-    if np.isnan(hd).all():
+    hd = track_headings(group)
+    if hd is None:
         return [names[:SWEEP_FRAMES]]
-    hd = np.degrees(np.unwrap(np.radians(np.nan_to_num(hd, nan=np.nanmean(hd)))))
-    turn = np.abs(np.diff(hd, prepend=hd[0]))
-    window = np.convolve(turn, np.ones(SWEEP_FRAMES), mode="valid")
+    # the net turn across each window: a sum of frame-to-frame turns would add up the track's noise
+    window = np.abs(hd[SWEEP_FRAMES - 1:] - hd[:len(hd) - SWEEP_FRAMES + 1])
     out, taken = [], np.zeros(len(window), bool)
     for start in np.argsort(-window, kind="stable"):
         if taken[start]:
@@ -221,17 +279,53 @@ def _sweep_windows(group, n_windows=3):
     return out
 
 
-def _set_focal(db, camera_id, focal):
+def _set_focal(db, camera_id, focal, params=None, prior=False):
+    """Set a camera's focal in the database (or, with ``params``, all its parameters); ``prior``: mark it
+    known. COLMAP estimates an unknown focal afresh from its initial image pair whatever the bundle
+    adjustment options say (a given 184.8 px came back as 152.9 px): a focal the mapping starts from is a
+    prior, a sweep's candidate is not."""
     d = pycolmap.Database.open(str(db))
     try:
         cam = d.read_camera(camera_id)
         p = np.array(cam.params, float)
         for i in cam.focal_length_idxs():
             p[i] = focal
-        cam.params = p
+        cam.params = p if params is None else np.array(params, float)
+        cam.has_prior_focal_length = prior
         d.update_camera(cam)
     finally:
         d.close()
+
+
+def _trial(db, root, workdir, tag, cam_id, cam, cams, names, focal, refine_distortion):
+    """Map ``names`` once from the start focal ``focal`` (refined by COLMAP); a trial row."""
+    trial_db = Path(workdir) / f"trial_{tag}.db"
+    shutil.copy(db, trial_db)
+    _set_focal(trial_db, cam_id, focal)
+    out = Path(workdir) / f"trial_{tag}"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir()
+    opts = mapping_options(refine_distortion, names)
+    opts.multiple_models = False
+    # a window of a straight street: every pair moves forward more than COLMAP's 0.95 and sees its
+    # points under less than its 16 degrees; with these the window still starts a model
+    opts.mapper.init_max_forward_motion = TRIAL_MAX_FORWARD
+    opts.mapper.init_min_tri_angle = TRIAL_MIN_TRI_ANGLE
+    # a trial field of view that gives no model is an expected outcome, not an error to print
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = max(level, 3)
+    try:
+        recs = pycolmap.incremental_mapping(trial_db, root, out, options=opts)
+    finally:
+        pycolmap.logging.minloglevel = level
+        trial_db.unlink()
+    rec, _ = best_model(recs)
+    if rec is not None and sanity_check(rec, cams, min_images=len(names) // 2):
+        c = rec.cameras[cam_id] if cam_id in rec.cameras else next(iter(rec.cameras.values()))
+        return dict(start_px=focal, registered=rec.num_reg_images(),
+                    error_px=rec.compute_mean_reprojection_error(), focal_px=c.mean_focal_length(),
+                    params=[float(v) for v in c.params])
+    return dict(start_px=focal, registered=0, error_px=None, focal_px=None)
 
 
 def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress):
@@ -239,36 +333,26 @@ def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion
     trials = []
     for k, fov in enumerate(CANDIDATE_FOV_DEG):
         f = (cam.width / 2) / math.tan(math.radians(fov) / 2)
-        trial_db = Path(workdir) / f"sweep_{drive}_{fov}.db"
-        shutil.copy(db, trial_db)
-        _set_focal(trial_db, cam_id, f)
-        out = Path(workdir) / f"sweep_{drive}_{fov}"
-        shutil.rmtree(out, ignore_errors=True)
-        out.mkdir()
-        opts = mapping_options(refine_distortion, names)
-        opts.multiple_models = False
-        # a trial field of view that gives no model is an expected outcome, not an error to print
-        level = pycolmap.logging.minloglevel
-        pycolmap.logging.minloglevel = max(level, 3)
-        try:
-            recs = pycolmap.incremental_mapping(trial_db, root, out, options=opts)
-        finally:
-            pycolmap.logging.minloglevel = level
-        rec, _ = best_model(recs)
-        if rec is not None and sanity_check(rec, cams, min_images=len(names) // 2):
-            c = rec.cameras[cam_id] if cam_id in rec.cameras else next(iter(rec.cameras.values()))
-            trials.append(dict(fov_deg=fov, start_px=f, registered=rec.num_reg_images(),
-                               error_px=rec.compute_mean_reprojection_error(), focal_px=c.mean_focal_length()))
-        else:
-            trials.append(dict(fov_deg=fov, start_px=f, registered=0, error_px=None, focal_px=None))
-        trial_db.unlink()
+        trials.append(dict(fov_deg=fov, **_trial(db, root, workdir, f"{drive}_{fov}", cam_id, cam, cams, names, f,
+                                                  refine_distortion)))
         if progress:
             progress("focal", k + 1, len(CANDIDATE_FOV_DEG))
     return trials
 
 
-def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, progress):
-    """Initial focal of every camera: hint, EXIF, or the best of a field-of-view sweep. Returns {drive: how}."""
+# Windows the focal is estimated on: the sweep's, then CHECK_WINDOWS more spread along the drive, each
+# mapped once from the sweep's focal. Their spread is the estimate's uncertainty (a single window of a
+# gentle bend can be 2 % off, and nothing said so); the final mapping must not move the focal further.
+CHECK_WINDOWS = 2
+TRIAL_MAX_FORWARD = 0.995
+TRIAL_MIN_TRI_ANGLE = 6.0
+MIN_UNCERTAINTY = 0.02
+
+
+def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, progress, drives=None):
+    """Initial focal of every camera (of ``drives``, all by default): hint, EXIF, or the best of a
+    field-of-view sweep checked on more windows of the drive. Returns {drive: how} (``uncertainty``: a
+    share of the focal). With ``refine_distortion`` the windows estimate the distortion too."""
     d = pycolmap.Database.open(str(db))
     try:
         cams = {c.camera_id: c for c in d.read_all_cameras()}
@@ -277,16 +361,21 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         d.close()
     how = {}
     for drive, group in frames.groupby("drive", sort=False):
+        if drives is not None and drive not in drives:
+            continue
         cam_id = by_name[group["image"].iloc[0]]
         cam = cams[cam_id]
+        ids = dict(camera_id=int(cam_id), width=int(cam.width))
         if focal_px:
-            _set_focal(db, cam_id, focal_px)
-            how[drive] = dict(method="hint (--focal-px)", focal_px=float(focal_px))
+            _set_focal(db, cam_id, focal_px, prior=True)
+            how[drive] = dict(method="hint (--focal-px)", focal_px=float(focal_px), given=True, **ids)
             continue
         if cam.has_prior_focal_length:
-            how[drive] = dict(method="EXIF focal length", focal_px=float(cam.mean_focal_length()))
+            how[drive] = dict(method="EXIF focal length", focal_px=float(cam.mean_focal_length()), given=True, **ids)
             continue
-        for w_i, names in enumerate(_sweep_windows(group)):
+        windows = _sweep_windows(group, n_windows=3 + CHECK_WINDOWS)
+        good, w_i = [], 0
+        for w_i, names in enumerate(windows[:3]):
             trials = _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress)
             good = [t for t in trials if t["registered"]]
             if good:
@@ -298,10 +387,20 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
                 f"pass --focal-px if known"
             )
         best = max(good, key=lambda t: (t["registered"], -t["error_px"]))
-        _set_focal(db, cam_id, best["focal_px"])
+        checks = [_trial(db, root, workdir, f"{drive}_check{k}", cam_id, cam, cams, names, best["focal_px"],
+                         refine_distortion) for k, names in enumerate(windows[w_i + 1:w_i + 1 + CHECK_WINDOWS])]
+        found = [best] + [c for c in checks if c["registered"]]
+        focals = [t["focal_px"] for t in found]
+        focal = float(np.median(focals))
+        spread = float(max(abs(f - focal) for f in focals) / focal)
+        middle = min(found, key=lambda t: abs(t["focal_px"] - focal))
+        # the window nearest the median gives the distortion terms it was estimated with
+        _set_focal(db, cam_id, focal, middle["params"] if refine_distortion else None, prior=True)
         which = "sharpest turn" if w_i == 0 else f"turn number {w_i + 1} by sharpness (sharper ones gave no model)"
-        how[drive] = dict(method=f"field-of-view sweep on {len(names)} frames around the drive's {which}",
-                          focal_px=best["focal_px"], trials=trials)
+        how[drive] = dict(method=f"field-of-view sweep on {len(names)} frames around the drive's {which}, "
+                                 f"median of {len(focals)} windows",
+                          focal_px=focal, window_focals_px=focals, uncertainty=max(spread, MIN_UNCERTAINTY),
+                          trials=trials, checks=checks, given=False, params=middle["params"], **ids)
     return how
 
 

@@ -104,11 +104,12 @@ def _real_seg_crops(rng, frames, labels, n):
 
 
 def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None, real=None, real_share=0.6,
-                    width=16):
+                    width=16, weight_power=0.5):
     """Train the segmenter on labelled synthetic worlds and, with ``real`` = (frames, label maps) such as
     CamVid's, on real crops (``real_share`` of each batch); returns (model, card).
 
-    An epoch is one pass over the synthetic frames' count of samples, whatever the mix."""
+    An epoch is one pass over the synthetic frames' count of samples, whatever the mix. Classes are weighted
+    by (total / count) ** ``weight_power``: poles and signs are a percent of the pixels and the map needs them."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     x, y = seg_training_data(worlds)
@@ -116,7 +117,7 @@ def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None
     if real is not None:
         for lab in real[1]:
             counts += np.bincount(lab.ravel(), minlength=256)[:len(SEG_CLASSES)]
-    weight = torch.tensor(((counts.sum() + 1) / (counts + 1)) ** 0.5, dtype=torch.float32)
+    weight = torch.tensor(((counts.sum() + 1) / (counts + 1)) ** weight_power, dtype=torch.float32)
     weight = weight / weight.mean()
 
     def batch_fn(xb, yb):
@@ -135,7 +136,7 @@ def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None
                 output_size=(SEG_INPUT[0] // 2, SEG_INPUT[1] // 2),
                 training=dict(worlds=[str(w) for w in worlds], frames=len(x), real_frames=0 if real is None else len(real[0]),
                               real_share=real_share if real is not None else 0, epochs=epochs, batch=batch, seed=seed,
-                              loss="class-weighted cross-entropy", optimizer="AdamW + one-cycle 3e-3"))
+                              loss=f"class-weighted cross-entropy (weights (total / count) ** {weight_power})", optimizer="AdamW + one-cycle 3e-3"))
     if out:
         save_model(net, out, card)
     return net, card

@@ -13,9 +13,13 @@ import pycolmap
 from mapstore.errors import BadInput, StageFailed
 from mapstore.geo import LocalFrame, lon_lat_h
 from mapstore.geometry.sfm import (
+    CAMERA_MODELS,
+    DISTORTED_MODELS,
     EXHAUSTIVE_PHOTOS,
     MATCHING,
+    WIDE_FOV_DEG,
     MIN_FRAMES,
+    MIN_UNCERTAINTY,
     best_model,
     estimate_focals,
     extract,
@@ -27,6 +31,7 @@ from mapstore.geometry.sfm import (
     model_columns,
     reference_features,
     sanity_check,
+    widen_cameras,
 )
 from mapstore.io import frames as frames_mod
 from mapstore.store.blobs import jsonable
@@ -34,7 +39,7 @@ from mapstore.store.blobs import jsonable
 log = logging.getLogger(__name__)
 
 
-def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0):
+def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0, refine_focal=True):
     """Mapping with bundle adjustment: the largest sane model, and the frames the other models hold
     that it lacks (a split drive). Raises StageFailed when no model could be built."""
     out.mkdir()
@@ -48,7 +53,7 @@ def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=Fa
     if mapper == "global":
         recs = pycolmap.global_mapping(db, root, out)
     else:
-        opts = mapping_options(refine_distortion, photos=photos, seed=seed)
+        opts = mapping_options(refine_distortion, photos=photos, seed=seed, refine_focal=refine_focal)
         opts.multiple_models = True
         recs = pycolmap.incremental_mapping(db, root, out, options=opts, next_image_callback=tick)
     recs = {k: r for k, r in recs.items() if sanity_check(r, None)}
@@ -96,17 +101,19 @@ MAPPING_SEEDS = (0, 1, 2)
 GOOD_SHARE = 0.9
 
 
-def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu, progress, photos):
+def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu, progress, photos,
+                      refine_focal=True):
     """Map and geo-register, retrying with the next seed until a model holds GOOD_SHARE of the frames
     and aligns with the GPS; the best attempt wins (aligned first, then frames registered).
     Returns (rec, others, (T, georegistration report), attempts)."""
+    tag = "" if refine_focal else "fixed"
     by_name = {n: i for i, n in enumerate(frames["image"])}
     n = len(frames)
     tried, attempts, error = [], [], None
     for seed in MAPPING_SEEDS if mapper == "incremental" else (0,):
         try:
-            rec, others = _map(db, root, workdir / f"sparse{seed}", mapper, refine_distortion, n, progress,
-                               photos=photos, seed=seed)
+            rec, others = _map(db, root, workdir / f"sparse{tag}{seed}", mapper, refine_distortion, n, progress,
+                               photos=photos, seed=seed, refine_focal=refine_focal)
         except StageFailed as e:
             attempts.append(dict(seed=seed, registered=0, outcome=f"seed {seed}: no model"))
             error = error or e
@@ -130,14 +137,48 @@ def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu,
     return rec, others, geo, attempts
 
 
-def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=None, max_features=4096,
+# A consumer GPS (phone, dashcam) is good to a few metres; a model whose cameras sit further from their
+# fixes than this (median) was bent by its calibration, not by the GPS.
+RESIDUAL_WARN_M = 5.0
+
+
+def _focal_drift(rec, frames, by_name, focal):
+    """{drive: (start focal, refined focal, share moved)} of the mapped model's cameras."""
+    out = {}
+    for im in rec.images.values():
+        if im.has_pose and im.name in by_name:
+            drive = frames["drive"].iloc[by_name[im.name]]
+            if drive not in out and drive in focal:
+                f0, f1 = focal[drive]["focal_px"], float(rec.cameras[im.camera_id].mean_focal_length())
+                out[drive] = (f0, f1, abs(f1 - f0) / f0)
+    return out
+
+
+def _calibration_warnings(rec, geo, frames, by_name, focal):
+    """What says the refined focal (or the model it gave) is not to be trusted: a focal moved beyond its
+    estimate's uncertainty, a residual far above the GPS's noise."""
+    out = []
+    for drive, (f0, f1, moved) in _focal_drift(rec, frames, by_name, focal).items():
+        tol = focal[drive].get("uncertainty", MIN_UNCERTAINTY)
+        if moved > tol:
+            out.append(f"bundle adjustment moved the focal of {drive} from {f0:.1f} to {f1:.1f} px ({moved:.1%}, "
+                       f"beyond the estimate's {tol:.1%}): forward motion leaves the focal weakly determined")
+    if geo[1]["residual_median_m"] > RESIDUAL_WARN_M:
+        out.append(f"the cameras sit {geo[1]['residual_median_m']:.1f} m (median) from their GPS fixes, far above "
+                   f"a GPS's noise ({RESIDUAL_WARN_M:.0f} m)")
+    return out
+
+
+def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_features=4096,
         max_image_size=None, refine_distortion=False, mapper="incremental", progress=None,
-        min_baseline_m=1.0):
+        min_baseline_m=1.0, refine_focal=False):
     """Reconstruct ``drives`` into one model and write it as one new version of the geometric layer.
 
     Returns the report: frames registered / total, mean reprojection error,
     how the focal length was found, the geo-registration residual (median and
-    90th percentile, metres). Evaluation against a world's truth is
+    90th percentile, metres). A given focal (``focal_px``, EXIF) is held fixed unless ``refine_focal``;
+    an estimated one is refined, and the model is mapped again with it fixed when the refinement moved
+    it beyond the estimate's uncertainty or the model sits far from the GPS. Evaluation against a world's truth is
     :func:`mapstore.evaluation.geometric.cameras`, after the stage.
     """
     # COLMAP logs every image it touches; keep its log for -vv (debug) runs
@@ -149,6 +190,8 @@ def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=N
         raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
     if mapper not in ("incremental", "global"):
         raise BadInput("--mapper must be incremental or global")
+    if camera_model not in CAMERA_MODELS:
+        raise BadInput(f"unknown --camera-model {camera_model!r}; use one of: {', '.join(CAMERA_MODELS)}")
     all_frames = frames_mod.read(store, drives)
     frames = keyframes(all_frames, min_baseline_m)
     if len(frames) < MIN_FRAMES:
@@ -169,7 +212,8 @@ def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=N
         t0 = time.perf_counter()
         if progress:
             progress("extract", 0, 1)
-        extract(db, store.root, frames["image"], camera_model, max_features, max_image_size,
+        extract(db, store.root, frames["image"], "SIMPLE_RADIAL" if camera_model == "auto" else camera_model,
+                max_features, max_image_size,
                 first_octave=-1 if photos else 0)
         timings["extract_s"] = time.perf_counter() - t0
         if progress:
@@ -186,9 +230,48 @@ def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=N
         t0 = time.perf_counter()
         report["focal"] = estimate_focals(db, store.root, frames, workdir, focal_px, refine_distortion, progress)
         timings["focal_s"] = time.perf_counter() - t0
+        wide = widen_cameras(db, report["focal"]) if camera_model == "auto" else []
+        if wide:
+            # a barrel lens seen as a pinhole looks narrower than it is: estimate again, distortion and all
+            redo = [d for d in wide if not report["focal"][d].get("given")]
+            if redo:
+                report["focal"].update(estimate_focals(db, store.root, frames, workdir, focal_px, True, progress,
+                                                       drives=redo))
+        for drive, h in report["focal"].items():
+            h["camera_model"] = "RADIAL" if drive in wide else (
+                "SIMPLE_RADIAL" if camera_model == "auto" else camera_model)
+        if wide:
+            report["warnings"].append(
+                f"{', '.join(wide)}: a field of view over {WIDE_FOV_DEG:.0f} degrees; estimated and mapped as RADIAL "
+                "with its distortion refined")
+        distortion = refine_distortion or bool(wide) or camera_model in DISTORTED_MODELS
+        report["distortion_refined"] = distortion
         t0 = time.perf_counter()
-        rec, others, geo, attempts = _map_and_register(db, store.root, Path(workdir), mapper, refine_distortion,
-                                                       frames, enu, progress, photos)
+        by_name = {n: i for i, n in enumerate(frames["image"])}
+        refine = refine_focal or not all(h.get("given") for h in report["focal"].values())
+        rec, others, geo, attempts = _map_and_register(db, store.root, Path(workdir), mapper, distortion,
+                                                       frames, enu, progress, photos, refine_focal=refine)
+        report["focal_fixed"] = not refine
+        if refine and mapper == "incremental":
+            doubts = _calibration_warnings(rec, geo, frames, by_name, report["focal"])
+            if doubts:
+                report["warnings"] += doubts
+                try:
+                    fixed = _map_and_register(db, store.root, Path(workdir), mapper, distortion, frames, enu,
+                                              progress, photos, refine_focal=False)
+                except StageFailed as e:
+                    report["warnings"].append(f"mapped again with the focal fixed: {e}; kept the refined model")
+                else:
+                    # the model that fits the GPS better wins: a bent model shows in its residual
+                    f_res, r_res = fixed[2][1]["residual_median_m"], geo[1]["residual_median_m"]
+                    better = fixed[0].num_reg_images() >= 0.8 * rec.num_reg_images() and f_res <= r_res
+                    report["warnings"].append(
+                        f"mapped again with the focal fixed: {fixed[0].num_reg_images()} frames, residual "
+                        f"{f_res:.1f} m median against {r_res:.1f} m refined; kept the "
+                        f"{'fixed' if better else 'refined'} model")
+                    if better:
+                        rec, others, geo, attempts = fixed
+                        report["focal_fixed"] = True
         timings["map_s"] = time.perf_counter() - t0
         if len(attempts) > 1:
             report["warnings"].append("mapping was retried with other seeds: " +
@@ -204,7 +287,6 @@ def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=N
         report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())
         report["points"] = rec.num_points3D()
         report["timings"] = timings
-        by_name = {n: i for i, n in enumerate(frames["image"])}
         imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
         T, report["georegistration"] = geo
         for drive, h in report["focal"].items():
@@ -217,7 +299,7 @@ def run(store, drives, matching="auto", camera_model="SIMPLE_RADIAL", focal_px=N
         refs = reference_features(db, rec, frames, by_name)
         cam_rows, point_rows = layer_rows(rec, imgs, frames, by_name, frame)
 
-    params = dict(drives=drives, matching=asked, camera_model=camera_model, focal_px=focal_px,
+    params = dict(drives=drives, matching=asked, camera_model=camera_model, focal_px=focal_px, refine_focal=refine_focal,
                   max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
                   min_baseline_m=min_baseline_m)
     with store.stage("reconstruct", params) as w:

@@ -145,8 +145,9 @@ def _clip_near(Xc, near):
     return np.array(out)
 
 
-def sign_box(sign, R, C, K, width, height):
-    """The sign plate's bounding box in the image (x0, y0, x1, y1), or None when not in view."""
+def sign_box(sign, R, C, K, width, height, lens=None):
+    """The sign plate's bounding box in the image (x0, y0, x1, y1), or None when not in view; ``lens``
+    (a :class:`mapstore.synth.lens.Lens`) projects through its distortion."""
     fx, fy = sign["facing"]
     vr = np.array([-fy, fx])
     c = np.array([sign["e"], sign["n"]])
@@ -162,8 +163,11 @@ def sign_box(sign, R, C, K, width, height):
     facing_cam = np.dot(np.array([fx, fy]), (C[:2] - c)) > 0
     if not facing_cam:
         return None
-    uv = Xc @ K.T
-    uv = uv[:, :2] / uv[:, 2:3]
+    if lens is not None:
+        uv = lens.project(Xc)
+    else:
+        uv = Xc @ K.T
+        uv = uv[:, :2] / uv[:, 2:3]
     x0, y0 = uv.min(0)
     x1, y1 = uv.max(0)
     if x1 < 0 or y1 < 0 or x0 >= width or y0 >= height:

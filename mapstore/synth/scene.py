@@ -67,6 +67,24 @@ def route_polyline(length_m, corner_r=12.0, step=0.5):
     return xy, s
 
 
+ROUTES = ("loop", "gentle")
+GENTLE_MAX_TURN_DEG = 30.0   # the gentle route turns at most this much over any GENTLE_SPAN_M
+GENTLE_SPAN_M = 20.0
+
+
+def gentle_polyline(rng, length_m, step=0.5):
+    """A street of gentle bends and no corner: the heading a sum of two slow sines (random phases), so
+    that it turns at most GENTLE_MAX_TURN_DEG over any GENTLE_SPAN_M. Returns (points Nx2, arclength N)."""
+    s = np.arange(0.0, length_m, step)
+    waves = [(rng.uniform(140, 220), rng.uniform(0, 2 * math.pi)), (rng.uniform(60, 90), rng.uniform(0, 2 * math.pi))]
+    # amplitude a per wave: the heading's rate a * 2 pi / wavelength, summed, times the span stays under the cap
+    rate = sum(2 * math.pi / lam for lam, _ in waves)
+    a = math.radians(GENTLE_MAX_TURN_DEG) / GENTLE_SPAN_M / rate * 0.95
+    heading = math.pi / 2 + sum(a * np.sin(2 * math.pi * s / lam + ph) for lam, ph in waves)
+    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(np.stack([np.cos(heading), np.sin(heading)], -1)[:-1] * step, 0)])
+    return xy, s
+
+
 def tangent(xy):
     d = np.gradient(xy, axis=0)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
@@ -221,12 +239,15 @@ def sign_quads(scene, sign, tex_cache, back_tex):
     return [front, back]
 
 
-def place_signs(rng, xy, s, n_signs):
-    """Signs on the right of travel, away from corners and the junction; one same-class pair close together."""
+def place_signs(rng, xy, s, n_signs, max_turn=1e-3):
+    """Signs on the right of travel, away from corners and the junction; one same-class pair close together.
+
+    ``max_turn``: the most the heading may turn a step (radians) for 10 steps either side of a sign (the
+    gentle route bends everywhere a little)."""
     t = tangent(xy)
     nrm = np.stack([t[:, 1], -t[:, 0]], -1)
     curv = np.abs(np.gradient(np.unwrap(np.arctan2(t[:, 1], t[:, 0]))))
-    straight = np.convolve(curv < 1e-3, np.ones(21), mode="same") >= 21
+    straight = np.convolve(curv < max_turn, np.ones(21), mode="same") >= 21
     route = LineString(xy)
     usable = [k for k in range(len(xy)) if straight[k] and 8 < s[k] < s[-1] - 25]
     chosen = []

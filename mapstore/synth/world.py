@@ -3,6 +3,7 @@
 
 import datetime as dt
 import json
+import math
 from pathlib import Path
 
 import cv2
@@ -11,10 +12,13 @@ import numpy as np
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame
 from mapstore.synth.drive import day_configs, drive_poses, gps_track, quat_from_matrix
+from mapstore.synth.lens import Lens, focal_for_fov
 from mapstore.synth.render import Renderer, sign_box
 from mapstore.synth.scene import (
     CHANGE_RADIUS,
+    ROUTES,
     build_static_scene,
+    gentle_polyline,
     ground_texture,
     make_changes,
     place_signs,
@@ -28,12 +32,15 @@ from mapstore.taxonomy import SEG_CLASSES
 
 
 def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10, progress=None,
-          overwrite=False, labels_every=5):
+          overwrite=False, labels_every=5, route="loop", fov_deg=None, k1=0.0, k2=0.0):
     """Write a synthetic world to ``outdir`` (layout in the module docstring). Returns world.json's dict.
 
     ``progress(step, done, total)`` is called as frames are rendered. Every
     ``labels_every``-th frame's class map (``SEG_CLASSES``, quarter resolution,
-    PNG) goes to ``truth/labels_dayN/`` (0: none).
+    PNG) goes to ``truth/labels_dayN/`` (0: none). ``route``: ``loop`` (a block with four corners) or
+    ``gentle`` (bends of at most 30 degrees over 20 m, no corner). ``fov_deg``: every day's camera sees
+    this horizontal field as a pinhole (otherwise each day draws its own, 66-78 degrees); ``k1``, ``k2``:
+    radial distortion on top (COLMAP's RADIAL model, negative for a barrel lens).
     """
     outdir = Path(outdir)
     if outdir.exists() and any(outdir.iterdir()) and not overwrite:
@@ -44,10 +51,14 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
         raise BadInput("--length-m must be at least 60 metres")
     if width < 160 or height < 90:
         raise BadInput("the image size must be at least 160x90")
+    if route not in ROUTES:
+        raise BadInput(f"unknown --route {route!r}; use one of: {', '.join(ROUTES)}")
+    focal = focal_for_fov(width, fov_deg) if fov_deg else None
     rng = np.random.default_rng(seed)
     frame = LocalFrame(lon0=float(13.40 + rng.uniform(-0.05, 0.05)), lat0=float(52.50 + rng.uniform(-0.05, 0.05)),
                        h0=float(rng.uniform(30, 60)))
-    xy, s = route_polyline(length_m)
+    # the gentle route draws from its own generator: a loop world of a seed stays the world it was
+    xy, s = route_polyline(length_m) if route == "loop" else gentle_polyline(np.random.default_rng([seed, 1]), length_m)
     scene = build_static_scene(rng, xy, s)
     pad = 40.0
     bounds = (xy[:, 0].min() - pad, xy[:, 1].min() - pad, xy[:, 0].max() + pad, xy[:, 1].max() + pad)
@@ -55,7 +66,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     scene.ground, scene.ground_labels = ground_texture(rng, xy, bounds, scene.ground_ppm)
     scene.ground_bounds = bounds
     n_signs = max(6, int(s[-1] / 18))
-    signs_by_day = {1: place_signs(rng, xy, s, n_signs)}
+    signs_by_day = {1: place_signs(rng, xy, s, n_signs, **({} if route == "loop" else dict(max_turn=0.01)))}
     changes = []
     for d in range(2, days + 1):
         signs_by_day[d], ch = make_changes(rng, signs_by_day[d - 1], xy, s)
@@ -65,7 +76,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     back_tex = scene.add_texture(solid_texture((140, 140, 140), 16, 16))
     pole_tex = scene.add_texture(solid_texture((150, 150, 150)))
     (outdir / "truth").mkdir(parents=True, exist_ok=True)
-    world = dict(seed=seed, length_m=length_m, seg_classes=SEG_CLASSES, labels_every=labels_every, route_length_m=float(s[-1]), days=days, fps=fps,
+    world = dict(seed=seed, length_m=length_m, route=route, seg_classes=SEG_CLASSES, labels_every=labels_every, route_length_m=float(s[-1]), days=days, fps=fps,
                  width=width, height=height, origin=frame.as_dict(),
                  quaternion_convention="camera-to-local-ENU; camera x right, y down, z forward",
                  gps=dict(rate_hz=1, noise_m=1.5, bias_m=1.5, vertical_noise_m=2.0),
@@ -73,6 +84,8 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     total = 0
     plans = []
     for cfg in configs:
+        if focal:
+            cfg.focal = focal
         times, C, Rs, _ = drive_poses(xy, s, cfg, fps)
         plans.append((cfg, times, C, Rs))
         total += len(times)
@@ -82,9 +95,12 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
         day_dir.mkdir(parents=True, exist_ok=True)
         K = np.array([[cfg.focal, 0, width / 2 + rng.uniform(-4, 4)], [0, cfg.focal, height / 2 + rng.uniform(-4, 4)],
                       [0, 0, 1.0]])
-        world["cameras"][f"day{cfg.day}"] = dict(model="PINHOLE", width=width, height=height,
+        lens = Lens(K, width, height, k1, k2) if (k1 or k2) else None
+        world["cameras"][f"day{cfg.day}"] = dict(model="RADIAL" if lens else "PINHOLE", width=width, height=height,
                                                  fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]),
-                                                 cy=float(K[1, 2]), start_time=cfg.start.isoformat().replace("+00:00", "Z"),
+                                                 cy=float(K[1, 2]), **(dict(k1=k1, k2=k2) if lens else {}),
+                                                 fov_deg=float(math.degrees(2 * math.atan(width / 2 / K[0, 0]))),
+                                                 start_time=cfg.start.isoformat().replace("+00:00", "Z"),
                                                  frames=len(times), mount_pitch_deg=cfg.pitch_deg,
                                                  mount_yaw_deg=cfg.yaw_deg, mount_height_m=cfg.cam_height)
         signs = signs_by_day[cfg.day]
@@ -95,7 +111,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
             extra += pole_quads(np.array([c["e"], c["n"]]) - np.array(c["facing"]) * 0.08,
                                 c["z"] - c["size"] / 2 + 0.05, 0.04, pole_tex)
         poses_rows, boxes, done = _render_day(outdir, cfg, times, C, Rs, K, (width, height), scene, extra, signs, frame, fps,
-                                              labels_every, seed, (done, total, progress))
+                                              labels_every, seed, (done, total, progress), lens)
         write_day_truth(outdir / "truth", cfg.day, poses_rows, boxes, signs_geojson(signs, frame))
         track = gps_track(rng, times, C, frame, cfg.start)
         write_gpx(track, day_dir / "track.gpx")
@@ -107,14 +123,16 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     return world
 
 
-def _render_day(outdir, cfg, times, C, Rs, K, size, scene, extra, signs, frame, fps, labels_every, seed, counter):
+def _render_day(outdir, cfg, times, C, Rs, K, size, scene, extra, signs, frame, fps, labels_every, seed, counter,
+                lens=None):
     """Render one day's drive into its video (and every ``labels_every``-th class map); returns the true poses'
-    rows, the signs' true boxes and the frames rendered so far (``counter``: done, total, progress)."""
+    rows, the signs' true boxes and the frames rendered so far (``counter``: done, total, progress).
+    ``lens``: a distorted camera, drawn on its pinhole canvas and remapped."""
     import av
 
     done, total, progress = counter
     width, height = size
-    renderer = Renderer(scene, K, width, height)
+    renderer = Renderer(scene, K, width, height) if lens is None else Renderer(scene, lens.canvas_K, *lens.canvas_size)
     video, stream = open_video(outdir / f"day{cfg.day}" / "video.mp4", width, height, fps, cfg.start)
     boxes = []
     poses_rows = []
@@ -128,8 +146,12 @@ def _render_day(outdir, cfg, times, C, Rs, K, size, scene, extra, signs, frame, 
             img = renderer.render(Ri, Ci, extra=extra, labels=want)
             if want:
                 img, lab = img
+                if lens is not None:
+                    lab = lens.remap(lab, nearest=True)
                 small = cv2.resize(lab, (width // 4, height // 4), interpolation=cv2.INTER_NEAREST)
                 cv2.imwrite(str(lab_dir / f"{i:06d}.png"), small)
+            if lens is not None:
+                img = lens.remap(img)
             img = img * cfg.brightness * np.array(cfg.tint) + noise_rng.normal(0, 2.5, img.shape)
             frame_img = np.clip(img, 0, 255).astype(np.uint8)
             for p in stream.encode(av.VideoFrame.from_ndarray(frame_img, format="bgr24")):
@@ -141,7 +163,7 @@ def _render_day(outdir, cfg, times, C, Rs, K, size, scene, extra, signs, frame, 
                                f"{float(lat):.9f}", f"{float(lon):.9f}", f"{float(h):.4f}",
                                *(f"{v:.9f}" for v in q)])
             for c in signs:
-                b = sign_box(c, Ri, Ci, K, width, height)
+                b = sign_box(c, Ri, Ci, K, width, height, lens)
                 if b is not None and (b[2] - b[0]) >= 4:
                     boxes.append(dict(frame=i, time=poses_rows[-1][0], sign_id=c["id"],
                                       sign_class=c["sign_class"], box=[round(v, 1) for v in b],

@@ -1,0 +1,99 @@
+"""Cameras and streets the pipeline was not tuned to (issue 15): distorted synthetic lenses, a street with
+gentle bends and no corner, headings from a noisy GPS track, and a given focal that stays given."""
+
+import json
+import math
+
+import geopandas as gpd
+import numpy as np
+import pytest
+from shapely.geometry import Point
+
+from mapstore.errors import BadInput
+from mapstore.geo import LocalFrame
+from mapstore.geometry.sfm import _sweep_windows, track_headings
+from mapstore.stages import ingest
+from mapstore.store.store import Store
+from mapstore.synth.lens import Lens, distort, focal_for_fov
+from mapstore.synth.scene import GENTLE_MAX_TURN_DEG, GENTLE_SPAN_M, gentle_polyline
+from mapstore.synth.world import synth
+
+
+def test_a_distorted_lens_maps_each_pixel_to_the_ray_it_sees():
+    w, h = 320, 180
+    f = focal_for_fov(w, 110)
+    assert math.degrees(2 * math.atan(w / 2 / f)) == pytest.approx(110)
+    K = np.array([[f, 0, 160.3], [0, f, 89.6], [0, 0, 1.0]])
+    lens = Lens(K, w, h, k1=-0.04, k2=0.002)
+    # a canvas pixel the map reads for frame pixel (u, v) is the pinhole image of the ray that the
+    # distorted camera sees at (u, v): projecting that ray through the lens gives (u, v) back
+    for u, v in [(0, 0), (319, 179), (160, 90), (40, 150)]:
+        cx, cy = lens.map_x[v, u], lens.map_y[v, u]
+        ray = np.array([[(cx - lens.canvas_K[0, 2]) / f, (cy - lens.canvas_K[1, 2]) / f, 1.0]])
+        assert lens.project(ray)[0] == pytest.approx([u, v], abs=0.05)
+    # barrel: the canvas is wider than the frame, and the corner ray is further out than a pinhole's
+    assert lens.canvas_size[0] > w
+    assert np.allclose(distort(np.array([[0.0, 0.0]]), -0.04, 0.002), 0)
+    with pytest.raises(BadInput, match="folds the image over"):
+        Lens(K, w, h, k1=-0.4)
+    with pytest.raises(BadInput, match="out of range"):
+        focal_for_fov(w, 170)
+
+
+def test_the_gentle_street_has_no_corner():
+    xy, s = gentle_polyline(np.random.default_rng(3), 400.0)
+    heading = np.unwrap(np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0])))
+    span = int(GENTLE_SPAN_M / (s[1] - s[0]))
+    turns = np.degrees(np.abs(heading[span:] - heading[:-span]))
+    assert turns.max() <= GENTLE_MAX_TURN_DEG
+    assert turns.max() > 10  # bends, not a straight line
+
+
+def _track(xy, noise_m, seed=0):
+    rng = np.random.default_rng(seed)
+    frame = LocalFrame(13.4, 52.5, 0.0)
+    noisy = xy + rng.normal(0, noise_m, xy.shape)
+    lon, lat, _ = frame.to_wgs84(noisy[:, 0], noisy[:, 1], 0.0)
+    return gpd.GeoDataFrame(dict(image=[f"f{i:04d}.jpg" for i in range(len(xy))],
+                                 heading_deg=rng.uniform(0, 360, len(xy))),   # a course that says nothing
+                            geometry=[Point(a, b) for a, b in zip(lon, lat)], crs="EPSG:4326")
+
+
+def test_turn_windows_come_from_the_track_not_from_a_noisy_course():
+    # 200 frames a metre apart: straight north, a 30 degree bend at frames 120-140, straight again
+    hd = np.radians(np.concatenate([np.zeros(120), np.linspace(0, 30, 20), np.full(60, 30.0)]))
+    xy = np.cumsum(np.stack([np.sin(hd), np.cos(hd)], -1), 0)
+    frames = _track(xy, noise_m=2.0)
+    headings = track_headings(frames)
+    assert abs(math.degrees(headings[180] - headings[60]) - 30) < 8
+    first = _sweep_windows(frames, n_windows=3)[0]
+    centre = np.mean([int(n[1:5]) for n in first])
+    assert 105 <= centre <= 155, centre
+    assert track_headings(frames.iloc[:5]) is None   # too short a track to say
+
+
+@pytest.fixture(scope="session")
+def gentle_world(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gentle") / "w"
+    synth(out, seed=11, length_m=130, days=1, width=640, height=360, fps=10, labels_every=0, route="gentle",
+          fov_deg=65)
+    return out
+
+
+def test_a_street_without_a_corner_calibrates_itself(gentle_world, tmp_path, run_cli):
+    true_f = json.loads((gentle_world / "world.json").read_text())["cameras"]["day1"]["fx"]
+    p = tmp_path / "m.gpkg"
+    with Store.create(p) as s:
+        ingest.run(s, gentle_world / "day1" / "video.mp4", "day1", "v1", gps=gentle_world / "day1" / "track.gpx")
+    r = run_cli("reconstruct", p, "--drive", "day1", "--json", "-q", "--truth", gentle_world)
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output[r.output.index("{"):])
+    f = rep["focal"]["day1"]
+    assert f["method"].startswith("field-of-view sweep") and f["camera_model"] == "SIMPLE_RADIAL"
+    assert abs(f["refined_focal_px"] - true_f) / true_f < 0.03, (f, true_f)
+    assert rep["frames_registered"] >= 0.85 * rep["frames_total"]
+    assert rep["truth"]["position_error_median_m"] < 2.0
+    # the true focal, given, is the one stored
+    r = run_cli("reconstruct", p, "--drive", "day1", "--json", "-q", "--focal-px", true_f)
+    rep = json.loads(r.output[r.output.index("{"):])
+    assert rep["focal_fixed"] and rep["focal"]["day1"]["refined_focal_px"] == pytest.approx(true_f, rel=1e-6)
