@@ -11,7 +11,7 @@ from shapely.geometry import Point
 
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame
-from mapstore.geometry.sfm import _sweep_windows, track_headings
+from mapstore.geometry.sfm import _shifted, _sweep_windows, track_headings
 from mapstore.stages import ingest
 from mapstore.store.store import Store
 from mapstore.synth.lens import Lens, distort, focal_for_fov
@@ -73,27 +73,41 @@ def test_turn_windows_come_from_the_track_not_from_a_noisy_course():
 
 
 @pytest.fixture(scope="session")
-def gentle_world(tmp_path_factory):
+def wide_gentle_world(tmp_path_factory):
     out = tmp_path_factory.mktemp("gentle") / "w"
     synth(out, seed=11, length_m=130, days=1, width=640, height=360, fps=10, labels_every=0, route="gentle",
-          fov_deg=65)
+          fov_deg=100, k1=-0.05)
     return out
 
 
-def test_a_street_without_a_corner_calibrates_itself(gentle_world, tmp_path, run_cli):
-    true_f = json.loads((gentle_world / "world.json").read_text())["cameras"]["day1"]["fx"]
+def test_a_wide_lens_on_a_street_without_a_corner_calibrates_itself(wide_gentle_world, tmp_path, run_cli):
+    world = wide_gentle_world
+    cam = json.loads((world / "world.json").read_text())["cameras"]["day1"]
+    assert cam["model"] == "RADIAL" and cam["k1"] == -0.05
     p = tmp_path / "m.gpkg"
     with Store.create(p) as s:
-        ingest.run(s, gentle_world / "day1" / "video.mp4", "day1", "v1", gps=gentle_world / "day1" / "track.gpx")
-    r = run_cli("reconstruct", p, "--drive", "day1", "--json", "-q", "--truth", gentle_world)
+        ingest.run(s, world / "day1" / "video.mp4", "day1", "v1", gps=world / "day1" / "track.gpx")
+    r = run_cli("reconstruct", p, "--drive", "day1", "--json", "-q", "--truth", world)
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output[r.output.index("{"):])
     f = rep["focal"]["day1"]
-    assert f["method"].startswith("field-of-view sweep") and f["camera_model"] == "SIMPLE_RADIAL"
-    assert abs(f["refined_focal_px"] - true_f) / true_f < 0.03, (f, true_f)
+    # a barrel lens seen as a pinhole looks narrower: the auto camera model takes RADIAL and finds k1
+    assert f["method"].startswith("field-of-view sweep") and f["camera_model"] == "RADIAL", f
+    assert rep["distortion_refined"] and -0.07 < f["params"][3] < -0.03, f["params"]
+    # the battery (bench/calibration.py) measures the 3 % of issue 15 on five worlds; one test run has more spread
+    assert abs(f["refined_focal_px"] - cam["fx"]) / cam["fx"] < 0.05, (f, cam["fx"])
     assert rep["frames_registered"] >= 0.85 * rep["frames_total"]
-    assert rep["truth"]["position_error_median_m"] < 2.0
+    assert rep["truth"]["position_error_median_m"] < 2.5
+    assert rep["focal_check"]["kept"] in ("fixed", "refined")
     # the true focal, given, is the one stored
-    r = run_cli("reconstruct", p, "--drive", "day1", "--json", "-q", "--focal-px", true_f)
+    r = run_cli("reconstruct", p, "--drive", "day1", "--json", "-q", "--focal-px", cam["fx"])
     rep = json.loads(r.output[r.output.index("{"):])
-    assert rep["focal_fixed"] and rep["focal"]["day1"]["refined_focal_px"] == pytest.approx(true_f, rel=1e-6)
+    assert rep["focal_fixed"] and rep["focal"]["day1"]["refined_focal_px"] == pytest.approx(cam["fx"], rel=1e-6)
+
+
+def test_shifted_windows_stay_on_the_drive():
+    names = [f"f{i}" for i in range(100)]
+    left, right = _shifted(names, names[30:70])
+    assert left == names[17:57] and right == names[43:83]
+    assert _shifted(names, names[:40]) == [names[13:53]]        # nothing before the start
+    assert _shifted(names[:40], names[:40]) == []                # the window is the drive

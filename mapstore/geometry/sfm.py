@@ -53,6 +53,8 @@ def widen_cameras(db, how):
             cam = d.read_camera(how[drive]["camera_id"])
             cam.model = "RADIAL"
             cam.params = [how[drive]["focal_px"], cam.width / 2, cam.height / 2, 0.0, 0.0]
+            # an estimated focal is to be estimated again with the distortion: not a prior (an EXIF one is)
+            cam.has_prior_focal_length = bool(how[drive].get("given"))
             d.update_camera(cam)
     finally:
         d.close()
@@ -297,15 +299,16 @@ def _set_focal(db, camera_id, focal, params=None, prior=False):
         d.close()
 
 
-def _trial(db, root, workdir, tag, cam_id, cam, cams, names, focal, refine_distortion):
-    """Map ``names`` once from the start focal ``focal`` (refined by COLMAP); a trial row."""
+def _trial(db, root, workdir, tag, cam_id, cam, cams, names, focal, refine_distortion, seed=0):
+    """Map ``names`` once from the start focal ``focal`` (refined by COLMAP) with the mapper's ``seed``;
+    a trial row."""
     trial_db = Path(workdir) / f"trial_{tag}.db"
     shutil.copy(db, trial_db)
     _set_focal(trial_db, cam_id, focal)
     out = Path(workdir) / f"trial_{tag}"
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
-    opts = mapping_options(refine_distortion, names)
+    opts = mapping_options(refine_distortion, names, seed=seed)
     opts.multiple_models = False
     # a window of a straight street: every pair moves forward more than COLMAP's 0.95 and sees its
     # points under less than its 16 degrees; with these the window still starts a model
@@ -333,15 +336,31 @@ def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion
     trials = []
     for k, fov in enumerate(CANDIDATE_FOV_DEG):
         f = (cam.width / 2) / math.tan(math.radians(fov) / 2)
+        # each candidate its own seed: COLMAP re-estimates an unknown focal from its initial pair, so the
+        # candidates differ less by their start than by the draw of that pair (one 80-degree world gave
+        # no model from any candidate on one seed, and one from each on another)
         trials.append(dict(fov_deg=fov, **_trial(db, root, workdir, f"{drive}_{fov}", cam_id, cam, cams, names, f,
-                                                  refine_distortion)))
+                                                  refine_distortion, seed=k)))
         if progress:
             progress("focal", k + 1, len(CANDIDATE_FOV_DEG))
     return trials
 
 
-# Windows the focal is estimated on: the sweep's, then CHECK_WINDOWS more spread along the drive, each
-# mapped once from the sweep's focal. Their spread is the estimate's uncertainty (a single window of a
+def _shifted(all_names, names):
+    """The window ``names`` shifted a third of its length either way along the drive (the turn seen from
+    other frames: most other windows of a short or gentle drive are straight and give no model)."""
+    i = all_names.index(names[0])
+    step = max(1, len(names) // 3)
+    out = []
+    for j in (i - step, i + step):
+        j = min(max(0, j), len(all_names) - len(names))
+        if j != i and all_names[j:j + len(names)] not in out:
+            out.append(all_names[j:j + len(names)])
+    return out
+
+
+# Windows the focal is estimated on: the sweep's, the same turn shifted either way, then CHECK_WINDOWS more
+# spread along the drive, each mapped once from the sweep's focal. Their spread is the estimate's uncertainty (a single window of a
 # gentle bend can be 2 % off, and nothing said so); the final mapping must not move the focal further.
 CHECK_WINDOWS = 2
 TRIAL_MAX_FORWARD = 0.995
@@ -374,8 +393,10 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
             how[drive] = dict(method="EXIF focal length", focal_px=float(cam.mean_focal_length()), given=True, **ids)
             continue
         windows = _sweep_windows(group, n_windows=3 + CHECK_WINDOWS)
-        good, w_i = [], 0
-        for w_i, names in enumerate(windows[:3]):
+        # the sharpest turn, seen from frames a little before and after, then the next turns
+        tries = windows[:1] + _shifted(group["image"].tolist(), windows[0]) + windows[1:3]
+        good = []
+        for names in tries:
             trials = _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress)
             good = [t for t in trials if t["registered"]]
             if good:
@@ -383,12 +404,13 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         if not good:
             raise StageFailed(
                 f"drive {drive}: no field of view from {CANDIDATE_FOV_DEG[0]} to {CANDIDATE_FOV_DEG[-1]} degrees gave "
-                f"a model of the frames around its {w_i + 1} sharpest turns (too little texture or overlap); "
-                f"pass --focal-px if known"
+                f"a model of the frames around its {min(len(windows), 3)} sharpest turns (too little texture or "
+                f"overlap); pass --focal-px if known"
             )
         best = max(good, key=lambda t: (t["registered"], -t["error_px"]))
-        checks = [_trial(db, root, workdir, f"{drive}_check{k}", cam_id, cam, cams, names, best["focal_px"],
-                         refine_distortion) for k, names in enumerate(windows[w_i + 1:w_i + 1 + CHECK_WINDOWS])]
+        others = _shifted(group["image"].tolist(), names) + [w for w in windows[1:] if w != names][:CHECK_WINDOWS]
+        checks = [_trial(db, root, workdir, f"{drive}_check{k}", cam_id, cam, cams, w, best["focal_px"],
+                         refine_distortion) for k, w in enumerate(others)]
         found = [best] + [c for c in checks if c["registered"]]
         focals = [t["focal_px"] for t in found]
         focal = float(np.median(focals))
@@ -396,7 +418,8 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         middle = min(found, key=lambda t: abs(t["focal_px"] - focal))
         # the window nearest the median gives the distortion terms it was estimated with
         _set_focal(db, cam_id, focal, middle["params"] if refine_distortion else None, prior=True)
-        which = "sharpest turn" if w_i == 0 else f"turn number {w_i + 1} by sharpness (sharper ones gave no model)"
+        which = "sharpest turn" if names not in windows[1:3] else \
+            f"turn number {windows.index(names) + 1} by sharpness (sharper ones gave no model)"
         how[drive] = dict(method=f"field-of-view sweep on {len(names)} frames around the drive's {which}, "
                                  f"median of {len(focals)} windows",
                           focal_px=focal, window_focals_px=focals, uncertainty=max(spread, MIN_UNCERTAINTY),

@@ -169,6 +169,32 @@ def _calibration_warnings(rec, geo, frames, by_name, focal):
     return out
 
 
+def _or_fixed(report, refined, doubted, map_fixed):
+    """The refined mapping or the one with the focal fixed (``map_fixed()``), whichever fits the GPS better
+    (a bent model shows in its residual) and holds at least 80 % of the other's frames; noted in the report
+    (``focal_check``), and as a warning when the refined one was ``doubted``."""
+    rec, geo = refined[0], refined[2]
+    r_res = geo[1]["residual_median_m"]
+    try:
+        fixed = map_fixed()
+    except StageFailed as e:
+        report["focal_check"] = dict(refined_residual_m=r_res, fixed=str(e), kept="refined")
+        if doubted:
+            report["warnings"].append(f"mapped again with the focal fixed: {e}; kept the refined model")
+        return refined
+    f_res = fixed[2][1]["residual_median_m"]
+    better = fixed[0].num_reg_images() >= 0.8 * rec.num_reg_images() and f_res <= r_res
+    report["focal_check"] = dict(refined_residual_m=r_res, refined_frames=rec.num_reg_images(),
+                                 fixed_residual_m=f_res, fixed_frames=fixed[0].num_reg_images(),
+                                 kept="fixed" if better else "refined")
+    if doubted:
+        report["warnings"].append(
+            f"mapped again with the focal fixed: {fixed[0].num_reg_images()} frames, residual {f_res:.1f} m median "
+            f"against {r_res:.1f} m refined; kept the {'fixed' if better else 'refined'} model")
+    report["focal_fixed"] = better
+    return fixed if better else refined
+
+
 def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_features=4096,
         max_image_size=None, refine_distortion=False, mapper="incremental", progress=None,
         min_baseline_m=1.0, refine_focal=False):
@@ -254,24 +280,15 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
         report["focal_fixed"] = not refine
         if refine and mapper == "incremental":
             doubts = _calibration_warnings(rec, geo, frames, by_name, report["focal"])
-            if doubts:
-                report["warnings"] += doubts
-                try:
-                    fixed = _map_and_register(db, store.root, Path(workdir), mapper, distortion, frames, enu,
-                                              progress, photos, refine_focal=False)
-                except StageFailed as e:
-                    report["warnings"].append(f"mapped again with the focal fixed: {e}; kept the refined model")
-                else:
-                    # the model that fits the GPS better wins: a bent model shows in its residual
-                    f_res, r_res = fixed[2][1]["residual_median_m"], geo[1]["residual_median_m"]
-                    better = fixed[0].num_reg_images() >= 0.8 * rec.num_reg_images() and f_res <= r_res
-                    report["warnings"].append(
-                        f"mapped again with the focal fixed: {fixed[0].num_reg_images()} frames, residual "
-                        f"{f_res:.1f} m median against {r_res:.1f} m refined; kept the "
-                        f"{'fixed' if better else 'refined'} model")
-                    if better:
-                        rec, others, geo, attempts = fixed
-                        report["focal_fixed"] = True
+            report["warnings"] += doubts
+            # an estimated focal is a hypothesis: the model mapped with it fixed is the other one, and the GPS
+            # (which the images never saw) judges between them. One 50-degree world gave 1.4 m and 3.8 m
+            # camera errors from two runs of the refined mapping alone.
+            if doubts or not all(h.get("given") for h in report["focal"].values()):
+                rec, others, geo, attempts = _or_fixed(report, (rec, others, geo, attempts), bool(doubts),
+                                                       lambda: _map_and_register(
+                                                           db, store.root, Path(workdir), mapper, distortion, frames,
+                                                           enu, progress, photos, refine_focal=False))
         timings["map_s"] = time.perf_counter() - t0
         if len(attempts) > 1:
             report["warnings"].append("mapping was retried with other seeds: " +
