@@ -169,10 +169,13 @@ def _calibration_warnings(rec, geo, frames, by_name, focal):
     return out
 
 
+FIXED_MARGIN = 0.05
+
+
 def _or_fixed(report, refined, doubted, map_fixed):
-    """The refined mapping or the one with the focal fixed (``map_fixed()``), whichever fits the GPS better
-    (a bent model shows in its residual) and holds at least 80 % of the other's frames; noted in the report
-    (``focal_check``), and as a warning when the refined one was ``doubted``."""
+    """The refined mapping, or the one with the focal fixed (``map_fixed()``) when it fits the GPS clearly
+    better (a bent model shows in its residual: FIXED_MARGIN lower) and holds at least 80 % of the other's
+    frames; noted in the report (``focal_check``), and as a warning when the refined one was ``doubted``."""
     rec, geo = refined[0], refined[2]
     r_res = geo[1]["residual_median_m"]
     try:
@@ -183,7 +186,9 @@ def _or_fixed(report, refined, doubted, map_fixed):
             report["warnings"].append(f"mapped again with the focal fixed: {e}; kept the refined model")
         return refined
     f_res = fixed[2][1]["residual_median_m"]
-    better = fixed[0].num_reg_images() >= 0.8 * rec.num_reg_images() and f_res <= r_res
+    # the GPS noise (metres) dwarfs a centimetre between two good models: the refined one (every frame's
+    # evidence on the focal) stays unless the fixed one fits clearly better
+    better = fixed[0].num_reg_images() >= 0.8 * rec.num_reg_images() and f_res < (1 - FIXED_MARGIN) * r_res
     report["focal_check"] = dict(refined_residual_m=r_res, refined_frames=rec.num_reg_images(),
                                  fixed_residual_m=f_res, fixed_frames=fixed[0].num_reg_images(),
                                  kept="fixed" if better else "refined")
