@@ -413,15 +413,17 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
                          refine_distortion) for k, w in enumerate(others)]
         found = [best] + [c for c in checks if c["registered"]]
         focals = [t["focal_px"] for t in found]
-        focal = float(np.median(focals))
+        # the window whose focal is nearest all the others (the median's element; between two, the sweep's
+        # own): the mean of two windows, 278 and 202 px, was 11 % off where the first was 3.5 %
+        middle = min(enumerate(found), key=lambda kt: (sum(abs(kt[1]["focal_px"] - f) for f in focals), kt[0]))[1]
+        focal = float(middle["focal_px"])
         spread = float(max(abs(f - focal) for f in focals) / focal)
-        middle = min(found, key=lambda t: abs(t["focal_px"] - focal))
-        # the window nearest the median gives the distortion terms it was estimated with
+        # it gives the distortion terms too, estimated with its focal
         _set_focal(db, cam_id, focal, middle["params"] if refine_distortion else None, prior=True)
         which = "sharpest turn" if names not in windows[1:3] else \
             f"turn number {windows.index(names) + 1} by sharpness (sharper ones gave no model)"
         how[drive] = dict(method=f"field-of-view sweep on {len(names)} frames around the drive's {which}, "
-                                 f"median of {len(focals)} windows",
+                                 f"the middle of {len(focals)} windows",
                           focal_px=focal, window_focals_px=focals, uncertainty=max(spread, MIN_UNCERTAINTY),
                           trials=trials, checks=checks, given=False, params=middle["params"], **ids)
     return how

@@ -17,9 +17,9 @@ from mapstore.geometry.sfm import (
     DISTORTED_MODELS,
     EXHAUSTIVE_PHOTOS,
     MATCHING,
-    WIDE_FOV_DEG,
     MIN_FRAMES,
     MIN_UNCERTAINTY,
+    WIDE_FOV_DEG,
     best_model,
     estimate_focals,
     extract,
@@ -208,8 +208,9 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     Returns the report: frames registered / total, mean reprojection error,
     how the focal length was found, the geo-registration residual (median and
     90th percentile, metres). A given focal (``focal_px``, EXIF) is held fixed unless ``refine_focal``;
-    an estimated one is refined, and the model is mapped again with it fixed when the refinement moved
-    it beyond the estimate's uncertainty or the model sits far from the GPS. Evaluation against a world's truth is
+    an estimated one is mapped both refined and fixed, and the fixed model kept only when it fits the GPS
+    clearly better (:func:`_or_fixed`); a refinement that moved the focal beyond the estimate's
+    uncertainty, or a model far from the GPS, is warned about. Evaluation against a world's truth is
     :func:`mapstore.evaluation.geometric.cameras`, after the stage.
     """
     # COLMAP logs every image it touches; keep its log for -vv (debug) runs
