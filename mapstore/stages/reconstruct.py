@@ -312,11 +312,8 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
         report["timings"] = timings
         imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
         T, report["georegistration"] = geo
-        for drive, h in report["focal"].items():
-            cam_id = next(im.camera_id for im in imgs if frames["drive"].iloc[by_name[im.name]] == drive) \
-                if any(frames["drive"].iloc[by_name[im.name]] == drive for im in imgs) else None
-            if cam_id is not None:
-                h["refined_focal_px"] = float(rec.cameras[cam_id].mean_focal_length())
+        for drive, (_, refined, _) in _focal_drift(rec, frames, by_name, report["focal"]).items():
+            report["focal"][drive]["refined_focal_px"] = refined
 
         blobs = model_columns(rec)
         refs = reference_features(db, rec, frames, by_name)
