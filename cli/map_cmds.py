@@ -52,6 +52,8 @@ def build_map(store, td, min_points, min_images, truth, png, force, quiet):
     for c, n in r["per_class"].items():
         click.echo(f"  {n} x {c}")
     echo_truth(t, "signs")
+    for w in r.get("warnings", []):
+        click.echo(f"warning: {w}", err=True)
     if png:
         click.echo(f"picture: {png}")
     click.echo(f"version {v}")
@@ -193,6 +195,8 @@ def promote(store, min_vehicles, min_days):
     p = ", ".join(f"{n} {k}" for k, n in sorted(r["promoted"].items())) or "none"
     click.echo(f"{r['pending']} pending changes: promoted {p}; rejected {r['rejected']}; waiting for more "
                f"evidence {r['waiting']}")
+    for w in r.get("warnings", []):
+        click.echo(f"warning: {w}", err=True)
     click.echo(f"version {v}")
 
 

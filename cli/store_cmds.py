@@ -12,6 +12,7 @@ from mapstore.outputs.export import DRIVERS, export_diff
 from mapstore.outputs.export import FORMATS as EXPORT_FORMATS
 from mapstore.outputs.export import export as export_layer
 from mapstore.outputs.osm import export_osc
+from mapstore.store import edits
 from mapstore.store.store import Store
 
 from .options import json_opt, store_arg
@@ -76,11 +77,18 @@ def log(store, as_json):
     """List the store's versions, newest first."""
     with Store.open(store) as s:
         versions = s.versions()
+        pending = s.pending_edits()
     if as_json:
         click.echo(json.dumps(versions, indent=1))
         return
+    if pending:
+        click.echo(f"   *  {pending} row(s) edited by another program, not a version yet (the store is read-only "
+                   f"or was being written; the next command that can write it makes them one)")
     for v in reversed(versions):
         params = " ".join(f"{k}={val}" for k, val in v["params"].items())
+        if v["command"] == "edit" and "layers" in v["report"]:
+            params += "  " + "; ".join(f"{lay}: " + ", ".join(f"{len(ids)} {k}" for k, ids in d.items())
+                                       for lay, d in v["report"]["layers"].items())
         click.echo(f"{v['id']:>4}  {v['created_utc']}  {v['command']}  {params}".rstrip())
 
 
@@ -149,4 +157,33 @@ def export(store, layer, fmt, at, since, country, output, overwrite):
     click.echo(f"wrote {n} features of {layer or 'semantic_signs'} to {output}", err=True)
 
 
-COMMANDS = [init, info, log, diff, export]
+@click.command()
+@store_arg
+@click.option("--layer", required=True, help="The layer, e.g. semantic_signs.")
+@click.option("--feature", "feature_id", required=True, type=int, help="The feature's feature_id.")
+@click.option("--set", "values", multiple=True, metavar="KEY=VALUE",
+              help="Set an attribute (repeatable); VALUE null clears it.")
+@click.option("--move", nargs=2, type=float, default=None, metavar="LON LAT",
+              help="Move the feature to this WGS84 longitude and latitude (its height is kept).")
+@click.option("--delete", is_flag=True, help="Remove the feature from the current map (history keeps it).")
+def edit(store, layer, feature_id, values, move, delete):
+    """Correct one feature of the map as a version of its own (command 'edit').
+
+    Edits made in QGIS, with ogrinfo -sql or any SQLite client become versions
+    too; this is the same for scripts.
+    """
+    pairs = {}
+    for item in values:
+        if "=" not in item:
+            raise click.BadParameter(f"{item!r} is not KEY=VALUE", param_hint="--set")
+        k, v = item.split("=", 1)
+        pairs[k.strip()] = v
+    with Store.open(store, write=True) as s:
+        r = edits.edit(s, layer, feature_id, values=pairs, delete=delete, move=move)
+        head = s.head()
+    what = "; ".join(f"{lay}: " + ", ".join(f"{k} {ids}" for k, ids in d.items()) for lay, d in r["layers"].items())
+    click.echo(f"version {head}: edit {what}" + (f" (the temporary layer followed: {r['belief_followed']} row(s))"
+                                                 if r["belief_followed"] else ""))
+
+
+COMMANDS = [init, info, log, diff, export, edit]

@@ -271,6 +271,12 @@ def run(store, td=3.0, min_points=3, min_images=2, force=False, progress=None):
     if store.count("changes") and not force:
         raise BadInput("the map already has change events; build-map would start it anew and drop them from the "
                        "temporary layer. Pass --force to rebuild anyway")
+    edited = store.edited_features("semantic_signs")
+    if edited and not force:
+        raise BadInput(f"{len(edited)} sign(s) of the map were edited by hand (feature ids "
+                       f"{', '.join(map(str, sorted(edited)[:10]))}{' ...' if len(edited) > 10 else ''}); build-map "
+                       f"would replace them with signs from the drive. Pass --force to rebuild anyway (the edits "
+                       f"stay in the history: mapstore diff)")
     rec, frame, model = load_model(store)
     pids = np.array(sorted(rec.points3D.keys()), np.int64)
     lab = label_points(store, observations(rec), pids, progress)
@@ -316,6 +322,10 @@ def run(store, td=3.0, min_points=3, min_images=2, force=False, progress=None):
                   sign_points=int(is_sign.sum()), sign_points_typed=int(sum(len(s["members"]) for s in signs)),
                   signs=len(sign_rows), per_class=dict(sorted(counts.items())),
                   point_classes={c: int((classes[observed] == c).sum()) for c in SEG_CLASSES})
+    if edited:
+        report["warnings"] = [f"build-map --force dropped {len(edited)} sign(s) edited by hand (feature ids "
+                              f"{', '.join(map(str, sorted(edited)))}); their edits stay in the history "
+                              f"(mapstore diff --since {min(edited.values()) - 1})"]
     params = dict(td=td, min_points=min_points, min_images=min_images, force=force)
     with store.stage("build-map", params) as w:
         w.update("geometric_points", points.drop(columns=[c for c in ("fid",) if c in points.columns]))

@@ -19,8 +19,9 @@ def run(store, min_vehicles=2, min_days=2):
     ev = store.read("change_evidence")
     temp = store.read("temporary_signs")
     sem = store.read("semantic_signs")
+    edited = store.edited_features("semantic_signs")
     report = dict(min_vehicles=min_vehicles, min_days=min_days, pending=len(ch), promoted=defaultdict(int),
-                  rejected=0, waiting=0)
+                  rejected=0, waiting=0, kept_edited=[], warnings=[])
     with store.stage("promote", dict(min_vehicles=min_vehicles, min_days=min_days)) as w:
         for r in ch.itertuples():
             e = ev[ev["change_feature_id"] == r.feature_id]
@@ -41,6 +42,17 @@ def run(store, min_vehicles=2, min_days=2):
                 continue
             if sup["vehicle"].nunique() < min_vehicles or sup["day"].nunique() < min_days:
                 report["waiting"] += 1
+                continue
+            # a sign a person corrected is theirs: a change that would remove or replace it waits for them
+            hand = sorted({int(t.semantic_feature_id) for t in mine.itertuples() if t.status == PENDING_REMOVAL
+                           and not pd.isna(t.semantic_feature_id) and int(t.semantic_feature_id) in edited})
+            if hand:
+                report["waiting"] += 1
+                report["kept_edited"] += hand
+                report["warnings"].append(
+                    f"change {r.feature_id} ({r.change_type}) would remove sign {', '.join(map(str, hand))}, which "
+                    f"was edited by hand in version {edited[hand[0]]}; it stays pending (correct the sign with "
+                    f"mapstore edit, or delete it)")
                 continue
             row["status"] = "permanent"
             w.update("changes", [row])

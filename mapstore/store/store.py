@@ -35,7 +35,7 @@ from mapstore.errors import (
     StoreNotFound,
     StoreTooNew,
 )
-from mapstore.store import gpkg
+from mapstore.store import edits, gpkg
 from mapstore.store.blobs import json_default
 from mapstore.store.styles import install
 
@@ -48,19 +48,28 @@ _BULK_ROWS = 2000  # from this many rows a write fills the R-tree directly
 _LOCK_TIMEOUT_ENV = "MAPSTORE_LOCK_TIMEOUT"
 
 
+# SQLite tells a trigger nothing of the program that wrote, so an edit version says only that it came from
+# another client (QGIS, GDAL, fiona, the sqlite3 shell, ...)
+_EDIT_PARAMS = dict(client="another program", recorded_by="triggers")
+
+
 def _install_styles(conn):
     install(conn)
 
 
-def _frame_time_optional(conn):
-    """Migration 0008: drop frames.time's NOT NULL by SQLite's documented procedure for removing a constraint."""
-    (sql,) = conn.execute("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = 'frames'").fetchone()
-    new = sql.replace("time TEXT NOT NULL,", "time TEXT,", 1)
-    if new == sql:
-        raise ValueError("migration 0008: frames.time is not declared as this migration expects")
+def _relax(conn, table, replacements, migration):
+    """Drop NOT NULL constraints of ``table`` by SQLite's documented procedure for removing a constraint
+    (lang_altertable.html, "making other kinds of table schema changes"): its CREATE statement is rewritten
+    in sqlite_schema, then the schema cookie is bumped. Existing rows satisfy the looser rule."""
+    (sql,) = conn.execute("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = ?", (table,)).fetchone()
+    new = sql
+    for old, loose in replacements:
+        if old not in new:
+            raise ValueError(f"migration {migration}: {table} is not declared as this migration expects")
+        new = new.replace(old, loose, 1)
     conn.execute("PRAGMA writable_schema = ON")
     try:
-        conn.execute("UPDATE sqlite_master SET sql = ? WHERE type = 'table' AND name = 'frames'", (new,))
+        conn.execute("UPDATE sqlite_master SET sql = ? WHERE type = 'table' AND name = ?", (new, table))
     finally:
         conn.execute("PRAGMA writable_schema = OFF")
     # the procedure's last step bumps the schema cookie so every connection re-reads the schema; a real
@@ -69,8 +78,23 @@ def _frame_time_optional(conn):
     conn.execute("DROP TABLE mapstore_schema_bump")
 
 
+def _frame_time_optional(conn):
+    """Migration 0008: drop frames.time's NOT NULL."""
+    _relax(conn, "frames", [("time TEXT NOT NULL,", "time TEXT,")], "0008")
+
+
+def _ids_optional(conn):
+    """Migration 0009: a client adding a feature to a layer's table (QGIS, GDAL) leaves feature_id and
+    v_added empty: the table's insert trigger gives it a feature id and the edit's version its v_added
+    (mapstore.store.edits), which NOT NULL constraints, checked before any AFTER trigger runs, would refuse."""
+    for (t,) in conn.execute("SELECT table_name FROM mapstore_layers").fetchall():
+        _relax(conn, t, [("feature_id INTEGER NOT NULL,", "feature_id INTEGER,"),
+                         ("v_added INTEGER NOT NULL REFERENCES", "v_added INTEGER REFERENCES")], "0009")
+
+
 # what a migration needs that is easier to do in Python than to write in SQL
-_POST_STEPS = {"0007_layer_styles": _install_styles, "0008_frame_time_optional": _frame_time_optional}
+_POST_STEPS = {"0007_layer_styles": _install_styles, "0008_frame_time_optional": _frame_time_optional,
+               "0009_edit_tracking": _ids_optional}
 
 
 def utc_now():
@@ -222,6 +246,7 @@ class Store:
         store = cls(path, conn, can_write)
         try:
             store._check_schema()
+            store.seal_edits()
         except BaseException:
             conn.close()
             raise
@@ -249,6 +274,8 @@ class Store:
                 f"upgrade mapstore to read it"
             )
         pending = [(n, s) for n, s in known if n not in applied]
+        if pending and self.writable and edits.pending(self._conn):
+            self.seal_edits()   # with the triggers of the schema the edits were made under
         if pending:
             if not self.writable:
                 raise ReadOnlyStore(
@@ -276,8 +303,13 @@ class Store:
             "SELECT count(*) FROM sqlite_master WHERE type='table' AND name='mapstore_layers'"
         ).fetchone()[0]
         before = {r[0] for r in conn.execute("SELECT table_name FROM mapstore_layers")} if exists else set()
+        tracked = edits.installed(conn)
+        if tracked:   # a migration's own writes are mapstore's, not an editor's
+            conn.execute("INSERT INTO mapstore_writing (command) VALUES ('migrate')")
         for stmt in _statements(sql):
             conn.execute(stmt)
+        if tracked:
+            conn.execute("DELETE FROM mapstore_writing")
         for (table,) in conn.execute("SELECT table_name FROM mapstore_layers").fetchall():
             if table in before:
                 continue
@@ -309,6 +341,8 @@ class Store:
                 gpkg.create_rtree(conn, t, geom[0])
         if name in _POST_STEPS:
             _POST_STEPS[name](conn)
+        if edits.installed(conn):
+            edits.install(conn)   # the edit triggers follow every layer's columns as the schema grows
         conn.execute("INSERT INTO mapstore_migrations VALUES (?, ?)", (name, utc_now()))
 
     def close(self):
@@ -589,6 +623,8 @@ class Store:
 
         Yields a :class:`Writer`. On success the version is committed with the
         writer's report; on any exception (Ctrl-C included) nothing is kept.
+        Edits other clients made since the last version become their own
+        ``edit`` version first, in the same transaction.
         """
         if not self.writable:
             raise ReadOnlyStore(f"{self.path} is read-only; make it writable and run the command again")
@@ -597,26 +633,83 @@ class Store:
         self._begin()
         self._in_stage = True
         try:
-            head = self.head()
-            vid = head + 1
-            self._conn.execute(
-                "INSERT INTO versions (id, created_utc, command, params, parent, report) VALUES (?, ?, ?, ?, ?, '{}')",
-                (vid, utc_now(), command, json.dumps(params or {}, sort_keys=True, default=str), head),
-            )
-            writer = Writer(self, vid)
+            tracked = edits.installed(self._conn)
+            if tracked:
+                self._conn.execute("INSERT INTO mapstore_writing (command) VALUES (?)", (command,))
+                if edits.pending(self._conn):
+                    self._seal(self._new_version("edit", _EDIT_PARAMS))
+            writer = self._new_version(command, params)
             yield writer
-            self._conn.execute(
-                "UPDATE versions SET report = ? WHERE id = ?",
-                (json.dumps(writer.report, sort_keys=True, default=json_default), vid),
-            )
-            for name in writer.touched:
-                self._update_contents(self.layer(name))
+            self._finish(writer)
+            if tracked:
+                self._conn.execute("DELETE FROM mapstore_writing")
             self._conn.execute("COMMIT")
         except BaseException:
             self._conn.execute("ROLLBACK")
             raise
         finally:
             self._in_stage = False
+
+    def _new_version(self, command, params):
+        head = self.head()
+        vid = head + 1
+        self._conn.execute(
+            "INSERT INTO versions (id, created_utc, command, params, parent, report) VALUES (?, ?, ?, ?, ?, '{}')",
+            (vid, utc_now(), command, json.dumps(params or {}, sort_keys=True, default=str), head),
+        )
+        return Writer(self, vid)
+
+    def _finish(self, writer):
+        self._conn.execute(
+            "UPDATE versions SET report = ? WHERE id = ?",
+            (json.dumps(writer.report, sort_keys=True, default=json_default), writer.version),
+        )
+        for name in writer.touched:
+            self._update_contents(self.layer(name))
+
+    def _seal(self, writer):
+        """The logged edits of other clients as ``writer``'s version (see :mod:`mapstore.store.edits`)."""
+        changed = edits.seal(self, writer)
+        writer.report = dict(layers=changed, features=sum(len(v) for d in changed.values() for v in d.values()),
+                             client=_EDIT_PARAMS["client"])
+        writer.report["belief_followed"] = edits.follow_edits(self, writer, changed)
+        self._finish(writer)
+
+    def edited_features(self, layer):
+        """{feature_id: version} of the current features whose state an ``edit`` version wrote (a person's
+        correction, which stages must not overwrite silently)."""
+        lay = self.layer(layer)
+        rows = self._conn.execute(gpkg.ddl(
+            "SELECT feature_id, v_added FROM {t} WHERE v_removed IS NULL AND v_added IN "
+            "(SELECT id FROM versions WHERE command = 'edit')", t=lay.name)).fetchall()
+        return {int(f): int(v) for f, v in rows}
+
+    def pending_edits(self):
+        """Rows other clients edited that are not a version yet (mapstore makes them one when it can write)."""
+        return edits.pending(self._conn)
+
+    def seal_edits(self):
+        """Make the edits other clients made since the last version one ``edit`` version, if there are any and
+        the store can be written now. Returns the new version id or None."""
+        if not self.writable or self._in_stage or not edits.pending(self._conn):
+            return None
+        try:
+            self._begin()
+        except StoreLocked:
+            return None    # another writer holds it; the next command that can write seals them
+        self._in_stage = True
+        try:
+            self._conn.execute("INSERT INTO mapstore_writing (command) VALUES ('edit')")
+            writer = self._new_version("edit", _EDIT_PARAMS)
+            self._seal(writer)
+            self._conn.execute("DELETE FROM mapstore_writing")
+            self._conn.execute("COMMIT")
+        except BaseException:
+            self._conn.execute("ROLLBACK")
+            raise
+        finally:
+            self._in_stage = False
+        return writer.version
 
     def _update_contents(self, lay):
         now = utc_now()
