@@ -57,6 +57,7 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
     rel_dir = frames_dir(store, drive)
     final = store.root / rel_dir
     tmp = final.parent / f".{drive}.ingest-{os.getpid()}"
+    _clear_leftovers(final.parent, drive)
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
@@ -190,32 +191,35 @@ def _renumber(tmp, kept):
     return kept_names
 
 
+def _clear_leftovers(parent, drive):
+    """Images an ingest of this drive was decoding when it was killed (its process is gone)."""
+    for d in parent.glob(f".{drive}.ingest-*") if parent.exists() else ():
+        pid = d.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _commit(store, params, existing, drive_row, rows, report, tmp, final):
     """One version: the drive and its frames (replacing an earlier ingest of it); the images from ``tmp``
-    move into ``final`` as the last step of the transaction and back if the commit fails."""
-    trash = None
-    moved = False
-    try:
-        with store.stage("ingest", params) as w:
-            if len(existing):
-                w.remove("drives", existing["feature_id"].tolist())
-                w.remove_where("frames", "drive = ?", (drive_row["drive"],))
-            w.add("drives", [drive_row])
-            w.add("frames", rows)
-            w.report = report
-            if final.exists():
-                trash = final.parent / f".{drive_row['drive']}.old-{os.getpid()}"
-                os.replace(final, trash)
-            os.replace(tmp, final)
-            moved = True
-    except BaseException:
-        if moved:
-            os.replace(final, tmp)
-        if trash is not None and trash.exists():
-            os.replace(trash, final)
-        raise
-    if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
+    become ``final`` at the commit, journalled by the store so that a kill leaves rows and images together."""
+    with store.stage("ingest", params) as w:
+        if len(existing):
+            w.remove("drives", existing["feature_id"].tolist())
+            w.remove_where("frames", "drive = ?", (drive_row["drive"],))
+        w.add("drives", [drive_row])
+        w.add("frames", rows)
+        w.report = report
+        w.replace_folder(tmp, final, final.parent / f".{drive_row['drive']}.old-{os.getpid()}")
 
 
 def _iso(t):

@@ -35,7 +35,7 @@ from mapstore.errors import (
     StoreNotFound,
     StoreTooNew,
 )
-from mapstore.store import edits, gpkg
+from mapstore.store import edits, folders, gpkg
 from mapstore.store.blobs import json_default
 from mapstore.store.styles import install
 
@@ -246,6 +246,8 @@ class Store:
         store = cls(path, conn, can_write)
         try:
             store._check_schema()
+            if can_write:
+                store.recover_folders()
             store.seal_edits()
         except BaseException:
             conn.close()
@@ -632,6 +634,7 @@ class Store:
             raise RuntimeError("a stage is already open on this store")
         self._begin()
         self._in_stage = True
+        writer = None
         try:
             tracked = edits.installed(self._conn)
             if tracked:
@@ -643,21 +646,28 @@ class Store:
             self._finish(writer)
             if tracked:
                 self._conn.execute("DELETE FROM mapstore_writing")
+            if writer.swaps:   # folders beside the store move last, journalled, so a kill can be undone
+                folders.apply(self.path, writer.version, writer.created, writer.swaps)
             self._conn.execute("COMMIT")
         except BaseException:
             self._conn.execute("ROLLBACK")
+            if writer is not None and writer.swaps:
+                folders.undo(self.path, writer.swaps)
             raise
         finally:
             self._in_stage = False
+        if writer.swaps:
+            folders.finish(self.path, writer.swaps)
 
     def _new_version(self, command, params):
         head = self.head()
         vid = head + 1
+        created = utc_now()
         self._conn.execute(
             "INSERT INTO versions (id, created_utc, command, params, parent, report) VALUES (?, ?, ?, ?, ?, '{}')",
-            (vid, utc_now(), command, json.dumps(params or {}, sort_keys=True, default=str), head),
+            (vid, created, command, json.dumps(params or {}, sort_keys=True, default=str), head),
         )
-        return Writer(self, vid)
+        return Writer(self, vid, created)
 
     def _finish(self, writer):
         self._conn.execute(
@@ -674,6 +684,11 @@ class Store:
                              client=_EDIT_PARAMS["client"])
         writer.report["belief_followed"] = edits.follow_edits(self, writer, changed)
         self._finish(writer)
+
+    def recover_folders(self):
+        """Finish or undo the folder moves of a stage that was killed around its commit."""
+        return folders.recover(self.path, lambda vid, created: self._conn.execute(
+            "SELECT count(*) FROM versions WHERE id = ? AND created_utc = ?", (vid, created)).fetchone()[0] > 0)
 
     def edited_features(self, layer):
         """{feature_id: version} of the current features whose state an ``edit`` version wrote (a person's
@@ -731,12 +746,20 @@ class Store:
 class Writer:
     """Writes of one stage run. Every row written carries this version."""
 
-    def __init__(self, store, version):
+    def __init__(self, store, version, created=None):
         self.store = store
         self.version = version
+        self.created = created
         self.report = {}
         self.touched = set()
+        self.swaps = []
         self._conn = store._conn
+
+    def replace_folder(self, tmp, final, trash):
+        """At this version's commit, the folder ``tmp`` (filled by the stage) becomes ``final`` beside the
+        store; what was there moves to ``trash`` and is deleted once the version is committed. A kill in
+        between is finished or undone by the next open (:mod:`mapstore.store.folders`)."""
+        self.swaps.append(folders.Swap(str(tmp), str(final), str(trash)))
 
     def _next_ids(self, lay, n):
         start = self._conn.execute(gpkg.ddl("SELECT coalesce(max(feature_id), 0) FROM {t}", t=lay.name)).fetchone()[0] + 1

@@ -1,0 +1,87 @@
+"""Folders beside the store that a stage replaces in step with its version (ingest's frame images).
+
+SQLite commits the rows and the file system moves the folders; no single step does both. So a stage
+that replaces a folder writes a journal beside the store before its first move and removes it after
+its commit. A kill between the moves and the commit leaves the journal behind, and the next open of
+the store reads it: if the version it names was committed, the old folder is thrown away; if not, the
+folders are put back as they were, so the images always match the rows of the store's version.
+"""
+
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+
+@dataclass
+class Swap:
+    """``tmp`` (filled by the stage) becomes ``final``; what was at ``final`` waits at ``trash``."""
+
+    tmp: str
+    final: str
+    trash: str
+    had_final: bool = False
+
+
+def journal_path(store_path):
+    p = Path(store_path)
+    return p.with_name(f".{p.name}.folders-journal.json")
+
+
+def apply(store_path, version, created, swaps):
+    """Write the journal, then move the folders. Called just before the stage's COMMIT."""
+    for s in swaps:
+        s.had_final = Path(s.final).exists()
+    j = journal_path(store_path)
+    tmp = j.with_suffix(".tmp")
+    with open(tmp, "w") as f:
+        json.dump(dict(version=version, created=created, swaps=[asdict(s) for s in swaps]), f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, j)   # the journal appears whole or not at all
+    for s in swaps:
+        if s.had_final:
+            os.replace(s.final, s.trash)
+        os.replace(s.tmp, s.final)
+
+
+def finish(store_path, swaps):
+    """After the COMMIT: the old folders go, then the journal."""
+    for s in swaps:
+        if Path(s.trash).exists():
+            shutil.rmtree(s.trash, ignore_errors=True)
+    journal_path(store_path).unlink(missing_ok=True)
+
+
+def undo(store_path, swaps):
+    """The version did not commit: put every folder back as it was, whatever step the moves reached."""
+    for s in reversed(swaps):
+        tmp, final, trash = Path(s.tmp), Path(s.final), Path(s.trash)
+        moved_in = not tmp.exists() and (trash.exists() or not s.had_final)
+        if moved_in and final.exists():
+            shutil.rmtree(final)          # images the uncommitted version brought
+        elif tmp.exists():
+            shutil.rmtree(tmp)
+        if trash.exists():
+            os.replace(trash, final)
+    journal_path(store_path).unlink(missing_ok=True)
+
+
+def recover(store_path, committed):
+    """On open: finish or undo a swap a killed stage left half done. ``committed(version, created)`` says
+    whether that version is in the store. Returns 'finished', 'undone' or None (nothing to do)."""
+    j = journal_path(store_path)
+    if not j.exists():
+        return None
+    try:
+        data = json.loads(j.read_text())
+        swaps = [Swap(**s) for s in data["swaps"]]
+    except (ValueError, KeyError, TypeError):
+        j.unlink()        # written by os.replace, so never half a journal; unreadable means not ours
+        return None
+    if committed(data["version"], data["created"]):
+        finish(store_path, swaps)
+        return "finished"
+    undo(store_path, swaps)
+    return "undone"
