@@ -364,6 +364,7 @@ def test_sigkill_mid_ingest_leaves_previous_version(tiny_world, tmp_path):
         time.sleep(0.01)
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
-    with Store.open(s, write=True) as st:
+    with Store.open(s, write=True) as st:   # the next open removes the half-filled folder of the killed run
         assert st.head() == 0 and st.count("frames") == 0
     assert not (tmp_path / "m_frames" / "d1").exists()
+    assert not list((tmp_path / "m_frames").iterdir()) and not list(tmp_path.glob(".m.gpkg.*"))

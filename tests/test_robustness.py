@@ -1,5 +1,6 @@
 """What the store must survive: bad files, crashes mid-write, two writers at once."""
 
+import json
 import os
 import signal
 import sqlite3
@@ -150,3 +151,29 @@ def test_unknown_layer_and_version(store_path, run_cli, tmp_path):
     r = run_cli("diff", store_path, "--since", "5")
     assert r.exit_code == 3
     assert r.output.strip() == "Error: no version 5 in map.gpkg; versions are 0 to 0 (see mapstore log)"
+
+
+# a version commits only after both moves
+@pytest.mark.parametrize("step,committed", [("journal", False), ("old-moved", False), ("new-moved", False),
+                                            ("new-moved", True)])
+def test_folder_swap_killed_at_any_step_is_undone_or_finished_on_open(tmp_path, step, committed):
+    """A stage that replaces a folder beside the store (ingest --replace) killed between its moves and its
+    commit: the next open puts the old images back if the version did not commit, else drops them."""
+    from mapstore.store import folders
+
+    store = tmp_path / "m.gpkg"
+    final, tmp, trash = tmp_path / "m_frames" / "d1", tmp_path / "m_frames" / ".d1.new", tmp_path / "m_frames" / ".d1.old"
+    for folder, text in ((final, "old"), (tmp, "new")):
+        folder.mkdir(parents=True)
+        (folder / "000000.jpg").write_text(text)
+    swap = folders.Swap(str(tmp), str(final), str(trash), had_final=True)
+    folders.journal_path(store).write_text(json.dumps(dict(version=3, created="t", swaps=[vars(swap)])))
+    if step != "journal":
+        os.replace(final, trash)
+    if step == "new-moved":
+        os.replace(tmp, final)
+    done = folders.recover(store, lambda v, c: committed and (v, c) == (3, "t"))
+    assert done == ("finished" if committed else "undone")
+    assert (final / "000000.jpg").read_text() == ("new" if committed else "old")
+    assert not tmp.exists() and not trash.exists() and not folders.journal_path(store).exists()
+

@@ -22,6 +22,7 @@ from mapstore.geo import bearing_deg
 from mapstore.io import gps as gps_io
 from mapstore.io.frames import frame_image_name, frames_dir
 from mapstore.io.video import VIDEO_EXTS, decode_video, exif_track, read_images, video_start_time
+from mapstore.store import folders
 
 _DRIVE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -57,36 +58,36 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
     rel_dir = frames_dir(store, drive)
     final = store.root / rel_dir
     tmp = final.parent / f".{drive}.ingest-{os.getpid()}"
-    _clear_leftovers(final.parent, drive)
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        src = _decode(source, is_video, track, start_time, fps, tmp, progress)
-        frames, size, warnings = src["frames"], src["size"], src["warnings"]
-        if src["track"] is None:   # images without capture times: each where its own EXIF puts it
-            rows, dropped = _place_by_exif(frames, src["exifs"], drive, rel_dir, tmp, warnings)
-            gps_source, gps_fixes = f"exif:{source.name}", sum(e["lat"] is not None for e in src["exifs"])
-        else:
-            track = src["track"].shifted(gps_offset) if gps_offset else src["track"]
-            warnings += track.warnings
-            rows, dropped = _place(frames, track, drive, rel_dir, tmp, warnings)
-            gps_source, gps_fixes = track.source, len(track)
-        report = dict(
-            drive=drive, vehicle=vehicle, source=str(source), source_kind=src["kind"], frames=len(rows),
-            dropped=dropped, source_fps=src["source_fps"], fps=src["fps"],
-            start_time=_iso(frames[0][1]) if frames[0][1] is not None else None,
-            start_time_from=src["how"], gps_source=gps_source, gps_fixes=gps_fixes, width=size[0],
-            height=size[1], warnings=warnings, frames_dir=str(rel_dir),
-        )
-        params = dict(source=str(source), drive=drive, vehicle=vehicle, gps=str(gps) if gps else None, fps=fps,
-                      gps_offset=gps_offset, start_time=_iso(start_time) if start_time else None, replace=replace)
-        drive_row = dict(drive=drive, vehicle=vehicle, camera=camera or "camera0", source=str(source),
-                         gps_source=gps_source, start_time=rows[0]["time"], end_time=rows[-1]["time"],
-                         fps=src["fps"], n_frames=len(rows), n_dropped=dropped, width=size[0], height=size[1],
-                         frames_dir=str(rel_dir))
-        _commit(store, params, existing, drive_row, rows, report, tmp, final)
-        return report
+        with folders.filling(store.path, tmp):
+            src = _decode(source, is_video, track, start_time, fps, tmp, progress)
+            frames, size, warnings = src["frames"], src["size"], src["warnings"]
+            if src["track"] is None:   # images without capture times: each where its own EXIF puts it
+                rows, dropped = _place_by_exif(frames, src["exifs"], drive, rel_dir, tmp, warnings)
+                gps_source, gps_fixes = f"exif:{source.name}", sum(e["lat"] is not None for e in src["exifs"])
+            else:
+                track = src["track"].shifted(gps_offset) if gps_offset else src["track"]
+                warnings += track.warnings
+                rows, dropped = _place(frames, track, drive, rel_dir, tmp, warnings)
+                gps_source, gps_fixes = track.source, len(track)
+            report = dict(
+                drive=drive, vehicle=vehicle, source=str(source), source_kind=src["kind"], frames=len(rows),
+                dropped=dropped, source_fps=src["source_fps"], fps=src["fps"],
+                start_time=_iso(frames[0][1]) if frames[0][1] is not None else None,
+                start_time_from=src["how"], gps_source=gps_source, gps_fixes=gps_fixes, width=size[0],
+                height=size[1], warnings=warnings, frames_dir=str(rel_dir),
+            )
+            params = dict(source=str(source), drive=drive, vehicle=vehicle, gps=str(gps) if gps else None, fps=fps,
+                          gps_offset=gps_offset, start_time=_iso(start_time) if start_time else None, replace=replace)
+            drive_row = dict(drive=drive, vehicle=vehicle, camera=camera or "camera0", source=str(source),
+                             gps_source=gps_source, start_time=rows[0]["time"], end_time=rows[-1]["time"],
+                             fps=src["fps"], n_frames=len(rows), n_dropped=dropped, width=size[0], height=size[1],
+                             frames_dir=str(rel_dir))
+            _commit(store, params, existing, drive_row, rows, report, tmp, final)
+            return report
     except BaseException:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -189,24 +190,6 @@ def _renumber(tmp, kept):
         if old != new:
             os.replace(tmp / old, tmp / new)
     return kept_names
-
-
-def _clear_leftovers(parent, drive):
-    """Images an ingest of this drive was decoding when it was killed (its process is gone)."""
-    for d in parent.glob(f".{drive}.ingest-*") if parent.exists() else ():
-        pid = d.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not _alive(int(pid)):
-            shutil.rmtree(d, ignore_errors=True)
-
-
-def _alive(pid):
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _commit(store, params, existing, drive_row, rows, report, tmp, final):

@@ -10,6 +10,7 @@ folders are put back as they were, so the images always match the rows of the st
 import json
 import os
 import shutil
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -68,20 +69,60 @@ def undo(store_path, swaps):
     journal_path(store_path).unlink(missing_ok=True)
 
 
+def _filling_marker(store_path, pid):
+    p = Path(store_path)
+    return p.with_name(f".{p.name}.filling-{pid}.json")
+
+
+@contextmanager
+def filling(store_path, folder):
+    """A stage fills ``folder`` beside the store: a marker names it, so that if the process is killed the
+    next open of the store removes the half-filled folder (:func:`recover`)."""
+    marker = _filling_marker(store_path, os.getpid())
+    marker.write_text(json.dumps(dict(pid=os.getpid(), folder=str(folder))))
+    try:
+        yield folder
+    finally:
+        marker.unlink(missing_ok=True)
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _clear_abandoned(store_path):
+    p = Path(store_path)
+    for marker in p.parent.glob(f".{p.name}.filling-*.json"):
+        try:
+            data = json.loads(marker.read_text())
+            pid, folder = int(data["pid"]), Path(data["folder"])
+        except (ValueError, KeyError, TypeError, OSError):
+            continue
+        if pid != os.getpid() and not _alive(pid):
+            shutil.rmtree(folder, ignore_errors=True)
+            marker.unlink(missing_ok=True)
+
+
 def recover(store_path, committed):
     """On open: finish or undo a swap a killed stage left half done. ``committed(version, created)`` says
     whether that version is in the store. Returns 'finished', 'undone' or None (nothing to do)."""
     j = journal_path(store_path)
-    if not j.exists():
-        return None
-    try:
-        data = json.loads(j.read_text())
-        swaps = [Swap(**s) for s in data["swaps"]]
-    except (ValueError, KeyError, TypeError):
-        j.unlink()        # written by os.replace, so never half a journal; unreadable means not ours
-        return None
-    if committed(data["version"], data["created"]):
-        finish(store_path, swaps)
-        return "finished"
-    undo(store_path, swaps)
-    return "undone"
+    done = None
+    if j.exists():
+        try:
+            data = json.loads(j.read_text())
+            swaps = [Swap(**s) for s in data["swaps"]]
+        except (ValueError, KeyError, TypeError):
+            data = None   # written by os.replace, so never half a journal; unreadable means not ours
+            j.unlink()
+        if data is not None:
+            done = "finished" if committed(data["version"], data["created"]) else "undone"
+            (finish if done == "finished" else undo)(store_path, swaps)
+    _clear_abandoned(store_path)
+    return done
