@@ -11,7 +11,7 @@ import sys
 import click
 
 from mapstore import __version__
-from mapstore.errors import EXIT_INTERRUPTED, MapstoreError
+from mapstore.errors import EXIT_INTERRUPTED, MapstoreError, disk_full, is_disk_full
 
 
 class MapstoreGroup(click.Group):
@@ -23,6 +23,12 @@ class MapstoreGroup(click.Group):
         except MapstoreError as e:
             click.echo(f"Error: {e}", err=True)
             sys.exit(e.exit_code)
+        except OSError as e:
+            if not is_disk_full(e):
+                raise
+            err = disk_full(e.filename or ctx.params.get("store") or ".")
+            click.echo(f"Error: {err}", err=True)
+            sys.exit(err.exit_code)
         except KeyboardInterrupt:
             click.echo("Interrupted: nothing was written; the store is at its previous version.", err=True)
             sys.exit(EXIT_INTERRUPTED)

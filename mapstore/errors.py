@@ -5,6 +5,10 @@ with its code. They subclass a builtin as well, so callers that do not know
 mapstore can still catch them sensibly (as rasterio does).
 """
 
+import errno
+import os
+import shutil
+
 # Exit codes, one table so scripts can rely on them.
 EXIT_USAGE = 2
 EXIT_NOT_FOUND = 3
@@ -90,3 +94,28 @@ class StageFailed(MapstoreError, RuntimeError):
     """A stage ran but could not produce a usable result (too few frames, ...)."""
 
     exit_code = EXIT_STAGE_FAILED
+
+
+class DiskFull(StageFailed):
+    """The disk filled up while a stage wrote: nothing of the stage was kept."""
+
+
+def disk_full(path):
+    """DiskFull naming the disk (mount point) that holds ``path`` and what is free on it now."""
+    p = os.path.abspath(path or ".")
+    while not os.path.exists(p):
+        p = os.path.dirname(p)
+    mount = p
+    while not os.path.ismount(mount):
+        mount = os.path.dirname(mount)
+    free = shutil.disk_usage(mount).free
+    return DiskFull(f"the disk mounted at {mount} (holding {path}) is full ({free / 1e6:.1f} MB free); nothing of "
+                    f"this command was kept, the store is at its previous version. Free some space, or move the "
+                    f"store to a larger disk, and run the command again")
+
+
+def is_disk_full(e):
+    """Whether an exception is the disk filling up (OSError ENOSPC, SQLite's SQLITE_FULL)."""
+    if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+        return True
+    return type(e).__name__ == "OperationalError" and "database or disk is full" in str(e)

@@ -58,7 +58,13 @@ def copy_store(src_dir, dst_dir):
     if dst_dir.exists():
         shutil.rmtree(dst_dir)
     shutil.copytree(src_dir, dst_dir)
-    return dst_dir / "map.gpkg"
+    return gpkg_in(dst_dir)
+
+
+def gpkg_in(folder):
+    """The store of a snapshot folder (the store and its frames folder, named as they were made)."""
+    (path,) = Path(folder).glob("*.gpkg")
+    return path
 
 
 def state(path):
@@ -153,7 +159,7 @@ def kill_once(args, path, world, when, in_tx, window):
 
 def run_stage(name, args, snap, work, world, kills, rng):
     total, window, ref = reference(args, snap, work / f"{name}-ref", world)
-    before = state(snap / "map.gpkg")
+    before = state(gpkg_in(snap))
     path = copy_store(snap, work / f"{name}-kill")
     tried = survived = 0
     in_tx_hits = 0

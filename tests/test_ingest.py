@@ -6,6 +6,7 @@ import json
 import os
 import shutil
 import signal
+import sqlite3
 import subprocess
 import time
 from pathlib import Path
@@ -14,7 +15,7 @@ import cv2
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import REALDATA, mapstore_exe, need_realdata
+from conftest import REALDATA, mapstore_exe, need, need_realdata
 
 from mapstore.errors import BadInput, StoreExists
 from mapstore.geo import distance_m
@@ -368,3 +369,62 @@ def test_sigkill_mid_ingest_leaves_previous_version(tiny_world, tmp_path):
         assert st.head() == 0 and st.count("frames") == 0
     assert not (tmp_path / "m_frames" / "d1").exists()
     assert not list((tmp_path / "m_frames").iterdir()) and not list(tmp_path.glob(".m.gpkg.*"))
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 16 MB tmpfs (a disk that fills up); needs root, as CI has."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    ok = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(disk)], capture_output=True).returncode == 0
+    need(ok, "a tmpfs mount (root)")
+    yield disk
+    subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+def _fill(disk, leave):
+    free = shutil.disk_usage(disk).free
+    (disk / "filler").write_bytes(b"\0" * max(0, free - leave))
+
+
+def _store_state(path):
+    con = sqlite3.connect(path)
+    try:
+        assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
+        return {t: con.execute(f'SELECT count(*) FROM "{t}"').fetchone()[0] for t in tables}
+    finally:
+        con.close()
+
+
+def _run(*args):
+    return subprocess.run([mapstore_exe(), *map(str, args)], capture_output=True, text=True)
+
+
+def test_full_disk_while_ingest_writes_images(tiny_world, small_disk):
+    s = small_disk / "m.gpkg"
+    Store.create(s).close()
+    before = _store_state(s)
+    _fill(small_disk, 400_000)
+    r = _run("ingest", s, tiny_world / "day1" / "video.mp4", "--gps", tiny_world / "day1" / "track.gpx",
+             "--drive", "d1", "--vehicle", "v", "-q")
+    assert r.returncode == 9, r.stderr
+    assert f"the disk mounted at {small_disk}" in r.stderr and "is full" in r.stderr and "Traceback" not in r.stderr
+    assert _store_state(s) == before
+    assert not list((small_disk / "m_frames").iterdir()) and not list(small_disk.glob(".m.gpkg.*"))
+
+
+def test_full_disk_while_a_stage_writes_the_store(tiny_world, small_disk):
+    s = small_disk / "m.gpkg"
+    Store.create(s).close()
+    assert _run("ingest", s, tiny_world / "day1" / "video.mp4", "--gps", tiny_world / "day1" / "track.gpx",
+                "--drive", "d1", "--vehicle", "v", "-q").returncode == 0
+    before = _store_state(s)
+    _fill(small_disk, 60_000)                   # detect writes every frame's segmentation into the store
+    r = _run("detect", s, "--drive", "d1", "-q")
+    assert r.returncode == 9, r.stderr
+    assert f"the disk mounted at {small_disk}" in r.stderr and "Traceback" not in r.stderr
+    (small_disk / "filler").unlink()
+    assert _store_state(s) == before
+    with Store.open(s) as st:
+        assert [v["command"] for v in st.versions()] == ["init", "ingest"]

@@ -27,6 +27,18 @@ IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 _NAME_TIME = re.compile(r"(20\d{2})[-_]?(\d{2})[-_]?(\d{2})[-_T ]?(\d{2})[-_:]?(\d{2})[-_:]?(\d{2})")
 
 
+
+def write_jpeg(path, img):
+    """Encode with OpenCV, write with Python: cv2.imwrite only returns False when the disk is full, while
+    a Python write raises the OSError (ENOSPC, with the file name) that the CLI reports as a full disk."""
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    if not ok:
+        raise BadInput(f"OpenCV cannot encode the frame {Path(path).name} as JPEG")
+    try:
+        Path(path).write_bytes(buf.tobytes())
+    except OSError as e:   # a failed write() names no file; the message must name the disk
+        raise OSError(e.errno, e.strerror, str(path)) from None
+
 def video_start_time(path, track_hint=None):
     """When the video started, as a real camera records it: (UTC datetime or None, how it was found).
 
@@ -76,8 +88,7 @@ def decode_video(path, fps, start, tmp, progress):
         t = i / src_fps
         if t + 0.5 / src_fps >= next_t:
             name = frame_image_name(len(frames))
-            if not cv2.imwrite(str(tmp / name), img, [cv2.IMWRITE_JPEG_QUALITY, 95]):
-                raise BadInput(f"cannot write frame images into {tmp}")
+            write_jpeg(tmp / name, img)
             size = img.shape[1], img.shape[0]
             frames.append((name, start + dt.timedelta(seconds=t)))
             next_t += 1.0 / fps
@@ -128,7 +139,7 @@ def read_images(folder, tmp, start_time, fps, progress):
             # the camera's own file: no second JPEG loss, and its EXIF (focal length) reaches COLMAP
             shutil.copyfile(p, tmp / name)
         else:   # PNG/TIFF, or a rotated JPEG: the upright pixels OpenCV decoded
-            cv2.imwrite(str(tmp / name), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+            write_jpeg(tmp / name, img)
         size = img.shape[1], img.shape[0]
         frames.append((name, t))
         if progress:

@@ -34,6 +34,8 @@ from mapstore.errors import (
     StoreLocked,
     StoreNotFound,
     StoreTooNew,
+    disk_full,
+    is_disk_full,
 )
 from mapstore.store import edits, folders, gpkg
 from mapstore.store.blobs import json_default
@@ -649,10 +651,13 @@ class Store:
             if writer.swaps:   # folders beside the store move last, journalled, so a kill can be undone
                 folders.apply(self.path, writer.version, writer.created, writer.swaps)
             self._conn.execute("COMMIT")
-        except BaseException:
-            self._conn.execute("ROLLBACK")
+        except BaseException as e:
+            if self._conn.in_transaction:
+                self._conn.execute("ROLLBACK")
             if writer is not None and writer.swaps:
                 folders.undo(self.path, writer.swaps)
+            if is_disk_full(e):
+                raise disk_full(self.path) from None
             raise
         finally:
             self._in_stage = False
