@@ -2,6 +2,8 @@
 
     python scripts/killtest.py [--kills 10] [--stages all|ingest,detect,...] [--work out/killtest] [--seed 0]
 
+(the default stages: every writing stage but reconstruct, whose runs are minutes; --stages all adds it)
+
 The pipeline runs once on a small synthetic world (mapstore synth), and the store with its frame folders
 is kept as it was before each stage. Then, for each stage, the stage runs on a copy of that snapshot as a
 user runs it (the mapstore command) and is SIGKILLed at random points, half of them anywhere in the run
@@ -211,7 +213,9 @@ def run_stage(name, args, snap, work, world, kills, rng):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--kills", type=int, default=10, help="Kills per stage.")
-    ap.add_argument("--stages", default="all", help="Comma-separated stage names, or all.")
+    ap.add_argument("--stages", default="default",
+                    help="Comma-separated stage names; default: every writing stage but reconstruct (a run of it "
+                         "is minutes: name it, or give all).")
     ap.add_argument("--work", type=Path, default=Path("out/killtest"))
     ap.add_argument("--world", type=Path, default=None, help="A world written by mapstore synth (default: made).")
     ap.add_argument("--seed", type=int, default=0, help="Seed of the kill times.")
@@ -221,7 +225,8 @@ def main(argv=None):
     if not (world / "world.json").exists():
         subprocess.run([EXE, "synth", str(world), "--seed", "5", "--length-m", "160", "--width", "640", "--height",
                         "360", "--labels-every", "0", "-q", "--overwrite"], check=True)
-    want = [s for s, _ in CHAIN] if a.stages == "all" else a.stages.split(",")
+    want = ([s for s, _ in CHAIN if a.stages == "all" or s != "reconstruct"] if a.stages in ("all", "default")
+            else a.stages.split(","))
     unknown = [s for s in want if s not in dict(CHAIN)]
     if unknown:
         raise SystemExit(f"unknown stage(s) {', '.join(unknown)}; stages are: {', '.join(s for s, _ in CHAIN)}")
