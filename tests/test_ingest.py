@@ -428,3 +428,16 @@ def test_full_disk_while_a_stage_writes_the_store(tiny_world, small_disk):
     assert _store_state(s) == before
     with Store.open(s) as st:
         assert [v["command"] for v in st.versions()] == ["init", "ingest"]
+
+
+@pytest.mark.parametrize("content,says", [(b"", "empty.mp4 is empty (0 bytes): it has no video frames"),
+                                          (b"\x00\x01garbage" * 500, "has no video frames that can be read")])
+def test_empty_or_unreadable_video_says_so_with_exit_8(tiny_world, tmp_path, content, says):
+    s = tmp_path / "m.gpkg"
+    Store.create(s).close()
+    video = tmp_path / "empty.mp4"
+    video.write_bytes(content)
+    r = _run("ingest", s, video, "--gps", tiny_world / "day1" / "track.gpx", "--drive", "d1", "--vehicle", "v")
+    assert r.returncode == 8 and says in r.stderr and "start time" not in r.stderr, r.stderr
+    with Store.open(s) as st:
+        assert st.head() == 0

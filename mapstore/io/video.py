@@ -65,6 +65,21 @@ def video_start_time(path, track_hint=None):
     return None, None
 
 
+def check_video(path):
+    """Refuse, before anything else is asked of it, a video file that holds no frame OpenCV can read."""
+    path = Path(path)
+    if path.stat().st_size == 0:
+        raise BadInput(f"{path.name} is empty (0 bytes): it has no video frames")
+    cap = cv2.VideoCapture(str(path))
+    try:
+        ok = cap.isOpened() and cap.read()[0]
+    finally:
+        cap.release()
+    if not ok:
+        raise BadInput(f"{path.name} has no video frames that can be read (not a video, or damaged); "
+                       f"give a video file (mp4, mov, avi, mkv) or a folder of images")
+
+
 def decode_video(path, fps, start, tmp, progress):
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():

@@ -21,7 +21,7 @@ from mapstore.errors import BadInput, StoreExists
 from mapstore.geo import bearing_deg
 from mapstore.io import gps as gps_io
 from mapstore.io.frames import frame_image_name, frames_dir
-from mapstore.io.video import VIDEO_EXTS, decode_video, exif_track, read_images, video_start_time
+from mapstore.io.video import VIDEO_EXTS, check_video, decode_video, exif_track, read_images, video_start_time
 from mapstore.store import folders
 
 _DRIVE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -107,6 +107,7 @@ def _decode(source, is_video, track, start_time, fps, tmp, progress):
             track = exif_track(source, exifs, frames)
         return dict(frames=frames, size=size, source_fps=None, fps=None, how=how, kind="images", warnings=[],
                     track=track, exifs=exifs)
+    check_video(source)
     embedded = gps_io.read_gpmf(source)
     if track is None:
         if embedded is None:
