@@ -76,8 +76,8 @@ def check_video(path):
     finally:
         cap.release()
     if not ok:
-        raise BadInput(f"{path.name} has no video frames that can be read (not a video, or damaged); "
-                       f"give a video file (mp4, mov, avi, mkv) or a folder of images")
+        raise BadInput(f"{path.name}: OpenCV cannot open this video: it has no video frames that can be read "
+                       f"(not a video, or damaged); give a video file (mp4, mov, avi, mkv) or a folder of images")
 
 
 def decode_video(path, fps, start, tmp, progress):
