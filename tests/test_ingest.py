@@ -281,10 +281,11 @@ def test_gopro_video_with_embedded_gps(tmp_path):
     k = np.rint((pd.to_datetime(f["time"], utc=True) - pd.Timestamp(r["start_time"])).dt.total_seconds() * fps)
     for row, ki in list(zip(f.itertuples(), k.astype(int)))[::10]:
         assert np.array_equal(cv2.imread(str(store.root / row.image)), _as_stored(src[ki])), row.frame_index
-    # and the geometric layer is built from them (the clip has no turn to find the focal from: issue 15)
+    # and the geometric layer is built from them, the focal found from the clip itself (issue 15: a given
+    # --focal-px is now held fixed, and the 450 px this test once gave is far from the ~759 px the clip fits)
     from mapstore.stages import reconstruct
 
-    rep = reconstruct.run(store, ["gopro"], focal_px=450, min_baseline_m=0.3)
+    rep = reconstruct.run(store, ["gopro"], min_baseline_m=0.3)
     assert rep["frames_registered"] >= 0.8 * rep["frames_total"] >= 20, rep
     assert store.count("geometric_cameras") == rep["frames_registered"]
     store.close()
