@@ -30,6 +30,7 @@ import sys
 import time
 from pathlib import Path
 
+from mapstore.store import gpkg
 from mapstore.store.store import Store
 
 VALIDATE_GPKG = Path("/usr/lib/python3/dist-packages/osgeo_utils/samples/validate_gpkg.py")
@@ -76,7 +77,7 @@ def state(path):
         tables = [r[0] for r in con.execute(
             "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%' "
             "AND name NOT LIKE 'rtree_%' ORDER BY name")]
-        counts = {t: con.execute(f'SELECT count(*) FROM "{t}"').fetchone()[0] for t in tables}
+        counts = {t: con.execute(gpkg.ddl("SELECT count(*) FROM {t}", t=t)).fetchone()[0] for t in tables}
         versions = [r[0] for r in con.execute("SELECT command FROM versions ORDER BY id")]
         return counts, versions
     finally:

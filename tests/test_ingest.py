@@ -22,6 +22,7 @@ from mapstore.geo import distance_m
 from mapstore.io import video as video_mod
 from mapstore.io.gps import read_exif
 from mapstore.stages import ingest
+from mapstore.store import gpkg
 from mapstore.store.store import Store
 from mapstore.synth.world import synth
 
@@ -393,7 +394,7 @@ def _store_state(path):
     try:
         assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
         tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
-        return {t: con.execute(f'SELECT count(*) FROM "{t}"').fetchone()[0] for t in tables}
+        return {t: con.execute(gpkg.ddl("SELECT count(*) FROM {t}", t=t)).fetchone()[0] for t in tables}
     finally:
         con.close()
 

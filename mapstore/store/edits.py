@@ -33,6 +33,8 @@ the table triggers call no GeoPackage SQL function: a client without them
 (the sqlite3 shell) can still edit attributes.
 """
 
+import re
+
 from shapely.geometry import Point
 
 from mapstore.errors import BadInput
@@ -58,6 +60,13 @@ def _columns(conn, table):
 
 def _layers(conn):
     return [gpkg.check_identifier(r[0]) for r in conn.execute("SELECT table_name FROM mapstore_layers ORDER BY rowid")]
+
+
+def _sql_type(declared):
+    """A column's declared type from the schema, checked to be plain words (it enters DDL text)."""
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9 ]*", declared or "BLOB"):
+        raise ValueError(f"unexpected column type {declared!r}")
+    return declared or "BLOB"
 
 
 def installed(conn):
@@ -86,7 +95,7 @@ def _install_layer(conn, t):
     names = [c for c, _ in cols]
     rest = [c for c in names if c != "fid"]                        # feature_id, v_added, v_removed, geom, ...
     free = [c for c in names if c not in _MANAGED]                 # what an editor may change
-    decl = ", ".join(f"{c} {ty}" for c, ty in cols if c != "fid")
+    decl = ", ".join(f"{c} {_sql_type(ty)}" for c, ty in cols if c != "fid")
     conn.execute(f"CREATE TABLE {log} (fid INTEGER PRIMARY KEY NOT NULL, {_OP} TEXT NOT NULL, "
                  f"{_DELETED} INTEGER NOT NULL DEFAULT 0, {_WHEN} TEXT NOT NULL, {decl})")
     marker = f"NOT EXISTS (SELECT 1 FROM {WRITING})"
@@ -174,6 +183,7 @@ def seal(store, writer):
         lay = store.layer(t)
         logged = [d[0] for d in conn.execute(gpkg.ddl("SELECT * FROM {l} LIMIT 0", l=log)).description]
         got = dict(added=[], modified=[], removed=[])
+        # t, rest: the store's own table and column names, each through check_identifier (_layers, _columns)
         sel = f"SELECT {', '.join(rest)} FROM {t} WHERE fid = ?"
         insert = f"INSERT INTO {t} ({', '.join(['fid'] + rest)}) VALUES ({', '.join('?' * (len(rest) + 1))})"
         for r in rows:
