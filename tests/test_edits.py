@@ -156,7 +156,7 @@ def test_mapstore_edit_set_move_delete(signs_store):
                       (("--feature", 7, "--set", "colour=red"), "has no column(s) colour"),
                       (("--feature", 7), "nothing to edit")]:
         r = run_subprocess("edit", signs_store, "--layer", "semantic_signs", *args)
-        assert r.returncode != 0 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert r.returncode == 8 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
     with Store.open(signs_store) as s:
         assert s.head() == 5
 
@@ -166,7 +166,7 @@ def test_stages_do_not_overwrite_hand_edits(observed, tmp_path, run_cli):
     first = int(Store.open(path).read("semantic_signs")["feature_id"].iloc[0])
     assert run_cli("edit", path, "--layer", "semantic_signs", "--feature", first, "--set", "color=red").exit_code == 0
     r = run_cli("build-map", path)
-    assert r.exit_code != 0 and "edited by hand" in r.output and "--force" in r.output, r.output
+    assert r.exit_code == 8 and "edited by hand" in r.output and "--force" in r.output, r.output
     assert run_cli("detect-changes", path, "--drive", "day2").exit_code == 0
     with Store.open(path) as s:
         temp = s.read("temporary_signs", where="status = 'pending_removed'")

@@ -102,7 +102,7 @@ def test_bad_inputs(small_world, tmp_path, run_cli):
     r = run_cli("reconstruct", p, "--drive", "short", "-q")
     assert r.exit_code == 9 and "too few to reconstruct" in r.output
     r = run_cli("reconstruct", p, "--drive", "short", "--matching", "vocabtree", "-q")
-    assert r.exit_code in (8, 9)
+    assert r.exit_code == 8 and "needs a vocabulary tree" in r.output   # refused before any work
     with Store.open(p) as s:
         assert s.head() == 1 and s.count("geometric_cameras") == 0
 

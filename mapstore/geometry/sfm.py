@@ -138,6 +138,17 @@ def _gps_pairs(frames, enu, max_dist=30.0, k=12):
     return [(names[i], names[j]) for i, j in sorted(pairs)]
 
 
+def check_matching(matching):
+    """BadInput for a --matching that cannot run here, before any work is done."""
+    if matching == "vocabtree":
+        raise BadInput(
+            "--matching vocabtree needs a vocabulary tree, and pycolmap aborts the whole process when it tries to "
+            "download one offline; use --matching spatial or custom (GPS-guided), which cover the same need"
+        )
+    if matching not in MATCHING:
+        raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
+
+
 def match_pairs(db, matching, frames, enu, workdir):
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = -1
@@ -174,13 +185,8 @@ def match_pairs(db, matching, frames, enu, workdir):
         po = pycolmap.ImportedPairingOptions()
         po.match_list_path = str(path)
         pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
-    elif matching == "vocabtree":
-        raise BadInput(
-            "--matching vocabtree needs a vocabulary tree, and pycolmap aborts the whole process when it tries to "
-            "download one offline; use --matching spatial or custom (GPS-guided), which cover the same need"
-        )
     else:
-        raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
+        check_matching(matching)
 
 
 def mapping_options(refine_distortion, names=None, photos=False, seed=0, refine_focal=True):

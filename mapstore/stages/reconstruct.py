@@ -16,11 +16,11 @@ from mapstore.geometry.sfm import (
     CAMERA_MODELS,
     DISTORTED_MODELS,
     EXHAUSTIVE_PHOTOS,
-    MATCHING,
     MIN_FRAMES,
     MIN_UNCERTAINTY,
     WIDE_FOV_DEG,
     best_model,
+    check_matching,
     estimate_focals,
     extract,
     gravity_aligned_sim3,
@@ -218,8 +218,7 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     drives = list(dict.fromkeys(drives))
     if not drives:
         raise BadInput("give at least one --drive")
-    if matching not in MATCHING:
-        raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
+    check_matching(matching)
     if mapper not in ("incremental", "global"):
         raise BadInput("--mapper must be incremental or global")
     if camera_model not in CAMERA_MODELS:
