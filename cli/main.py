@@ -48,12 +48,13 @@ def cli(verbose, quiet):
 
 
 def _register():
-    from . import demo_cmd, ingest_cmd, map_cmds, perception_cmd, reconstruct_cmd, store_cmds, synth_cmd
+    from . import demo_cmd, ingest_cmd, map_cmds, perception_cmd, reconstruct_cmd, store_cmds, synth_cmd, update_cmd
 
     top = (*store_cmds.COMMANDS, synth_cmd.synth, ingest_cmd.ingest, reconstruct_cmd.reconstruct,
            reconstruct_cmd.georegister, reconstruct_cmd.export_colmap, perception_cmd.train, perception_cmd.eval_,
            perception_cmd.detect,
            map_cmds.build_map, map_cmds.observe, map_cmds.detect_changes, map_cmds.promote, map_cmds.evaluate,
+           update_cmd.update,
            demo_cmd.demo, demo_cmd.run)
     for cmd in top:
         cli.add_command(cmd)

@@ -142,3 +142,14 @@ def observed(mapped, small_world, tmp_path_factory):
         report = observe.run(s, "day2", products=products)
         report["truth"] = eval_signs.observed(products, small_world, "day2")
     return path, report, card
+
+
+@pytest.fixture(scope="session")
+def trained(mapped, tmp_path_factory):
+    """The mapped store with its localizer trained: ready for later drives (mapstore update)."""
+    from mapstore.stages import train_localizer
+
+    path = copy_store(mapped[0], tmp_path_factory.mktemp("trained"))
+    with Store.open(path, write=True) as s:
+        train_localizer.run(s, epochs=12)
+    return path

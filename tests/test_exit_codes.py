@@ -42,6 +42,8 @@ WRITERS = {
     "georegister": ["--drive", "day1"],
     "reconstruct": ["--drive", "day1"],
     "train localizer": [],
+    "update": [str(WORLD / "day2" / "video.mp4"), "--gps", str(WORLD / "day2" / "track.nmea"),
+               "--drive", "day2", "--vehicle", "car"],
 }
 COMMANDS = {**READERS, **WRITERS}
 

@@ -22,6 +22,7 @@ enough distinct vehicles on enough distinct days support it, and rejects one
 that later drives contradict more than they support.
 """
 
+import re
 from collections import defaultdict
 from dataclasses import dataclass
 
@@ -67,6 +68,9 @@ def visible(store, drive, signs, max_distance, min_frames=MIN_VISIBLE_FRAMES, ha
         if ((dist <= max_distance) & (dist >= 2.0) & (ang <= half_fov)).sum() >= min_frames:
             out.add(int(fid))
     return out
+
+
+_DAY = re.compile(r"\d{4}-\d{2}-\d{2}")
 
 
 def _day(time):
@@ -142,9 +146,12 @@ def classify(obs, believed, pairs, seen, radius, same_place):
     return Events(confirmed=confirmed, missing=missing, events=events, duplicates=report_dups)
 
 
-def run(store, drive, radius=20.0, engine="gpkg", same_place=None, move_radius=None, scheduler=None):
+def run(store, drive, radius=20.0, engine="gpkg", same_place=None, move_radius=None, scheduler=None, day=None):
     """Compare ``drive``'s observations with the temporary layer; write changes, evidence, temporary signs and
-    cautionary areas as one version. Returns the report."""
+    cautionary areas as one version. Returns the report.
+
+    ``day`` (YYYY-MM-DD): the day the drive counts for in promote's rule of distinct days; default the UTC date
+    of its first observation (a night shift that crosses midnight is one working day: give it)."""
     if not radius or radius <= 0:
         raise BadInput("--radius must be a positive distance in metres")
     if engine not in ENGINES:
@@ -153,6 +160,8 @@ def run(store, drive, radius=20.0, engine="gpkg", same_place=None, move_radius=N
     move_radius = move_radius or MOVE_FACTOR * radius
     if move_radius < radius:
         raise BadInput("--move-radius must be at least --radius")
+    if day is not None and not _DAY.fullmatch(str(day)):
+        raise BadInput(f"--date {day!r}: give the day as YYYY-MM-DD")
     if not len(store.read("frames", where="drive = ?", args=(drive,))):
         raise BadInput(f"no drive {drive!r} in {store.path.name}; ingest it first")
     obs = store.read("realtime_observations", where="drive = ?", args=(drive,))
@@ -169,8 +178,9 @@ def run(store, drive, radius=20.0, engine="gpkg", same_place=None, move_radius=N
         raise BadInput(f"the map of {store.path.name} is empty; run mapstore build-map first")
     believed = temp[temp["status"].isin(BELIEF + (PENDING_REMOVAL,))].reset_index(drop=True)
     vehicle = next((r["vehicle"] for r in store.rows("drives") if r["drive"] == drive), None)
-    day = _day(obs["time"].min()) if len(obs) else _day(next((r["start_time"] for r in store.rows("drives")
-                                                              if r["drive"] == drive), None))
+    if day is None:
+        day = _day(obs["time"].min()) if len(obs) else _day(next((r["start_time"] for r in store.rows("drives")
+                                                                  if r["drive"] == drive), None))
     max_dist = float(obs["distance_max"].max()) if len(obs) else 25.0
     pairs = candidate_pairs(store, obs, believed, move_radius, engine, scheduler)
     seen = visible(store, drive, believed, max_dist)
@@ -178,7 +188,8 @@ def run(store, drive, radius=20.0, engine="gpkg", same_place=None, move_radius=N
     report = dict(drive=drive, radius=radius, engine=engine, pairs=len(pairs), duplicates=len(ev.duplicates),
                   observations=len(obs), map_signs=len(believed), in_corridor=len(seen),
                   confirmed=len(ev.confirmed), events=defaultdict(int), evidence=defaultdict(int))
-    with store.stage("detect-changes", dict(drive=drive, radius=radius, engine=engine, move_radius=move_radius)) as w:
+    with store.stage("detect-changes", dict(drive=drive, radius=radius, engine=engine, move_radius=move_radius,
+                                            day=day)) as w:
         _write(w, store, drive, vehicle, day, obs, believed, ev, report)
         w.report = report
     return report

@@ -10,6 +10,7 @@ folders are put back as they were, so the images always match the rows of the st
 import json
 import os
 import shutil
+import threading
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -70,8 +71,9 @@ def undo(store_path, swaps):
 
 
 def _filling_marker(store_path, pid):
+    # one marker a thread: a batch's drives may fill their folders in threads of one process (update --engine dask)
     p = Path(store_path)
-    return p.with_name(f".{p.name}.filling-{pid}.json")
+    return p.with_name(f".{p.name}.filling-{pid}-{threading.get_ident()}.json")
 
 
 @contextmanager

@@ -509,6 +509,13 @@ class Store:
         cols, rows = self._select(lay, cond, tuple(cargs) + tuple(args))
         return self._frame(lay, cols, rows)
 
+    def query(self, sql, args=()):
+        """Rows of a read-only SELECT over the layers' ``<layer>_current`` views (current state): an aggregate
+        that a stage asks of many features at once. ``sql`` is mapstore's own text; values go in ``args``."""
+        if not sql.lstrip().upper().startswith("SELECT"):
+            raise ValueError("Store.query runs SELECT statements only")
+        return self._conn.execute(sql, tuple(args)).fetchall()
+
     def rows(self, layer, at=None):
         """A layer's features at a version as dicts (``geometry`` a shapely geometry)."""
         lay = self.layer(layer)
@@ -691,9 +698,26 @@ class Store:
         self._finish(writer)
 
     def recover_folders(self):
-        """Finish or undo the folder moves of a stage that was killed around its commit."""
-        return folders.recover(self.path, lambda vid, created: self._conn.execute(
-            "SELECT count(*) FROM versions WHERE id = ? AND created_utc = ?", (vid, created)).fetchone()[0] > 0)
+        """Finish or undo the folder moves of a stage that was killed around its commit.
+
+        A journal is also there, for a moment, while another process commits a stage: it holds the write
+        lock from its moves to its COMMIT, so recovery runs only under that lock (taken without waiting;
+        if it is held, the journal is live and left to its writer)."""
+        if not folders.journal_path(self.path).exists():
+            return folders.recover(self.path, lambda vid, created: False)   # only abandoned half-filled folders
+        wait = self._conn.execute("PRAGMA busy_timeout").fetchone()[0]
+        self._conn.execute("PRAGMA busy_timeout = 0")
+        try:
+            self._conn.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError:
+            return None
+        finally:
+            self._conn.execute(f"PRAGMA busy_timeout = {int(wait)}")
+        try:
+            return folders.recover(self.path, lambda vid, created: self._conn.execute(
+                "SELECT count(*) FROM versions WHERE id = ? AND created_utc = ?", (vid, created)).fetchone()[0] > 0)
+        finally:
+            self._conn.execute("ROLLBACK")
 
     def edited_features(self, layer):
         """{feature_id: version} of the current features whose state an ``edit`` version wrote (a person's

@@ -1,0 +1,82 @@
+"""mapstore update: a later drive (or a night's manifest of them) through the whole map update."""
+
+from pathlib import Path
+
+import click
+
+from mapstore.store.store import Store
+
+from .options import quiet_opt, scheduler_opt, store_arg
+from .progress import progress_bar
+
+
+def _say(drive, reports, version):
+    parts = []
+    for step, r in reports.items():
+        if r.get("skipped"):
+            parts.append(f"{step} done before")
+        elif step == "ingest":
+            parts.append(f"{r['frames']} frames")
+        elif step == "observe":
+            parts.append(f"{r['signs']} signs observed")
+        elif step == "detect-changes":
+            ev = ", ".join(f"{n} {k}" for k, n in sorted(r["events"].items())) or "no changes"
+            parts.append(f"{r['confirmed']} confirmed, {ev}")
+        elif step == "promote":
+            p = ", ".join(f"{n} {k}" for k, n in sorted(r["promoted"].items())) or "nothing"
+            parts.append(f"promoted {p}, {r['waiting']} waiting")
+    click.echo(f"update {drive}: " + "; ".join(parts) + f"; version {version}")
+    for r in reports.values():
+        for w in r.get("warnings", []):
+            click.echo(f"warning: {w}", err=True)
+
+
+@click.command()
+@store_arg
+@click.argument("source", type=click.Path(path_type=Path), required=False)
+@click.option("--gps", type=click.Path(path_type=Path), default=None, help="The drive's GPS track (as ingest).")
+@click.option("--drive", default=None, help="Name of the new drive.")
+@click.option("--vehicle", default=None, help="Vehicle id.")
+@click.option("--date", default=None,
+              help="The day (YYYY-MM-DD) the drive counts for in --min-days; default the date of its frames.")
+@click.option("--start-time", default=None, help="UTC start of the video (ISO 8601) when the file has none.")
+@click.option("--fps", default=10.0, show_default=True, type=float, help="Frame rate to keep from the video.")
+@click.option("--gps-offset", default=0.0, show_default=True, type=float, help="Seconds added to the track's clock.")
+@click.option("--manifest", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="A CSV of drives (source,gps,drive,vehicle[,start_time,date,fps,gps_offset]) run in its order "
+                   "instead of SOURCE; run it again to finish a batch that stopped.")
+@click.option("--engine", type=click.Choice(["local", "dask"]), default="local", show_default=True,
+              help="With --manifest, dask: the drives' ingest, detect and observe as parallel Dask tasks.")
+@scheduler_opt
+@click.option("--detector", default=None, help="The detect step's detector (as mapstore detect --detector).")
+@click.option("--radius", type=click.FloatRange(min=0, min_open=True), default=20.0, show_default=True,
+              help="R of detect-changes (m).")
+@click.option("--min-vehicles", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Distinct vehicles that must support a change before promote makes it permanent.")
+@click.option("--min-days", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Distinct days that must support a change before promote makes it permanent.")
+@quiet_opt
+def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset, manifest, engine, scheduler,
+           detector, radius, min_vehicles, min_days, quiet):
+    """A later drive through ingest, detect, observe, detect-changes and promote (a version each)."""
+    from mapstore.stages import update as update_mod
+
+    if manifest is not None:
+        if source or drive or vehicle or gps:
+            raise click.UsageError("give either --manifest or SOURCE with --drive and --vehicle, not both")
+        with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
+            done = update_mod.run_manifest(s, manifest, detector=detector, radius=radius, engine=engine,
+                                           scheduler=scheduler, min_vehicles=min_vehicles, min_days=min_days,
+                                           progress=cb, on_drive=lambda r, rep: _say(r["drive"], rep, s.head()))
+            v = s.head()
+        click.echo(f"{len(done)} drives of {manifest.name} updated; version {v}")
+        return
+    if source is None or not drive or not vehicle:
+        raise click.UsageError("give SOURCE (a video or image folder) with --drive and --vehicle, or --manifest")
+    if engine != "local":
+        raise click.UsageError("--engine dask runs a --manifest's drives in parallel; one drive runs here")
+    with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
+        r = update_mod.run(s, source, drive, vehicle, gps=gps, fps=fps, gps_offset=gps_offset, start_time=start_time,
+                           day=date, detector=detector, radius=radius, min_vehicles=min_vehicles,
+                           min_days=min_days, progress=cb)
+        _say(drive, r, s.head())

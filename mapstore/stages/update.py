@@ -1,0 +1,213 @@
+"""``mapstore update``: one later drive through the map update (steps B and C), or a night's batch of them.
+
+A drive goes through ``ingest``, ``detect``, ``observe``, ``detect-changes`` and ``promote``; each is
+still its own version, so ``log`` and ``diff --since`` read as if the stages had been run one by one.
+A batch (a manifest CSV, one row a drive) runs the drives one after another in the manifest's order:
+each drive's changes are judged against the belief the drives before it left. A batch that stopped
+(a kill, a bad video in row 7) is run again with the same manifest: the stages a drive has already
+done are read from the store's versions and skipped, so no drive is counted twice.
+"""
+
+import csv
+import logging
+import re
+from pathlib import Path
+
+from mapstore.errors import BadInput
+from mapstore.stages import detect, detect_changes, ingest, observe, promote
+
+log = logging.getLogger(__name__)
+
+STEPS = ("ingest", "detect", "observe", "detect-changes", "promote")
+
+MANIFEST_COLUMNS = ("source", "gps", "drive", "vehicle")          # required
+MANIFEST_OPTIONAL = ("start_time", "date", "fps", "gps_offset")
+
+
+def ready(store):
+    """BadInput unless the store has what a later drive is compared with: a geometric model, a map, a
+    trained localizer (checked before anything of a drive is written)."""
+    name = store.path.name
+    if not len(store.read("geometric_models")):
+        raise BadInput(f"{name} has no geometric model yet; run mapstore reconstruct on a first drive")
+    if not store.count("temporary_signs"):
+        raise BadInput(f"the map of {name} is empty; run mapstore build-map first")
+    if not store.count("store_models", where="name = 'localizer'"):
+        raise BadInput(f"{name} has no trained localizer; run mapstore train localizer {name}")
+
+
+def done_steps(store, drive):
+    """The steps of ``drive`` already in the store, in order, each newer than the step before it."""
+    last = {}
+    for v in store.versions():
+        p = v.get("params") or {}
+        if v["command"] in STEPS[:4] and p.get("drive") == drive:
+            last[v["command"]] = v["id"]
+        elif v["command"] == "promote" and p.get("after_drive") == drive:
+            last["promote"] = v["id"]
+    done, prev = [], 0
+    for step in STEPS:
+        if step not in last or last[step] < prev:
+            break
+        done.append(step)
+        prev = last[step]
+    return done
+
+
+def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start_time=None, day=None,
+        detector=None, radius=20.0, engine="gpkg", min_vehicles=2, min_days=2, progress=None, steps=STEPS):
+    """One drive through the five steps (one version each). Returns {step: its report}.
+
+    A drive already in the store from this same ``source`` continues where it stopped: the steps it has done
+    are skipped (reported as ``{"skipped": True}``); one from another source is refused. ``day``: see
+    :func:`mapstore.stages.detect_changes.run`; ``steps``: the steps to run here, in order (a batch on Dask
+    runs the perception steps in workers and the map's steps in order)."""
+    ready(store)
+    done = done_steps(store, drive)
+    if done:
+        first = next(v for v in store.versions() if v["command"] == "ingest"
+                     and (v.get("params") or {}).get("drive") == drive)
+        was = first["params"].get("source")
+        if was and Path(was).resolve() != Path(source).resolve():
+            raise BadInput(f"drive {drive!r} is already in {store.path.name}, from {was}; give the new drive "
+                           f"its own --drive name")
+    elif store.read("drives", where="drive = ?", args=(drive,)).shape[0]:
+        raise BadInput(f"drive {drive!r} is already in {store.path.name}; give the new drive its own --drive name")
+    out = {}
+    todo = {
+        "ingest": lambda: ingest.run(store, source, drive, vehicle, gps=gps, fps=fps, gps_offset=gps_offset,
+                                     start_time=start_time, progress=progress),
+        "detect": lambda: detect.run(store, drive, detector=detector, progress=progress),
+        "observe": lambda: observe.run(store, drive, progress=progress),
+        "detect-changes": lambda: detect_changes.run(store, drive, radius=radius, engine=engine, day=day),
+        "promote": lambda: promote.run(store, min_vehicles=min_vehicles, min_days=min_days, after_drive=drive),
+    }
+    for step in steps:
+        if step in done:
+            out[step] = {"skipped": True}
+            continue
+        log.info("update %s: %s", drive, step)
+        out[step] = todo[step]()
+    return out
+
+
+def read_manifest(path):
+    """The rows of a manifest CSV (header ``source,gps,drive,vehicle[,start_time,date,fps,gps_offset]``), checked
+    whole before any drive is processed; relative paths are taken from the manifest's folder."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"no manifest at {path}; give a CSV with the columns {', '.join(MANIFEST_COLUMNS)}")
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        reader = csv.DictReader(f)
+        cols = [c.strip() for c in (reader.fieldnames or [])]
+        missing = [c for c in MANIFEST_COLUMNS if c not in cols]
+        if missing:
+            raise BadInput(f"{path.name}: no column(s) {', '.join(missing)}; its header must name "
+                           f"{', '.join(MANIFEST_COLUMNS)} (and optionally {', '.join(MANIFEST_OPTIONAL)})")
+        unknown = [c for c in cols if c not in MANIFEST_COLUMNS + MANIFEST_OPTIONAL]
+        if unknown:
+            raise BadInput(f"{path.name}: unknown column(s) {', '.join(unknown)}")
+        rows = []
+        for n, raw in enumerate(reader, start=2):   # line 1 is the header
+            r = {k.strip(): (v or "").strip() for k, v in raw.items() if k}
+            if not any(r.values()):
+                continue
+            rows.append(_manifest_row(path, n, r))
+    if not rows:
+        raise BadInput(f"{path.name} lists no drive")
+    seen = {}
+    for r in rows:
+        if r["drive"] in seen:
+            raise BadInput(f"{path.name} line {r['line']}: drive {r['drive']!r} is already on line {seen[r['drive']]}")
+        seen[r["drive"]] = r["line"]
+    return rows
+
+
+def _manifest_row(path, n, r):
+    where = f"{path.name} line {n}"
+    for c in MANIFEST_COLUMNS:
+        if c != "gps" and not r.get(c):
+            raise BadInput(f"{where}: no {c}")
+    out = dict(line=n, drive=r["drive"], vehicle=r["vehicle"], start_time=r.get("start_time") or None,
+               date=r.get("date") or None)
+    for c in ("source", "gps"):
+        p = Path(r[c]) if r.get(c) else None
+        if p is not None and not p.is_absolute():
+            p = path.parent / p
+        if p is not None and not p.exists():
+            raise BadInput(f"{where}: {c} {p} does not exist")
+        out[c] = p
+    if out["date"] and not re.fullmatch(r"\d{4}-\d{2}-\d{2}", out["date"]):
+        raise BadInput(f"{where}: date {out['date']!r}: give the day as YYYY-MM-DD")
+    for c, default in (("fps", 10.0), ("gps_offset", 0.0)):
+        try:
+            out[c] = float(r[c]) if r.get(c) else default
+        except ValueError:
+            raise BadInput(f"{where}: {c} {r[c]!r} is not a number") from None
+    return out
+
+
+PERCEPTION = STEPS[:3]    # a drive's own steps: they read the model, never the belief
+MAP_STEPS = STEPS[3:]     # the belief's steps: in the manifest's order, each drive after the ones before it
+
+
+def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", scheduler=None, min_vehicles=2,
+                 min_days=2, progress=None, on_drive=None):
+    """Every drive of ``manifest`` (see :func:`run`), resuming what a stopped batch left. Returns
+    [(row, reports)]; ``on_drive(row, reports)`` is called after each drive.
+
+    ``engine`` "dask": the drives' ingest, detect and observe run as parallel Dask tasks (a local cluster,
+    or ``scheduler`` with the store on a disk the workers share); their writes are serialised by the
+    store's lock, one version each. detect-changes and promote then run here, drive after drive in the
+    manifest's order, so that the belief each drive is judged against is the one a serial batch gives."""
+    if engine not in ("local", "dask"):
+        raise BadInput(f"unknown --engine {engine!r}; use local or dask")
+    rows = read_manifest(manifest)
+    ready(store)
+    kw = dict(detector=detector, radius=radius, engine="gpkg", min_vehicles=min_vehicles, min_days=min_days)
+    out = []
+
+    def finish(r, reports):
+        out.append((r, reports))
+        if on_drive:
+            on_drive(r, reports)
+
+    if engine == "local":
+        for r in rows:
+            finish(r, _drive(store, r, progress=progress, **kw))
+        return out
+    from mapstore.cluster import dask_client
+
+    with dask_client(scheduler) as client:
+        futures = [client.submit(_perceive, str(store.path), r, detector, key=f"perceive-{r['drive']}", pure=False)
+                   for r in rows]
+        for r, f in zip(rows, futures):
+            try:
+                first = f.result()
+            except BadInput as e:   # a worker's refusal, raised here: name the drive it belongs to
+                raise BadInput(_where(r, e)) from None
+            reports = dict(first, **_drive(store, r, steps=MAP_STEPS, **kw))
+            finish(r, reports)
+    return out
+
+
+def _where(r, e):
+    return f"line {r['line']} (drive {r['drive']}): {e}"
+
+
+def _drive(store, r, steps=STEPS, progress=None, **kw):
+    try:
+        return run(store, r["source"], r["drive"], r["vehicle"], gps=r["gps"], fps=r["fps"],
+                   gps_offset=r["gps_offset"], start_time=r["start_time"], day=r["date"], progress=progress,
+                   steps=steps, **kw)
+    except BadInput as e:
+        raise BadInput(_where(r, e)) from None
+
+
+def _perceive(store_path, r, detector):
+    """A Dask task: one drive's ingest, detect and observe, on the worker's own connection to the store."""
+    from mapstore.store.store import Store
+
+    with Store.open(store_path, write=True) as s:
+        return run(s, r["source"], r["drive"], r["vehicle"], gps=r["gps"], fps=r["fps"], gps_offset=r["gps_offset"],
+                   start_time=r["start_time"], day=r["date"], detector=detector, steps=PERCEPTION)

@@ -1,0 +1,90 @@
+"""mapstore update: a later drive through the five stages of the map update, and a manifest of drives."""
+
+import pytest
+from conftest import copy_store, file_digest
+
+from mapstore.evaluation import report as eval_report
+from mapstore.stages import update
+from mapstore.store.store import Store
+
+
+def _versions_since(path, head):
+    with Store.open(path) as s:
+        return [(v["command"], v["params"].get("drive") or v["params"].get("after_drive")) for v in s.versions()
+                if v["id"] > head]
+
+
+def test_update_runs_a_drive_through_the_five_stages_once(trained, small_world, tmp_path, run_cli):
+    path = copy_store(trained, tmp_path / "u")
+    with Store.open(path) as s:
+        head = s.head()
+    day2 = small_world / "day2"
+    args = ["update", path, day2 / "video.mp4", "--gps", day2 / "track.nmea", "--drive", "day2", "--vehicle", "v2",
+            "--min-vehicles", "1", "--min-days", "1", "-q"]
+    r = run_cli(*args)
+    assert r.exit_code == 0, r.output
+    assert "update day2: " in r.output and "confirmed" in r.output and "promoted" in r.output
+    assert _versions_since(path, head) == [(c, "day2") for c in update.STEPS]
+    with Store.open(path) as s:
+        c = eval_report.evaluate(s, small_world)["changes"]
+        after = s.head()
+    assert c["f1"] >= 0.95, c        # as the stages run one by one (test_changes)
+    # the same drive again: every step is done, nothing is written
+    r = run_cli(*args)
+    assert r.exit_code == 0 and "ingest done before; detect done before" in r.output, r.output
+    with Store.open(path) as s:
+        assert s.head() == after
+    # another video under a drive name the store has is refused
+    r = run_cli("update", path, small_world / "day1" / "video.mp4", "--gps", small_world / "day1" / "track.gpx",
+                "--drive", "day2", "--vehicle", "v2")
+    assert r.exit_code == 8 and "drive 'day2' is already in m.gpkg, from" in r.output, r.output
+
+
+def test_a_stopped_manifest_batch_resumes_on_dask_without_counting_a_drive_twice(trained, small_world, tmp_path,
+                                                                                  run_cli):
+    path = copy_store(trained, tmp_path / "b")
+    day2 = small_world / "day2"
+    with Store.open(path, write=True) as s:
+        head = s.head()
+        # the batch stopped after day 2's ingest
+        update.run(s, day2 / "video.mp4", "day2", "v2", gps=day2 / "track.nmea", steps=("ingest",))
+    manifest = tmp_path / "night.csv"
+    manifest.write_text(f"source,gps,drive,vehicle,date\n{day2 / 'video.mp4'},{day2 / 'track.nmea'},day2,v2,"
+                        f"2026-03-02\n")
+    r = run_cli("update", path, "--manifest", manifest, "--engine", "dask", "-q")
+    assert r.exit_code == 0, r.output
+    assert "update day2: ingest done before;" in r.output and "1 drives of night.csv updated" in r.output
+    assert _versions_since(path, head) == [(c, "day2") for c in update.STEPS]
+    with Store.open(path) as s:
+        ev = s.read("change_evidence")
+        dc = [v for v in s.versions() if v["command"] == "detect-changes"][-1]
+    assert dc["params"]["day"] == "2026-03-02" and set(ev["day"]) == {"2026-03-02"}
+
+
+@pytest.mark.parametrize("text,msg", [
+    ("source,drive,vehicle\nx.mp4,d,v\n", "no column(s) gps"),
+    ("source,gps,drive,vehicle,colour\n", "unknown column(s) colour"),
+    ("source,gps,drive,vehicle\n", "lists no drive"),
+    ("source,gps,drive,vehicle\nnope.mp4,,d,v\n", "night.csv line 2: source"),
+    ("source,gps,drive,vehicle\n{v},,d,\n", "night.csv line 2: no vehicle"),
+    ("source,gps,drive,vehicle\n{v},,d,v\n{v},,d,w\n", "line 3: drive 'd' is already on line 2"),
+    ("source,gps,drive,vehicle,date\n{v},,d,v,yesterday\n", "give the day as YYYY-MM-DD"),
+    ("source,gps,drive,vehicle,fps\n{v},,d,v,fast\n", "fps 'fast' is not a number"),
+])
+def test_a_bad_manifest_is_refused_before_any_drive(text, msg, small_world, store_path, tmp_path, run_cli):
+    manifest = tmp_path / "night.csv"
+    manifest.write_text(text.format(v=small_world / "day1" / "video.mp4"))
+    before = file_digest(store_path)
+    r = run_cli("update", store_path, "--manifest", manifest)
+    assert r.exit_code == 8 and msg in r.output and "Traceback" not in r.output, r.output
+    assert file_digest(store_path) == before
+
+
+def test_update_refuses_a_store_without_a_map(store_path, small_world, run_cli):
+    day2 = small_world / "day2"
+    r = run_cli("update", store_path, day2 / "video.mp4", "--gps", day2 / "track.nmea", "--drive", "d", "--vehicle", "v")
+    assert r.exit_code == 8 and "has no geometric model yet" in r.output
+    r = run_cli("update", store_path, "--manifest", store_path, "--drive", "d")
+    assert r.exit_code == 2 and "not both" in r.output
+    r = run_cli("update", store_path)
+    assert r.exit_code == 2 and "--manifest" in r.output
