@@ -41,63 +41,68 @@ def run(store, min_vehicles=2, min_days=2, after_drive=None):
     tally = {int(r[0]): r[1:] for r in store.query(TALLY)}
     ch = store.read("changes", where="status = 'pending'")
     temp = store.read("temporary_signs", where="change_feature_id IS NOT NULL")
-    mine_of = {int(k): g for k, g in temp.groupby("change_feature_id")} if len(temp) else {}
+    # plain records grouped once: a DataFrame a change (groupby, itertuples) cost a millisecond each
+    mine_of = defaultdict(list)
+    for t in temp.to_dict("records"):
+        mine_of[int(t["change_feature_id"])].append(t)
     edited = store.edited_features("semantic_signs")
     report = dict(min_vehicles=min_vehicles, min_days=min_days, pending=len(ch), promoted=defaultdict(int),
                   rejected=0, waiting=0, kept_edited=[], warnings=[])
     decided = {}                 # change id -> "permanent" | "rejected"
     changes, temp_updates, temp_removed, sem_removed = [], [], [], []
     new_signs, moved_signs = [], []   # (sign, its temporary row)
-    for r in ch.itertuples():
-        n_sup, n_con, n_veh, n_days = tally.get(int(r.feature_id), (0, 0, 0, 0))
-        mine = mine_of.get(int(r.feature_id), temp[:0])
-        row = {k: v for k, v in r._asdict().items() if k != "Index"}
+    for row in ch.to_dict("records"):
+        cid = int(row["feature_id"])
+        n_sup, n_con, n_veh, n_days = tally.get(cid, (0, 0, 0, 0))
+        mine = mine_of.get(cid, [])
         # as many looks against it as for it (its own first sighting included): it was a false alarm
         if n_con >= n_sup:
             changes.append(dict(row, status="rejected"))
-            for t in mine.itertuples():
-                if t.status == "pending_added":
-                    temp_removed.append(int(t.feature_id))
-                elif t.status == PENDING_REMOVAL:
-                    temp_updates.append(_temp(t, status="confirmed", change_feature_id=None))
-            decided[int(r.feature_id)] = "rejected"
+            for t in mine:
+                if t["status"] == "pending_added":
+                    temp_removed.append(int(t["feature_id"]))
+                elif t["status"] == PENDING_REMOVAL:
+                    temp_updates.append(dict(t, status="confirmed", change_feature_id=None))
+            decided[cid] = "rejected"
             report["rejected"] += 1
             continue
         if n_veh < min_vehicles or n_days < min_days:
             report["waiting"] += 1
             continue
         # a sign a person corrected is theirs: a change that would remove or replace it waits for them
-        hand = sorted({int(t.semantic_feature_id) for t in mine.itertuples() if t.status == PENDING_REMOVAL
-                       and _known(t.semantic_feature_id) and int(t.semantic_feature_id) in edited})
+        hand = sorted({int(t["semantic_feature_id"]) for t in mine if t["status"] == PENDING_REMOVAL
+                       and _known(t["semantic_feature_id"]) and int(t["semantic_feature_id"]) in edited})
         if hand:
             report["waiting"] += 1
             report["kept_edited"] += hand
             report["warnings"].append(
-                f"change {r.feature_id} ({r.change_type}) would remove sign {', '.join(map(str, hand))}, which "
+                f"change {cid} ({row['change_type']}) would remove sign {', '.join(map(str, hand))}, which "
                 f"was edited by hand in version {edited[hand[0]]}; it stays pending (correct the sign with "
                 f"mapstore edit, or delete it)")
             continue
         changes.append(dict(row, status="permanent"))
         moved_keeps = None
-        for t in mine.itertuples():
-            if t.status == PENDING_REMOVAL:
-                if _known(t.semantic_feature_id):
-                    sem_removed.append(int(t.semantic_feature_id))
-                    if r.change_type == "moved" and int(t.semantic_feature_id) == r.semantic_feature_id:
-                        moved_keeps = int(t.semantic_feature_id)   # a moved sign keeps its identity
-                temp_removed.append(int(t.feature_id))
-        for t in mine.itertuples():
-            if t.status == "pending_added":
-                sign = dict(geometry=t.geometry, sign_class=t.sign_class, color=SIGN_COLORS.get(t.sign_class, "unknown"),
-                            date_detected=r.first_seen, confidence=None, evidence_count=int(n_sup), n_points=0,
-                            n_images=None, source="promote", method="promoted")
+        for t in mine:
+            if t["status"] == PENDING_REMOVAL:
+                old = t["semantic_feature_id"]
+                if _known(old):
+                    sem_removed.append(int(old))
+                    if row["change_type"] == "moved" and int(old) == row["semantic_feature_id"]:
+                        moved_keeps = int(old)   # a moved sign keeps its identity
+                temp_removed.append(int(t["feature_id"]))
+        for t in mine:
+            if t["status"] == "pending_added":
+                sign = dict(geometry=t["geometry"], sign_class=t["sign_class"],
+                            color=SIGN_COLORS.get(t["sign_class"], "unknown"), date_detected=row["first_seen"],
+                            confidence=None, evidence_count=int(n_sup), n_points=0, n_images=None,
+                            source="promote", method="promoted")
                 if moved_keeps is not None:
                     moved_signs.append((dict(sign, feature_id=moved_keeps), t))
                     moved_keeps = None
                 else:
                     new_signs.append((sign, t))
-        decided[int(r.feature_id)] = "permanent"
-        report["promoted"][r.change_type] += 1
+        decided[cid] = "permanent"
+        report["promoted"][row["change_type"]] += 1
     params = dict(min_vehicles=min_vehicles, min_days=min_days, **({"after_drive": after_drive} if after_drive else {}))
     with store.stage("promote", params) as w:
         if changes:
@@ -111,7 +116,7 @@ def run(store, min_vehicles=2, min_days=2, after_drive=None):
             ids += w.add("semantic_signs", [s for s, _ in moved_signs])
         if new_signs:
             ids += w.add("semantic_signs", [s for s, _ in new_signs])
-        temp_updates += [_temp(t, status="confirmed", semantic_feature_id=sid, change_feature_id=None)
+        temp_updates += [dict(t, status="confirmed", semantic_feature_id=sid, change_feature_id=None)
                          for sid, (_, t) in zip(ids, moved_signs + new_signs)]
         if temp_updates:
             w.update("temporary_signs", temp_updates)
@@ -119,12 +124,6 @@ def run(store, min_vehicles=2, min_days=2, after_drive=None):
         report["promoted"] = dict(report["promoted"])
         w.report = report
     return report
-
-
-def _temp(t, **kw):
-    d = {k: v for k, v in t._asdict().items() if k != "Index"}
-    d.update(kw)
-    return d
 
 
 def _areas(w, store, decided):
