@@ -188,3 +188,46 @@ def test_observations_of_an_older_model_are_refused(observed, tmp_path):
         with pytest.raises(BadInput, match="another geometric model"):
             detect_changes_mod.run(s, "day2")
         assert s.head() == head
+
+
+def test_each_confirmation_refines_the_map_sign_and_a_far_one_pulls_little(tmp_path):
+    from mapstore.geometry.aggregate import robust_mean
+
+    s = _street_store(tmp_path / "m.gpkg")     # the map put the stop sign at (4, 40); say it stands at (5, 41)
+    stop = int(s.read("semantic_signs")["feature_id"].iloc[0])
+    seen = [(5.3, 40.8), (4.8, 41.3), (5.1, 40.9), (13.0, 45.0)]   # the last: a poor estimate 9 m off
+    for k, (e, n) in enumerate(seen):
+        _drive(s, f"d{k}", f"v{k % 2}", f"2026-02-0{k + 1}", [(e, n, "regulatory--stop--g1")])
+        r = detect_changes_mod.run(s, f"d{k}")
+        assert r["refined"] == 1 and r["events"] == {}
+    sem = s.read("semantic_signs").set_index("feature_id").loc[stop]
+    e, n, _ = F.to_local(sem.geometry.x, sem.geometry.y, sem.geometry.z)
+    assert float(np.hypot(e - 5, n - 41)) < 0.6 < float(np.hypot(4 - 5, 40 - 41))   # closer than the map's own
+    assert (sem.n_observations, sem.last_seen) == (4, "2026-02-04")
+    assert 0 < sem.position_error_m < 0.8
+    ob = s.read("sign_observations")
+    assert sorted(ob["source"]) == ["drive"] * 4 + ["map"] and set(ob["semantic_feature_id"]) == {stop}
+    # the belief the next drive is joined with is the refined position
+    t = s.read("temporary_signs").set_index("semantic_feature_id").loc[stop]
+    assert t.geometry.equals(sem.geometry)
+    # the far estimate moved the sign by a bounded amount (Huber), not by its share of a plain mean
+    xyz = np.array([[4, 40, 2.0], [5.3, 40.8, 2], [4.8, 41.3, 2], [5.1, 40.9, 2], [13, 45, 2]])
+    mean, _, w = robust_mean(xyz, [0.8] * 5)
+    assert w[-1] < 0.1 and np.hypot(*(mean[:2] - [5, 41])) < np.hypot(*(xyz.mean(0)[:2] - [5, 41]))
+    # detect-changes run again for a drive replaces its observation, it does not count it twice
+    detect_changes_mod.run(s, "d3")
+    assert s.read("semantic_signs").set_index("feature_id").loc[stop].n_observations == 4
+
+
+def test_a_sign_edited_by_hand_is_not_moved_by_drives(tmp_path):
+    from mapstore.store import edits
+
+    s = _street_store(tmp_path / "m.gpkg")
+    stop = int(s.read("semantic_signs")["feature_id"].iloc[0])
+    target = _p(4.2, 40.2)
+    edits.edit(s, "semantic_signs", stop, move=(target.x, target.y))
+    before = s.read("semantic_signs").set_index("feature_id").loc[stop].geometry
+    _drive(s, "a", "v1", "2026-02-01", [(5.0, 41.0, "regulatory--stop--g1")])
+    r = detect_changes_mod.run(s, "a")
+    assert r["kept_edited"] == [stop] and r["refined"] == 0
+    assert s.read("semantic_signs").set_index("feature_id").loc[stop].geometry.equals(before)

@@ -330,6 +330,7 @@ def run(store, td=3.0, min_points=3, min_images=2, force=False, progress=None):
     with store.stage("build-map", params) as w:
         w.update("geometric_points", points.drop(columns=[c for c in ("fid",) if c in points.columns]))
         ids = w.replace_all("semantic_signs", sign_rows)
+        w.remove_where("sign_observations", "1")   # they refined the signs of the map this one replaces
         w.replace_all("temporary_signs", [dict(
             geometry=r["geometry"], sign_class=r["sign_class"], status="confirmed", semantic_feature_id=fid,
             evidence_count=r["evidence_count"], n_vehicles=len({vehicles.get(d) for d in drives}), n_days=1,

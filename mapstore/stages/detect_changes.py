@@ -28,9 +28,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from shapely.geometry import Point
 
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame, distance_m
+from mapstore.geometry.aggregate import robust_mean
 from mapstore.geometry.joins import ENGINES, candidate_pairs
 
 BELIEF = ("confirmed", "pending_added")          # statuses of signs believed to stand
@@ -49,6 +51,11 @@ MOVE_FACTOR = 5.0        # "found again within a few R": a removal and an additi
 
 
 MISREAD_M = 1.5          # one sign read as two types lands this close to itself
+
+
+# expected error of the position build-map gives a sign, before any drive refines it: the semantic layer's
+# median error on five fresh worlds never used for tuning (seeds 501-505: 0.43-0.92 m, README)
+MAP_ERROR_M = 0.8
 
 
 def visible(store, drive, signs, max_distance, min_frames=MIN_VISIBLE_FRAMES, half_fov=HALF_FOV_DEG):
@@ -217,11 +224,12 @@ def _write(w, store, drive, vehicle, day, obs, believed, ev, report):
             verdict = "supports" if status_of[fid] == PENDING_REMOVAL else "contradicts"
             evidence.append(dict(change_feature_id=int(ch), drive=drive, vehicle=vehicle, day=day,
                                  verdict=verdict, observation_id=None, distance=None))
+    refined = _refine(w, store, drive, vehicle, day, obs, believed, confirmed, report)
     updates = []
     for i, (fid, d) in confirmed.items():
         row = temp_by_fid.loc[fid]
         if status_of[fid] == "confirmed":
-            updates.append(dict(feature_id=int(fid), geometry=row.geometry, sign_class=row.sign_class,
+            updates.append(dict(feature_id=int(fid), geometry=refined.get(fid, row.geometry), sign_class=row.sign_class,
                                 status="confirmed", semantic_feature_id=row.semantic_feature_id,
                                 evidence_count=int((row.evidence_count or 0) + 1), n_vehicles=row.n_vehicles,
                                 n_days=row.n_days, first_seen=row.first_seen, last_seen=day,
@@ -268,6 +276,67 @@ def _write(w, store, drive, vehicle, day, obs, believed, ev, report):
     _recount(w, store)
     report["events"] = dict(report["events"])
     report["evidence"] = dict(report["evidence"])
+
+
+def _refine(w, store, drive, vehicle, day, obs, believed, confirmed, report):
+    """Every map sign this drive confirmed moves to the robust weighted mean of all that was seen of it
+    (:func:`mapstore.geometry.aggregate.robust_mean`): the position the map first gave it and each drive's
+    observation, kept in ``sign_observations``. Signs edited by hand are left where the person put them.
+    Returns {temporary feature id: refined point} for the temporary layer's belief."""
+    w.remove_where("sign_observations", "drive = ?", (drive,))   # this drive's earlier run, if any
+    sem_of = dict(zip(believed["feature_id"], believed["semantic_feature_id"]))
+    status_of = dict(zip(believed["feature_id"], believed["status"]))
+    edited = store.edited_features("semantic_signs")
+    mine = {}      # semantic id -> (temporary id, observation index, distance)
+    for i, (fid, d) in confirmed.items():
+        sid = sem_of.get(fid)
+        if status_of[fid] != "confirmed" or sid is None or pd.isna(sid):
+            continue
+        if int(sid) in edited:
+            report.setdefault("kept_edited", []).append(int(sid))
+            continue
+        mine[int(sid)] = (fid, i, d)
+    report["refined"] = 0
+    if not mine:
+        return {}
+    sem = store.read("semantic_signs")
+    sem = sem[sem["feature_id"].isin(list(mine))]
+    seen = store.read("sign_observations")
+    seen = seen[seen["semantic_feature_id"].isin(list(mine))]
+    by_sign = {int(k): g for k, g in seen.groupby("semantic_feature_id")} if len(seen) else {}
+    new_rows, sem_rows, out = [], [], {}
+    for srow in sem.to_dict("records"):
+        sid = int(srow["feature_id"])
+        fid, i, d = mine[sid]
+        g = srow["geometry"]
+        before = by_sign.get(sid)
+        rows = [] if before is None else before.drop(columns=["feature_id"]).to_dict("records")
+        if not any(r["source"] == "map" for r in rows):   # the map's own position, the first estimate
+            err = srow.get("position_error_m")
+            rows.append(dict(semantic_feature_id=sid, source="map", sign_class=srow["sign_class"], lon=g.x, lat=g.y,
+                             h=g.z if g.has_z else 0.0, day=srow.get("date_detected"),
+                             expected_error_m=float(err) if err is not None and np.isfinite(err) else MAP_ERROR_M))
+            new_rows.append(rows[-1])
+        o = obs.iloc[i]
+        e = o.expected_error_m if o.expected_error_m is not None and np.isfinite(o.expected_error_m) else 2.0
+        rows.append(dict(semantic_feature_id=sid, source="drive", drive=drive, vehicle=vehicle, day=day,
+                         observation_id=int(o.feature_id), sign_class=o.sign_class, lon=o.geometry.x,
+                         lat=o.geometry.y, h=o.geometry.z if o.geometry.has_z else 0.0,
+                         expected_error_m=float(e), n_frames=int(o.n_frames), distance=float(d)))
+        new_rows.append(rows[-1])
+        f = LocalFrame(g.x, g.y, g.z if g.has_z else 0.0)
+        xyz = np.column_stack(f.to_local([r["lon"] for r in rows], [r["lat"] for r in rows], [r["h"] for r in rows]))
+        mean, err, _ = robust_mean(xyz, [r["expected_error_m"] for r in rows])
+        lon, lat, h = (float(v) for v in f.to_wgs84(*mean))
+        point = Point(lon, lat, h)
+        drives = [r for r in rows if r["source"] == "drive"]
+        sem_rows.append(dict(srow, geometry=point, n_observations=len(drives), position_error_m=err,
+                             last_seen=max((r["day"] for r in drives if r["day"]), default=srow.get("last_seen"))))
+        out[fid] = point
+    w.add("sign_observations", new_rows)
+    w.update("semantic_signs", sem_rows)
+    report["refined"] = len(sem_rows)
+    return out
 
 
 def _circle(p, radius_m):

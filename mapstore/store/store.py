@@ -74,10 +74,11 @@ def _relax(conn, table, replacements, migration):
         conn.execute("UPDATE sqlite_master SET sql = ? WHERE type = 'table' AND name = ?", (new, table))
     finally:
         conn.execute("PRAGMA writable_schema = OFF")
-    # the procedure's last step bumps the schema cookie so every connection re-reads the schema; a real
-    # DDL statement bumps it as SQLite always does (PRAGMA schema_version = N would need N spliced into SQL)
-    conn.execute("CREATE TABLE mapstore_schema_bump (x INTEGER)")
-    conn.execute("DROP TABLE mapstore_schema_bump")
+    # the procedure's last step bumps the schema cookie, so that every connection, this one too, parses
+    # the schema again: a later ALTER TABLE of this table in the same transaction splices its column in
+    # at an offset of the parsed text, which must be the new text's (N is SQLite's own integer)
+    (cookie,) = conn.execute("PRAGMA schema_version").fetchone()
+    conn.execute("PRAGMA schema_version = %d" % (int(cookie) + 1))
 
 
 def _frame_time_optional(conn):
