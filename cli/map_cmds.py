@@ -204,16 +204,31 @@ def promote(store, min_vehicles, min_days):
 @store_arg
 @click.option("--truth", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True,
               help="A synthetic world's folder (its truth/ is read here only).")
+@click.option("--png", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="A fleet world: write its sign error and permanent-change F1 against days to this PNG.")
 @json_opt
-def evaluate(store, truth, as_json):
-    """The paper's measures: change detection confusion matrix, accuracy, P/R/F1; localization errors."""
+def evaluate(store, truth, png, as_json):
+    """The paper's measures: change detection confusion matrix, accuracy, P/R/F1; localization errors.
+
+    On a fleet world (mapstore synth --vehicles), also the map after each day: permanent-change F1, sign
+    error, wrong permanent removals, and each change's latency from its first day to its promotion."""
     import json
 
+    from mapstore.evaluation import fleet as fleet_eval
     from mapstore.evaluation import report as evaluation
 
     with Store.open(store) as s:
         r = evaluation.evaluate(s, truth)
+        if fleet_eval.fleet_truth(truth):
+            r["fleet"] = fleet_eval.history(s, truth)
+    if png and "fleet" in r:
+        fleet_eval.plot(r["fleet"], png)
     if as_json:
         click.echo(json.dumps(r, indent=1, default=float))
         return
     click.echo(evaluation.to_text(r))
+    if "fleet" in r:
+        click.echo("the map after each day of the fleet:")
+        click.echo(fleet_eval.to_text(r["fleet"]))
+    if png and "fleet" in r:
+        click.echo(f"picture: {png}")

@@ -27,10 +27,37 @@ from .progress import progress_bar
 @click.option("--k1", type=float, default=0.0, show_default=True,
               help="Radial distortion (COLMAP's RADIAL model; negative: a barrel, wide-angle lens).")
 @click.option("--k2", type=float, default=0.0, show_default=True, help="Second radial distortion term.")
+@click.option("--vehicles", type=click.IntRange(min=1), default=None,
+              help="A fleet world: this many vehicles (each its own camera) drive over --days days; day 1's "
+                   "drive builds the map, the later drives are in drives/ and fleet.csv (mapstore update --manifest).")
+@click.option("--drives-per-day", type=click.IntRange(min=1), default=2, show_default=True,
+              help="A fleet's drives a day after day 1 (vehicles take turns).")
+@click.option("--change-days", default="3,6", show_default=True,
+              help="A fleet's days on which the street changes (comma-separated).")
+@click.option("--occlusions", type=click.IntRange(min=0), default=1, show_default=True,
+              help="A fleet's drives with a parked truck in front of an unchanged sign.")
+@click.option("--no-knockdown", is_flag=True, help="A fleet without the sign that is missing for one day.")
 @click.option("--overwrite", is_flag=True, help="Write into a non-empty folder.")
 @quiet_opt
-def synth(outdir, seed, length_m, days, width, height, fps, labels_every, route, fov_deg, k1, k2, overwrite, quiet):
+def synth(outdir, seed, length_m, days, width, height, fps, labels_every, route, fov_deg, k1, k2, vehicles,
+          drives_per_day, change_days, occlusions, no_knockdown, overwrite, quiet):
     """Write a synthetic world to OUTDIR: day videos, GPX/NMEA tracks and the truth."""
+    if vehicles:
+        from mapstore.synth.fleet import fleet
+
+        try:
+            days_list = [int(x) for x in change_days.split(",") if x.strip()]
+        except ValueError:
+            raise click.BadParameter(f"{change_days!r}: give days as numbers, e.g. 3,6", param_hint="--change-days")
+        with progress_bar(quiet) as cb:
+            world = fleet(outdir, seed=seed, length_m=length_m, days=days, vehicles=vehicles,
+                          drives_per_day=drives_per_day, change_days=days_list, occlusions=occlusions,
+                          knockdown=not no_knockdown, width=width, height=height, fps=fps, route=route,
+                          labels_every=labels_every, progress=cb, overwrite=overwrite)
+        click.echo(f"wrote {outdir}: route {world['route_length_m']:.0f} m, {len(world['drives'])} drives of "
+                   f"{vehicles} vehicles over {days} days, {world['changes']} changes on days "
+                   f"{', '.join(map(str, world['change_days']))}; later drives in {outdir / 'fleet.csv'}")
+        return
     with progress_bar(quiet) as cb:
         world = synth_world(outdir, seed=seed, length_m=length_m, days=days, width=width, height=height,
                             fps=fps, progress=cb, overwrite=overwrite, labels_every=labels_every,

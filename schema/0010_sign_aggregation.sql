@@ -36,3 +36,8 @@ INSERT INTO mapstore_layers VALUES
 
 INSERT INTO gpkg_contents (table_name, data_type, identifier, description) VALUES
  ('sign_observations', 'attributes', 'sign_observations', 'sign observations (all versions)');
+
+-- promote tallies the evidence of each pending change, detect-changes reads the
+-- observations of the signs a drive confirmed: both look rows up by these
+CREATE INDEX idx_change_evidence_change ON change_evidence(change_feature_id);
+CREATE INDEX idx_sign_observations_sign ON sign_observations(semantic_feature_id);

@@ -179,7 +179,8 @@ def test_cli_log_diff_export(store_path, run_cli, tmp_path):
         "geometry": {"type": "Point", "coordinates": [13.4, 52.5, 40.0]},
         "properties": {"sign_class": "regulatory--stop--g1", "color": None, "date_detected": None,
                        "confidence": 0.5, "evidence_count": 0, "n_points": None, "n_images": None,
-                       "source": None, "method": None},
+                       "source": None, "method": None, "n_observations": None, "last_seen": None,
+                       "position_error_m": None},
     }
     assert len(doc["features"]) == 3
     r = run_cli("export", store_path, "--layer", "semantic_signs", "-o", out)

@@ -8,13 +8,19 @@ from mapstore.evaluation import truth as truth_mod
 from mapstore.geo import distance_m
 
 
-def evaluate(store, truth, match_radius=None):
-    """Change detection against a synthetic world's truth/changes.geojson: confusion matrix, accuracy, P/R/F1."""
+def evaluate(store, truth, match_radius=None, statuses=("pending", "permanent"), until_day=None, at=None):
+    """Change detection against a synthetic world's truth/changes.geojson: confusion matrix, accuracy, P/R/F1.
+
+    ``statuses``: the store's changes that count (a fleet's map is judged by its permanent ones);
+    ``until_day``: the true changes that started by that day of a fleet world (``day`` of each change);
+    ``at``: the store's version to judge (default its current one)."""
     if not truth_mod.has_changes(truth):
         raise BadInput(f"no truth/changes.geojson in {truth}")
     tr = truth_mod.changes(truth)
-    ch = store.read("changes")
-    ch = ch[ch["status"] != "rejected"].reset_index(drop=True)
+    if until_day is not None:
+        tr = [t for t in tr if t["properties"].get("day", 2) <= until_day]
+    ch = store.read("changes", at=at)
+    ch = ch[ch["status"].isin(list(statuses))].reset_index(drop=True)
     match_radius = match_radius or 10.0
     types = ["added", "removed", "replaced", "moved"]
     used = set()
@@ -35,7 +41,8 @@ def evaluate(store, truth, match_radius=None):
         else:
             used.add(best[0])
             conf[(tp["change_type"], ch.loc[best[0], "change_type"])] += 1
-            pairs.append(dict(change_type=tp["change_type"], found=ch.loc[best[0], "change_type"], error_m=best[1]))
+            pairs.append(dict(change_type=tp["change_type"], found=ch.loc[best[0], "change_type"], error_m=best[1],
+                              truth_id=t.get("id"), change_feature_id=int(ch.loc[best[0], "feature_id"])))
     for k, r in ch.iterrows():
         if k not in used:
             conf[("none", r["change_type"])] += 1

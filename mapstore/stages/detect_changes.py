@@ -22,6 +22,7 @@ enough distinct vehicles on enough distinct days support it, and rejects one
 that later drives contradict more than they support.
 """
 
+import json
 import re
 from collections import defaultdict
 from dataclasses import dataclass
@@ -301,16 +302,17 @@ def _refine(w, store, drive, vehicle, day, obs, believed, confirmed, report):
         return {}
     sem = store.read("semantic_signs")
     sem = sem[sem["feature_id"].isin(list(mine))]
-    seen = store.read("sign_observations")
-    seen = seen[seen["semantic_feature_id"].isin(list(mine))]
-    by_sign = {int(k): g for k, g in seen.groupby("semantic_feature_id")} if len(seen) else {}
+    by_sign = defaultdict(list)   # plain records grouped once (a DataFrame a sign grew with its observations)
+    for r in store.read("sign_observations", where="semantic_feature_id IN (SELECT value FROM json_each(?))",
+                        args=(json.dumps(sorted(mine)),)).to_dict("records"):
+        r.pop("feature_id")
+        by_sign[int(r["semantic_feature_id"])].append(r)
     new_rows, sem_rows, out = [], [], {}
     for srow in sem.to_dict("records"):
         sid = int(srow["feature_id"])
         fid, i, d = mine[sid]
         g = srow["geometry"]
-        before = by_sign.get(sid)
-        rows = [] if before is None else before.drop(columns=["feature_id"]).to_dict("records")
+        rows = by_sign[sid]
         if not any(r["source"] == "map" for r in rows):   # the map's own position, the first estimate
             err = srow.get("position_error_m")
             rows.append(dict(semantic_feature_id=sid, source="map", sign_class=srow["sign_class"], lon=g.x, lat=g.y,

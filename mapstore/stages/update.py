@@ -13,8 +13,10 @@ import logging
 import re
 from pathlib import Path
 
+from mapstore.cluster import dask_client
 from mapstore.errors import BadInput
 from mapstore.stages import detect, detect_changes, ingest, observe, promote
+from mapstore.store.store import Store
 
 log = logging.getLogger(__name__)
 
@@ -176,8 +178,6 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
         for r in rows:
             finish(r, _drive(store, r, progress=progress, **kw))
         return out
-    from mapstore.cluster import dask_client
-
     with dask_client(scheduler) as client:
         futures = [client.submit(_perceive, str(store.path), r, detector, key=f"perceive-{r['drive']}", pure=False)
                    for r in rows]
@@ -206,8 +206,6 @@ def _drive(store, r, steps=STEPS, progress=None, **kw):
 
 def _perceive(store_path, r, detector):
     """A Dask task: one drive's ingest, detect and observe, on the worker's own connection to the store."""
-    from mapstore.store.store import Store
-
     with Store.open(store_path, write=True) as s:
         return run(s, r["source"], r["drive"], r["vehicle"], gps=r["gps"], fps=r["fps"], gps_offset=r["gps_offset"],
                    start_time=r["start_time"], day=r["date"], detector=detector, steps=PERCEPTION)

@@ -95,9 +95,22 @@ def _ids_optional(conn):
                          ("v_added INTEGER NOT NULL REFERENCES", "v_added INTEGER REFERENCES")], "0009")
 
 
+def _current_index(conn, t):
+    """The current rows of a layer (``v_removed IS NULL``), in feature order: every read of the current
+    state asks for them, and without it SQLite scans every state the layer ever had."""
+    conn.execute(gpkg.ddl("CREATE INDEX IF NOT EXISTS idx_{t}_current ON {t}(feature_id) WHERE v_removed IS NULL",
+                          t=gpkg.check_identifier(t)))
+
+
+def _current_indexes(conn):
+    """Migration 0010: the current-state index (:func:`_current_index`) on the layers made before it."""
+    for (t,) in conn.execute("SELECT table_name FROM mapstore_layers").fetchall():
+        _current_index(conn, t)
+
+
 # what a migration needs that is easier to do in Python than to write in SQL
 _POST_STEPS = {"0007_layer_styles": _install_styles, "0008_frame_time_optional": _frame_time_optional,
-               "0009_edit_tracking": _ids_optional}
+               "0009_edit_tracking": _ids_optional, "0010_sign_aggregation": _current_indexes}
 
 
 def utc_now():
@@ -323,6 +336,7 @@ class Store:
             # partial: current rows (most of them) cost nothing here; diffs ask for v_removed > v
             conn.execute(gpkg.ddl("CREATE INDEX idx_{t}_v_removed ON {t}(v_removed) WHERE v_removed IS NOT NULL", t=t))
             conn.execute(gpkg.ddl("CREATE INDEX idx_{t}_feature_id ON {t}(feature_id)", t=t))
+            _current_index(conn, t)
             conn.execute(gpkg.ddl("CREATE VIEW {t}_current AS SELECT * FROM {t} WHERE v_removed IS NULL", t=t))
             row = conn.execute(
                 "SELECT data_type, srs_id FROM gpkg_contents WHERE table_name = ?", (t,)

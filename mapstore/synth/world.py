@@ -110,7 +110,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
             extra += sign_quads(scene, c, tex_cache, back_tex)
             extra += pole_quads(np.array([c["e"], c["n"]]) - np.array(c["facing"]) * 0.08,
                                 c["z"] - c["size"] / 2 + 0.05, 0.04, pole_tex)
-        poses_rows, boxes, done = _render_day(outdir, cfg, times, C, Rs, K, (width, height), scene, extra, signs, frame, fps,
+        poses_rows, boxes, done = render_drive(outdir, cfg, times, C, Rs, K, (width, height), scene, extra, signs, frame, fps,
                                               labels_every, seed, (done, total, progress), lens)
         write_day_truth(outdir / "truth", cfg.day, poses_rows, boxes, signs_geojson(signs, frame))
         track = gps_track(rng, times, C, frame, cfg.start)
@@ -123,22 +123,24 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     return world
 
 
-def _render_day(outdir, cfg, times, C, Rs, K, size, scene, extra, signs, frame, fps, labels_every, seed, counter,
-                lens=None):
+def render_drive(outdir, cfg, times, C, Rs, K, size, scene, extra, signs, frame, fps, labels_every, seed, counter,
+                lens=None, drive=None, noise_seed=None):
     """Render one day's drive into its video (and every ``labels_every``-th class map); returns the true poses'
     rows, the signs' true boxes and the frames rendered so far (``counter``: done, total, progress).
-    ``lens``: a distorted camera, drawn on its pinhole canvas and remapped."""
+    ``lens``: a distorted camera, drawn on its pinhole canvas and remapped. ``drive``: a fleet drive's name
+    (its video in ``drives/NAME/``, its labels in ``truth/labels_NAME/``), else ``dayN``."""
     import av
 
     done, total, progress = counter
     width, height = size
     renderer = Renderer(scene, K, width, height) if lens is None else Renderer(scene, lens.canvas_K, *lens.canvas_size)
-    video, stream = open_video(outdir / f"day{cfg.day}" / "video.mp4", width, height, fps, cfg.start)
+    video_dir = outdir / "drives" / drive if drive else outdir / f"day{cfg.day}"
+    video, stream = open_video(video_dir / "video.mp4", width, height, fps, cfg.start)
     boxes = []
     poses_rows = []
-    noise_rng = np.random.default_rng(seed * 100 + cfg.day)
+    noise_rng = np.random.default_rng(seed * 100 + cfg.day if noise_seed is None else noise_seed)
     try:
-        lab_dir = outdir / "truth" / f"labels_day{cfg.day}"
+        lab_dir = outdir / "truth" / f"labels_{drive or f'day{cfg.day}'}"
         if labels_every:
             lab_dir.mkdir(parents=True, exist_ok=True)
         for i, (t, Ci, Ri) in enumerate(zip(times, C, Rs)):

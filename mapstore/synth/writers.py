@@ -54,6 +54,8 @@ def changes_geojson(changes, frame):
     for i, ch in enumerate(changes, 1):
         lon, lat, h = frame.to_wgs84(ch["e"], ch["n"], ch["z"])
         props = {"change_type": ch["change_type"], "sign_class": ch["sign_class"]}
+        if "day" in ch:   # a fleet world's changes start on given days
+            props["day"] = ch["day"]
         if "old_class" in ch:
             props["old_class"] = ch["old_class"]
         if "from_e" in ch:

@@ -1,0 +1,38 @@
+"""A fleet world (mapstore synth --vehicles) and the map a fleet's drives keep (mapstore update)."""
+
+import json
+
+from mapstore.evaluation import truth as truth_mod
+from mapstore.stages import update
+from mapstore.synth.fleet import fleet
+
+
+def test_fleet_world_layout_and_truth(tmp_path):
+    w = tmp_path / "f"
+    out = fleet(w, seed=3, length_m=120, days=5, vehicles=3, drives_per_day=2, change_days=(3,), occlusions=1,
+                knockdown=True, width=320, height=180, fps=5)
+    names = [d["drive"] for d in out["drives"]]
+    assert names[0] == "day1" and len(names) == 1 + 4 * 2 and len(set(names)) == len(names)
+    assert (w / "day1" / "video.mp4").exists() and (w / "day1" / "track.gpx").exists()
+    rows = update.read_manifest(w / "fleet.csv")      # the later drives, ready for mapstore update --manifest
+    assert [r["drive"] for r in rows] == names[1:] and all(r["source"].exists() and r["gps"].exists() for r in rows)
+    assert {r["date"] for r in rows} == {"2026-05-05", "2026-05-06", "2026-05-07", "2026-05-08"}
+    # each vehicle keeps its camera; two drives a day are two vehicles
+    cams = {}
+    for d in out["drives"]:
+        cams.setdefault(d["vehicle"], set()).add(round(d["fx"], 3))
+    assert all(len(v) == 1 for v in cams.values()) and len({min(v) for v in cams.values()}) == 3
+    by_day = {}
+    for d in out["drives"][1:]:
+        by_day.setdefault(d["day"], set()).add(d["vehicle"])
+    assert all(len(v) == 2 for v in by_day.values())
+    # the changes start on day 3: the signs of days 1-2 are the same, day 3's differ by them
+    ch = truth_mod.changes(w)
+    assert ch and {c["properties"]["day"] for c in ch} == {3}
+    ids = {d: {s["id"] for s in truth_mod.read_signs(w / "truth" / f"signs_day{d}.geojson")} for d in range(1, 6)}
+    k = out["knocked_down"]
+    assert k["sign_id"] not in ids[k["day"]] and k["sign_id"] in ids[k["day"] + 1] and k["sign_id"] in ids[1]
+    (drive, sign), = out["occluded"].items()
+    assert sign in ids[next(d["day"] for d in out["drives"] if d["drive"] == drive)]
+    assert json.loads((w / "truth" / "fleet.json").read_text())["occluded"] == {drive: sign}
+    assert (w / "truth" / f"poses_{drive}.csv").exists() and (w / "truth" / f"boxes_{drive}.json").exists()
