@@ -231,3 +231,45 @@ def test_a_sign_edited_by_hand_is_not_moved_by_drives(tmp_path):
     r = detect_changes_mod.run(s, "a")
     assert r["kept_edited"] == [stop] and r["refined"] == 0
     assert s.read("semantic_signs").set_index("feature_id").loc[stop].geometry.equals(before)
+
+
+def _segmented_drive(s, drive, day, truck):
+    """A drive up the street that sees nothing, with every frame segmented as a 640x360 camera of focal
+    400 px would: a vehicle where the stop sign at (4, 40) would be (``truck``), else buildings."""
+    import json
+
+    from mapstore.store.blobs import pack_probs
+    from mapstore.taxonomy import SEG_CLASSES
+
+    _drive(s, drive, "v9", day, [])
+    with s.stage("detect", {"drive": drive}) as w:
+        w.update("drives", [dict(s.read("drives", where="drive = ?", args=(drive,)).iloc[0].to_dict(),
+                                 width=640, height=360)])
+        rows = []
+        for k, n in enumerate(range(0, 100, 2)):
+            p = np.zeros((len(SEG_CLASSES), 90, 160), np.float32)
+            p[SEG_CLASSES.index("building")] = 1.0
+            de, dn = 4.0, 40.0 - n
+            if truck and dn > 2:
+                u = 320 + 400 * de / dn                # the sign's column, its rows above the horizon
+                half = 400 * 2.5 / dn
+                c0, c1 = int(max(0, (u - half) / 4)), int(min(160, (u + half) / 4 + 1))
+                p[:, 20:46, c0:c1] = 0.0
+                p[SEG_CLASSES.index("vehicle"), 20:46, c0:c1] = 1.0
+            rows.append(dict(drive=drive, frame_index=k, image=f"x/{k}.jpg", classes=json.dumps(SEG_CLASSES),
+                             width=160, height=90, probs=pack_probs(p)))
+        w.add("frame_segmentations", rows)
+    with s.stage("observe", {"drive": drive, "model": None}) as w:
+        w.report = {"focal_px": 400.0}
+
+
+def test_a_sign_hidden_behind_a_vehicle_is_not_reported_removed(tmp_path):
+    s = _street_store(tmp_path / "m.gpkg")
+    _segmented_drive(s, "hidden", "2026-02-01", truck=True)
+    r = detect_changes_mod.run(s, "hidden")
+    stop = int(s.read("temporary_signs").iloc[0]["feature_id"])
+    assert r["occluded"] == [stop] and r["events"] == {}, r
+    # the same drive with the sign in plain view and not there: it is gone
+    _segmented_drive(s, "open", "2026-02-02", truck=False)
+    r = detect_changes_mod.run(s, "open")
+    assert r["occluded"] == [] and r["events"] == {"removed": 1}, r

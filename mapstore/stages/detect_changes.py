@@ -35,6 +35,7 @@ from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame, distance_m
 from mapstore.geometry.aggregate import robust_mean
 from mapstore.geometry.joins import ENGINES, candidate_pairs
+from mapstore.store.blobs import unpack_probs
 
 BELIEF = ("confirmed", "pending_added")          # statuses of signs believed to stand
 
@@ -48,6 +49,12 @@ MIN_VISIBLE_FRAMES = 5
 HALF_FOV_DEG = 35.0
 
 
+OCCLUDED_SHARE = 0.5     # a sign hidden in half the frames that should have seen it was not seen by the drive
+
+
+GPS_ERROR_M = 1.5        # a consumer GPS fix's error: where a frame's position and heading put a sign is this uncertain
+
+
 MOVE_FACTOR = 5.0        # "found again within a few R": a removal and an addition of one type this close are a move
 
 
@@ -59,8 +66,10 @@ MISREAD_M = 1.5          # one sign read as two types lands this close to itself
 MAP_ERROR_M = 0.8
 
 
-def visible(store, drive, signs, max_distance, min_frames=MIN_VISIBLE_FRAMES, half_fov=HALF_FOV_DEG):
-    """Feature ids of the map signs inside the drive's visibility corridor (range and field of view)."""
+def visible(store, drive, signs, max_distance, min_frames=MIN_VISIBLE_FRAMES, half_fov=HALF_FOV_DEG, frames_of=None):
+    """Feature ids of the map signs inside the drive's visibility corridor (range and field of view).
+    ``frames_of``, a dict, receives each such sign's frames: (frame_index, distance m, angle off the
+    heading in degrees, signed: positive to the right)."""
     frames = store.read("frames", where="drive = ?", args=(drive,))
     if not len(frames) or not len(signs):
         return set()
@@ -68,17 +77,69 @@ def visible(store, drive, signs, max_distance, min_frames=MIN_VISIBLE_FRAMES, ha
     fe, fn, _ = f0.to_local(frames.geometry.x.to_numpy(), frames.geometry.y.to_numpy(), 0.0)
     se, sn, _ = f0.to_local(signs.geometry.x.to_numpy(), signs.geometry.y.to_numpy(), 0.0)
     hd = np.radians(frames["heading_deg"].fillna(0).to_numpy())
+    index = frames["frame_index"].to_numpy()
     out = set()
     for k, fid in enumerate(signs["feature_id"]):
         de, dn = se[k] - fe, sn[k] - fn
         dist = np.hypot(de, dn)
-        ang = np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(de, dn) - hd)))))
-        if ((dist <= max_distance) & (dist >= 2.0) & (ang <= half_fov)).sum() >= min_frames:
+        signed = np.degrees(np.angle(np.exp(1j * (np.arctan2(de, dn) - hd))))
+        ok = (dist <= max_distance) & (dist >= 2.0) & (np.abs(signed) <= half_fov)
+        if ok.sum() >= min_frames:
             out.add(int(fid))
+            if frames_of is not None:
+                frames_of[int(fid)] = list(zip(index[ok].tolist(), dist[ok].tolist(), signed[ok].tolist()))
+    return out
+
+
+def occluded(store, drive, frames_of, focal_px, image_size, share=OCCLUDED_SHARE):
+    """The map signs of ``frames_of`` (:func:`visible`) that something stood in front of on this drive: in at
+    least ``share`` of the frames that should have seen a sign, the segmenter calls the place where it
+    would be a vehicle. A sign a parked truck hid was not seen, but it was not shown to be gone either.
+
+    The place is where the drive's GPS position and heading put the sign in the image (a pinhole of the
+    drive's focal), widened by the GPS error: columns within GPS_ERROR_M of it at the sign's distance, rows
+    of a sign 0.2-1.8 m above the camera."""
+    width, height = image_size
+    if not frames_of or not focal_px or not width:
+        return set()
+    wanted = sorted({f for fr in frames_of.values() for f, _, _ in fr})
+    segs = {}
+    for fi, classes, w, h, blob in store.stream(
+            "frame_segmentations", ["frame_index", "classes", "width", "height", "probs"],
+            where="drive = ? AND frame_index IN (SELECT value FROM json_each(?))", args=(drive, json.dumps(wanted))):
+        names = json.loads(classes)
+        if "vehicle" not in names:
+            return set()
+        segs[fi] = (unpack_probs(blob).argmax(axis=0) == names.index("vehicle"), w / width, h / height)
+    out = set()
+    for fid, fr in frames_of.items():
+        hidden = 0
+        for fi, dist, ang in fr:
+            if fi not in segs:
+                continue
+            veh, sx, sy = segs[fi]
+            u = width / 2 + focal_px * np.tan(np.radians(ang))
+            du = focal_px * GPS_ERROR_M / dist + focal_px * 0.4 / dist
+            v0, v1 = height / 2 - focal_px * 1.8 / dist, height / 2 - focal_px * 0.2 / dist
+            c0, c1 = int(max(0, (u - du) * sx)), int(min(veh.shape[1], (u + du) * sx + 1))
+            r0, r1 = int(max(0, v0 * sy)), int(min(veh.shape[0], v1 * sy + 1))
+            if c1 > c0 and r1 > r0 and veh[r0:r1, c0:c1].mean() >= 0.5:
+                hidden += 1
+        if fr and hidden >= share * len(fr):
+            out.add(fid)
     return out
 
 
 _DAY = re.compile(r"\d{4}-\d{2}-\d{2}")
+
+
+def _focal(store, observe_version):
+    return (observe_version.get("report") or {}).get("focal_px")
+
+
+def _image_size(store, drive):
+    row = next((r for r in store.rows("drives") if r["drive"] == drive), None)
+    return (row["width"], row["height"]) if row and row.get("width") else (0, 0)
 
 
 def _day(time):
@@ -191,10 +252,13 @@ def run(store, drive, radius=20.0, engine="gpkg", same_place=None, move_radius=N
                                                                   if r["drive"] == drive), None))
     max_dist = float(obs["distance_max"].max()) if len(obs) else 25.0
     pairs = candidate_pairs(store, obs, believed, move_radius, engine, scheduler)
-    seen = visible(store, drive, believed, max_dist)
-    ev = classify(obs, believed, pairs, seen, radius, same_place)
+    frames_of = {}
+    seen = visible(store, drive, believed, max_dist, frames_of=frames_of)
+    hidden = occluded(store, drive, frames_of, _focal(store, runs[-1]), _image_size(store, drive))
+    ev = classify(obs, believed, pairs, seen - hidden, radius, same_place)
     report = dict(drive=drive, radius=radius, engine=engine, pairs=len(pairs), duplicates=len(ev.duplicates),
                   observations=len(obs), map_signs=len(believed), in_corridor=len(seen),
+                  occluded=sorted(int(f) for f in hidden),
                   confirmed=len(ev.confirmed), events=defaultdict(int), evidence=defaultdict(int))
     with store.stage("detect-changes", dict(drive=drive, radius=radius, engine=engine, move_radius=move_radius,
                                             day=day)) as w:
