@@ -343,6 +343,23 @@ def _write(w, store, drive, vehicle, day, obs, believed, ev, report):
     report["evidence"] = dict(report["evidence"])
 
 
+MAX_OBSERVATIONS = 50    # a sign's position is the mean of its map position and its last 50 drives' observations:
+                         # more add nothing measurable (0.8 m / sqrt(50) = 0.11 m) and would make each drive's
+                         # update grow with the store (bench/fleet.py)
+
+# per sign: its map position and its latest drive observations (newest first), how many it has, its last day
+_SEEN = """
+SELECT semantic_feature_id, source, day, lon, lat, h, expected_error_m, k, n_drive, last_day FROM (
+  SELECT semantic_feature_id, source, day, lon, lat, h, expected_error_m,
+         row_number() OVER (PARTITION BY semantic_feature_id, source ORDER BY fid DESC) AS k,
+         count(CASE WHEN source = 'drive' THEN 1 END) OVER (PARTITION BY semantic_feature_id) AS n_drive,
+         max(CASE WHEN source = 'drive' THEN day END) OVER (PARTITION BY semantic_feature_id) AS last_day
+  FROM sign_observations_current
+  WHERE semantic_feature_id IN (SELECT value FROM json_each(?)))
+WHERE source = 'map' OR k < ?
+"""
+
+
 def _refine(w, store, drive, vehicle, day, obs, believed, confirmed, report):
     """Every map sign this drive confirmed moves to the robust weighted mean of all that was seen of it
     (:func:`mapstore.geometry.aggregate.robust_mean`): the position the map first gave it and each drive's
@@ -366,11 +383,11 @@ def _refine(w, store, drive, vehicle, day, obs, believed, confirmed, report):
         return {}
     sem = store.read("semantic_signs")
     sem = sem[sem["feature_id"].isin(list(mine))]
-    by_sign = defaultdict(list)   # plain records grouped once (a DataFrame a sign grew with its observations)
-    for r in store.read("sign_observations", where="semantic_feature_id IN (SELECT value FROM json_each(?))",
-                        args=(json.dumps(sorted(mine)),)).to_dict("records"):
-        r.pop("feature_id")
-        by_sign[int(r["semantic_feature_id"])].append(r)
+    by_sign, count, last = defaultdict(list), defaultdict(int), {}
+    for sid, source, day_, lon, lat, h, err, _k, n_drive, last_day in store.query(
+            _SEEN, (json.dumps(sorted(mine)), MAX_OBSERVATIONS)):
+        by_sign[sid].append(dict(source=source, day=day_, lon=lon, lat=lat, h=h, expected_error_m=err))
+        count[sid], last[sid] = n_drive, last_day
     new_rows, sem_rows, out = [], [], {}
     for srow in sem.to_dict("records"):
         sid = int(srow["feature_id"])
@@ -395,9 +412,9 @@ def _refine(w, store, drive, vehicle, day, obs, believed, confirmed, report):
         mean, err, _ = robust_mean(xyz, [r["expected_error_m"] for r in rows])
         lon, lat, h = (float(v) for v in f.to_wgs84(*mean))
         point = Point(lon, lat, h)
-        drives = [r for r in rows if r["source"] == "drive"]
-        sem_rows.append(dict(srow, geometry=point, n_observations=len(drives), position_error_m=err,
-                             last_seen=max((r["day"] for r in drives if r["day"]), default=srow.get("last_seen"))))
+        days = [x for x in (last.get(sid), day, srow.get("last_seen")) if isinstance(x, str) and x]
+        sem_rows.append(dict(srow, geometry=point, n_observations=count[sid] + 1, position_error_m=err,
+                             last_seen=max(days, default=None)))
         out[fid] = point
     w.add("sign_observations", new_rows)
     w.update("semantic_signs", sem_rows)
