@@ -3,6 +3,7 @@
 import pytest
 from conftest import copy_store, file_digest
 
+from mapstore.evaluation import changes as eval_changes
 from mapstore.evaluation import report as eval_report
 from mapstore.stages import update
 from mapstore.store.store import Store
@@ -40,25 +41,35 @@ def test_update_runs_a_drive_through_the_five_stages_once(trained, small_world, 
     assert r.exit_code == 8 and "drive 'day2' is already in m.gpkg, from" in r.output, r.output
 
 
-def test_a_stopped_manifest_batch_resumes_on_dask_without_counting_a_drive_twice(trained, small_world, tmp_path,
-                                                                                  run_cli):
+def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(trained, small_world, tmp_path,
+                                                                               run_cli):
+    """Two vehicles on two days (day 2's video driven twice): the batch stopped after the first drive's
+    ingest; run again on Dask it finishes, counts no drive twice, and the second day's drive promotes the
+    changes the first one found (the paper's rule: 2 vehicles, 2 days) and refines the signs both saw."""
     path = copy_store(trained, tmp_path / "b")
     day2 = small_world / "day2"
     with Store.open(path, write=True) as s:
         head = s.head()
-        # the batch stopped after day 2's ingest
-        update.run(s, day2 / "video.mp4", "day2", "v2", gps=day2 / "track.nmea", steps=("ingest",))
+        update.run(s, day2 / "video.mp4", "a", "v2", gps=day2 / "track.nmea", steps=("ingest",))
     manifest = tmp_path / "night.csv"
-    manifest.write_text(f"source,gps,drive,vehicle,date\n{day2 / 'video.mp4'},{day2 / 'track.nmea'},day2,v2,"
-                        f"2026-03-02\n")
+    manifest.write_text("source,gps,drive,vehicle,date\n"
+                        f"{day2 / 'video.mp4'},{day2 / 'track.nmea'},a,v2,2026-03-02\n"
+                        f"{day2 / 'video.mp4'},{day2 / 'track.nmea'},b,v3,2026-03-03\n")
     r = run_cli("update", path, "--manifest", manifest, "--engine", "dask", "-q")
     assert r.exit_code == 0, r.output
-    assert "update day2: ingest done before;" in r.output and "1 drives of night.csv updated" in r.output
-    assert _versions_since(path, head) == [(c, "day2") for c in update.STEPS]
+    assert "update a: ingest done before;" in r.output and "2 drives of night.csv updated" in r.output
+    steps = _versions_since(path, head)
+    assert sorted(steps) == sorted([(c, d) for c in update.STEPS for d in "ab"])
+    assert [x for x in steps if x[0] in update.MAP_STEPS] == [(c, d) for d in "ab" for c in update.MAP_STEPS]
     with Store.open(path) as s:
         ev = s.read("change_evidence")
-        dc = [v for v in s.versions() if v["command"] == "detect-changes"][-1]
-    assert dc["params"]["day"] == "2026-03-02" and set(ev["day"]) == {"2026-03-02"}
+        perm = eval_changes.evaluate(s, small_world, statuses=("permanent",))
+        sem = s.read("semantic_signs")
+        dc = [v["params"]["day"] for v in s.versions() if v["command"] == "detect-changes"]
+    assert dc == ["2026-03-02", "2026-03-03"] and set(ev["day"]) == {"2026-03-02", "2026-03-03"}
+    assert perm["f1"] >= 0.95, perm                      # promoted on the second day, not before
+    seen_twice = sem[sem["n_observations"] == 2]
+    assert len(seen_twice) >= 3 and set(seen_twice["last_seen"]) == {"2026-03-03"}
 
 
 @pytest.mark.parametrize("text,msg", [
