@@ -14,7 +14,7 @@ import re
 from pathlib import Path
 
 from mapstore.cluster import dask_client
-from mapstore.errors import BadInput
+from mapstore.errors import BadInput, MapstoreError
 from mapstore.stages import detect, detect_changes, ingest, observe, promote
 from mapstore.store.store import Store
 
@@ -184,15 +184,16 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
         for r, f in zip(rows, futures):
             try:
                 first = f.result()
-            except BadInput as e:   # a worker's refusal, raised here: name the drive it belongs to
-                raise BadInput(_where(r, e)) from None
+            except MapstoreError as e:   # a worker's refusal, raised here: name the drive it belongs to
+                raise type(e)(_where(r, e)) from None
             reports = dict(first, **_drive(store, r, steps=MAP_STEPS, **kw))
             finish(r, reports)
     return out
 
 
 def _where(r, e):
-    return f"line {r['line']} (drive {r['drive']}): {e}"
+    return (f"line {r['line']} (drive {r['drive']}): {e} (the drives before it are in the store; run the same "
+            f"manifest again to go on)")
 
 
 def _drive(store, r, steps=STEPS, progress=None, **kw):
@@ -200,8 +201,8 @@ def _drive(store, r, steps=STEPS, progress=None, **kw):
         return run(store, r["source"], r["drive"], r["vehicle"], gps=r["gps"], fps=r["fps"],
                    gps_offset=r["gps_offset"], start_time=r["start_time"], day=r["date"], progress=progress,
                    steps=steps, **kw)
-    except BadInput as e:
-        raise BadInput(_where(r, e)) from None
+    except MapstoreError as e:
+        raise type(e)(_where(r, e)) from None
 
 
 def _perceive(store_path, r, detector):
