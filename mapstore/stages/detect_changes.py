@@ -133,7 +133,7 @@ def occluded(store, drive, frames_of, focal_px, image_size, share=OCCLUDED_SHARE
 _DAY = re.compile(r"\d{4}-\d{2}-\d{2}")
 
 
-def _focal(store, observe_version):
+def _focal(observe_version):
     return (observe_version.get("report") or {}).get("focal_px")
 
 
@@ -254,7 +254,11 @@ def run(store, drive, radius=20.0, engine="gpkg", same_place=None, move_radius=N
     pairs = candidate_pairs(store, obs, believed, move_radius, engine, scheduler)
     frames_of = {}
     seen = visible(store, drive, believed, max_dist, frames_of=frames_of)
-    hidden = occluded(store, drive, frames_of, _focal(store, runs[-1]), _image_size(store, drive))
+    # only a sign no observation of its type came near can be reported removed: only those need the frames
+    cls_of = dict(zip(believed["feature_id"], believed["sign_class"]))
+    near = {fid for i, fid, d in pairs if d <= radius and cls_of[fid] == obs["sign_class"].iloc[i]}
+    hidden = occluded(store, drive, {f: v for f, v in frames_of.items() if f not in near},
+                      _focal(runs[-1]), _image_size(store, drive))
     ev = classify(obs, believed, pairs, seen - hidden, radius, same_place)
     report = dict(drive=drive, radius=radius, engine=engine, pairs=len(pairs), duplicates=len(ev.duplicates),
                   observations=len(obs), map_signs=len(believed), in_corridor=len(seen),
