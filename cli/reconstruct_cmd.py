@@ -89,12 +89,15 @@ def export_colmap(store, outdir, fmt):
               help="Register every N-th frame of each drive into the model.")
 @click.option("--truth", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="A synthetic world's folder: report the camera position error before and after.")
+@click.option("--with-map", is_flag=True,
+              help="The map is built already: move its signs, belief, observations and changes with the model "
+                   "(signs edited by hand stay).")
 @quiet_opt
-def georegister(store, drives, every, truth, quiet):
+def georegister(store, drives, every, truth, with_map, quiet):
     """Geo-register the geometric layer with several drives' GPS (their independent biases average out)."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
         before = s.head()
-        r = geo_mod.run(s, list(drives), every=every, progress=cb)
+        r = geo_mod.run(s, list(drives), every=every, progress=cb, with_map=with_map)
         v = s.head()
         t = dict(before=eval_geometric.cameras(s, truth, at=before), after=eval_geometric.cameras(s, truth)) \
             if truth else None
@@ -105,6 +108,8 @@ def georegister(store, drives, every, truth, quiet):
     c = r["correction_enu_m"]
     click.echo(f"moved the geometric layer by {c[0]:+.2f} E, {c[1]:+.2f} N, {c[2]:+.2f} U m "
                f"(mean of {r['drives_used']} drives)")
+    if r.get("map_moved"):
+        click.echo("moved with it: " + ", ".join(f"{n} {k}" for k, n in r["map_moved"].items()))
     if t and t["before"].get("matched"):
         click.echo(f"camera position error median {t['before']['position_error_median_m']:.2f} m -> "
                    f"{t['after']['position_error_median_m']:.2f} m")

@@ -2,7 +2,7 @@
 judged after each day (issue 16's fleet figures).
 
     mapstore synth W --vehicles 3 --days 10 --drives-per-day 2 --change-days 3,6 --width 640 --height 360
-    python scripts/fleet.py W OUT [--min-vehicles 2] [--min-days 2] [--engine local|dask]
+    python scripts/fleet.py W OUT [--min-vehicles 2] [--min-days 2] [--engine local|dask] [--georegister-daily]
 
 Prints the day table of `mapstore evaluate` (permanent-change F1, pending changes, semantic median
 error, wrong permanent removals) and each change's latency; writes OUT/map.gpkg, OUT/fleet.json and
@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from mapstore.evaluation import fleet as fleet_eval
-from mapstore.stages import build_map, detect, ingest, reconstruct, train_localizer, update
+from mapstore.stages import build_map, detect, georegister, ingest, reconstruct, train_localizer, update
 from mapstore.store.store import Store
 
 
@@ -26,6 +26,8 @@ def main():
     ap.add_argument("--min-vehicles", type=int, default=2)
     ap.add_argument("--min-days", type=int, default=2)
     ap.add_argument("--engine", default="local", choices=["local", "dask"])
+    ap.add_argument("--georegister-daily", action="store_true",
+                    help="after each day's drives, georegister --with-map with them")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "map.gpkg"
@@ -52,8 +54,19 @@ def main():
             print(f"{row['drive']} ({row['date']}): {dc.get('confirmed', '-')} confirmed, {ev}; promoted "
                   f"{pr.get('promoted', '-')}; {times[-1]:.0f} s", flush=True)
 
-        update.run_manifest(s, args.world / "fleet.csv", engine=args.engine, min_vehicles=args.min_vehicles,
-                            min_days=args.min_days, on_drive=said)
+        if not args.georegister_daily:
+            update.run_manifest(s, args.world / "fleet.csv", engine=args.engine, min_vehicles=args.min_vehicles,
+                                min_days=args.min_days, on_drive=said)
+        else:   # each day's drives, then georegister --with-map with them (the map moves with the model)
+            rows = update.read_manifest(args.world / "fleet.csv")
+            for day in sorted({r["date"] for r in rows}):
+                todo = [r for r in rows if r["date"] == day]
+                for r in todo:
+                    said(r, update.run(s, r["source"], r["drive"], r["vehicle"], gps=r["gps"], day=r["date"],
+                                       min_vehicles=args.min_vehicles, min_days=args.min_days))
+                g = georegister.run(s, [r["drive"] for r in todo], with_map=True)
+                print(f"georegister {day}: moved the map by {g['correction_enu_m']} m (mean of "
+                      f"{g['drives_used']} drives)", flush=True)
         h = fleet_eval.history(s, args.world)
     print(fleet_eval.to_text(h))
     fleet_eval.plot(h, args.out / "fleet.png")

@@ -79,3 +79,45 @@ def test_georegister_bad_input_leaves_the_store_unchanged(with_day2, mapped, tmp
     assert r.exit_code == 8 and "before mapstore build-map" in r.output
     with Store.open(built) as s:
         assert s.head() == head
+
+
+def test_georegister_with_map_moves_the_map_with_the_model(observed, tmp_path, run_cli):
+    """After build-map, --with-map moves the signs, the belief, the observations and what refined the signs
+    by the model's correction; a sign edited by hand stays where the person put it."""
+    from mapstore.stages import detect_changes
+    from mapstore.store import edits
+
+    path = copy_store(observed[0], tmp_path / "w")
+    with Store.open(path, write=True) as s:
+        detect_changes.run(s, "day2")          # the signs day 2 confirmed gather sign_observations
+        first, second = s.read("semantic_signs")["feature_id"].iloc[:2]
+        g = s.read("semantic_signs").set_index("feature_id").loc[int(second)].geometry
+        edits.edit(s, "semantic_signs", int(second), move=(g.x + 1e-5, g.y))
+        before = {k: s.read(k) for k in ("semantic_signs", "temporary_signs", "realtime_observations")}
+        ob0 = s.read("sign_observations")
+        head = s.head()
+    r = run_cli("georegister", path, "--drive", "day2", "--with-map", "-q")
+    assert r.exit_code == 0 and "moved with it:" in r.output, r.output
+    with Store.open(path) as s:
+        assert s.head() == head + 1
+        rec, frame, model = load_model(s)
+        t = np.array(json.loads(model["report"])["georegistration_refined"]["correction_enu_m"])
+        assert np.linalg.norm(t) > 0.05
+        for layer, b in before.items():
+            a = s.read(layer).set_index("feature_id")
+            b = b.set_index("feature_id")
+            keep = [f for f in b.index if not (layer == "semantic_signs" and f == int(second))]
+            e0 = np.column_stack(frame.to_local(b.loc[keep].geometry.x, b.loc[keep].geometry.y,
+                                                [p.z for p in b.loc[keep].geometry]))
+            e1 = np.column_stack(frame.to_local(a.loc[keep].geometry.x, a.loc[keep].geometry.y,
+                                                [p.z for p in a.loc[keep].geometry]))
+            assert np.allclose(e1 - e0, t, atol=2e-3), layer
+        assert s.read("semantic_signs").set_index("feature_id").loc[int(second)].geometry.equals(
+            before["semantic_signs"].set_index("feature_id").loc[int(second)].geometry)
+        ob1 = s.read("sign_observations")
+        moved = ob1[ob1["semantic_feature_id"] != int(second)]
+        if len(moved):
+            o0 = ob0.set_index("feature_id").loc[moved["feature_id"]]
+            d = np.column_stack(frame.to_local(moved["lon"], moved["lat"], moved["h"])) - \
+                np.column_stack(frame.to_local(o0["lon"], o0["lat"], o0["h"]))
+            assert np.allclose(d, t, atol=2e-3)

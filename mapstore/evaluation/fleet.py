@@ -21,7 +21,8 @@ def fleet_truth(world):
 
 def day_versions(store, world):
     """{day: the store's version after that day's drives}: day 1's map (build-map), then for each later day
-    the promote that ended the last of its drives' updates (``mapstore update``)."""
+    the promote that ended the last of its drives' updates (``mapstore update``), or the georegister
+    ``--with-map`` with that day's drives after it."""
     ft = fleet_truth(world)
     day_of = {d["drive"]: d["day"] for d in ft["drives"]}
     out = {}
@@ -31,6 +32,11 @@ def day_versions(store, world):
             out = {1: v["id"]}
         elif v["command"] == "promote" and p.get("after_drive") in day_of and out:
             out[day_of[p["after_drive"]]] = v["id"]
+        elif v["command"] == "georegister" and p.get("with_map") and out and p.get("drives"):
+            # a georegister --with-map that ends a day moves that day's map
+            days = {day_of.get(d) for d in p["drives"]}
+            if len(days) == 1 and None not in days:
+                out[days.pop()] = v["id"]
     return dict(sorted(out.items()))
 
 

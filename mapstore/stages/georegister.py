@@ -26,6 +26,7 @@ import json
 import cv2
 import numpy as np
 import pycolmap
+import shapely
 from shapely.geometry import Point
 
 from mapstore.errors import BadInput
@@ -62,15 +63,26 @@ def drive_offsets(store, ref, drive, every=10, progress=None):
     return np.array(out).reshape(-1, 3)
 
 
-def run(store, drives, every=10, progress=None):
-    """Refine the geo-registration with the GPS of ``drives`` (later drives of the same street)."""
+# what the map is made of besides the geometric layer: it moves with the model (with_map)
+MAP_LAYERS = ("semantic_signs", "temporary_signs", "realtime_observations", "realtime_detections", "changes",
+              "cautionary_areas")
+
+
+def run(store, drives, every=10, progress=None, with_map=False):
+    """Refine the geo-registration with the GPS of ``drives`` (later drives of the same street).
+
+    Once a map is built on the model, ``with_map`` moves it along: the signs, the belief, the real-time
+    observations, the changes and their areas and the refining observations of every sign move by the same
+    correction, so that they stay where the model puts them (a fleet's later drives average the first
+    drive's GPS bias out of the whole map). A sign edited by hand stays where the person put it."""
     if every < 1:
         raise BadInput("--every must be at least 1")
     if not drives:
         raise BadInput("name at least one drive with --drive")
-    if store.count("semantic_signs"):
+    if store.count("semantic_signs") and not with_map:
         raise BadInput("the semantic layer is already built on the current geo-registration; run "
-                       "mapstore georegister before mapstore build-map (or in a new store)")
+                       "mapstore georegister before mapstore build-map (or in a new store), or pass --with-map "
+                       "to move the map with the model")
     quiet_colmap()
     ref = Reference(store)
     model = store.read("geometric_models").iloc[-1]
@@ -122,9 +134,50 @@ def run(store, drives, every=10, progress=None):
         lon, lat, h = frame.to_wgs84(df["local_x"].to_numpy(), df["local_y"].to_numpy(), df["local_z"].to_numpy())
         df["geometry"] = [Point(float(a), float(b), float(c)) for a, b, c in zip(lon, lat, h)]
         moved[name] = df
-    with store.stage("georegister", dict(drives=list(drives), every=every)) as w:
+    params = dict(drives=list(drives), every=every, **({"with_map": True} if with_map else {}))
+    with store.stage("georegister", params) as w:
         for name, df in moved.items():
             w.update(name, df)
         w.update("geometric_models", [dict(feature_id=int(model["feature_id"]), **row)])
+        if with_map:
+            report["map_moved"] = _move_map(w, store, frame, t)
         w.report = report
     return report
+
+
+def _move_map(w, store, frame, t):
+    """Translate the map's layers by ``t`` (east, north, up metres in ``frame``), hand-edited signs apart.
+    Returns {layer: features moved}."""
+    def shift(lon, lat, h):
+        e, n, u = frame.to_local(lon, lat, h)
+        return frame.to_wgs84(e + t[0], n + t[1], u + t[2])
+
+    def shift_geoms(geoms):
+        def f(coords):
+            c = np.asarray(coords, float)
+            z = c[:, 2] if c.shape[1] > 2 else np.zeros(len(c))
+            lon, lat, h = shift(c[:, 0], c[:, 1], z)
+            return np.column_stack([lon, lat, h][:c.shape[1]])
+        return [shapely.transform(g, f, include_z=g.has_z) if g is not None else None for g in geoms]
+
+    edited = set(store.edited_features("semantic_signs"))
+    moved = {}
+    for layer in MAP_LAYERS:
+        df = store.read(layer)
+        if layer == "semantic_signs":
+            df = df[~df["feature_id"].isin(edited)]
+        if not len(df):
+            continue
+        df = df.copy()
+        df["geometry"] = shift_geoms(df.geometry)
+        w.update(layer, df)
+        moved[layer] = len(df)
+    ob = store.read("sign_observations")
+    ob = ob[~ob["semantic_feature_id"].isin(edited)]
+    if len(ob):
+        ob = ob.copy()
+        lon, lat, h = shift(ob["lon"].to_numpy(float), ob["lat"].to_numpy(float), ob["h"].fillna(0).to_numpy(float))
+        ob["lon"], ob["lat"], ob["h"] = lon, lat, h
+        w.update("sign_observations", ob)
+        moved["sign_observations"] = len(ob)
+    return moved
