@@ -273,3 +273,27 @@ def test_a_sign_hidden_behind_a_vehicle_is_not_reported_removed(tmp_path):
     _segmented_drive(s, "open", "2026-02-02", truck=False)
     r = detect_changes_mod.run(s, "open")
     assert r["occluded"] == [] and r["events"] == {"removed": 1}, r
+
+
+def test_a_second_drive_that_misses_a_pending_removal_supports_it_once(tmp_path):
+    s = _street_store(tmp_path / "m.gpkg")
+    _drive(s, "a", "v1", "2026-02-01", [])
+    assert detect_changes_mod.run(s, "a")["events"] == {"removed": 1}
+    _drive(s, "b", "v2", "2026-02-02", [])
+    r = detect_changes_mod.run(s, "b")
+    assert r["events"] == {} and r["evidence"] == {"supports": 1}, r
+    ch = s.read("changes")
+    assert len(ch) == 1 and (ch["n_vehicles"].iloc[0], ch["n_days"].iloc[0]) == (2, 2)
+    assert promote_mod.run(s)["promoted"] == {"removed": 1}
+    assert "regulatory--stop--g1" not in set(s.read("semantic_signs")["sign_class"])
+    assert len(s.read("temporary_signs")) == 1     # the yield sign far away: the stop sign's belief is gone
+
+
+def test_a_pending_addition_a_later_drive_misses_is_contradicted_not_removed(tmp_path):
+    s = _street_store(tmp_path / "m.gpkg")
+    _drive(s, "a", "v1", "2026-02-01", [(4.5, 40.5, "regulatory--stop--g1"), (-4, 70, "regulatory--no-entry--g1")])
+    assert detect_changes_mod.run(s, "a")["events"] == {"added": 1}
+    _drive(s, "b", "v2", "2026-02-02", [(4.5, 40.5, "regulatory--stop--g1")])
+    r = detect_changes_mod.run(s, "b")
+    assert r["events"] == {} and r["evidence"] == {"contradicts": 1}, r
+    assert promote_mod.run(s)["rejected"] == 1 and len(s.read("changes")) == 1

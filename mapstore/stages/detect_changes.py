@@ -209,7 +209,9 @@ def classify(obs, believed, pairs, seen, radius, same_place):
         else:
             events.append(dict(change_type="added", obs=i, old=None, distance=None))
     for fid in missing:
-        if fid not in used_missing:
+        # a pending sign this drive missed is evidence on its change (supports a removal, contradicts an
+        # addition), not a removal of its own
+        if fid not in used_missing and status_of[fid] == "confirmed":
             events.append(dict(change_type="removed", obs=None, old=fid, distance=None))
 
     return Events(confirmed=confirmed, missing=missing, events=events, duplicates=report_dups)
