@@ -260,6 +260,9 @@ def track_headings(group):
     return np.unwrap(np.arctan2(de, dn))
 
 
+SWEEP_RETRY_SEED = 100   # the seeds of the second round of the sweep
+
+
 def _sweep_windows(group, n_windows=3):
     """Windows of SWEEP_FRAMES consecutive frames that turn the most (by the GPS track), sharpest first.
 
@@ -337,8 +340,8 @@ def _trial(db, root, workdir, tag, cam_id, cam, cams, names, focal, refine_disto
     return dict(start_px=focal, registered=0, error_px=None, focal_px=None)
 
 
-def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress):
-    """Map ``names`` once for each candidate field of view; one trial row each."""
+def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress, seed0=0):
+    """Map ``names`` once for each candidate field of view (seeds from ``seed0``); one trial row each."""
     trials = []
     for k, fov in enumerate(CANDIDATE_FOV_DEG):
         f = (cam.width / 2) / math.tan(math.radians(fov) / 2)
@@ -346,7 +349,7 @@ def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion
         # candidates differ less by their start than by the draw of that pair (one 80-degree world gave
         # no model from any candidate on one seed, and one from each on another)
         trials.append(dict(fov_deg=fov, **_trial(db, root, workdir, f"{drive}_{fov}", cam_id, cam, cams, names, f,
-                                                  refine_distortion, seed=k)))
+                                                  refine_distortion, seed=seed0 + k)))
         if progress:
             progress("focal", k + 1, len(CANDIDATE_FOV_DEG))
     return trials
@@ -402,8 +405,12 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         # the sharpest turn, seen from frames a little before and after, then the next turns
         tries = windows[:1] + _shifted(group["image"].tolist(), windows[0]) + windows[1:3]
         good = []
-        for names in tries:
-            trials = _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress)
+        # one mapping run is a draw (COLMAP's threads and its initial pair): when no window gives a model,
+        # the windows are swept once more with other seeds (a wide gentle-street world gave no model on one
+        # CI run and models on the runs before)
+        for names, seeds in [(n, 0) for n in tries] + [(n, SWEEP_RETRY_SEED) for n in tries]:
+            trials = _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress,
+                            seed0=seeds)
             good = [t for t in trials if t["registered"]]
             if good:
                 break
