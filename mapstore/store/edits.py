@@ -95,9 +95,10 @@ def _install_layer(conn, t):
     names = [c for c, _ in cols]
     rest = [c for c in names if c != "fid"]                        # feature_id, v_added, v_removed, geom, ...
     free = [c for c in names if c not in _MANAGED]                 # what an editor may change
-    decl = ", ".join(f"{c} {_sql_type(ty)}" for c, ty in cols if c != "fid")
-    conn.execute(f"CREATE TABLE {log} (fid INTEGER PRIMARY KEY NOT NULL, {_OP} TEXT NOT NULL, "
-                 f"{_DELETED} INTEGER NOT NULL DEFAULT 0, {_WHEN} TEXT NOT NULL, {decl})")
+    decl = ", ".join(gpkg.check_identifier(c) + " " + _sql_type(ty) for c, ty in cols if c != "fid")
+    conn.execute(gpkg.ddl("CREATE TABLE {log} (fid INTEGER PRIMARY KEY NOT NULL, {op} TEXT NOT NULL, "
+                          "{deleted} INTEGER NOT NULL DEFAULT 0, {when} TEXT NOT NULL, ",
+                          log=log, op=_OP, deleted=_DELETED, when=_WHEN) + decl + ")")
     marker = f"NOT EXISTS (SELECT 1 FROM {WRITING})"
     old = ", ".join(f"OLD.{c}" for c in rest)
     log_cols = ", ".join(["fid", _OP, _WHEN] + rest)

@@ -720,19 +720,19 @@ class Store:
         if it is held, the journal is live and left to its writer)."""
         if not folders.journal_path(self.path).exists():
             return folders.recover(self.path, lambda vid, created: False)   # only abandoned half-filled folders
-        wait = self._conn.execute("PRAGMA busy_timeout").fetchone()[0]
-        self._conn.execute("PRAGMA busy_timeout = 0")
+        # the lock is asked for on a connection of its own that does not wait (sqlite3's timeout=0)
+        probe = sqlite3.connect(self.path, timeout=0, isolation_level=None)
         try:
-            self._conn.execute("BEGIN IMMEDIATE")
+            probe.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError:
+            probe.close()
             return None
-        finally:
-            self._conn.execute(f"PRAGMA busy_timeout = {int(wait)}")
         try:
             return folders.recover(self.path, lambda vid, created: self._conn.execute(
                 "SELECT count(*) FROM versions WHERE id = ? AND created_utc = ?", (vid, created)).fetchone()[0] > 0)
         finally:
-            self._conn.execute("ROLLBACK")
+            probe.execute("ROLLBACK")
+            probe.close()
 
     def edited_features(self, layer):
         """{feature_id: version} of the current features whose state an ``edit`` version wrote (a person's
