@@ -26,25 +26,19 @@ from pathlib import Path
 import numpy as np
 
 from mapstore.errors import BadInput
-from mapstore.geo import LocalFrame
 from mapstore.synth.drive import DayConfig, day_configs, drive_poses, gps_track
 from mapstore.synth.scene import (
     LANE_OFFSET,
     ROAD_HALF_WIDTH,
     ROUTES,
-    build_static_scene,
-    gentle_polyline,
-    ground_texture,
     make_changes,
-    place_signs,
     pole_quads,
-    route_polyline,
     sign_quads,
     tangent,
     vertical_quad,
 )
 from mapstore.synth.textures import solid_texture
-from mapstore.synth.world import render_drive
+from mapstore.synth.world import render_drive, street
 from mapstore.synth.writers import changes_geojson, signs_geojson, write_gpx, write_nmea
 from mapstore.taxonomy import SEG_CLASSES
 
@@ -72,16 +66,8 @@ def fleet(outdir, seed=0, length_m=300.0, days=10, vehicles=3, drives_per_day=2,
     if route not in ROUTES:
         raise BadInput(f"unknown --route {route!r}; use one of: {', '.join(ROUTES)}")
     rng = np.random.default_rng([seed, 7])
-    frame = LocalFrame(lon0=float(13.40 + rng.uniform(-0.05, 0.05)), lat0=float(52.50 + rng.uniform(-0.05, 0.05)),
-                       h0=float(rng.uniform(30, 60)))
-    xy, s = route_polyline(length_m) if route == "loop" else gentle_polyline(np.random.default_rng([seed, 1]), length_m)
-    scene = build_static_scene(rng, xy, s)
-    pad = 40.0
-    bounds = (xy[:, 0].min() - pad, xy[:, 1].min() - pad, xy[:, 0].max() + pad, xy[:, 1].max() + pad)
-    scene.ground_ppm = 20.0
-    scene.ground, scene.ground_labels = ground_texture(rng, xy, bounds, scene.ground_ppm)
-    scene.ground_bounds = bounds
-    signs = {1: place_signs(rng, xy, s, max(6, int(s[-1] / 18)), **({} if route == "loop" else dict(max_turn=0.01)))}
+    frame, xy, s, scene, first = street(rng, seed, length_m, route)
+    signs = {1: first}
     changes = []
     for d in range(2, days + 1):
         if d in change_days:

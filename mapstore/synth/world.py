@@ -55,18 +55,8 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
         raise BadInput(f"unknown --route {route!r}; use one of: {', '.join(ROUTES)}")
     focal = focal_for_fov(width, fov_deg) if fov_deg else None
     rng = np.random.default_rng(seed)
-    frame = LocalFrame(lon0=float(13.40 + rng.uniform(-0.05, 0.05)), lat0=float(52.50 + rng.uniform(-0.05, 0.05)),
-                       h0=float(rng.uniform(30, 60)))
-    # the gentle route draws from its own generator: a loop world of a seed stays the world it was
-    xy, s = route_polyline(length_m) if route == "loop" else gentle_polyline(np.random.default_rng([seed, 1]), length_m)
-    scene = build_static_scene(rng, xy, s)
-    pad = 40.0
-    bounds = (xy[:, 0].min() - pad, xy[:, 1].min() - pad, xy[:, 0].max() + pad, xy[:, 1].max() + pad)
-    scene.ground_ppm = 20.0
-    scene.ground, scene.ground_labels = ground_texture(rng, xy, bounds, scene.ground_ppm)
-    scene.ground_bounds = bounds
-    n_signs = max(6, int(s[-1] / 18))
-    signs_by_day = {1: place_signs(rng, xy, s, n_signs, **({} if route == "loop" else dict(max_turn=0.01)))}
+    frame, xy, s, scene, first = street(rng, seed, length_m, route)
+    signs_by_day = {1: first}
     changes = []
     for d in range(2, days + 1):
         signs_by_day[d], ch = make_changes(rng, signs_by_day[d - 1], xy, s)
@@ -121,6 +111,23 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     world["route_wgs84"] = [[round(float(a), 7), round(float(b), 7)] for a, b in zip(lon[::10], lat[::10])]
     (outdir / "world.json").write_text(json.dumps(world, indent=1))
     return world
+
+
+def street(rng, seed, length_m, route):
+    """The street of a world: its local frame, route (points, arc length), static scene with its ground, and
+    day 1's signs, drawn from ``rng`` in this order (a world of a seed stays the world it was)."""
+    frame = LocalFrame(lon0=float(13.40 + rng.uniform(-0.05, 0.05)), lat0=float(52.50 + rng.uniform(-0.05, 0.05)),
+                       h0=float(rng.uniform(30, 60)))
+    # the gentle route draws from its own generator: a loop world of a seed stays the world it was
+    xy, s = route_polyline(length_m) if route == "loop" else gentle_polyline(np.random.default_rng([seed, 1]), length_m)
+    scene = build_static_scene(rng, xy, s)
+    pad = 40.0
+    bounds = (xy[:, 0].min() - pad, xy[:, 1].min() - pad, xy[:, 0].max() + pad, xy[:, 1].max() + pad)
+    scene.ground_ppm = 20.0
+    scene.ground, scene.ground_labels = ground_texture(rng, xy, bounds, scene.ground_ppm)
+    scene.ground_bounds = bounds
+    signs = place_signs(rng, xy, s, max(6, int(s[-1] / 18)), **({} if route == "loop" else dict(max_turn=0.01)))
+    return frame, xy, s, scene, signs
 
 
 def render_drive(outdir, cfg, times, C, Rs, K, size, scene, extra, signs, frame, fps, labels_every, seed, counter,
