@@ -13,9 +13,55 @@ import click
 from mapstore import __version__
 from mapstore.errors import EXIT_INTERRUPTED, MapstoreError, disk_full, is_disk_full
 
+# Each command's module, imported only when that command runs: the perception and mapping modules
+# pull in torch, scikit-learn and matplotlib (seconds), which ``mapstore info`` or ``diff`` never need.
+# (click has no lazy group of its own; this is its documented pattern of overriding get_command.)
+LAZY_COMMANDS = {
+    **{name: ("store_cmds", name) for name in ("init", "info", "log", "diff", "export", "edit")},
+    "synth": ("synth_cmd", "synth"),
+    "ingest": ("ingest_cmd", "ingest"),
+    "reconstruct": ("reconstruct_cmd", "reconstruct"),
+    "georegister": ("reconstruct_cmd", "georegister"),
+    "export-colmap": ("reconstruct_cmd", "export_colmap"),
+    "train": ("perception_cmd", "train"),
+    "eval": ("perception_cmd", "eval_"),
+    "detect": ("perception_cmd", "detect"),
+    "build-map": ("map_cmds", "build_map"),
+    "observe": ("map_cmds", "observe"),
+    "detect-changes": ("map_cmds", "detect_changes"),
+    "promote": ("map_cmds", "promote"),
+    "evaluate": ("map_cmds", "evaluate"),
+    "update": ("update_cmd", "update"),
+    "demo": ("demo_cmd", "demo"),
+    "run": ("demo_cmd", "run"),
+}
+
+
+def _load(name):
+    import importlib
+
+    module, attr = LAZY_COMMANDS[name]
+    cmd = getattr(importlib.import_module(f"{__package__ or 'cli'}.{module}"), attr)
+    if name in ("train", "eval"):  # the localizer is trained and evaluated on a store, beside the other models
+        from . import map_cmds
+
+        sub = map_cmds.train_localizer if name == "train" else map_cmds.eval_localizer
+        if sub.name not in cmd.commands:
+            cmd.add_command(sub)
+    return cmd
+
 
 class MapstoreGroup(click.Group):
-    """A group that turns mapstore errors into one clear line instead of a traceback."""
+    """A group that turns mapstore errors into one clear line instead of a traceback, and imports a
+    command's module only when it is asked for."""
+
+    def list_commands(self, ctx):
+        return sorted(set(super().list_commands(ctx)) | set(LAZY_COMMANDS))
+
+    def get_command(self, ctx, name):
+        if name in LAZY_COMMANDS and name not in self.commands:
+            self.add_command(_load(name), name)
+        return super().get_command(ctx, name)
 
     def invoke(self, ctx):
         try:
@@ -46,23 +92,6 @@ def cli(verbose, quiet):
     level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose, 2)]
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
 
-
-def _register():
-    from . import demo_cmd, ingest_cmd, map_cmds, perception_cmd, reconstruct_cmd, store_cmds, synth_cmd, update_cmd
-
-    top = (*store_cmds.COMMANDS, synth_cmd.synth, ingest_cmd.ingest, reconstruct_cmd.reconstruct,
-           reconstruct_cmd.georegister, reconstruct_cmd.export_colmap, perception_cmd.train, perception_cmd.eval_,
-           perception_cmd.detect,
-           map_cmds.build_map, map_cmds.observe, map_cmds.detect_changes, map_cmds.promote, map_cmds.evaluate,
-           update_cmd.update,
-           demo_cmd.demo, demo_cmd.run)
-    for cmd in top:
-        cli.add_command(cmd)
-    # the localizer is trained and evaluated on a store, beside the detector and segmenter
-    perception_cmd.train.add_command(map_cmds.train_localizer)
-    perception_cmd.eval_.add_command(map_cmds.eval_localizer)
-
-_register()
 
 if __name__ == "__main__":  # pragma: no cover
     cli()

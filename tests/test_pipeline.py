@@ -52,7 +52,26 @@ def s_count(out):
 
 def test_every_command_has_help_and_is_in_the_readme(run_cli):
     readme = (REPO / "README.md").read_text()
-    for name, cmd in cli.commands.items():
+    names = cli.list_commands(None)
+    assert len(names) >= 22
+    for name in names:
+        cmd = cli.get_command(None, name)
         r = run_cli(name, "--help")
         assert r.exit_code == 0 and cmd.help, name
         assert re.search(rf"mapstore {re.escape(name)}\b", readme), f"{name} is not documented in the README"
+
+
+def test_reading_commands_do_not_import_the_models(tmp_path):
+    """`mapstore info` and `log` load only their own module: torch and scikit-learn cost seconds a call."""
+    import subprocess
+    import sys
+
+    store = tmp_path / "m.gpkg"
+    code = ("import sys; from mapstore.cli.main import cli\n"
+            f"for args in (['init', {str(store)!r}], ['info', {str(store)!r}], ['log', {str(store)!r}]):\n"
+            "    try:\n        cli(args, standalone_mode=False)\n    except SystemExit as e:\n        assert not e.code, e\n"
+            "heavy = sorted(m for m in ('torch', 'sklearn', 'matplotlib') if m in sys.modules)\n"
+            "print('HEAVY', heavy)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert "HEAVY []" in r.stdout, r.stdout
