@@ -160,8 +160,8 @@ def observe(store, drive, register_every, min_distance, max_distance, group_radi
               help="R: an observation matches a map sign of its type within this distance (m).")
 @click.option("--move-radius", type=click.FloatRange(min=0, min_open=True), default=None,
               help="A removal and an addition of one type within this distance (m) are one moved sign; default 5 R.")
-@engine_opt(["gpkg", "geopandas", "dask"], "gpkg", "Spatial join: the GeoPackage's R-tree, geopandas sjoin, or "
-                                                   "dask-geopandas.")
+@engine_opt(["grid", "gpkg", "geopandas", "dask"], "grid", "Spatial join: a sorted grid of cells (the fastest), the "
+                                                           "GeoPackage's R-tree, geopandas sjoin, or dask-geopandas.")
 @scheduler_opt
 def detect_changes(store, drive, radius, move_radius, engine, scheduler):
     """Compare a drive's observations with the temporary layer: added, removed, replaced, moved, confirmed."""

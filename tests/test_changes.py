@@ -114,7 +114,7 @@ def test_replaced_and_moved(tmp_path):
     assert int(stop["feature_id"].iloc[0]) == 1
 
 
-@pytest.mark.parametrize("engine", ["geopandas", "dask"])
+@pytest.mark.parametrize("engine", ["grid", "geopandas", "dask"])
 def test_join_engines_agree_with_the_geopackage_rtree(tmp_path, engine):
     rng = np.random.default_rng(3)
     s = Store.create(tmp_path / "j.gpkg")
@@ -135,8 +135,60 @@ def test_join_engines_agree_with_the_geopackage_rtree(tmp_path, engine):
         from distributed import LocalCluster
 
         with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
-            got = joins.join_dask(obs, temp, 20.0, scheduler=cluster.scheduler_address, rows_per_partition=400)
+            got = joins.join_dask(obs, temp, 20.0, scheduler=cluster.scheduler_address, rows_per_partition=400).tolist()
         assert got == ref
+
+
+def test_the_join_with_type_equality_is_the_join_filtered_by_type(tmp_path):
+    """`same_class`: only pairs of one class, and all of them, by every engine; distances as without."""
+    rng = np.random.default_rng(5)
+    classes = ["regulatory--stop--g1", "regulatory--yield--g1", "warning--curve-left--g1"]
+    s = Store.create(tmp_path / "j.gpkg")
+    with s.stage("build-map", {}) as w:
+        w.add("temporary_signs", [dict(geometry=_p(*rng.uniform(-300, 300, 2)), sign_class=str(rng.choice(classes)),
+                                       status="confirmed") for _ in range(400)])
+    temp = s.read("temporary_signs")
+    obs = gpd.GeoDataFrame({"sign_class": rng.choice(classes, 2000)},
+                           geometry=[_p(*rng.uniform(-320, 320, 2)) for _ in range(2000)], crs="EPSG:4326")
+    every = joins.candidate_pairs(s, obs, temp, 25.0, "gpkg")
+    cls = dict(zip(temp["feature_id"], temp["sign_class"]))
+    want = [p for p in every if cls[p[1]] == obs["sign_class"].iloc[p[0]]]
+    assert 50 < len(want) < len(every)
+    for engine in ("grid", "gpkg", "geopandas", "dask"):
+        assert joins.candidate_pairs(s, obs, temp, 25.0, engine, same_class=True) == want, engine
+
+
+def test_the_plane_distance_of_nearby_points_is_the_geodesic_one():
+    """The grid's distances stand in for pyproj's Geod.inv within 100 m: to a micrometre, at any latitude
+    and across the antimeridian."""
+    from mapstore.geo import GEOD
+
+    rng = np.random.default_rng(2)
+    for lat in (0.0, 35.0, 52.5, 70.0, 85.0, -60.0):
+        lon1, lat1 = rng.uniform(-180, 180, 5000), lat + rng.uniform(-1, 1, 5000)
+        lon2, lat2, _ = GEOD.fwd(lon1, lat1, rng.uniform(0, 360, 5000), rng.uniform(0, 100, 5000))
+        exact = GEOD.inv(lon1, lat1, lon2, lat2)[2]
+        assert np.abs(joins.near_distance_m(lon1, lat1, lon2, lat2) - exact).max() < 1e-6, lat
+
+
+def test_the_grid_join_at_high_latitude_and_on_a_tiny_map():
+    """Cells stay at least R wide where degrees of longitude are short; one sign and one observation."""
+    from mapstore.geo import GEOD
+
+    lon, lat = 25.0, 78.2   # Svalbard
+    rng = np.random.default_rng(4)
+    slon, slat, _ = GEOD.fwd(np.full(300, lon), np.full(300, lat), rng.uniform(0, 360, 300), rng.uniform(0, 2000, 300))
+    olon, olat, _ = GEOD.fwd(np.full(3000, lon), np.full(3000, lat), rng.uniform(0, 360, 3000), rng.uniform(0, 2000, 3000))
+    signs = gpd.GeoDataFrame({"feature_id": np.arange(300) + 1, "sign_class": ["s"] * 300},
+                             geometry=gpd.points_from_xy(slon, slat), crs="EPSG:4326")
+    obs = gpd.GeoDataFrame({"sign_class": ["s"] * 3000}, geometry=gpd.points_from_xy(olon, olat), crs="EPSG:4326")
+    got = joins.candidate_pairs(None, obs, signs, 30.0, "grid")
+    assert got == joins.candidate_pairs(None, obs, signs, 30.0, "geopandas") and len(got) > 30
+    few = obs.iloc[:100]   # fewer observations than signs: the observations query
+    assert joins.candidate_pairs(None, few, signs, 30.0, "grid") == joins.candidate_pairs(None, few, signs, 30.0, "geopandas")
+    one = joins.candidate_pairs(None, obs.iloc[:1], signs.iloc[:1], 1e7, "grid")
+    assert len(one) == 1 and one[0][:2] == (0, 1)
+    assert joins.candidate_pairs(None, obs.iloc[:0], signs, 30.0, "grid") == []
 
 
 def test_bad_inputs_leave_the_store_as_it_was(tmp_path, run_cli):
@@ -297,3 +349,16 @@ def test_a_pending_addition_a_later_drive_misses_is_contradicted_not_removed(tmp
     r = detect_changes_mod.run(s, "b")
     assert r["events"] == {} and r["evidence"] == {"contradicts": 1}, r
     assert promote_mod.run(s)["rejected"] == 1 and len(s.read("changes")) == 1
+
+
+def test_the_rtree_join_asks_the_index_once_per_envelope(tmp_path):
+    """The gpkg engine's plan: envelopes outside, the R-tree by its box constraints, the row by its id (a
+    plan that scans the envelopes for every map sign made 20,000 signs take minutes)."""
+    s = Store.create(tmp_path / "j.gpkg")
+    with s.stage("build-map", {}) as w:
+        w.add("temporary_signs", [dict(geometry=_p(float(k), 0.0), sign_class="s", status="confirmed") for k in range(50)])
+    s.envelope_candidates("temporary_signs", [0.0], [1.0], [0.0], [1.0])   # makes the temporary table
+    plan = [r[-1] for r in s._conn.execute("EXPLAIN QUERY PLAN " + s.envelope_sql(s.layer("temporary_signs")))]
+    assert plan[0].startswith("SCAN e"), plan
+    assert plan[1].startswith("SCAN r VIRTUAL TABLE INDEX") and ":B" in plan[1], plan   # box constraints used
+    assert "INTEGER PRIMARY KEY" in plan[2], plan

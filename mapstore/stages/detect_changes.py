@@ -34,7 +34,7 @@ from shapely.geometry import Point
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame, distance_m
 from mapstore.geometry.aggregate import robust_mean
-from mapstore.geometry.joins import ENGINES, candidate_pairs
+from mapstore.geometry.joins import DEFAULT_ENGINE, ENGINES, candidate_pairs
 from mapstore.store.blobs import unpack_probs
 
 BELIEF = ("confirmed", "pending_added")          # statuses of signs believed to stand
@@ -217,7 +217,7 @@ def classify(obs, believed, pairs, seen, radius, same_place):
     return Events(confirmed=confirmed, missing=missing, events=events, duplicates=report_dups)
 
 
-def run(store, drive, radius=20.0, engine="gpkg", same_place=None, move_radius=None, scheduler=None, day=None):
+def run(store, drive, radius=20.0, engine=DEFAULT_ENGINE, same_place=None, move_radius=None, scheduler=None, day=None):
     """Compare ``drive``'s observations with the temporary layer; write changes, evidence, temporary signs and
     cautionary areas as one version. Returns the report.
 

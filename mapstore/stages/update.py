@@ -15,6 +15,7 @@ from pathlib import Path
 
 from mapstore.cluster import dask_client
 from mapstore.errors import BadInput, MapstoreError
+from mapstore.geometry.joins import DEFAULT_ENGINE
 from mapstore.stages import detect, detect_changes, ingest, observe, promote
 from mapstore.store.store import Store
 
@@ -57,7 +58,7 @@ def done_steps(store, drive):
 
 
 def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start_time=None, day=None,
-        detector=None, radius=20.0, engine="gpkg", min_vehicles=2, min_days=2, progress=None, steps=STEPS):
+        detector=None, radius=20.0, engine=DEFAULT_ENGINE, min_vehicles=2, min_days=2, progress=None, steps=STEPS):
     """One drive through the five steps (one version each). Returns {step: its report}.
 
     A drive already in the store from this same ``source`` continues where it stopped: the steps it has done
@@ -166,7 +167,7 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
         raise BadInput(f"unknown --engine {engine!r}; use local or dask")
     rows = read_manifest(manifest)
     ready(store)
-    kw = dict(detector=detector, radius=radius, engine="gpkg", min_vehicles=min_vehicles, min_days=min_days)
+    kw = dict(detector=detector, radius=radius, engine=DEFAULT_ENGINE, min_vehicles=min_vehicles, min_days=min_days)
     out = []
 
     def finish(r, reports):

@@ -81,22 +81,28 @@ def encode(geoms, srs_id=WGS84, z=False):
     if not present.any():
         return out
     g = geoms[present]
-    if z:
+    has_z = shapely.has_z(g)
+    if z and not has_z.all():
         g = shapely.force_3d(g, z=0.0)
-    else:
+    elif not z and has_z.any():
         g = shapely.force_2d(g)
     wkbs = shapely.to_wkb(g, output_dimension=3 if z else 2, flavor="iso", byte_order=1)
     bounds = shapely.bounds(g)
     empty = shapely.is_empty(g)
-    idx = np.flatnonzero(present)
-    head_env = struct.Struct("<2sBBi4d")
-    head_empty = struct.Struct("<2sBBi")
-    for i, wkb, b, e in zip(idx, wkbs, bounds, empty):
-        if e:
-            out[i] = head_empty.pack(b"GP", 0, 0b00010001, srs_id) + wkb
-        else:
-            out[i] = head_env.pack(b"GP", 0, 0b00000011, srs_id, b[0], b[2], b[1], b[3]) + wkb
+    # every header at once (numpy packs them; a struct.pack a row was most of the time)
+    head = np.zeros(len(g), dtype=_HEAD_ENV)
+    head["magic"], head["flags"], head["srs_id"] = b"GP", 0b00000011, srs_id
+    head["env"] = bounds[:, [0, 2, 1, 3]]
+    raw = head.tobytes()
+    size = _HEAD_ENV.itemsize
+    empty_head = _HEAD_EMPTY.pack(b"GP", 0, 0b00010001, srs_id)
+    for k, (i, wkb) in enumerate(zip(np.flatnonzero(present).tolist(), wkbs)):
+        out[i] = (empty_head if empty[k] else raw[k * size:(k + 1) * size]) + wkb
     return out
+
+
+_HEAD_ENV = np.dtype([("magic", "S2"), ("version", "u1"), ("flags", "u1"), ("srs_id", "<i4"), ("env", "<f8", 4)])
+_HEAD_EMPTY = struct.Struct("<2sBBi")
 
 
 def _split(blob):
@@ -112,9 +118,20 @@ def _split(blob):
     return flags, env, bytes(blob[8 + 8 * n:])
 
 
+_WKB_START = {k: 8 + 8 * n for k, n in _ENVELOPE_DOUBLES.items()}
+
+
 def decode(blobs):
     """Decode GeoPackage binary blobs to an array of shapely geometries (None for NULL)."""
-    wkbs = [None if b is None else _split(b)[2] for b in blobs]
+    wkbs = []
+    for b in blobs:
+        if b is None:
+            wkbs.append(None)
+            continue
+        start = _WKB_START.get((b[3] >> 1) & 0b111) if len(b) >= 8 and b[:2] == b"GP" else None
+        if start is None:
+            _split(b)   # raises the error that says what is wrong with it
+        wkbs.append(b[start:])
     return shapely.from_wkb(wkbs)
 
 

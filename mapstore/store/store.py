@@ -37,7 +37,7 @@ from mapstore.errors import (
     disk_full,
     is_disk_full,
 )
-from mapstore.store import edits, folders, gpkg
+from mapstore.store import edits, folders, gpkg, rtree_bulk
 from mapstore.store.blobs import json_default
 from mapstore.store.styles import install
 
@@ -500,12 +500,15 @@ class Store:
     def _frame(self, lay, cols, rows):
         import geopandas as gpd
 
-        df = pd.DataFrame.from_records(
-            [r[: len(cols)] for r in rows], columns=cols
-        ) if rows else pd.DataFrame({c: pd.Series(dtype=_dtype(lay.types.get(c, ""))) for c in cols})
+        if not rows:
+            df = pd.DataFrame({c: pd.Series(dtype=_dtype(lay.types.get(c, ""))) for c in cols})
+        elif lay.geometry is None:
+            df = pd.DataFrame.from_records(rows, columns=cols)
+        else:   # the blobs come as the last column: popped, not sliced off every row
+            df = pd.DataFrame.from_records(rows, columns=[*cols, "_blob"])
         if lay.geometry is None:
             return df
-        geoms = gpkg.decode([r[len(cols)] for r in rows]) if rows else []
+        geoms = gpkg.decode(df.pop("_blob").tolist()) if rows else []
         return gpd.GeoDataFrame(df, geometry=gpd.GeoSeries(list(geoms), crs="EPSG:4326"), crs="EPSG:4326")
 
     def read(self, layer, at=None, where=None, args=()):
@@ -562,6 +565,16 @@ class Store:
                 return
             yield from rows
 
+    @staticmethod
+    def envelope_sql(lay):
+        """The envelope join's SQL. CROSS JOIN fixes SQLite's join order: each envelope asks the R-tree, then
+        the row by its id. Left to itself the planner may walk the layer's current-rows index first and scan
+        every envelope for each row (measured: 190x slower at 20,000 signs)."""
+        return gpkg.ddl("SELECT e.i, t.feature_id FROM mapstore_envelopes e CROSS JOIN rtree_{t}_{g} r "
+                        "CROSS JOIN {t} t ON t.fid = r.id "
+                        "WHERE r.minx <= e.maxx AND r.maxx >= e.minx AND r.miny <= e.maxy AND r.maxy >= e.miny "
+                        "AND t.v_removed IS NULL", t=lay.name, g=lay.geometry)
+
     def envelope_candidates(self, layer, minx, maxx, miny, maxy):
         """(envelope index, feature_id) of every current feature whose box in the layer's R-tree index meets
         one of the envelopes (arrays of degrees), in one SQL join of a temporary table with the index."""
@@ -576,10 +589,7 @@ class Store:
             conn.executemany("INSERT INTO mapstore_envelopes VALUES (?, ?, ?, ?, ?)",
                              zip(range(len(minx)), np.asarray(minx, float).tolist(), np.asarray(maxx, float).tolist(),
                                  np.asarray(miny, float).tolist(), np.asarray(maxy, float).tolist()))
-            return conn.execute(gpkg.ddl(
-                "SELECT e.i, t.feature_id FROM mapstore_envelopes e JOIN rtree_{t}_{g} r "
-                "ON r.minx <= e.maxx AND r.maxx >= e.minx AND r.miny <= e.maxy AND r.maxy >= e.miny "
-                "JOIN {t} t ON t.fid = r.id WHERE t.v_removed IS NULL", t=lay.name, g=lay.geometry)).fetchall()
+            return conn.execute(self.envelope_sql(lay)).fetchall()
         finally:
             conn.execute("DELETE FROM mapstore_envelopes")
 
@@ -855,14 +865,19 @@ class Writer:
 
         The spec's insert trigger calls back into Python four times a row; for
         large writes we drop it, insert the index rows from the envelopes we
-        already have, and recreate it, all inside this stage's transaction, so
-        the index is exactly what the trigger would have written.
+        already have (packed at once into an empty tree), and recreate it, all
+        inside this stage's transaction, so the index holds exactly what the
+        trigger would have written.
         """
-        trigger = f"rtree_{lay.name}_{lay.geometry}_insert"
-        sql = self._conn.execute(
-            "SELECT sql FROM sqlite_master WHERE type = 'trigger' AND name = ?", (trigger,)
-        ).fetchone()[0]
-        self._conn.execute(gpkg.ddl("DROP TRIGGER {n}", n=trigger))
+        # the R-tree's insert trigger, and the edit log's two, which do nothing while a stage writes (their
+        # WHEN asks mapstore_writing, once per row: a third of the insert's time)
+        names = (f"rtree_{lay.name}_{lay.geometry}_insert", f"mapstore_edit_{lay.name}_guard_insert",
+                 f"mapstore_edit_{lay.name}_insert")
+        saved = self._conn.execute(
+            f"SELECT name, sql FROM sqlite_master WHERE type = 'trigger' AND name IN ({', '.join('?' * len(names))})",
+            names).fetchall()
+        for name, _ in saved:
+            self._conn.execute(gpkg.ddl("DROP TRIGGER {n}", n=name))
         self._conn.executemany(insert, rows)
         present = np.array([g is not None for g in geoms], dtype=bool)
         if present.any():
@@ -870,11 +885,16 @@ class Writer:
             keep = ~np.isnan(b[:, 0])  # empty geometries are not indexed
             ids = np.asarray(fids)[present][keep]
             b = b[keep]
-            self._conn.executemany(
-                f"INSERT INTO rtree_{lay.name}_{lay.geometry} VALUES (?, ?, ?, ?, ?)",
-                zip(ids.tolist(), b[:, 0].tolist(), b[:, 2].tolist(), b[:, 1].tolist(), b[:, 3].tolist()),
-            )
-        self._conn.execute(sql)
+            rtree = gpkg.ddl("rtree_{t}_{g}", t=lay.name, g=lay.geometry)
+            if rtree_bulk.is_empty(self._conn, rtree):   # a layer's first large write: pack the tree at once
+                rtree_bulk.bulk_load(self._conn, rtree, ids, b[:, 0], b[:, 2], b[:, 1], b[:, 3])
+            else:
+                self._conn.executemany(
+                    gpkg.ddl("INSERT INTO {r} VALUES (?, ?, ?, ?, ?)", r=rtree),
+                    zip(ids.tolist(), b[:, 0].tolist(), b[:, 2].tolist(), b[:, 1].tolist(), b[:, 3].tolist()),
+                )
+        for _, sql in saved:
+            self._conn.execute(sql)
 
     def remove(self, layer, feature_ids):
         """Mark current features as removed in this version. Returns how many were removed."""
@@ -925,6 +945,12 @@ def _column_values(series):
     if kind == "f":
         return [None if v != v else v for v in series.to_numpy().tolist()]
     arr = series.to_numpy(dtype=object)
+    if pd.api.types.infer_dtype(arr, skipna=True) == "string":   # text: one C pass instead of a loop
+        na = pd.isna(arr)
+        if na.any():
+            arr = arr.copy()
+            arr[na] = None
+        return arr.tolist()
     out = []
     for v in arr:
         if v is None or (isinstance(v, float) and np.isnan(v)):
