@@ -10,6 +10,7 @@ compare the ratios, not the absolute times).
 """
 
 import argparse
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -55,6 +56,7 @@ def main():
                 w.add("semantic_signs", gdf)
 
         t_ours_w, _ = timed(write_ours)
+        rtree_ok = store._conn.execute("SELECT rtreecheck('rtree_semantic_signs_geom')").fetchone()[0]
         t_gdal_w, _ = timed(lambda: pyogrio.write_dataframe(gdf, d / "gdal.gpkg", layer="signs", driver="GPKG"))
         t_ours_r, ours = timed(lambda: store.read("semantic_signs"))
         t_gdal_r, theirs = timed(lambda: pyogrio.read_dataframe(d / "gdal.gpkg", layer="signs"))
@@ -69,13 +71,21 @@ def main():
         t_diff, diffs = timed(lambda: store.diff(since, layers=["semantic_signs"]))
         assert len(diffs["semantic_signs"].modified) == args.changes
         store.close()
+        validator = Path("/usr/lib/python3/dist-packages/osgeo_utils/samples/validate_gpkg.py")
+        valid = "not run (no python3-gdal)"
+        if validator.exists():
+            r = subprocess.run(["/usr/bin/python3", str(validator), str(d / "bench.gpkg")], capture_output=True, text=True)
+            valid = "clean" if r.returncode == 0 and "Error" not in r.stdout + r.stderr else (r.stdout + r.stderr)[:300]
 
     print(f"store benchmark, {n:,} point features, {args.changes:,} changes")
     print(f"{'':<28}{'mapstore':>14}{'GDAL':>14}{'ratio':>10}")
     print(f"{'write (features/s)':<28}{n / t_ours_w:>14,.0f}{n / t_gdal_w:>14,.0f}{t_ours_w / t_gdal_w:>9.2f}x")
     print(f"{'read (features/s)':<28}{n / t_ours_r:>14,.0f}{n / t_gdal_r:>14,.0f}{t_ours_r / t_gdal_r:>9.2f}x")
     print(f"{'diff --since (s)':<28}{t_diff:>14.3f}")
-    print("ratio = mapstore time / GDAL time (lower is better; the aim is within 2x on writes)")
+    print(f"R-tree after the write: {rtree_ok} (SQLite's rtreecheck); GDAL's validator: {valid}")
+    print("ratio = mapstore time / GDAL time (lower is better; the aims: writes within 1.5x, reads within 1.2x)")
+    print(f"result: features={n} write_vs_gdal={t_ours_w / t_gdal_w:.2f} read_vs_gdal={t_ours_r / t_gdal_r:.2f} "
+          f"diff_s={t_diff:.3f}")
 
 
 if __name__ == "__main__":
