@@ -4,9 +4,10 @@
 
 Writes N point features with a few attributes into a store layer and, with
 GDAL (pyogrio) into a plain GeoPackage; reads both back; then times
-`diff --since` after a stage that changes `--changes` features. Prints
-features/s and the ratio mapstore/GDAL for each (this machine is noisy:
-compare the ratios, not the absolute times).
+`diff --since` after a stage that changes `--changes` features. Each is
+run ``--repeat`` times on fresh files, mapstore and GDAL taking turns, and
+the fastest run counts. Prints features/s and the ratio mapstore/GDAL for
+each (this machine is noisy: compare the ratios, not the absolute times).
 """
 
 import argparse
@@ -44,23 +45,32 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--changes", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each; the fastest counts (this machine is noisy)")
     args = ap.parse_args()
     n = args.n
     gdf = features(n)
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
-        store = Store.create(d / "bench.gpkg")
+        t_ours_w = t_gdal_w = t_ours_r = t_gdal_r = float("inf")
+        for k in range(args.repeat):   # fresh files each time, ours and GDAL's taking turns; the fastest counts
+            store = Store.create(d / f"bench{k}.gpkg")
 
-        def write_ours():
-            with store.stage("bench-write") as w:
-                w.add("semantic_signs", gdf)
+            def write_ours():
+                with store.stage("bench-write") as w:
+                    w.add("semantic_signs", gdf)
 
-        t_ours_w, _ = timed(write_ours)
-        rtree_ok = store._conn.execute("SELECT rtreecheck('rtree_semantic_signs_geom')").fetchone()[0]
-        t_gdal_w, _ = timed(lambda: pyogrio.write_dataframe(gdf, d / "gdal.gpkg", layer="signs", driver="GPKG"))
-        t_ours_r, ours = timed(lambda: store.read("semantic_signs"))
-        t_gdal_r, theirs = timed(lambda: pyogrio.read_dataframe(d / "gdal.gpkg", layer="signs"))
-        assert len(ours) == len(theirs) == n
+            t, _ = timed(write_ours)
+            t_ours_w = min(t_ours_w, t)
+            rtree_ok = store._conn.execute("SELECT rtreecheck('rtree_semantic_signs_geom')").fetchone()[0]
+            t, _ = timed(lambda: pyogrio.write_dataframe(gdf, d / f"gdal{k}.gpkg", layer="signs", driver="GPKG"))
+            t_gdal_w = min(t_gdal_w, t)
+            t, ours = timed(lambda: store.read("semantic_signs"))
+            t_ours_r = min(t_ours_r, t)
+            t, theirs = timed(lambda: pyogrio.read_dataframe(d / f"gdal{k}.gpkg", layer="signs"))
+            t_gdal_r = min(t_gdal_r, t)
+            assert len(ours) == len(theirs) == n
+            if k < args.repeat - 1:
+                store.close()
 
         ids = np.random.default_rng(1).choice(ours["feature_id"].to_numpy(), args.changes, replace=False)
         changed = ours.set_index("feature_id").loc[ids].reset_index()
@@ -74,7 +84,7 @@ def main():
         validator = Path("/usr/lib/python3/dist-packages/osgeo_utils/samples/validate_gpkg.py")
         valid = "not run (no python3-gdal)"
         if validator.exists():
-            r = subprocess.run(["/usr/bin/python3", str(validator), str(d / "bench.gpkg")], capture_output=True, text=True)
+            r = subprocess.run(["/usr/bin/python3", str(validator), str(store.path)], capture_output=True, text=True)
             valid = "clean" if r.returncode == 0 and "Error" not in r.stdout + r.stderr else (r.stdout + r.stderr)[:300]
 
     print(f"store benchmark, {n:,} point features, {args.changes:,} changes")

@@ -878,7 +878,16 @@ class Writer:
             names).fetchall()
         for name, _ in saved:
             self._conn.execute(gpkg.ddl("DROP TRIGGER {n}", n=name))
+        # into an empty table, the indexes are built after the rows (one sort each, not a B-tree insert a row)
+        indexes = []
+        if not self._conn.execute(gpkg.ddl("SELECT EXISTS (SELECT 1 FROM {t})", t=lay.name)).fetchone()[0]:
+            indexes = self._conn.execute("SELECT name, sql FROM sqlite_master WHERE type = 'index' AND tbl_name = ? "
+                                         "AND sql IS NOT NULL", (lay.name,)).fetchall()
+            for name, _ in indexes:
+                self._conn.execute(gpkg.ddl("DROP INDEX {n}", n=name))
         self._conn.executemany(insert, rows)
+        for _, sql in indexes:
+            self._conn.execute(sql)
         present = np.array([g is not None for g in geoms], dtype=bool)
         if present.any():
             b = shapely.bounds(np.asarray(geoms, dtype=object)[present])
