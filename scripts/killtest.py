@@ -11,7 +11,8 @@ and half inside its write transaction (while SQLite's journal exists). After eac
 
 - SQLite's ``PRAGMA integrity_check`` and GDAL's GeoPackage validator are clean;
 - the store is at the previous version or the previous + 1, never between: at the previous version every
-  table holds exactly the rows of the snapshot, at the next one exactly the rows a run to the end wrote;
+  table holds exactly the rows of the snapshot, at the next one exactly the rows a run to the end wrote
+  (``update``, which writes five versions, is at one of the versions a run to the end wrote, in order);
 - the frame folders beside the store hold exactly the images the current frames rows name (none missing,
   none orphaned) once the store has been opened, as any next command opens it;
 
@@ -52,6 +53,10 @@ CHAIN = [
     ("detect-changes", ["detect-changes", "{map}", "--drive", "day2"]),
     ("promote", ["promote", "{map}", "--min-vehicles", "1", "--min-days", "1"]),
     ("edit", ["edit", "{map}", "--layer", "drives", "--feature", "1", "--set", "camera=dashcam-a"]),
+    # a later drive through the five steps of update, each its own version: a kill leaves the store at one of
+    # them, and the next start carries on from there to the rows of a run without kills
+    ("update", ["update", "{map}", "{world}/day2/video.mp4", "--gps", "{world}/day2/track.nmea", "--drive", "day2u",
+                "--vehicle", "v3", "--min-vehicles", "1", "--min-days", "1", "-q"]),
 ]
 # stages whose killing is the same code as another one's (the second ingest and detect)
 SAME_AS = {"ingest-day2": "ingest", "detect-day2": "detect"}
@@ -163,6 +168,7 @@ def kill_once(args, path, world, when, in_tx, window):
 def run_stage(name, args, snap, work, world, kills, rng):
     total, window, ref = reference(args, snap, work / f"{name}-ref", world)
     before = state(gpkg_in(snap))
+    steps = ref[1][len(before[1]):]       # the versions a run to the end writes (one, or update's five)
     path = copy_store(snap, work / f"{name}-kill")
     tried = survived = 0
     in_tx_hits = 0
@@ -188,7 +194,7 @@ def run_stage(name, args, snap, work, world, kills, rng):
             if counts != ref[0]:
                 problems.append("at the next version but rows differ from a full run: "
                                 + ", ".join(t for t in counts if counts[t] != ref[0].get(t)))
-        else:
+        elif not any(versions == before[1] + steps[:k] for k in range(1, len(steps))):
             problems.append(f"versions {versions[len(before[1]):]} after the kill")
         problems += frame_problems(path)
         if problems:

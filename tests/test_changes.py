@@ -362,3 +362,15 @@ def test_the_rtree_join_asks_the_index_once_per_envelope(tmp_path):
     assert plan[0].startswith("SCAN e"), plan
     assert plan[1].startswith("SCAN r VIRTUAL TABLE INDEX") and ":B" in plan[1], plan   # box constraints used
     assert "INTEGER PRIMARY KEY" in plan[2], plan
+
+
+def test_points_without_coordinates_pair_with_nothing():
+    """An observation or sign with an empty or missing geometry is in no pair, and the others keep theirs."""
+    from shapely.geometry import Point
+
+    signs = gpd.GeoDataFrame({"feature_id": [1, 2, 3], "sign_class": ["s"] * 3},
+                             geometry=[_p(0, 0), Point(), _p(30, 0)], crs="EPSG:4326")
+    obs = gpd.GeoDataFrame({"sign_class": ["s"] * 4}, geometry=[_p(1, 0), None, Point(), _p(29, 0)], crs="EPSG:4326")
+    for engine in ("grid", "geopandas"):
+        got = joins.candidate_pairs(None, obs, signs, 5.0, engine)
+        assert [(i, f) for i, f, _ in got] == [(0, 1), (3, 3)], engine

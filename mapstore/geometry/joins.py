@@ -96,8 +96,16 @@ def near_distance_m(lon1, lat1, lon2, lat2):
 
 
 def _lon_lat(gdf):
-    xy = shapely.get_coordinates(gdf.geometry.values)
-    return xy[:, 0], xy[:, 1]
+    """Longitudes and latitudes a row each (NaN for a missing or empty point, which pairs with nothing)."""
+    g = np.asarray(gdf.geometry.values, dtype=object)
+    ok = ~(shapely.is_missing(g) | shapely.is_empty(g))
+    if ok.all():
+        xy = shapely.get_coordinates(g)
+        return xy[:, 0], xy[:, 1]
+    lon, lat = np.full(len(g), np.nan), np.full(len(g), np.nan)
+    xy = shapely.get_coordinates(g[ok])
+    lon[ok], lat[ok] = xy[:, 0], xy[:, 1]
+    return lon, lat
 
 
 def _class_codes(obs, signs):
@@ -165,14 +173,18 @@ def join_grid(obs, signs, radius, same_class=False):
     latitude). Each point gets one integer key for (class, cell row, cell column); the larger side is
     sorted by it, and each point of the smaller side finds, by binary search, the three runs of three
     neighbouring cells in its own and the adjacent rows. Any two points within R share a cell or touch.
-    A cheap plane distance at the querying point's latitude drops most candidates before the exact one.
-    Without ``same_class`` every class is one."""
-    if not len(obs) or not len(signs):
-        return _empty()
+    The distance every engine ends with keeps the candidates within R. Without ``same_class`` every
+    class is one."""
     (olon, olat), (slon, slat) = _lon_lat(obs), _lon_lat(signs)
+    o_ok, s_ok = np.isfinite(olon) & np.isfinite(olat), np.isfinite(slon) & np.isfinite(slat)
+    if not o_ok.any() or not s_ok.any():
+        return _empty()
+    o_idx, s_idx = np.flatnonzero(o_ok), np.flatnonzero(s_ok)   # points without coordinates pair with nothing
+    olon, olat, slon, slat = olon[o_idx], olat[o_idx], slon[s_idx], slat[s_idx]
     if max(olon.max(), slon.max()) - min(olon.min(), slon.min()) > 180:
         raise BadInput("the observations and map signs straddle the antimeridian; use --engine geopandas")
     co, cs = _class_codes(obs, signs) if same_class else (np.zeros(len(obs), np.int64), np.zeros(len(signs), np.int64))
+    co, cs = co[o_idx], cs[s_idx]
     # metres per degree: at least 110,574 of latitude; of longitude 111,319 cos(latitude) at the least
     dlat = (radius + 1.0) / 110_000.0
     top = min(89.0, max(np.abs(olat).max(), np.abs(slat).max()) + dlat)
@@ -190,7 +202,7 @@ def join_grid(obs, signs, radius, same_class=False):
     # The smaller side queries the larger, both in key order, coordinates too: the searches and gathers
     # then walk memory in order. A million sorted queries into ten million keys take 0.05 s; the other
     # way round, ten million queries, ten times that.
-    flip = len(signs) < len(obs)    # the signs query
+    flip = len(slon) < len(olon)    # the signs query
     (alon, alat, ca), (blon, blat, cb) = ((olon, olat, co), (slon, slat, cs))[::-1 if flip else 1]
     ka, kb = keys(alon, alat, ca), keys(blon, blat, cb)
     a_order, b_order = np.argsort(ka), np.argsort(kb)
@@ -208,7 +220,7 @@ def join_grid(obs, signs, radius, same_class=False):
     ai, bi, d2 = ai[near], bi[near], d2[near]
     o_pos, s_pos = (bi, ai) if flip else (ai, bi)
     i, j = (b_order[bi], a_order[ai]) if flip else (a_order[ai], b_order[bi])
-    return _distances((o_lon, o_lat), s_side, _fids(signs), i, j, radius, d2, o_pos, s_pos)
+    return _distances((o_lon, o_lat), s_side, _fids(signs), o_idx[i], s_idx[j], radius, d2, o_pos, s_pos)
 
 
 def join_gpkg(store, obs, signs, radius, same_class=False):
