@@ -33,8 +33,7 @@ class Pairs(NamedTuple):
         return list(zip(self.i.tolist(), self.fid.tolist(), self.d.tolist()))
 
 
-_A = 6378137.0                 # WGS84
-_E2 = (1 / 298.257223563) * (2 - 1 / 298.257223563)
+_A, _E2 = GEOD.a, GEOD.es      # WGS84's semi-major axis and squared eccentricity, from pyproj
 BAND_M = 1e-6                  # pairs this close to R are decided by pyproj's geodesic
 
 

@@ -82,11 +82,9 @@ def bulk_load(conn, rtree, ids, minx, maxx, miny, maxy):
         levels.append([cell_ids, boxes, starts])
         if len(starts) == 1:
             break
-        ends = np.append(starts[1:], len(boxes))
         boxes = np.column_stack([np.minimum.reduceat(boxes[:, 0], starts), np.maximum.reduceat(boxes[:, 1], starts),
                                  np.minimum.reduceat(boxes[:, 2], starts), np.maximum.reduceat(boxes[:, 3], starts)])
-        cell_ids = np.arange(len(starts))          # placeholders: the level's node numbers, set below
-        del ends
+        cell_ids = np.arange(len(starts))          # the nodes' places in this level; numbers are set below
     # number the nodes: the root 1, then level by level from the top
     next_no = 2
     numbers = []
