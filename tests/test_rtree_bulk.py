@@ -11,7 +11,7 @@ import pytest
 import shapely
 from conftest import SYSTEM_PYTHON, VALIDATE_GPKG, need
 
-from mapstore.store import rtree_bulk
+from mapstore.store import gpkg, rtree_bulk
 from mapstore.store.store import Store
 
 
@@ -22,7 +22,7 @@ def _trees(path, n, seed=0):
     w = np.where(rng.random(n) < 0.5, 0.0, rng.exponential(0.01, n))   # points and small boxes
     conn = sqlite3.connect(path)
     for t in ("bulk", "rows"):
-        conn.execute(f"CREATE VIRTUAL TABLE {t} USING rtree(id, minx, maxx, miny, maxy)")
+        conn.execute(gpkg.ddl("CREATE VIRTUAL TABLE {t} USING rtree(id, minx, maxx, miny, maxy)", t=t))
     ids = rng.permutation(np.arange(1, 4 * n, 4))[:n]
     rtree_bulk.bulk_load(conn, "bulk", ids, x0, x0 + w, y0, y0 + w)
     conn.executemany("INSERT INTO rows VALUES (?, ?, ?, ?, ?)",
@@ -35,13 +35,13 @@ def _trees(path, n, seed=0):
 def test_a_packed_tree_holds_the_same_boxes_and_finds_the_same_rows(tmp_path, n):
     conn, rng = _trees(tmp_path / "r.db", n)
     assert conn.execute("SELECT rtreecheck('bulk')").fetchone()[0] == "ok"
-    every = "SELECT id, minx, maxx, miny, maxy FROM {} ORDER BY id"
-    assert conn.execute(every.format("bulk")).fetchall() == conn.execute(every.format("rows")).fetchall()
-    query = "SELECT id FROM {} WHERE minx <= ? AND maxx >= ? AND miny <= ? AND maxy >= ? ORDER BY id"
+    every = "SELECT id, minx, maxx, miny, maxy FROM {t} ORDER BY id"
+    assert conn.execute(gpkg.ddl(every, t="bulk")).fetchall() == conn.execute(gpkg.ddl(every, t="rows")).fetchall()
+    query = "SELECT id FROM {t} WHERE minx <= ? AND maxx >= ? AND miny <= ? AND maxy >= ? ORDER BY id"
     for _ in range(30):
         x, y, s = rng.uniform(-180, 180), rng.uniform(-85, 85), rng.exponential(20)
         box = (x + s, x - s, y + s, y - s)
-        assert conn.execute(query.format("bulk"), box).fetchall() == conn.execute(query.format("rows"), box).fetchall()
+        assert conn.execute(gpkg.ddl(query, t="bulk"), box).fetchall() == conn.execute(gpkg.ddl(query, t="rows"), box).fetchall()
     depth = int.from_bytes(conn.execute("SELECT data FROM bulk_node WHERE nodeno = 1").fetchone()[0][:2], "big")
     assert depth == int(np.ceil(np.log(max(n, 2)) / np.log(51))) - 1 or n <= 51 and depth == 0
 
