@@ -186,4 +186,3 @@ def edit(store, layer, feature_id, values, move, delete):
                                                  if r["belief_followed"] else ""))
 
 
-COMMANDS = [init, info, log, diff, export, edit]

@@ -3,6 +3,7 @@
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 from pyproj import Geod, Transformer
 
 GEOD = Geod(ellps="WGS84")
@@ -51,6 +52,19 @@ def bearing_deg(lon1, lat1, lon2, lat2):
     """Forward azimuth(s) in degrees clockwise from north, in [0, 360)."""
     az = np.asarray(GEOD.inv(lon1, lat1, lon2, lat2)[0])
     return np.mod(az, 360.0)
+
+
+def lon_lat(points):
+    """Arrays of longitude and latitude of a GeoSeries of points, vectorised (NaN for a missing or empty point)."""
+    g = np.asarray(points.values if hasattr(points, "values") else points, dtype=object)
+    ok = ~(shapely.is_missing(g) | shapely.is_empty(g))
+    if ok.all():
+        xy = shapely.get_coordinates(g)
+        return xy[:, 0], xy[:, 1]
+    lon, lat = np.full(len(g), np.nan), np.full(len(g), np.nan)
+    xy = shapely.get_coordinates(g[ok])
+    lon[ok], lat[ok] = xy[:, 0], xy[:, 1]
+    return lon, lat
 
 
 def lon_lat_h(points):

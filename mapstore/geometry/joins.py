@@ -12,11 +12,10 @@ from typing import NamedTuple
 import geopandas as gpd
 import numpy as np
 import pandas as pd
-import shapely
 
 from mapstore.cluster import dask_client
 from mapstore.errors import BadInput
-from mapstore.geo import GEOD
+from mapstore.geo import GEOD, lon_lat
 
 ENGINES = ("grid", "gpkg", "geopandas", "dask")
 DEFAULT_ENGINE = "grid"
@@ -94,19 +93,6 @@ def near_distance_m(lon1, lat1, lon2, lat2):
     return np.sqrt(_plane(lon1.copy(), lat1, _Signs.of(lon2, lat2)))
 
 
-def _lon_lat(gdf):
-    """Longitudes and latitudes a row each (NaN for a missing or empty point, which pairs with nothing)."""
-    g = np.asarray(gdf.geometry.values, dtype=object)
-    ok = ~(shapely.is_missing(g) | shapely.is_empty(g))
-    if ok.all():
-        xy = shapely.get_coordinates(g)
-        return xy[:, 0], xy[:, 1]
-    lon, lat = np.full(len(g), np.nan), np.full(len(g), np.nan)
-    xy = shapely.get_coordinates(g[ok])
-    lon[ok], lat[ok] = xy[:, 0], xy[:, 1]
-    return lon, lat
-
-
 def _class_codes(obs, signs):
     """One integer code per class, shared by both sides (pandas' hash table)."""
     codes, _ = pd.factorize(pd.concat([obs["sign_class"], signs["sign_class"]], ignore_index=True), sort=False)
@@ -134,7 +120,7 @@ def _finish(obs, signs, cand, radius, unique=True, same_class=False):
         co, cs = _class_codes(obs, signs)
         keep = co[i] == cs[j]
         i, j = i[keep], j[keep]
-    return _distances(_lon_lat(obs), _Signs.of(*_lon_lat(signs)), _fids(signs), i, j, radius)
+    return _distances(lon_lat(obs.geometry), _Signs.of(*lon_lat(signs.geometry)), _fids(signs), i, j, radius)
 
 
 def _fids(signs):
@@ -174,7 +160,7 @@ def join_grid(obs, signs, radius, same_class=False):
     neighbouring cells in its own and the adjacent rows. Any two points within R share a cell or touch.
     The distance every engine ends with keeps the candidates within R. Without ``same_class`` every
     class is one."""
-    (olon, olat), (slon, slat) = _lon_lat(obs), _lon_lat(signs)
+    (olon, olat), (slon, slat) = lon_lat(obs.geometry), lon_lat(signs.geometry)
     o_ok, s_ok = np.isfinite(olon) & np.isfinite(olat), np.isfinite(slon) & np.isfinite(slat)
     if not o_ok.any() or not s_ok.any():
         return _empty()
@@ -198,35 +184,39 @@ def join_grid(obs, signs, radius, same_class=False):
         return ((c * ny + ((lat - lat0) * (1.0 / dlat)).astype(np.int64) + 1) * nx
                 + ((lon - lon0) * (1.0 / dlon)).astype(np.int64) + 1)
 
-    # The smaller side queries the larger, both in key order, coordinates too: the searches and gathers
-    # then walk memory in order. A million sorted queries into ten million keys take 0.05 s; the other
-    # way round, ten million queries, ten times that.
-    flip = len(slon) < len(olon)    # the signs query
-    (alon, alat, ca), (blon, blat, cb) = ((olon, olat, co), (slon, slat, cs))[::-1 if flip else 1]
-    ka, kb = keys(alon, alat, ca), keys(blon, blat, cb)
-    a_order, b_order = np.argsort(ka), np.argsort(kb)
-    ka, kb = ka[a_order], kb[b_order]
-    alon, alat, blon, blat = alon[a_order], alat[a_order], blon[b_order], blat[b_order]
-    lo = np.concatenate([np.searchsorted(kb, ka + dy * nx - 1, "left") for dy in (-1, 0, 1)])
-    counts = np.concatenate([np.searchsorted(kb, ka + dy * nx + 1, "right") for dy in (-1, 0, 1)]) - lo
-    n = int(counts.sum())
-    ai = np.repeat(np.tile(np.arange(len(ka)), 3), counts)
-    bi = np.repeat(lo - (np.cumsum(counts) - counts), counts) + np.arange(n)
-    (o_lon, o_lat, o_pos), (s_lon, s_lat, s_pos) = ((blon, blat, bi), (alon, alat, ai))[::1 if flip else -1]
-    s_side = _Signs.of(s_lon, s_lat)
+    # Both sides in key order, coordinates too, so that the searches and gathers walk memory in order
+    ko, ks = keys(olon, olat, co), keys(slon, slat, cs)
+    o_order, s_order = np.argsort(ko), np.argsort(ks)
+    ko, ks = ko[o_order], ks[s_order]
+    o_lon, o_lat, s_side = olon[o_order], olat[o_order], _Signs.of(slon[s_order], slat[s_order])
+    # The smaller side queries the larger: a million sorted queries into ten million keys take 0.05 s,
+    # ten million queries into a million keys ten times that
+    if len(ks) < len(ko):
+        s_pos, o_pos = _neighbours(ks, ko, nx)
+    else:
+        o_pos, s_pos = _neighbours(ko, ks, nx)
     d2 = _plane(o_lon[o_pos], o_lat[o_pos], s_side.take(s_pos), wrap=False)   # no antimeridian here
     near = np.flatnonzero(d2 <= (radius + BAND_M) ** 2)
-    ai, bi, d2 = ai[near], bi[near], d2[near]
-    o_pos, s_pos = (bi, ai) if flip else (ai, bi)
-    i, j = (b_order[bi], a_order[ai]) if flip else (a_order[ai], b_order[bi])
-    return _distances((o_lon, o_lat), s_side, _fids(signs), o_idx[i], s_idx[j], radius, d2, o_pos, s_pos)
+    o_pos, s_pos, d2 = o_pos[near], s_pos[near], d2[near]
+    return _distances((o_lon, o_lat), s_side, _fids(signs), o_idx[o_order[o_pos]], s_idx[s_order[s_pos]], radius,
+                      d2, o_pos, s_pos)
+
+
+def _neighbours(kq, kh, nx):
+    """Every (query, haystack) pair of positions whose keys are in neighbouring cells: for each sorted query
+    key, the runs of the sorted haystack ``kh`` in the three cells of its own row and of the rows above and
+    below (``nx`` keys a row)."""
+    lo = np.concatenate([np.searchsorted(kh, kq + dy * nx - 1, "left") for dy in (-1, 0, 1)])
+    counts = np.concatenate([np.searchsorted(kh, kq + dy * nx + 1, "right") for dy in (-1, 0, 1)]) - lo
+    q = np.repeat(np.tile(np.arange(len(kq)), 3), counts)
+    h = np.repeat(lo - (np.cumsum(counts) - counts), counts) + np.arange(int(counts.sum()))
+    return q, h
 
 
 def join_gpkg(store, obs, signs, radius, same_class=False):
     """Candidates from the GeoPackage's own R-tree of temporary_signs: the observations' envelopes (R plus
     a metre, in degrees at their latitude) joined with the index in SQL."""
-    lat = obs.geometry.y.to_numpy()
-    x = obs.geometry.x.to_numpy()
+    x, lat = lon_lat(obs.geometry)
     dlat = (radius + 1.0) / 110_000.0
     dlon = (radius + 1.0) / (110_000.0 * np.maximum(np.cos(np.radians(lat)), 1e-6))
     rows = store.envelope_candidates("temporary_signs", x - dlon, x + dlon, lat - dlat, lat + dlat)
