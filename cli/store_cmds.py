@@ -184,5 +184,3 @@ def edit(store, layer, feature_id, values, move, delete):
     what = "; ".join(f"{lay}: " + ", ".join(f"{k} {ids}" for k, ids in d.items()) for lay, d in r["layers"].items())
     click.echo(f"version {head}: edit {what}" + (f" (the temporary layer followed: {r['belief_followed']} row(s))"
                                                  if r["belief_followed"] else ""))
-
-
