@@ -4,6 +4,7 @@ import json
 import sqlite3
 
 import pytest
+import shapely
 from conftest import sign
 from shapely.geometry import Point
 
@@ -92,6 +93,25 @@ def test_geometry_encoding_round_trips():
     assert blobs[2] is None and blobs[0][:2] == b"GP"
     back = gpkg.decode(blobs)
     assert back[0].equals_exact(geoms[0], 0) and back[0].has_z and back[1].z == -10.0 and back[2] is None
+
+
+def test_wkb_columns_from_gdal_read_back_exactly():
+    """GDAL's Arrow reader gives WKB: POINT Zs are read from the buffer, anything else by shapely."""
+    import pyarrow as pa
+
+    pts = [Point(1.5, -2.25, 3.0), Point(-179.9, 89.9, -10.0), Point(13.4, 52.5, 40.0)]
+    cases = [
+        pa.chunked_array([pa.array(shapely.to_wkb(pts, flavor="iso")), pa.array(shapely.to_wkb(pts[:1], flavor="iso"))]),
+        pa.chunked_array([pa.array(shapely.to_wkb(pts, flavor="iso")).slice(1)]),   # an offset into the buffer
+        pa.chunked_array([pa.array(shapely.to_wkb(pts, flavor="iso", byte_order=0))]),   # big-endian
+        pa.chunked_array([pa.array([shapely.to_wkb(Point(1, 2)), None, shapely.to_wkb(Point(3, 4, 5), flavor="iso")])]),
+    ]
+    want = [pts + pts[:1], pts[1:], pts, [Point(1, 2), None, Point(3, 4, 5)]]
+    for col, expected in zip(cases, want):
+        got = gpkg.from_wkb_column(col)
+        assert len(got) == len(expected)
+        for g, e in zip(got, expected):
+            assert (g is None and e is None) or (g.equals_exact(e, 0) and g.has_z == e.has_z)
 
 
 def test_identifiers_are_checked(store_path):
@@ -199,3 +219,56 @@ def test_diff_since_date(store_path, run_cli):
     assert json.loads(r.output)["since"] == 1 and json.loads(r.output)["layers"] == {}
     r = run_cli("diff", store_path, "--since", "yesterday")
     assert r.exit_code == 8 and "neither a version number nor an ISO date" in r.output
+
+
+def _both_reads(s, layer, monkeypatch):
+    """A layer's current state read through sqlite3 and through GDAL's Arrow reader (which one a read takes
+    depends on the layer's size: here forced each way); also says whether GDAL was asked."""
+    import pyogrio
+
+    import mapstore.store.store as store_module
+
+    asked = []
+    real = pyogrio.read_arrow
+    monkeypatch.setattr(pyogrio, "read_arrow", lambda *a, **k: asked.append(a) or real(*a, **k))
+    monkeypatch.setattr(store_module, "_ARROW_READ_ROWS", 10**12)
+    by_sqlite = s.read(layer)
+    assert not asked
+    monkeypatch.setattr(store_module, "_ARROW_READ_ROWS", 0)
+    return by_sqlite, s.read(layer), bool(asked)
+
+
+def test_large_reads_through_gdal_give_the_same_frame(store_path, monkeypatch):
+    import numpy as np
+    import pandas as pd
+    import shapely
+
+    s = Store.open(store_path, write=True)
+    with s.stage("one") as w:
+        ids = w.add("semantic_signs", [dict(sign(i), color="red" if i % 3 else None,
+                                            n_points=i if i % 2 else None) for i in range(300)])
+    with s.stage("two") as w:   # removed and changed features: only the current states come back, in order
+        w.remove("semantic_signs", ids[:40])
+        w.update("semantic_signs", [dict(sign(i, lon=14.0), feature_id=f) for i, f in enumerate(ids[50:90])])
+    by_sqlite, by_gdal, asked = _both_reads(s, "semantic_signs", monkeypatch)
+    assert asked and len(by_gdal) == 260
+    pd.testing.assert_frame_equal(by_sqlite, by_gdal)
+    assert np.array_equal(shapely.get_coordinates(by_sqlite.geometry.values, include_z=True),
+                          shapely.get_coordinates(by_gdal.geometry.values, include_z=True))
+    s.close()
+
+
+def test_reads_inside_a_stage_never_go_through_gdal(store_path, monkeypatch):
+    """GDAL has its own copy of SQLite: its connection cannot see a stage's uncommitted rows, and closing the
+    file there would drop this process's locks on it, so no read goes through it while a Store of this
+    process is writing the file."""
+    s = Store.open(store_path, write=True)
+    other = Store.open(store_path)
+    with s.stage("one") as w:
+        w.add("semantic_signs", [sign(i) for i in range(30)])
+        mine, _, asked_mine = _both_reads(s, "semantic_signs", monkeypatch)
+        _, theirs, asked_theirs = _both_reads(other, "semantic_signs", monkeypatch)
+    assert len(mine) == 30 and len(theirs) == 0 and not asked_mine and not asked_theirs
+    assert len(_both_reads(other, "semantic_signs", monkeypatch)[1]) == 30
+    s.close()
+    other.close()

@@ -135,6 +135,32 @@ def decode(blobs):
     return shapely.from_wkb(wkbs)
 
 
+# ISO WKB of a little-endian POINT Z: byte order 1, type 1001, then x, y, z
+_WKB_POINT_Z = np.dtype([("order", "u1"), ("type", "<u4"), ("xyz", "<f8", 3)])
+
+
+def from_wkb_column(column):
+    """Shapely geometries of a pyarrow column of WKB (GDAL's Arrow reader).
+
+    The points layers are nearly all of a store: for a column of nothing but non-empty little-endian
+    POINT Zs the coordinates are read straight from Arrow's buffer. shapely.from_wkb would first make a
+    Python bytes object of every row, which alone costs as much as GDAL's read. Anything else goes
+    through shapely.from_wkb."""
+    parts = []
+    for chunk in column.chunks:
+        offsets = np.frombuffer(chunk.buffers()[1], dtype=np.int32)[chunk.offset:chunk.offset + len(chunk) + 1]
+        if chunk.null_count or not len(chunk) or np.any(np.diff(offsets) != _WKB_POINT_Z.itemsize):
+            parts.append(shapely.from_wkb(chunk.to_numpy(zero_copy_only=False)))
+            continue
+        rows = np.frombuffer(chunk.buffers()[2], dtype=_WKB_POINT_Z, count=len(chunk), offset=int(offsets[0]))
+        xyz = rows["xyz"]
+        if np.any(rows["order"] != 1) or np.any(rows["type"] != 1001) or np.isnan(xyz).any():
+            parts.append(shapely.from_wkb(chunk.to_numpy(zero_copy_only=False)))
+            continue
+        parts.append(shapely.points(xyz))
+    return np.concatenate(parts) if parts else np.empty(0, dtype=object)
+
+
 def _envelope(blob):
     flags, env, wkb = _split(blob)
     if flags & 0b10000:

@@ -15,6 +15,8 @@ import importlib.resources
 import json
 import os
 import sqlite3
+import threading
+import weakref
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +47,16 @@ VERSION_COLUMNS = ("fid", "feature_id", "v_added", "v_removed")
 
 
 _BULK_ROWS = 2000  # from this many rows a write fills the R-tree directly
+# From this many rows a read of a layer's current state goes through GDAL's columnar (Arrow) reader:
+# sqlite3 makes one Python object per cell, which alone costs about GDAL's whole read. Below it, opening
+# the file a second time costs more than it saves.
+_ARROW_READ_ROWS = 5_000
+# GDAL (pyogrio's wheel) carries its own copy of SQLite. POSIX file locks belong to the process, so when
+# that copy closes the file it drops the locks this process's sqlite3 holds on it (sqlite.org, "How To
+# Corrupt An SQLite Database File", 2.2). So GDAL reads a store only while no Store of this process is in
+# a transaction on it, and none can begin one meanwhile: both are decided under this lock.
+_ARROW_LOCK = threading.Lock()
+_OPEN_STORES = weakref.WeakSet()
 
 
 _LOCK_TIMEOUT_ENV = "MAPSTORE_LOCK_TIMEOUT"
@@ -183,6 +195,8 @@ class Store:
         self.writable = writable
         self._in_stage = False
         self._layers = None
+        self._streams = 0   # stream() generators reading (each holds a read lock)
+        _OPEN_STORES.add(self)
 
     # --- opening ----------------------------------------------------------------
     @staticmethod
@@ -521,11 +535,61 @@ class Store:
         lay = self.layer(layer)
         if at is not None:
             self._check_version(at)
+        if at is None and not where and self._arrow_readable(lay):
+            df = self._read_arrow(lay)
+            if df is not None:
+                return df
         cond, cargs = self._alive(at)
         if where:
             cond = f"({cond}) AND ({where})"
         cols, rows = self._select(lay, cond, tuple(cargs) + tuple(args))
         return self._frame(lay, cols, rows)
+
+    def _arrow_readable(self, lay):
+        """Whether a current-state read of ``lay`` should go through GDAL's Arrow reader: a feature layer
+        of many rows, committed (GDAL's connection cannot see a stage's uncommitted writes), on disk."""
+        if lay.geometry is None or self._conn.in_transaction or self._streams or not self.path.is_file():
+            return False
+        last = self._conn.execute(gpkg.ddl("SELECT max(fid) FROM {t}", t=lay.name)).fetchone()[0]
+        return (last or 0) >= _ARROW_READ_ROWS
+
+    def _read_arrow(self, lay):
+        """The current state of a feature layer read by GDAL (pyogrio, Arrow) through the layer's
+        ``<layer>_current`` view, the one QGIS opens; the same frame as the sqlite3 path of :meth:`read`.
+        None when another process's commit keeps the file locked longer than GDAL waits: the caller
+        then reads through its own connection, which waits up to the store's lock timeout."""
+        import geopandas as gpd
+        import pyogrio
+
+        cols = ["feature_id"] + lay.columns
+        with _ARROW_LOCK:
+            if self._locked_here():
+                return None
+            try:
+                meta, table = pyogrio.read_arrow(self.path, layer=lay.current_view, columns=cols)
+            except pyogrio.errors.DataSourceError as e:
+                if "locked" in str(e) or "busy" in str(e):
+                    return None
+                raise
+        n = table.num_rows
+        if n == 0:   # the sqlite3 path types an empty frame from the schema
+            return None
+        # column by column, as sqlite3 gives them (a column of nothing but NULLs is None, not NaN), into
+        # one frame made at once: no copies by pyarrow's to_pandas, no consolidation of pandas' blocks
+        data = {c: np.full(n, None, dtype=object) if table.column(c).null_count == n else table.column(c).to_pandas()
+                for c in cols}
+        data["geometry"] = gpd.array.GeometryArray(
+            gpkg.from_wkb_column(table.column(meta["geometry_name"] or "wkb_geometry")), crs="EPSG:4326")
+        df = gpd.GeoDataFrame(pd.DataFrame(data, copy=False), geometry="geometry", copy=False)
+        if not df["feature_id"].is_monotonic_increasing:
+            df = df.sort_values("feature_id", kind="stable", ignore_index=True)
+        return df
+
+    def _locked_here(self):
+        """Whether a Store of this process holds a lock on this file (a transaction or a stream)."""
+        here = os.path.realpath(self.path)
+        return any(s._conn is not None and (s._conn.in_transaction or s._streams)
+                   and os.path.realpath(s.path) == here for s in list(_OPEN_STORES))
 
     def query(self, sql, args=()):
         """Rows of a read-only SELECT over the layers' ``<layer>_current`` views (current state): an aggregate
@@ -559,11 +623,16 @@ class Store:
         sql = "SELECT " + ", ".join(gpkg.check_identifier(c) for c in columns) + \
             gpkg.ddl(" FROM {t} WHERE ", t=lay.name) + cond + " ORDER BY feature_id"
         cur = self._conn.execute(sql, tuple(cargs) + tuple(args))
-        while True:
-            rows = cur.fetchmany(batch)
-            if not rows:
-                return
-            yield from rows
+        self._streams += 1
+        try:
+            while True:
+                rows = cur.fetchmany(batch)
+                if not rows:
+                    return
+                yield from rows
+        finally:
+            self._streams -= 1
+            cur.close()
 
     @staticmethod
     def envelope_sql(lay):
@@ -642,7 +711,8 @@ class Store:
     # --- writing --------------------------------------------------------------------
     def _begin(self):
         try:
-            self._conn.execute("BEGIN IMMEDIATE")
+            with _ARROW_LOCK:   # never while GDAL has this file open (_read_arrow)
+                self._conn.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError as e:
             if "locked" in str(e) or "busy" in str(e):
                 raise StoreLocked(
