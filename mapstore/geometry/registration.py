@@ -62,11 +62,21 @@ def _to_uint8_scale(desc):
     return np.minimum(np.round(desc * 512.0), 255.0).astype(np.float32)
 
 
-class PoseEstimator:
-    """Method 1 (registration into the SfM model) and method 2 (GPS + propagated orientation)."""
+# Registration finds the frame's SIFT features on the frame scaled to at most this width: at 1280x720 a
+# quarter of the pixels, 3.5x less time (SIFT was two thirds of a frame's pose), camera positions on the
+# sample world's day 2 as good (median 0.75 against 0.74 m from the truth; bench/realtime.py)
+REGISTER_WIDTH = 640
 
-    def __init__(self, ref, width, height, every=10, min_inliers=40, focal_px=None, tracking=True):
+
+class PoseEstimator:
+    """Method 1 (registration into the SfM model) and method 2 (GPS + propagated orientation).
+
+    ``register_width``: registration extracts SIFT on the frame scaled to this width (None: full size)."""
+
+    def __init__(self, ref, width, height, every=10, min_inliers=40, focal_px=None, tracking=True,
+                 register_width=REGISTER_WIDTH):
         self.ref = ref
+        self.register_scale = min(1.0, register_width / width) if register_width else 1.0
         self.tracking = tracking
         self.every = every
         self.min_inliers = min_inliers
@@ -87,7 +97,14 @@ class PoseEstimator:
         self.track_start = 0
 
     def register(self, gray, gps, heading_vec):
-        kp, desc = self.sift.extract(gray)
+        if self.register_scale < 1.0:
+            small = cv2.resize(gray, None, fx=self.register_scale, fy=self.register_scale, interpolation=cv2.INTER_AREA)
+            kp, desc = self.sift.extract(small)
+            # COLMAP's keypoints are in continuous pixel coordinates (0 at the image's corner), which a
+            # resize scales by each axis's ratio of sizes
+            kp = kp[:, :2] * [gray.shape[1] / small.shape[1], gray.shape[0] / small.shape[0]]
+        else:
+            kp, desc = self.sift.extract(gray)
         if len(kp) < 20:
             return None
         desc = _to_uint8_scale(desc)

@@ -19,6 +19,7 @@ from mapstore.perception.nets import (
     SPOT_WIDTH,
     SignNet,
     SpotNet,
+    bf16_native,
     for_inference,
     load_weights,
     read_card,
@@ -149,8 +150,13 @@ class Detector:
     map (SpotNet) and classify each spotted box (SignNet); the default's card names the colour proposals,
     whose boxes the same kind of classifier takes."""
 
-    def __init__(self, weights=None, threshold=SCORE_THRESHOLD, fast=False):
+    def __init__(self, weights=None, threshold=SCORE_THRESHOLD, fast=False, bf16=None):
         path = weights_path(weights)
+        # The box classifier (most of a frame's detection time: ~90 crops a frame) in bfloat16 where the CPU
+        # runs it natively, 2.2x quicker. On the sample world's 419 frames of both days it gives the same
+        # boxes and classes in 418 (scores within 0.014), and one more box at 0.40, the threshold.
+        # None: wherever native; False: always float32.
+        self.bf16 = bf16_native() if bf16 is None else bool(bf16)
         card = read_card(path)
         self.classes = card.get("classes", DET_CLASSES)
         self.two_stage = "spotter" in card
@@ -190,7 +196,9 @@ class Detector:
         if not boxes:
             return []
         x = to_tensor(crops).contiguous(memory_format=torch.channels_last)
-        p = torch.softmax(self.infer_net(x), 1).numpy()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+            logits = self.infer_net(x)
+        p = torch.softmax(logits.float(), 1).numpy()
         out = []
         for i, (b, row) in enumerate(zip(boxes, p)):
             if self.two_stage:

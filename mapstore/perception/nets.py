@@ -162,6 +162,15 @@ def load_weights(model, path):
     return read_card(path)
 
 
+def bf16_native():
+    """Whether this CPU runs bfloat16 convolutions natively (AVX512-BF16 or AMX, through oneDNN): there
+    they take about half the time of float32; elsewhere bfloat16 would be emulated and slower."""
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):   # a torch without the check: assume not
+        return False
+
+
 def for_inference(model):
     """An evaluation copy of ``model`` for CPU inference: each convolution's batch norm folded into it
     (torch's fuse_conv_bn_eval) and activations in channels-last layout, which oneDNN's convolutions run

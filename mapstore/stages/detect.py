@@ -45,7 +45,8 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
                                  probs=pack_probs(p)))
         if progress:
             progress("detect", min(i + batch, len(rows)), len(rows))
-    report = dict(drive=drive, frames=len(rows), detections=len(det_rows), per_class=counts)
+    report = dict(drive=drive, frames=len(rows), detections=len(det_rows), per_class=counts,
+                  classifier_precision="bfloat16" if getattr(det, "bf16", False) else "float32")
     with store.stage("detect", dict(drive=drive, every=every, detector=str(detector), segmenter=str(segmenter),
                                     fast=fast)) as w:
         w.remove_where("frame_detections", "drive = ?", (drive,))

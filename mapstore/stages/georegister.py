@@ -46,7 +46,7 @@ def drive_offsets(store, ref, drive, every=10, progress=None):
     if first is None:
         raise BadInput(f"cannot read {frames['image'].iloc[0]}; ingest the drive again with --replace")
     h, w = first.shape[:2]
-    poser = PoseEstimator(ref, w, h, tracking=False)
+    poser = PoseEstimator(ref, w, h, tracking=False, register_width=None)   # offline: every feature counts
     n = len(frames)
     picks = range(0, n, every)
     out = []
