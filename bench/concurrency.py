@@ -1,12 +1,13 @@
-"""Two writers and four readers on one store at once, for a minute.
+"""Two writers and five readers on one store at once, for a minute.
 
-    python bench/concurrency.py [--seconds 60] [--lock-timeout 1.0] [--work out/concurrency]
+    python bench/concurrency.py [--seconds 60] [--lock-timeout 1.0] [--base 200] [--work out/concurrency]
 
 Writers are two processes that run stages in a loop, each stage one version that adds 50 signs and removes
 10, holding its transaction open for 0.1-1.5 s (a long stage), so the other writer has to wait for the
 lock and sometimes gives up after MAPSTORE_LOCK_TIMEOUT (exit 6 in the CLI: "being written by another
 process"). Readers are the user's commands, run over and over: ``mapstore info --json``, ``mapstore
-export`` (GeoJSON), ``mapstore diff --since 1 --format json``, and a QGIS render of
+export`` (GeoJSON, and GeoPackage: from ``--base`` 5,000 signs its read goes through GDAL's Arrow
+reader), ``mapstore diff --since 1 --format json``, and a QGIS render of
 ``semantic_signs_current`` (GDAL's ogrinfo where QGIS is missing).
 
 Every version adds 40 signs net, so a reader that saw half a version would count a number of signs that
@@ -27,6 +28,7 @@ import threading
 import time
 from pathlib import Path
 
+import pyogrio
 from shapely.geometry import Point
 
 from mapstore.errors import StoreLocked
@@ -89,6 +91,11 @@ def reader(kind, path, work, seconds, out, env):
             r = subprocess.run([EXE, "export", str(path), "--layer", "semantic_signs", "--format", "geojson", "-o",
                                 str(f), "--overwrite"], capture_output=True, text=True, env=env)
             n = len(json.loads(f.read_text())["features"]) if r.returncode == 0 else None
+        elif kind == "gpkg":   # a GeoPackage export reads the layer through Store.read (GDAL's Arrow reader
+            f = work / "export.gpkg"   # from 5,000 rows)
+            r = subprocess.run([EXE, "export", str(path), "--layer", "semantic_signs", "--format", "gpkg", "-o",
+                                str(f), "--overwrite"], capture_output=True, text=True, env=env)
+            n = pyogrio.read_info(f)["features"] if r.returncode == 0 else None
         elif kind == "diff":
             r = subprocess.run([EXE, "diff", str(path), "--since", "1", "--format", "json", "--layer",
                                 "semantic_signs"], capture_output=True, text=True, env=env)
@@ -122,11 +129,15 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--lock-timeout", type=float, default=1.0, help="MAPSTORE_LOCK_TIMEOUT of the writers.")
     ap.add_argument("--work", type=Path, default=Path("out/concurrency"))
+    ap.add_argument("--base", type=int, default=BASE,
+                    help="signs before the writers start (from 5,000 the readers' reads go through GDAL's Arrow reader)")
     ap.add_argument("--writer", nargs=3, metavar=("STORE", "SECONDS", "SEED"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.writer:
         writer(a.writer[0], float(a.writer[1]), int(a.writer[2]))
         return 0
+    global BASE
+    BASE = a.base
     if a.work.exists():
         shutil.rmtree(a.work)
     a.work.mkdir(parents=True)
@@ -138,7 +149,7 @@ def main(argv=None):
                                 stdout=subprocess.PIPE, text=True, env=env) for k in (1, 2)]
     out = {}
     threads = []
-    for kind in ("info", "export", "diff", "render"):
+    for kind in ("info", "export", "gpkg", "diff", "render"):
         d = a.work / kind
         d.mkdir()
         threads.append(threading.Thread(target=reader, args=(kind, path, d, a.seconds, out, env)))

@@ -1,6 +1,13 @@
 """Reconstruction on the sample world: seconds per frame of each step, and matching modes side by side.
 
     python bench/reconstruct.py [--world sample_data/world] [--frames 120] [--modes sequential,spatial,custom,exhaustive]
+    python bench/reconstruct.py --lengths 300,1000,3000 [--mappers incremental,global] [--fps 5] [--seed 931]
+
+With --lengths: how reconstruction grows with the drive. Each length is a fresh street of
+`mapstore synth` (a gentle street, 640x360, one day, the seed given: not the sample world), ingested and
+reconstructed in a process of its own with each mapper; prints seconds per frame of extract, match and
+map, the process's peak memory, frames registered and the camera error against the truth, and the
+ratio of each length's time per frame to the shortest's (issue 17's aim: at most 1.5x from 0.3 to 3 km).
 
 Ingests the first --frames frames of day 1 into a scratch store, reconstructs
 with each matching mode (the first run estimates the focal length; the others
@@ -10,7 +17,12 @@ position error against the world's true poses.
 """
 
 import argparse
+import json
+import resource
+import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 from mapstore.evaluation import geometric as eval_geometric
@@ -18,12 +30,73 @@ from mapstore.stages import ingest, reconstruct
 from mapstore.store.store import Store
 
 
+def one_length(length, mapper, fps, seed, work):
+    """Synthesize, ingest and reconstruct one street (run in a process of its own: its peak memory)."""
+    from mapstore.synth.world import synth
+
+    world = Path(work) / f"w{length}"
+    if not (world / "world.json").exists():
+        synth(world, seed=seed, length_m=length, days=1, width=640, height=360, fps=fps, labels_every=0,
+              route="gentle")
+    with Store.create(Path(work) / f"m{length}-{mapper}.gpkg") as s:
+        ingest.run(s, world / "day1" / "video.mp4", "day1", "v1", gps=world / "day1" / "track.gpx")
+        t0 = time.perf_counter()
+        r = reconstruct.run(s, ["day1"], mapper=mapper)
+        wall = time.perf_counter() - t0
+        truth = eval_geometric.cameras(s, world)
+    t = r["timings"]
+    return dict(length=length, mapper=mapper, frames=r["frames_total"], registered=r["frames_registered"],
+                extract_s=t["extract_s"], match_s=t["match_s"], map_s=t["map_s"], wall_s=wall,
+                peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                error_median_m=truth.get("position_error_median_m"))
+
+
+def lengths(args):
+    rows = []
+    with tempfile.TemporaryDirectory() as work:
+        for length in [int(x) for x in args.lengths.split(",")]:
+            for mapper in args.mappers.split(","):
+                r = subprocess.run([sys.executable, __file__, "--one", str(length), mapper, str(args.fps),
+                                    str(args.seed), work], capture_output=True, text=True)
+                if r.returncode != 0:
+                    print(f"{length} m, {mapper}: failed\n{r.stderr[-2000:]}")
+                    continue
+                rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
+                x = rows[-1]
+                print(f"{length} m, {mapper}: {x['registered']}/{x['frames']} frames, {x['wall_s']:.0f} s", flush=True)
+    print(f"\nreconstruction against the drive's length (gentle street, seed {args.seed}, 640x360, {args.fps} frames/s)")
+    print(f"{'length':>7}{'mapper':>13}{'frames':>8}{'regist.':>8}{'extract s/f':>12}{'match s/f':>10}{'map s/f':>9}"
+          f"{'total s/f':>10}{'vs first':>9}{'peak MB':>9}{'cam err m':>10}")
+    first = {}
+    for x in rows:
+        per = x["wall_s"] / x["frames"]
+        first.setdefault(x["mapper"], per)
+        err = x["error_median_m"]
+        print(f"{x['length']:>7}{x['mapper']:>13}{x['frames']:>8}{x['registered']:>8}{x['extract_s'] / x['frames']:>12.3f}"
+              f"{x['match_s'] / x['frames']:>10.3f}{x['map_s'] / x['frames']:>9.3f}{per:>10.3f}"
+              f"{per / first[x['mapper']]:>8.2f}x{x['peak_mb']:>9.0f}{err if err is not None else float('nan'):>10.2f}")
+    growth = " ".join(f"growth_{m}={(rows_m[-1]['wall_s'] / rows_m[-1]['frames']) / first[m]:.2f}"
+                      for m in first for rows_m in [[x for x in rows if x["mapper"] == m]])
+    print(f"result: lengths={args.lengths} {growth}")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--world", type=Path, default=Path("sample_data/world"))
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--modes", default="sequential,spatial,custom,exhaustive")
+    ap.add_argument("--lengths", help="metres of street, comma-separated: reconstruction against the drive's length")
+    ap.add_argument("--mappers", default="incremental,global")
+    ap.add_argument("--fps", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=931)
+    ap.add_argument("--one", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.one:
+        length, mapper, fps, seed, work = args.one
+        print(json.dumps(one_length(int(length), mapper, int(fps), int(seed), work)))
+        return
+    if args.lengths:
+        return lengths(args)
     rows = []
     focal = None
     with tempfile.TemporaryDirectory() as d:

@@ -16,7 +16,7 @@ from mapstore.perception import training as training_mod
 from mapstore.stages import detect as detect_mod
 from mapstore.store import blobs
 from mapstore.synth.world import synth
-from mapstore.taxonomy import SEG_CLASSES, SIGN_CLASSES
+from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
 
 MODELS = nets.MODELS_DIR
 
@@ -245,3 +245,30 @@ def test_weights_with_a_dotted_name_keep_their_name(tmp_path):
         other = nets.SignNet(5)
         assert nets.load_weights(other, tmp_path / name)["classes"][-1] == "background"
         assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), other.state_dict().values()))
+
+
+def test_bfloat16_classifier_gives_the_float32_detections(heldout_world):
+    """The box classifier runs in bfloat16 where the CPU does so natively; its detections are float32's."""
+    import cv2
+
+    seg = segmenter_mod.Segmenter()
+    fp32, bf16 = detector_mod.Detector(bf16=False), detector_mod.Detector(bf16=True)
+    same = total = 0
+    for img_path in sorted((heldout_world / "day1").glob("*.mp4"))[:1]:
+        cap = cv2.VideoCapture(str(img_path))
+        k = 0
+        while total < 30:
+            ok, img = cap.read()
+            if not ok:
+                break
+            k += 1
+            if k % 5:
+                continue
+            p = seg.probabilities([img])[0][SEG_SIGN]
+            a, b = fp32.detect(img, p), bf16.detect(img, p)
+            total += 1
+            same += sorted((d.box, d.sign_class) for d in a) == sorted((d.box, d.sign_class) for d in b)
+            for x in a:
+                match = [y for y in b if y.box == x.box and y.sign_class == x.sign_class]
+                assert not match or abs(match[0].score - x.score) < 0.03
+    assert total >= 20 and same >= 0.9 * total, (same, total)

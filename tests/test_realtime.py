@@ -8,6 +8,7 @@ from conftest import assert_signs_found, copy_store
 
 from mapstore.errors import BadInput
 from mapstore.evaluation import signs as eval_signs
+from mapstore.geo import lon_lat_h
 from mapstore.perception import localizer
 from mapstore.stages import observe as observe_stage
 from mapstore.store.store import Store
@@ -115,3 +116,32 @@ def test_observe_bad_inputs(observed, mapped, tmp_path, run_cli):
     assert r.exit_code == 8 and "train localizer" in r.output
     with Store.open(fresh) as s:
         assert s.head() == head
+
+
+def test_registration_on_a_scaled_frame_finds_the_same_pose(observed):
+    """Registration finds SIFT on a smaller copy of the frame (quicker) and scales the keypoints back:
+    the pose agrees with the full frame's to a few centimetres and a fraction of a degree."""
+    import cv2
+
+    from mapstore.geometry.registration import PoseEstimator, Reference
+    from mapstore.io import frames as frames_mod
+
+    path, _, _ = observed
+    with Store.open(path) as s:
+        ref = Reference(s)
+        frames = frames_mod.read(s, "day2")
+        gps = np.column_stack(ref.frame.to_local(*lon_lat_h(frames.geometry)))
+        poses = {}
+        for width in (None, 320):   # the small world's frames are 640 wide: half of them
+            poser = PoseEstimator(ref, 640, 360, tracking=False, register_width=width)
+            assert poser.register_scale == (1.0 if width is None else 0.5)
+            got = []
+            for k in range(0, len(frames), 25):
+                img = cv2.imread(str(s.root / frames["image"].iloc[k]), cv2.IMREAD_GRAYSCALE)
+                got.append(poser.register(img, gps[k], gps[min(k + 3, len(gps) - 1)] - gps[max(k - 3, 0)]))
+            poses[width] = got
+    pairs = [(a, b) for a, b in zip(poses[None], poses[320]) if a is not None and b is not None]
+    assert len(pairs) >= 0.8 * len(poses[None])
+    for (Ra, Ca, _), (Rb, Cb, _) in pairs:
+        assert np.linalg.norm(Ca - Cb) < 0.3
+        assert np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))) < 1.0

@@ -179,11 +179,12 @@ def test_folder_swap_killed_at_any_step_is_undone_or_finished_on_open(tmp_path, 
 
 
 
-def test_two_writers_and_four_readers_never_see_half_a_version(tmp_path):
+def test_two_writers_and_five_readers_never_see_half_a_version(tmp_path):
     """bench/concurrency.py for a short while: writers wait for each other or give up with StoreLocked,
     readers (info, export, diff, QGIS or ogrinfo) only ever count whole versions, and the store stays whole."""
+    # 6,000 signs: the readers' reads of the current state go through GDAL's Arrow reader (Store.read)
     r = subprocess.run([sys.executable, str(HERE.parent / "bench" / "concurrency.py"), "--seconds", "12",
-                        "--work", str(tmp_path / "c")], capture_output=True, text=True, timeout=600)
+                        "--base", "6000", "--work", str(tmp_path / "c")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     res = dict(kv.split("=") for kv in r.stdout.strip().splitlines()[-1].split()[1:])
     assert int(res["writes"]) >= 2 and int(res["reads"]) >= 4, r.stdout

@@ -54,9 +54,17 @@ _ARROW_READ_ROWS = 5_000
 # GDAL (pyogrio's wheel) carries its own copy of SQLite. POSIX file locks belong to the process, so when
 # that copy closes the file it drops the locks this process's sqlite3 holds on it (sqlite.org, "How To
 # Corrupt An SQLite Database File", 2.2). So GDAL reads a store only while no Store of this process is in
-# a transaction on it, and none can begin one meanwhile: both are decided under this lock.
-_ARROW_LOCK = threading.Lock()
+# a transaction on it, and none can begin one meanwhile: both are decided under the file's lock here.
+_FILE_LOCKS = {}
+_FILE_LOCKS_GUARD = threading.Lock()
 _OPEN_STORES = weakref.WeakSet()
+
+
+def _file_lock(path):
+    """This process's lock of one store file (by its real path), held by GDAL reads and transaction starts."""
+    key = os.path.realpath(path)
+    with _FILE_LOCKS_GUARD:
+        return _FILE_LOCKS.setdefault(key, threading.Lock())
 
 
 _LOCK_TIMEOUT_ENV = "MAPSTORE_LOCK_TIMEOUT"
@@ -562,7 +570,7 @@ class Store:
         import pyogrio
 
         cols = ["feature_id"] + lay.columns
-        with _ARROW_LOCK:
+        with _file_lock(self.path):
             if self._locked_here():
                 return None
             try:
@@ -711,7 +719,7 @@ class Store:
     # --- writing --------------------------------------------------------------------
     def _begin(self):
         try:
-            with _ARROW_LOCK:   # never while GDAL has this file open (_read_arrow)
+            with _file_lock(self.path):   # never while GDAL has this file open (_read_arrow)
                 self._conn.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError as e:
             if "locked" in str(e) or "busy" in str(e):
