@@ -100,7 +100,8 @@ def reader(kind, path, work, seconds, out, env):
             r = subprocess.run([EXE, "diff", str(path), "--since", "1", "--format", "json", "--layer",
                                 "semantic_signs"], capture_output=True, text=True, env=env)
             if r.returncode == 0:
-                d = json.loads(r.stdout)["layers"]["semantic_signs"]
+                # a diff lists only the layers that changed: none before the first writer's commit
+                d = json.loads(r.stdout)["layers"].get("semantic_signs", dict(added=[], removed=[]))
                 n = BASE + len(d["added"]) - len(d["removed"])
             else:
                 n = None
@@ -125,6 +126,7 @@ def reader(kind, path, work, seconds, out, env):
 
 
 def main(argv=None):
+    global BASE   # --base sets it for the readers' checks
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--lock-timeout", type=float, default=1.0, help="MAPSTORE_LOCK_TIMEOUT of the writers.")
@@ -136,7 +138,6 @@ def main(argv=None):
     if a.writer:
         writer(a.writer[0], float(a.writer[1]), int(a.writer[2]))
         return 0
-    global BASE
     BASE = a.base
     if a.work.exists():
         shutil.rmtree(a.work)
@@ -158,6 +159,8 @@ def main(argv=None):
     results = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in writers]
     for t in threads:
         t.join()
+    for kind in ("info", "export", "gpkg", "diff", "render"):   # a reader whose thread died is an error
+        out.setdefault(kind, dict(ops=0, half_versions=0, errors=1, client="crashed"))
     con = sqlite3.connect(path)
     ok = con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     con.close()
