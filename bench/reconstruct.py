@@ -59,7 +59,9 @@ def lengths(args):
                 r = subprocess.run([sys.executable, __file__, "--one", str(length), mapper, str(args.fps),
                                     str(args.seed), work], capture_output=True, text=True)
                 if r.returncode != 0:
-                    print(f"{length} m, {mapper}: failed\n{r.stderr[-2000:]}")
+                    why = (r.stderr.strip().splitlines() or ["no output"])[-1]
+                    print(f"{length} m, {mapper}: failed: {why}", flush=True)
+                    rows.append(dict(length=length, mapper=mapper, failed=why))
                     continue
                 rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
                 x = rows[-1]
@@ -69,14 +71,23 @@ def lengths(args):
           f"{'total s/f':>10}{'vs first':>9}{'peak MB':>9}{'cam err m':>10}")
     first = {}
     for x in rows:
+        if "failed" in x:
+            print(f"{x['length']:>7}{x['mapper']:>13}  failed: {x['failed'][:90]}")
+            continue
         per = x["wall_s"] / x["frames"]
         first.setdefault(x["mapper"], per)
         err = x["error_median_m"]
         print(f"{x['length']:>7}{x['mapper']:>13}{x['frames']:>8}{x['registered']:>8}{x['extract_s'] / x['frames']:>12.3f}"
               f"{x['match_s'] / x['frames']:>10.3f}{x['map_s'] / x['frames']:>9.3f}{per:>10.3f}"
               f"{per / first[x['mapper']]:>8.2f}x{x['peak_mb']:>9.0f}{err if err is not None else float('nan'):>10.2f}")
-    growth = " ".join(f"growth_{m}={(rows_m[-1]['wall_s'] / rows_m[-1]['frames']) / first[m]:.2f}"
-                      for m in first for rows_m in [[x for x in rows if x["mapper"] == m]])
+    growth = []   # the longest drive's time per frame over the shortest's, per mapper (failed: none)
+    for m in args.mappers.split(","):
+        ok = [x for x in rows if x["mapper"] == m]
+        if len(ok) >= 2 and all("failed" not in x for x in ok):
+            growth.append(f"growth_{m}={(ok[-1]['wall_s'] / ok[-1]['frames']) / first[m]:.2f}")
+        else:
+            growth.append(f"growth_{m}=failed" if any("failed" in x for x in ok) else f"growth_{m}=none")
+    growth = " ".join(growth)
     print(f"result: lengths={args.lengths} {growth}")
 
 
