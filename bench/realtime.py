@@ -26,6 +26,7 @@ for scripts. The paper ran at 5 frames/s on an RTX 3070.
 
 import argparse
 import csv
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -82,6 +83,8 @@ def main():
     def headings(k):
         return gps[min(k + 3, len(gps) - 1)] - gps[max(k - 3, 0)]
 
+    tally = threading.Lock()
+
     def perceive(img, t, det):
         t0 = time.perf_counter()
         p = seg.probabilities([img])[0]
@@ -89,8 +92,9 @@ def main():
         t1 = time.perf_counter()
         if d:
             loc.predict(net, [img])
-        t["perceive"] += t1 - t0
-        t["localize"] += time.perf_counter() - t1
+        with tally:   # two workers add to the same totals
+            t["perceive"] += t1 - t0
+            t["localize"] += time.perf_counter() - t1
         return d
 
     def baseline():
