@@ -25,17 +25,16 @@ for scripts. The paper ran at 5 frames/s on an RTX 3070.
 """
 
 import argparse
-import csv
 import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
+from mapstore.evaluation import truth as eval_truth
 from mapstore.geo import lon_lat_h
 from mapstore.geometry.registration import PoseEstimator, Reference, quiet_colmap
 from mapstore.perception import localizer as loc
@@ -67,12 +66,10 @@ def main():
         gps = np.column_stack(ref.frame.to_local(*lon_lat_h(frames.geometry)))
         paths = [str(s.root / p) for p in frames["image"]]
     truth = None
-    poses_csv = Path(a.world) / "truth" / f"poses_{a.drive}.csv"
-    if poses_csv.exists():   # evaluation only: the chains never see it
-        rows = {r["time"]: r for r in csv.DictReader(poses_csv.open())}
-        if all(t in rows for t in frames["time"]):
-            ll = np.array([[float(rows[t][k]) for k in ("lon", "lat", "height")] for t in frames["time"]])
-            truth = np.column_stack(ref.frame.to_local(ll[:, 0], ll[:, 1], ll[:, 2]))
+    rows = {r["time"]: r for r in eval_truth.poses(a.world, a.drive)}   # evaluation only: the chains never see it
+    if rows and all(t in rows for t in frames["time"]):
+        ll = np.array([[float(rows[t][k]) for k in ("lon", "lat", "height")] for t in frames["time"]])
+        truth = np.column_stack(ref.frame.to_local(ll[:, 0], ll[:, 1], ll[:, 2]))
     seg = Segmenter()
     dets = {"baseline": Detector(fast=a.fast, bf16=False), "new": Detector(fast=a.fast)}
     first = cv2.imread(paths[0])
