@@ -1,11 +1,13 @@
 """Reconstruction on the sample world: seconds per frame of each step, and matching modes side by side.
 
     python bench/reconstruct.py [--world sample_data/world] [--frames 120] [--modes sequential,spatial,custom,exhaustive]
-    python bench/reconstruct.py --lengths 300,1000,3000 [--mappers incremental,global] [--fps 5] [--seed 931]
+    python bench/reconstruct.py --lengths 300,1000,3000 [--mappers incremental,single,global] [--fps 5] [--seed 931]
 
 With --lengths: how reconstruction grows with the drive. Each length is a fresh street of
 `mapstore synth` (a gentle street, 640x360, one day, the seed given: not the sample world), ingested and
-reconstructed in a process of its own with each mapper; prints seconds per frame of extract, match and
+reconstructed in a process of its own with each mapper (incremental: mapstore's default, chunks of
+CHUNK_FRAMES key frames merged when the drive is longer than 3 of them; single: COLMAP's incremental
+mapper in one run, the baseline; global: COLMAP's global mapper); prints seconds per frame of extract, match and
 map, the process's peak memory, frames registered and the camera error against the truth, and the
 ratio of each length's time per frame to the shortest's (issue 17's aim: at most 1.5x from 0.3 to 3 km).
 
@@ -19,6 +21,7 @@ position error against the world's true poses.
 import argparse
 import json
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -26,6 +29,7 @@ import time
 from pathlib import Path
 
 from mapstore.evaluation import geometric as eval_geometric
+from mapstore.geometry.chunks import CHUNK_FRAMES
 from mapstore.stages import ingest, reconstruct
 from mapstore.store.store import Store
 
@@ -35,25 +39,34 @@ def one_length(length, mapper, fps, seed, work):
     from mapstore.synth.world import synth
 
     world = Path(work) / f"w{length}"
-    if not (world / "world.json").exists():
+    done = world / f".bench-seed{seed}-fps{fps}"   # a whole world of these settings (synth writes as it goes)
+    if not done.exists():
+        shutil.rmtree(world, ignore_errors=True)
         synth(world, seed=seed, length_m=length, days=1, width=640, height=360, fps=fps, labels_every=0,
               route="gentle")
-    with Store.create(Path(work) / f"m{length}-{mapper}.gpkg") as s:
+        done.touch()
+    store = Path(work) / f"m{length}-{mapper}.gpkg"
+    store.unlink(missing_ok=True)
+    shutil.rmtree(store.parent / f"{store.stem}_frames", ignore_errors=True)
+    with Store.create(store) as s:
         ingest.run(s, world / "day1" / "video.mp4", "day1", "v1", gps=world / "day1" / "track.gpx")
         t0 = time.perf_counter()
-        r = reconstruct.run(s, ["day1"], mapper=mapper)
+        # "single": the incremental mapper in one run however long the drive (the baseline of chunking)
+        r = reconstruct.run(s, ["day1"], mapper="incremental" if mapper == "single" else mapper,
+                            chunk_frames=0 if mapper == "single" else CHUNK_FRAMES)
         wall = time.perf_counter() - t0
         truth = eval_geometric.cameras(s, world)
     t = r["timings"]
     return dict(length=length, mapper=mapper, frames=r["frames_total"], registered=r["frames_registered"],
                 extract_s=t["extract_s"], match_s=t["match_s"], map_s=t["map_s"], wall_s=wall,
                 peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                error_median_m=truth.get("position_error_median_m"))
+                error_median_m=truth.get("position_error_median_m"), chunks=len(r.get("chunks") or [1]))
 
 
 def lengths(args):
     rows = []
-    with tempfile.TemporaryDirectory() as work:
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.work or tmp   # --work keeps the synthesized streets for the next run (a 3 km one takes long)
         for length in [int(x) for x in args.lengths.split(",")]:
             for mapper in args.mappers.split(","):
                 r = subprocess.run([sys.executable, __file__, "--one", str(length), mapper, str(args.fps),
@@ -67,17 +80,17 @@ def lengths(args):
                 x = rows[-1]
                 print(f"{length} m, {mapper}: {x['registered']}/{x['frames']} frames, {x['wall_s']:.0f} s", flush=True)
     print(f"\nreconstruction against the drive's length (gentle street, seed {args.seed}, 640x360, {args.fps} frames/s)")
-    print(f"{'length':>7}{'mapper':>13}{'frames':>8}{'regist.':>8}{'extract s/f':>12}{'match s/f':>10}{'map s/f':>9}"
+    print(f"{'length':>7}{'mapper':>13}{'chunks':>7}{'frames':>8}{'regist.':>8}{'extract s/f':>12}{'match s/f':>10}{'map s/f':>9}"
           f"{'total s/f':>10}{'vs first':>9}{'peak MB':>9}{'cam err m':>10}")
     first = {}
     for x in rows:
         if "failed" in x:
-            print(f"{x['length']:>7}{x['mapper']:>13}  failed: {x['failed'][:90]}")
+            print(f"{x['length']:>7}{x['mapper']:>13}{'':>7}  failed: {x['failed'][:90]}")
             continue
         per = x["wall_s"] / x["frames"]
         first.setdefault(x["mapper"], per)
         err = x["error_median_m"]
-        print(f"{x['length']:>7}{x['mapper']:>13}{x['frames']:>8}{x['registered']:>8}{x['extract_s'] / x['frames']:>12.3f}"
+        print(f"{x['length']:>7}{x['mapper']:>13}{x.get('chunks', 1):>7}{x['frames']:>8}{x['registered']:>8}{x['extract_s'] / x['frames']:>12.3f}"
               f"{x['match_s'] / x['frames']:>10.3f}{x['map_s'] / x['frames']:>9.3f}{per:>10.3f}"
               f"{per / first[x['mapper']]:>8.2f}x{x['peak_mb']:>9.0f}{err if err is not None else float('nan'):>10.2f}")
     growth = []   # the longest drive's time per frame over the shortest's, per mapper (failed: none)
@@ -97,9 +110,11 @@ def main():
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--modes", default="sequential,spatial,custom,exhaustive")
     ap.add_argument("--lengths", help="metres of street, comma-separated: reconstruction against the drive's length")
-    ap.add_argument("--mappers", default="incremental,global")
+    ap.add_argument("--mappers", default="incremental",
+                    help="incremental (chunked when long, the default), single (incremental in one run), global")
     ap.add_argument("--fps", type=int, default=5)
     ap.add_argument("--seed", type=int, default=931)
+    ap.add_argument("--work", help="a folder to keep the synthesized streets in (reused when there)")
     ap.add_argument("--one", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:

@@ -7,6 +7,7 @@ import click
 
 from mapstore.evaluation import geometric as eval_geometric
 from mapstore.geometry import sfm
+from mapstore.geometry.chunks import CHUNK_FRAMES
 from mapstore.stages import georegister as geo_mod
 from mapstore.stages import reconstruct as reconstruct_mod
 from mapstore.store.blobs import jsonable
@@ -35,6 +36,10 @@ from .progress import progress_bar
 @click.option("--max-features", type=int, default=4096, show_default=True, help="SIFT features per image.")
 @click.option("--refine-distortion", is_flag=True, help="Refine lens distortion (calibrated-looking cameras only).")
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental", show_default=True)
+@click.option("--chunk-frames", type=click.IntRange(min=0), default=CHUNK_FRAMES, show_default=True,
+              help="Map one drive of more key frames than 3 times this in overlapping chunks of this many, each "
+                   "geo-registered, merged into one model (time grows with the drive's length, not faster). "
+                   "0: one mapping run whatever the length.")
 @click.option("--min-baseline-m", type=float, default=1.0, show_default=True,
               help="Keep reference frames at least this far apart (0: every frame).")
 @click.option("--truth", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -42,12 +47,13 @@ from .progress import progress_bar
 @quiet_opt
 @json_opt
 def reconstruct(store, drives, matching, camera_model, focal_px, refine_focal, max_features, refine_distortion, mapper,
-                min_baseline_m, truth, quiet, as_json):
+                chunk_frames, min_baseline_m, truth, quiet, as_json):
     """Reconstruct drives with COLMAP, geo-register to WGS84, write the geometric layer."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
         r = reconstruct_mod.run(s, list(drives), matching=matching, camera_model=camera_model, focal_px=focal_px,
                         max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
-                        progress=cb, min_baseline_m=min_baseline_m, refine_focal=refine_focal)
+                        progress=cb, min_baseline_m=min_baseline_m, refine_focal=refine_focal,
+                        chunk_frames=chunk_frames)
         v = s.head()
         t = eval_geometric.cameras(s, truth) if truth else {}
     for w in r["warnings"]:
@@ -64,6 +70,9 @@ def reconstruct(store, drives, matching, camera_model, focal_px, refine_focal, m
                    f"from the {h['method']})")
     click.echo(f"geo-registration residual: median {g['residual_median_m']:.2f} m, 90th percentile "
                f"{g['residual_p90_m']:.2f} m ({g['inliers']} inliers)")
+    if r.get("chunks"):
+        kept = sum("failed" not in c for c in r["chunks"])
+        click.echo(f"mapped in {len(r['chunks'])} overlapping chunks ({kept} merged)")
     if t.get("matched"):
         click.echo(f"camera position error against truth: median {t['position_error_median_m']:.2f} m, "
                    f"90th percentile {t['position_error_p90_m']:.2f} m ({t['matched']} cameras)")

@@ -152,3 +152,46 @@ def test_global_mapper(small_world, tmp_path):
     assert r["mapper"] == "global" and r["frames_registered"] >= 0.9 * r["frames_total"]
     assert r["mean_reprojection_error_px"] < 1.0 and r["truth"]["position_error_median_m"] < 3.0
     s.close()
+
+
+def test_chunk_ranges_cover_the_drive_with_overlap():
+    from mapstore.geometry.chunks import chunk_ranges
+
+    assert chunk_ranges(900, 300, 60) == [(0, 900)]   # up to 3 chunks: one run
+    assert chunk_ranges(1000, 0, 60) == [(0, 1000)]   # 0: never chunk
+    for n in (901, 1678, 2000, 2001):
+        r = chunk_ranges(n, 300, 60)
+        assert r[0][0] == 0 and r[-1][1] == n and all(b - a == 300 for a, b in r)
+        assert all(r[k + 1][0] <= r[k][1] - 60 for k in range(len(r) - 1))   # consecutive chunks share >= 60
+        assert len(r) == -(-(n - 60) // 240)
+
+
+def test_a_drive_mapped_in_chunks_is_one_consistent_model(small_world, tmp_path):
+    """Overlapping chunks of the small world's drive (50 frames each, the smallest allowed), each
+    geo-registered, merged: one model as good as a single mapping run's, every keypoint observing at
+    most one point."""
+    s = Store.create(tmp_path / "m.gpkg")
+    ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx")
+    true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
+    r = reconstruct_mod.run(s, ["day1"], focal_px=true_f, chunk_frames=50)
+    r["truth"] = eval_geometric.cameras(s, small_world)
+    assert len(r["chunks"]) >= 2 and not any("failed" in c for c in r["chunks"]), r["chunks"]
+    assert all(c["shared"] >= 8 for c in r["chunks"][1:]), r["chunks"]
+    assert r["frames_registered"] >= 0.95 * r["frames_total"]
+    assert sum(c["added"] for c in r["chunks"]) == r["frames_registered"]
+    assert r["mean_reprojection_error_px"] < 1.0
+    assert r["georegistration"]["residual_median_m"] < 3.0
+    assert r["truth"]["position_error_median_m"] < 3.0, r["truth"]
+    assert r["focal"]["day1"]["refined_focal_px"] == pytest.approx(true_f, rel=1e-6)
+
+    from mapstore.geometry.sfm import load_model
+
+    rec, _, _ = load_model(s)
+    assert rec.num_reg_images() == r["frames_registered"] and rec.num_cameras() == 1
+    for pid, p in rec.points3D.items():
+        assert p.track.length() >= 2 or len({e.image_id for e in p.track.elements}) == 1
+        for e in p.track.elements:
+            assert rec.image(e.image_id).point2D(e.point2D_idx).point3D_id == pid
+    seen = [(i, k) for i, im in rec.images.items() for k, p in enumerate(im.points2D) if p.has_point3D()]
+    assert len(seen) == sum(p.track.length() for p in rec.points3D.values())
+    s.close()

@@ -290,7 +290,7 @@ def _sweep_windows(group, n_windows=3):
     return out
 
 
-def _set_focal(db, camera_id, focal, params=None, prior=False):
+def set_focal(db, camera_id, focal, params=None, prior=False):
     """Set a camera's focal in the database (or, with ``params``, all its parameters); ``prior``: mark it
     known. COLMAP estimates an unknown focal afresh from its initial image pair whatever the bundle
     adjustment options say (a given 184.8 px came back as 152.9 px): a focal the mapping starts from is a
@@ -313,7 +313,7 @@ def _trial(db, root, workdir, tag, cam_id, cam, cams, names, focal, refine_disto
     a trial row."""
     trial_db = Path(workdir) / f"trial_{tag}.db"
     shutil.copy(db, trial_db)
-    _set_focal(trial_db, cam_id, focal)
+    set_focal(trial_db, cam_id, focal)
     out = Path(workdir) / f"trial_{tag}"
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
@@ -395,7 +395,7 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         cam = cams[cam_id]
         ids = dict(camera_id=int(cam_id), width=int(cam.width))
         if focal_px:
-            _set_focal(db, cam_id, focal_px, prior=True)
+            set_focal(db, cam_id, focal_px, prior=True)
             how[drive] = dict(method="hint (--focal-px)", focal_px=float(focal_px), given=True, **ids)
             continue
         if cam.has_prior_focal_length:
@@ -432,7 +432,7 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         focal = float(middle["focal_px"])
         spread = float(max(abs(f - focal) for f in focals) / focal)
         # it gives the distortion terms too, estimated with its focal
-        _set_focal(db, cam_id, focal, middle["params"] if refine_distortion else None, prior=True)
+        set_focal(db, cam_id, focal, middle["params"] if refine_distortion else None, prior=True)
         which = "sharpest turn" if names not in windows[1:3] else \
             f"turn number {windows.index(names) + 1} by sharpness (sharper ones gave no model)"
         how[drive] = dict(method=f"field-of-view sweep on {len(names)} frames around the drive's {which}, "
@@ -453,12 +453,31 @@ def _rot_between(a, b):
     return np.eye(3) + vx + vx @ vx * (1 / (1 + c))
 
 
-def gravity_aligned_sim3(centres, downs, enu, threshold_m=6.0):
+# The tilt a chunk's GPS heights may correct (``gravity_aligned_sim3(tilt=True)``): a prior of 0 degrees
+# with this spread, against the heights' own noise. Along a 200 m chunk the heights decide the slope;
+# across the road (a few metres of track) the prior does.
+TILT_PRIOR_DEG = 3.0
+HEIGHT_NOISE_M = 2.0
+
+
+def _tilt(points, heights, prior_deg=TILT_PRIOR_DEG, noise_m=HEIGHT_NOISE_M):
+    """The slope (east, north) of height residuals ``heights`` over east/north ``points``: least squares
+    with an intercept and a zero-mean prior on the slope (a ridge, closed form: two parameters)."""
+    X = np.column_stack([points - points.mean(axis=0), np.ones(len(points))])
+    P = np.diag([1 / math.tan(math.radians(prior_deg)) ** 2] * 2 + [0.0])
+    g = np.linalg.solve(X.T @ X / noise_m ** 2 + P, X.T @ heights / noise_m ** 2)
+    return g[:2]
+
+
+def gravity_aligned_sim3(centres, downs, enu, threshold_m=6.0, tilt=False):
     """A similarity (3x4 matrix, model to local ENU) from model camera centres to their GPS positions.
 
     ``downs`` are the cameras' down axes in the model frame; the model is
     levelled so their mean points down, then a RANSAC 2D similarity in
-    east/north (OpenCV) and a median height offset finish the fit.
+    east/north (OpenCV) and a median height offset finish the fit. With ``tilt`` the GPS heights also
+    tilt the levelled model (:func:`_tilt`): a camera pitched on its mount is not level, and a model of a
+    drive in one direction (a chunk of a long one) keeps that pitch as a slope, 2.3 degrees of it 8 m of
+    height over 200 m; a drive that turns back on itself averages it out.
     Returns (matrix, inlier mask).
     """
     L = _rot_between(np.mean(downs, axis=0), np.array([0.0, 0.0, -1.0]))
@@ -473,9 +492,17 @@ def gravity_aligned_sim3(centres, downs, enu, threshold_m=6.0):
     R2 = M[:, :2] / s
     R3 = np.eye(3)
     R3[:2, :2] = R2
-    dz = np.median(enu[inl, 2] - s * p[inl, 2])
     A = s * R3 @ L
-    t = np.array([M[0, 2], M[1, 2], dz])
+    t = np.array([M[0, 2], M[1, 2], 0.0])
+    if tilt and inl.sum() >= 3:
+        q = centres @ A.T + t
+        g = _tilt(q[inl, :2], enu[inl, 2] - q[inl, 2])
+        # the rotation taking the level normal to the slope's, about the model's centre (a small angle)
+        Rt = _rot_between(np.array([0.0, 0.0, 1.0]), np.array([-g[0], -g[1], 1.0]))
+        c = q[inl].mean(axis=0)
+        A, t = Rt @ A, Rt @ (t - c) + c
+    q = centres @ A.T + t
+    t[2] += np.median(enu[inl, 2] - q[inl, 2])
     return np.column_stack([A, t]), inl
 
 

@@ -12,6 +12,7 @@ import pycolmap
 
 from mapstore.errors import BadInput, StageFailed
 from mapstore.geo import LocalFrame, lon_lat_h
+from mapstore.geometry.chunks import CHUNK_FRAMES, MIN_CHUNK_FRAMES, chunk_ranges, merge
 from mapstore.geometry.sfm import (
     CAMERA_MODELS,
     DISTORTED_MODELS,
@@ -19,7 +20,6 @@ from mapstore.geometry.sfm import (
     MIN_FRAMES,
     MIN_UNCERTAINTY,
     WIDE_FOV_DEG,
-    best_model,
     check_matching,
     estimate_focals,
     extract,
@@ -39,9 +39,10 @@ from mapstore.store.blobs import jsonable
 log = logging.getLogger(__name__)
 
 
-def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0, refine_focal=True):
-    """Mapping with bundle adjustment: the largest sane model, and the frames the other models hold
-    that it lacks (a split drive). Raises StageFailed when no model could be built."""
+def _models(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0, refine_focal=True,
+            names=None):
+    """Mapping with bundle adjustment (of ``names`` only, when given): the sane models, largest first.
+    Raises StageFailed when no model could be built."""
     out.mkdir()
     registered = [0]
 
@@ -53,44 +54,58 @@ def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=Fa
     if mapper == "global":
         recs = pycolmap.global_mapping(db, root, out)
     else:
-        opts = mapping_options(refine_distortion, photos=photos, seed=seed, refine_focal=refine_focal)
+        opts = mapping_options(refine_distortion, names, photos=photos, seed=seed, refine_focal=refine_focal)
         opts.multiple_models = True
         recs = pycolmap.incremental_mapping(db, root, out, options=opts, next_image_callback=tick)
-    recs = {k: r for k, r in recs.items() if sanity_check(r, None)}
-    rec, _ = best_model(recs)
-    if rec is None:
+    recs = sorted((r for r in recs.values() if sanity_check(r, None)), key=lambda r: r.num_reg_images(), reverse=True)
+    if not recs:
         raise StageFailed(
             "no model could be built: the frames do not overlap or have too little texture "
             "(try --matching exhaustive, or --focal-px if the camera's focal length is known)"
         )
+    return recs
+
+
+def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0, refine_focal=True):
+    """The largest sane model of :func:`_models`, and the frames the other models hold that it lacks (a
+    split drive)."""
+    recs = _models(db, root, out, mapper, refine_distortion, n_frames, progress, photos=photos, seed=seed,
+                   refine_focal=refine_focal)
+    rec = recs[0]
     # other models count only for the frames the kept model lacks
     kept = {im.name for im in rec.images.values() if im.has_pose}
     others = sorted((n for n in (len({im.name for im in r.images.values() if im.has_pose} - kept)
-                                 for r in recs.values() if r is not rec) if n), reverse=True)
+                                 for r in recs[1:]) if n), reverse=True)
     return rec, others
 
 
-def _georegister(rec, imgs, gps):
+def _residuals(imgs, gps):
+    """Residual figures of registered images ``imgs`` against their GPS positions ``gps`` (local ENU)."""
+    aligned = np.array([im.projection_center() for im in imgs])
+    res = np.linalg.norm(aligned - gps, axis=1)
+    res_h = np.linalg.norm(aligned[:, :2] - gps[:, :2], axis=1)
+    return dict(residual_median_m=float(np.median(res)), residual_p90_m=float(np.percentile(res, 90)),
+                horizontal_median_m=float(np.median(res_h)))
+
+
+def _georegister(rec, imgs, gps, tilt=False):
     """Move ``rec`` into the local ENU frame of the GPS (``gps``: the registered images' positions there)
-    by the gravity-constrained similarity; returns the 4x4 transform and the residual figures."""
+    by the gravity-constrained similarity (``tilt``: tilted by the GPS heights too); returns the 4x4
+    transform and the residual figures."""
     centres = np.array([im.projection_center() for im in imgs])
     downs = np.array([im.cam_from_world().rotation.matrix().T @ np.array([0.0, 1.0, 0.0]) for im in imgs])
     if len(imgs) < 3:
         raise StageFailed("fewer than 3 registered frames: too few to geo-register the model")
-    T, inl = gravity_aligned_sim3(centres, downs, gps)
+    T, inl = gravity_aligned_sim3(centres, downs, gps, tilt=tilt)
     if inl.mean() < 0.5:
         raise StageFailed(
             f"the GPS is too noisy to align the model: only {inl.sum()} of {len(inl)} frames agree "
             f"within 6 m; check the track or its --gps-offset"
         )
     rec.transform(pycolmap.Sim3d(T))
-    aligned = np.array([im.projection_center() for im in imgs])
-    res = np.linalg.norm(aligned - gps, axis=1)
-    res_h = np.linalg.norm(aligned[:, :2] - gps[:, :2], axis=1)
     return T, dict(method="gravity-constrained 2D similarity (RANSAC) + height offset",
                    inliers=int(inl.sum()), scale=float(np.cbrt(abs(np.linalg.det(T[:, :3])))),
-                   residual_median_m=float(np.median(res)), residual_p90_m=float(np.percentile(res, 90)),
-                   horizontal_median_m=float(np.median(res_h)))
+                   **_residuals(imgs, gps))
 
 
 # Seeds of the mapper's RANSAC and initial-pair choice. One seed is not one model: COLMAP's threads
@@ -135,6 +150,105 @@ def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu,
         raise error
     rec, others, geo = max(tried, key=lambda t: t[:2])[2]
     return rec, others, geo, attempts
+
+
+# The smallest part of a split chunk that is geo-registered and merged: 20 frames are about 30 m of
+# street, enough for the GPS to fix its scale; smaller parts are left out (and counted).
+MIN_PART_FRAMES = 20
+
+
+def _seam_targets(rec, fr, enu):
+    """GPS positions of chunk frames ``fr``, those already in ``rec`` taking its positions; and which."""
+    targets = enu.copy()
+    seam = np.zeros(len(fr), bool)
+    for i, name in enumerate(fr["image"]):
+        im = rec.find_image_with_name(name) if rec is not None else None
+        if im is not None and im.has_pose:
+            targets[i] = im.projection_center()
+            seam[i] = True
+    return targets, seam
+
+
+def _map_chunks(db, root, workdir, frames, enu, ranges, progress, report):
+    """Map frames ``ranges`` (overlapping chunks of one drive) one by one and merge them into one model.
+
+    Every chunk keeps the drive's focal as estimated (or given) fixed: one camera for the merged model,
+    and no chunk's forward motion can pull it (a 150-frame chunk's refinement took a focal 0.4 % off
+    the truth to 9 % off). Every sane part of a chunk from MIN_PART_FRAMES frames (a chunk the mapper
+    splits, as one did at its first 57 frames) is geo-registered on its GPS, tilted by its heights too
+    (a chunk drives one way: its camera's mount pitch is a slope), its frames already in the model taking
+    the model's positions: seams follow the model, drift ends at a chunk. (Those frames once counted five
+    times, and a chunk's fit then followed its 30 m seam and swung 6 m off the GPS at its far end.) A
+    chunk is mapped again with the next seed while its parts hold under GOOD_SHARE of its frames; a part
+    the GPS cannot align is left out, with a warning. Returns what
+    :func:`_map_and_register` does, the georegistration figures over the merged model;
+    ``report["chunks"]`` gets one row a chunk."""
+    rec, first_geo, chunks, left = None, None, [], []
+    for k, (a, b) in enumerate(ranges):
+        fr = frames.iloc[a:b].reset_index(drop=True)
+        by_name = {n: i for i, n in enumerate(fr["image"])}
+        best = None
+        for seed in MAPPING_SEEDS:
+            try:
+                parts = _models(db, root, workdir / f"chunk{k}_{seed}", "incremental", False, len(fr), progress,
+                                seed=seed, refine_focal=False, names=list(fr["image"]))
+            except StageFailed as e:
+                best = best or (0, seed, [], [str(e)])
+                continue
+            placed, failed = [], []
+            for part in parts:
+                imgs = [im for im in part.images.values() if im.has_pose and im.name in by_name]
+                if len(imgs) < MIN_PART_FRAMES:
+                    failed.append(f"a part of {len(imgs)} frames (under {MIN_PART_FRAMES})")
+                    continue
+                # each part's seam: the model so far (this chunk's earlier parts are not in it yet, and a
+                # part shares no frame with its chunk's others)
+                targets, seam = _seam_targets(rec, fr, enu[a:b])
+                rows = [by_name[im.name] for im in imgs]
+                try:
+                    T, g = _georegister(part, imgs, targets[rows], tilt=True)
+                except StageFailed as e:
+                    failed.append(f"a part of {len(imgs)} frames: {e}")
+                    continue
+                placed.append((part, T, g, int(seam[rows].sum())))
+            covered = len({im.name for p in placed for im in p[0].images.values() if im.has_pose})
+            if best is None or covered > best[0]:
+                best = (covered, seed, placed, failed)
+            if covered >= GOOD_SHARE * len(fr):
+                break
+        covered, seed, placed, failed = best
+        row = dict(frames=[a, b - 1], seed=seed, parts=len(placed), registered=covered, added=0, shared=0,
+                   left_out=failed)
+        for part, T, g, shared in placed:
+            if rec is None:
+                rec, first_geo = part, (T, g)
+                row["added"] += part.num_reg_images()
+            else:
+                row["added"] += merge(rec, part)
+            row["shared"] += shared
+            row.setdefault("residual_median_m", g["residual_median_m"])
+        if failed:
+            left.append(f"chunk {k + 1} (key frames {a} to {b - 1}): " + "; ".join(failed))
+        chunks.append(row)
+    if rec is None:
+        raise StageFailed("no chunk of the drive gave a model the GPS could align: " + "; ".join(left))
+    if left:
+        report["warnings"].append("parts of chunks were left out: " + " | ".join(left))
+    by_name = {n: i for i, n in enumerate(frames["image"])}
+    imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
+    gps = enu[[by_name[im.name] for im in imgs]]
+    res = np.linalg.norm(np.array([im.projection_center() for im in imgs]) - gps, axis=1)
+    report["chunks"] = chunks
+    report["focal_fixed"] = True
+    geo = (first_geo[0], dict(
+        method=f"{len(ranges)} chunks of {ranges[0][1] - ranges[0][0]} key frames, each part a gravity-constrained "
+               "2D similarity (RANSAC) + height offset on its GPS and the frames it shares, merged",
+        inliers=int((res < 6.0).sum()), scale=first_geo[1]["scale"], **_residuals(imgs, gps)))
+    retried = [f"chunk {k + 1}: seed {c['seed']} kept, {c['registered']}/{c['frames'][1] - c['frames'][0] + 1} frames"
+               for k, c in enumerate(chunks) if c["seed"]]
+    if retried:
+        report["warnings"].append("chunks were mapped again with other seeds: " + "; ".join(retried))
+    return rec, [], geo, []
 
 
 # A consumer GPS (phone, dashcam) is good to a few metres; a model whose cameras sit further from their
@@ -202,7 +316,7 @@ def _or_fixed(report, refined, doubted, map_fixed):
 
 def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_features=4096,
         max_image_size=None, refine_distortion=False, mapper="incremental", progress=None,
-        min_baseline_m=1.0, refine_focal=False):
+        min_baseline_m=1.0, refine_focal=False, chunk_frames=CHUNK_FRAMES):
     """Reconstruct ``drives`` into one model and write it as one new version of the geometric layer.
 
     Returns the report: frames registered / total, mean reprojection error,
@@ -210,7 +324,9 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     90th percentile, metres). A given focal (``focal_px``, EXIF) is held fixed unless ``refine_focal``;
     an estimated one is mapped both refined and fixed, and the fixed model kept only when it fits the GPS
     clearly better (:func:`_or_fixed`); a refinement that moved the focal beyond the estimate's
-    uncertainty, or a model far from the GPS, is warned about. Evaluation against a world's truth is
+    uncertainty, or a model far from the GPS, is warned about. One drive of more than 3 ``chunk_frames``
+    key frames is mapped in overlapping chunks, each geo-registered, and merged (:func:`_map_chunks`;
+    0: never). Evaluation against a world's truth is
     :func:`mapstore.evaluation.geometric.cameras`, after the stage.
     """
     # COLMAP logs every image it touches; keep its log for -vv (debug) runs
@@ -221,6 +337,9 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     check_matching(matching)
     if mapper not in ("incremental", "global"):
         raise BadInput("--mapper must be incremental or global")
+    if chunk_frames and chunk_frames < MIN_CHUNK_FRAMES:
+        raise BadInput(f"--chunk-frames must be 0 (never chunk) or at least {MIN_CHUNK_FRAMES}: a chunk is a drive "
+                       "of its own to map")
     if camera_model not in CAMERA_MODELS:
         raise BadInput(f"unknown --camera-model {camera_model!r}; use one of: {', '.join(CAMERA_MODELS)}")
     all_frames = frames_mod.read(store, drives)
@@ -280,10 +399,18 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
         t0 = time.perf_counter()
         by_name = {n: i for i, n in enumerate(frames["image"])}
         refine = refine_focal or not all(h.get("given") for h in report["focal"].values())
-        rec, others, geo, attempts = _map_and_register(db, store.root, Path(workdir), mapper, distortion,
-                                                       frames, enu, progress, photos, refine_focal=refine)
-        report["focal_fixed"] = not refine
-        if refine and mapper == "incremental":
+
+        # one drive's video in chunks when long (a photo folder, or drives of one street, map as one)
+        ranges = chunk_ranges(len(frames), chunk_frames) \
+            if mapper == "incremental" and len(drives) == 1 and not photos else [(0, len(frames))]
+        if len(ranges) > 1:
+            rec, others, geo, attempts = _map_chunks(db, store.root, Path(workdir), frames, enu, ranges, progress,
+                                                     report)
+        else:
+            rec, others, geo, attempts = _map_and_register(db, store.root, Path(workdir), mapper, distortion,
+                                                           frames, enu, progress, photos, refine_focal=refine)
+            report["focal_fixed"] = not refine
+        if refine and mapper == "incremental" and len(ranges) == 1:
             doubts = _calibration_warnings(rec, geo, frames, by_name, report["focal"])
             report["warnings"] += doubts
             # an estimated focal is a hypothesis: the model mapped with it fixed is the other one, and the GPS
@@ -320,7 +447,7 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
 
     params = dict(drives=drives, matching=asked, camera_model=camera_model, focal_px=focal_px, refine_focal=refine_focal,
                   max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
-                  min_baseline_m=min_baseline_m)
+                  min_baseline_m=min_baseline_m, chunk_frames=chunk_frames)
     with store.stage("reconstruct", params) as w:
         w.replace_all("geometric_cameras", cam_rows)
         w.replace_all("geometric_points", point_rows)
