@@ -195,3 +195,45 @@ def test_a_drive_mapped_in_chunks_is_one_consistent_model(small_world, tmp_path)
     seen = [(i, k) for i, im in rec.images.items() for k, p in enumerate(im.points2D) if p.has_point3D()]
     assert len(seen) == sum(p.track.length() for p in rec.points3D.values())
     s.close()
+
+
+def test_a_split_drive_is_merged_with_each_part_on_its_gps(small_world, tmp_path):
+    """The two halves of a drive mapped as two models (as a drive the mapper splits): the second,
+    geo-registered on its own GPS, joins the first, and the residual is over both."""
+    from mapstore.geo import LocalFrame, lon_lat_h
+    from mapstore.geometry import sfm
+    from mapstore.io import frames as frames_mod
+
+    s = Store.create(tmp_path / "m.gpkg")
+    ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx")
+    frames = sfm.keyframes(frames_mod.read(s, ["day1"]), 1.0)
+    lon, lat, h = lon_lat_h(frames.geometry)
+    enu = np.column_stack(LocalFrame(float(np.mean(lon)), float(np.mean(lat)), float(np.mean(h))).to_local(lon, lat, h))
+    db = tmp_path / "database.db"
+    sfm.extract(db, s.root, frames["image"], "SIMPLE_RADIAL", 4096, None)
+    sfm.match_pairs(db, "sequential", frames, enu, tmp_path)
+    true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
+    sfm.set_focal(db, 1, true_f, prior=True)
+    names = list(frames["image"])
+    half = len(names) // 2
+    first, second = (reconstruct_mod._models(db, s.root, tmp_path / tag, "incremental", False, half, None,
+                                             refine_focal=False, names=part)[0]
+                     for tag, part in (("a", names[:half]), ("b", names[half:])))
+    by_name = {n: i for i, n in enumerate(names)}
+    imgs = [im for im in first.images.values() if im.has_pose]
+    geo = reconstruct_mod._georegister(first, imgs, enu[[by_name[im.name] for im in imgs]])
+    n1, n2 = first.num_reg_images(), second.num_reg_images()
+    report = {}
+    left, geo2 = reconstruct_mod._merge_split(first, [(n2, second)], frames, enu, geo, report)
+    assert left == [] and report["split_models_merged"] == [n2]
+    assert first.num_reg_images() == n1 + n2 >= 0.9 * len(names)
+    assert geo2[1]["residual_median_m"] < 3.0 and "merged" in geo2[1]["method"]
+    # a part with a camera of its own (a focal refined apart) is left out, not merged into wrong poses
+    third = reconstruct_mod._models(db, s.root, tmp_path / "c", "incremental", False, half, None,
+                                    refine_focal=False, names=names[half:])[0]
+    cam = third.cameras[1]
+    cam.params = np.array(cam.params) * np.array([1.05, 1, 1, 1])
+    third.cameras[1] = cam   # the mapping gives a copy: set it back
+    left, _ = reconstruct_mod._merge_split(first, [(third.num_reg_images(), third)], frames, enu, geo2, {})
+    assert left == [third.num_reg_images()] and first.num_reg_images() == n1 + n2
+    s.close()

@@ -67,16 +67,44 @@ def _models(db, root, out, mapper, refine_distortion, n_frames, progress, photos
 
 
 def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0, refine_focal=True):
-    """The largest sane model of :func:`_models`, and the frames the other models hold that it lacks (a
-    split drive)."""
+    """The largest sane model of :func:`_models`, and the others of a split drive as (frames the kept
+    model lacks, model), most first."""
     recs = _models(db, root, out, mapper, refine_distortion, n_frames, progress, photos=photos, seed=seed,
                    refine_focal=refine_focal)
     rec = recs[0]
     # other models count only for the frames the kept model lacks
     kept = {im.name for im in rec.images.values() if im.has_pose}
-    others = sorted((n for n in (len({im.name for im in r.images.values() if im.has_pose} - kept)
-                                 for r in recs[1:]) if n), reverse=True)
-    return rec, others
+    others = [(len({im.name for im in r.images.values() if im.has_pose} - kept), r) for r in recs[1:]]
+    return rec, sorted((o for o in others if o[0]), key=lambda o: o[0], reverse=True)
+
+
+def _merge_split(rec, others, frames, enu, geo, report):
+    """The other models of a split drive (``others`` from :func:`_map`), each geo-registered on its own GPS
+    and merged into ``rec`` when it has MIN_PART_FRAMES frames and the kept model's camera (a focal
+    refined apart is another camera: its poses would not fit). Returns the frame counts of the models
+    left out and ``geo`` with its residuals over the merged model."""
+    by_name = {n: i for i, n in enumerate(frames["image"])}
+    left, merged = [], []
+    for n, part in others:
+        imgs = [im for im in part.images.values() if im.has_pose and im.name in by_name]
+        apart = [c for c in part.cameras if rec.exists_camera(c) and not np.allclose(
+            part.cameras[c].params, rec.cameras[c].params, rtol=1e-9, atol=0)]
+        if len(imgs) < MIN_PART_FRAMES or apart:
+            left.append(n)
+            continue
+        try:
+            _georegister(part, imgs, enu[[by_name[im.name] for im in imgs]])
+        except StageFailed:
+            left.append(n)
+            continue
+        merged.append(merge(rec, part))
+    if merged:
+        imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
+        geo = (geo[0], dict(geo[1], method=geo[1]["method"] + f"; {len(merged)} more model(s) of a split drive the "
+                                                              "same way on their own GPS, merged",
+                            **_residuals(imgs, enu[[by_name[im.name] for im in imgs]])))
+        report["split_models_merged"] = merged
+    return left, geo
 
 
 def _residuals(imgs, gps):
@@ -421,12 +449,19 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
                                                        lambda: _map_and_register(
                                                            db, store.root, Path(workdir), mapper, distortion, frames,
                                                            enu, progress, photos, refine_focal=False))
+        kept = rec.num_reg_images()
+        others, geo = _merge_split(rec, others, frames, enu, geo, report)
         timings["map_s"] = time.perf_counter() - t0
         if len(attempts) > 1:
             report["warnings"].append("mapping was retried with other seeds: " +
                                       "; ".join(a["outcome"] for a in attempts))
         report["mapping_attempts"] = attempts
-        if others:
+        if report.get("split_models_merged"):
+            report["warnings"].append(
+                f"the frames split into {len(others) + len(report['split_models_merged']) + 1} models; the largest "
+                f"({kept} frames) and {report['split_models_merged']} frames of others, each geo-registered on its "
+                "own GPS, were merged" + (f"; left out models of {others} frames" if others else ""))
+        elif others:
             report["warnings"].append(
                 f"the frames split into {len(others) + 1} models; kept the largest ({rec.num_reg_images()} frames), "
                 f"left out models of {others} frames"
