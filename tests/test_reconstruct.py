@@ -103,6 +103,8 @@ def test_bad_inputs(small_world, tmp_path, run_cli):
     assert r.exit_code == 9 and "too few to reconstruct" in r.output
     r = run_cli("reconstruct", p, "--drive", "short", "--matching", "vocabtree", "-q")
     assert r.exit_code == 8 and "needs a vocabulary tree" in r.output   # refused before any work
+    r = run_cli("reconstruct", p, "--drive", "short", "--chunk-frames", "10", "-q")
+    assert r.exit_code == 8 and "--chunk-frames must be 0 (never chunk) or at least 50" in r.output
     with Store.open(p) as s:
         assert s.head() == 1 and s.count("geometric_cameras") == 0
 
