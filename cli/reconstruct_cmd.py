@@ -71,7 +71,7 @@ def reconstruct(store, drives, matching, camera_model, focal_px, refine_focal, m
     click.echo(f"geo-registration residual: median {g['residual_median_m']:.2f} m, 90th percentile "
                f"{g['residual_p90_m']:.2f} m ({g['inliers']} inliers)")
     if r.get("chunks"):
-        kept = sum("failed" not in c for c in r["chunks"])
+        kept = sum(c["parts"] > 0 for c in r["chunks"])
         click.echo(f"mapped in {len(r['chunks'])} overlapping chunks ({kept} merged)")
     if t.get("matched"):
         click.echo(f"camera position error against truth: median {t['position_error_median_m']:.2f} m, "

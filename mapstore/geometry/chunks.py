@@ -2,8 +2,8 @@
 
 COLMAP's incremental mapper slows with the size of its model: each global bundle adjustment and
 retriangulation runs over every frame so far, so a 1 km drive took 2.8x the time a frame of a 300 m
-one did, and drifted 11 m from the truth over its length. Chunks of a few hundred frames keep every
-mapping run the size of a short drive, and each chunk is geo-registered on its own GPS (the frames it
+one did, and drifted 11 m from the truth over its length. Chunks of 150 frames keep every mapping run
+the size of a short drive, and each chunk is geo-registered on its own GPS (the frames it
 shares with the model so far taking the model's positions), so drift stops at a chunk's length.
 
 pycolmap 4.2 has no model merger (COLMAP's ``MergeReconstructions`` is not bound), hence :func:`merge`.
@@ -15,15 +15,16 @@ import math
 import numpy as np
 import pycolmap
 
-# Frames of one chunk, and the share of them consecutive chunks share at least. A chunk is a mapping
-# run the size of a 200 m drive at 5 frames/s (300-frame chunks bent away from the GPS, 143 of 300 frames
-# within 6 m of it, on a street whose 189-frame drive mapped to 1.2 m); the shared frames (30) fix the seam.
+# Frames of one chunk, and the share of them consecutive chunks share at least: a mapping run the size
+# of a 200 m drive at 5 frames/s. Chosen on a 1 km street (seed 931) against 100, 250 and 350: camera
+# error medians 2.33, 2.10, 2.74 m (horizontal 1.94, 1.81, 2.43 m); 150 gave 2.17 m, 1.61 m horizontal,
+# and a 90th percentile of 3.07 m against 250's 4.57 m.
 CHUNK_FRAMES = 150
 OVERLAP_SHARE = 0.2
 MIN_CHUNK_FRAMES = 50
-# A drive of up to this many chunks maps in one run: its time a frame stays within 1.5x of a 300 m
-# drive's, and the sample world's 293-frame loop maps to 1.8 m that way (a loop's headings average
-# out the camera's mount pitch that a chunk must take from the GPS heights).
+# A drive of up to this many chunks maps in one run, as before chunks: the sample world's 293-frame loop
+# maps to 1.8 m that way, a loop's headings averaging out the camera's mount pitch that a chunk must take
+# from its GPS heights. (One run of 678 frames took 2.8x the time a frame of 189; 450 was not measured.)
 ONE_RUN_CHUNKS = 3
 
 
