@@ -36,3 +36,12 @@ def test_fleet_world_layout_and_truth(tmp_path):
     assert sign in ids[next(d["day"] for d in out["drives"] if d["drive"] == drive)]
     assert json.loads((w / "truth" / "fleet.json").read_text())["occluded"] == {drive: sign}
     assert (w / "truth" / f"poses_{drive}.csv").exists() and (w / "truth" / f"boxes_{drive}.json").exists()
+    # the truth boxes say how much of a plate is in sight: the truck hides the occluded sign on its drive
+    # (every frame close enough to see it well), and nothing hides it on another vehicle's drive that day
+    def shares(name):
+        boxes = json.loads((w / "truth" / f"boxes_{name}.json").read_text())
+        return [b["visible"] for b in boxes if b["sign_id"] == sign and b["box"][3] - b["box"][1] >= 8]
+    other = next(d["drive"] for d in out["drives"] if d["day"] == int(drive[1:3]) and d["drive"] != drive)
+    hidden, seen = shares(drive), shares(other)
+    assert hidden and seen and all(0.0 <= v <= 1.0 for v in hidden + seen)
+    assert max(hidden) < 0.5 and sorted(seen)[len(seen) // 2] > 0.9, (hidden, seen)

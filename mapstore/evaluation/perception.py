@@ -13,6 +13,7 @@ from mapstore.perception.datasets import read_camvid, read_coco_frames, read_gts
 from mapstore.perception.detector import box_iou, load_detector, weights_path
 from mapstore.perception.nets import MODELS_DIR, to_tensor, weights_file
 from mapstore.perception.segmenter import Segmenter
+from mapstore.synth.writers import in_sight
 from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
 
 
@@ -71,18 +72,18 @@ def average_precision(dets, truths, iou_thr=0.4):
 def eval_detector(detector, world, day=2, min_box_px=10, every=1, segmenter=None):
     """mAP at IoU 0.4 and per-class recall/precision on a world's day (labelled boxes of truth/boxes_dayN.json).
 
-    Signs whose true box is under ``min_box_px`` high are too far to count (and detections there are ignored).
+    Signs whose true box is under ``min_box_px`` high are too far to count, and signs mostly hidden behind
+    something nearer (the box's ``visible``) cannot be seen: neither is scored, and detections there are ignored.
     """
     world = Path(world)
     boxes = json.loads((world / "truth" / f"boxes_day{day}.json").read_text())
     truth = {}
-    for b in boxes:
-        if b["box"][3] - b["box"][1] >= min_box_px and b["frame"] % every == 0:
-            truth.setdefault(b["sign_class"], {}).setdefault(b["frame"], []).append(b["box"])
     small = {}
     for b in boxes:
-        if b["box"][3] - b["box"][1] < min_box_px:
+        if b["box"][3] - b["box"][1] < min_box_px or not in_sight(b):
             small.setdefault(b["frame"], []).append(b["box"])
+        elif b["frame"] % every == 0:
+            truth.setdefault(b["sign_class"], {}).setdefault(b["frame"], []).append(b["box"])
     dets = {}
     n_frames = 0
     for i, img in video_frames(world / f"day{day}" / "video.mp4"):

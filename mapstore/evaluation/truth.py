@@ -7,6 +7,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from mapstore.errors import BadInput
+from mapstore.synth.writers import in_sight
 
 
 def read_signs(path):
@@ -71,7 +72,8 @@ def truth_signs(truth, drives=("day1",)):
 def signs_in_view(truth, drive, max_distance=40.0, min_px=10, min_frames=3):
     """A synthetic world's true signs that the drive's camera saw (evaluation only).
 
-    In view: at least ``min_frames`` frames with a box of ``min_px`` or more, within ``max_distance``.
+    In view: at least ``min_frames`` frames with a box of ``min_px`` or more, within ``max_distance``, and
+    the plate mostly in sight (not behind a facade, a tree or a truck).
     """
     truth = Path(truth)
     signs_file = truth / "truth" / f"signs_{drive}.geojson"
@@ -83,7 +85,7 @@ def signs_in_view(truth, drive, max_distance=40.0, min_px=10, min_frames=3):
     if boxes_file.exists():
         seen = defaultdict(int)
         for b in json.loads(boxes_file.read_text()):
-            if b["box"][2] - b["box"][0] >= min_px and b["distance_m"] <= max_distance:
+            if b["box"][2] - b["box"][0] >= min_px and b["distance_m"] <= max_distance and in_sight(b):
                 seen[b["sign_id"]] += 1
         in_view = {i for i, c in seen.items() if c >= min_frames}
     return [t for t in signs if in_view is None or t["id"] in in_view]

@@ -48,6 +48,7 @@ from mapstore.perception.nets import (
 from mapstore.perception.spotting import scaled, targets
 from mapstore.synth.signs import draw_sign
 from mapstore.synth.world import synth
+from mapstore.synth.writers import in_sight
 from mapstore.taxonomy import BACKGROUND, DET_CLASSES, SEG_CLASSES, SIGN_CLASSES
 
 
@@ -285,7 +286,8 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
         for bp in sorted(Path(w).glob("truth/boxes_day*.json")):
             boxes = {}
             for b in json.loads(bp.read_text()):
-                boxes.setdefault(b["frame"], []).append(b["box"])
+                if in_sight(b):   # a hidden sign's box is the facade in front of it: a fair negative
+                    boxes.setdefault(b["frame"], []).append(b["box"])
             # every third frame: red cars, facades and shop signs are what the spotter wrongly finds
             day_frames = video_frame_list(Path(w) / bp.stem.split("_")[-1] / "video.mp4", every=3)
             hard += spotter_negatives(miner, day_frames, {j: boxes.get(j * 3, []) for j in range(len(day_frames))})
@@ -431,7 +433,8 @@ def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH):
         for bp in sorted(Path(w).glob("truth/boxes_day*.json")):
             by_frame = {}
             for b in json.loads(bp.read_text()):
-                by_frame.setdefault(b["frame"], []).append(b["box"])
+                if in_sight(b):   # not a sign behind a facade or a tree: the spotter would learn walls
+                    by_frame.setdefault(b["frame"], []).append(b["box"])
             video = Path(w) / bp.stem.split("_")[-1] / "video.mp4"
             for i, img in video_frames(video, every):
                 s, (sx, sy) = scaled(img, width)

@@ -42,6 +42,10 @@ class Renderer:
         v = np.linspace(0, 1, self.h)[:, None, None]
         img[:] = np.array(sky_top) * (1 - v) + np.array(sky_bottom) * v
         self._lab = np.full((self.h, self.w), SEG_CLASSES.index("sky"), np.uint8) if labels else None
+        # which quad is on top at each pixel, so a sign plate behind a facade, a tree or a truck is known
+        # to be hidden: the truth boxes say how much of each plate is in sight (``self.visible``)
+        self._owner = np.full((self.h, self.w), -1, np.int32)
+        self._drawn = {}
         self._ground(img, R, C)
         quads = list(self.scene.quads) + list(extra)
         centres = np.array([q.centre for q in quads])
@@ -52,7 +56,9 @@ class Renderer:
         keep = (d < self.max_dist + diag) & (ahead > -diag)
         for i in np.argsort(-d):
             if keep[i]:
-                self._quad(img, quads[i], R, C)
+                self._quad(img, quads[i], R, C, int(i))
+        on_top = np.bincount(self._owner[self._owner >= 0].ravel(), minlength=len(quads))
+        self.visible = {quads[i].sign_id: float(on_top[i]) / n for i, n in self._drawn.items()}
         return (img, self._lab) if labels else img
 
     def _ground(self, img, R, C):
@@ -84,7 +90,7 @@ class Renderer:
                                       borderMode=cv2.BORDER_CONSTANT, borderValue=SEG_CLASSES.index("vegetation"))
             self._lab[mask] = lab[mask]
 
-    def _quad(self, img, q, R, C, near=0.3):
+    def _quad(self, img, q, R, C, index=-1, near=0.3):
         P = np.array([q.p0, q.p0 + q.ea, q.p0 + q.ea + q.eb, q.p0 + q.eb])
         Xc = (P - C) @ R.T
         if (Xc[:, 2] < near).all():
@@ -126,8 +132,12 @@ class Renderer:
         roi = img[y0:y1, x0:x1]
         roi *= (1 - a[..., None])
         roi += warped[..., :3].astype(np.float32) * a[..., None]
+        solid = a > 0.5
         if self._lab is not None:
-            self._lab[y0:y1, x0:x1][a > 0.5] = KIND_CLASS.get(q.kind, 0)
+            self._lab[y0:y1, x0:x1][solid] = KIND_CLASS.get(q.kind, 0)
+        self._owner[y0:y1, x0:x1][solid] = index
+        if getattr(q, "sign_id", None) is not None:
+            self._drawn[index] = max(int(solid.sum()), 1)
 
 
 def _clip_near(Xc, near):

@@ -176,7 +176,8 @@ def render_drive(outdir, cfg, times, C, Rs, K, size, scene, extra, signs, frame,
                 if b is not None and (b[2] - b[0]) >= 4:
                     boxes.append(dict(frame=i, time=poses_rows[-1][0], sign_id=c["id"],
                                       sign_class=c["sign_class"], box=[round(v, 1) for v in b],
-                                      distance_m=float(np.linalg.norm(np.array([c["e"], c["n"], c["z"]]) - Ci))))
+                                      distance_m=float(np.linalg.norm(np.array([c["e"], c["n"], c["z"]]) - Ci)),
+                                      visible=round(renderer.visible.get(c["id"], 0.0), 2)))
             done += 1
             if progress:
                 progress("render", done, total)

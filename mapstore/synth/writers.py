@@ -79,6 +79,15 @@ def open_video(path, width, height, fps, start):
     return out, stream
 
 
+IN_SIGHT = 0.5   # the share of a sign plate in sight that makes its truth box one a detector should find
+
+
+def in_sight(box):
+    """Whether a truth box (one row of ``boxes_<drive>.json``) shows its sign: at least IN_SIGHT of the
+    plate not hidden behind something nearer. Boxes of worlds written before ``visible`` existed count."""
+    return box.get("visible", 1.0) >= IN_SIGHT
+
+
 def write_day_truth(truth_dir, day, poses_rows, boxes, signs):
     """One day's truth: ``poses_dayN.csv`` (time, lat, lon, height, qw, qx, qy, qz), ``boxes_dayN.json``
     (every sign's box in every frame) and ``signs_dayN.geojson``."""
