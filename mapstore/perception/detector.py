@@ -16,7 +16,6 @@ from mapstore.perception import spotting
 from mapstore.perception.nets import (
     CROP,
     MODELS_DIR,
-    SPOT_WIDTH,
     SignNet,
     SpotNet,
     bf16_native,
@@ -37,6 +36,11 @@ SIGN_PROB_PROPOSAL = 0.3  # segmenter sign probability that makes a region a can
 
 
 SPOT_THRESHOLD = 0.05  # spotter heat under which a peak is not worth classifying
+# The spotter learned frames at SPOT_WIDTH (640) wide but looks at them at up to this width (never upscaled):
+# far signs of 10-20 px stay 7-15 px instead of 5-10. Chosen between 640 and 960 (the only two tried) on a
+# synthetic validation world (seed 201, 1280x720: mAP@0.4 0.787 -> 0.825) and GTSDB's held-out frames
+# 700-799 (AP@0.5 0.841 -> 0.887, proposal recall 0.917 -> 0.917), which agreed.
+SPOT_INFER_WIDTH = 960
 CROP_PAD = 0.1         # the classifier sees each spotted box with this much context on each side
 KNOWN_SHARE = 0.5      # a sign whose best class holds less of its sign probability is other-sign
 
@@ -166,7 +170,7 @@ class Detector:
             self.net = DetectorNet(len(self.classes))
             self.card = load_weights(self.net, path)
             self.spot_net, self.infer_net = for_inference(self.net.spot), for_inference(self.net.cls)
-            self.spot_width = int(card["spotter"].get("width", SPOT_WIDTH))
+            self.spot_width = int(card["spotter"].get("infer_width", SPOT_INFER_WIDTH))
             if fast:   # the spotter on a smaller frame: quicker, fewer far signs
                 self.spot_width = self.spot_width * 3 // 4 // 16 * 16
         else:
@@ -177,8 +181,10 @@ class Detector:
 
     @torch.no_grad()
     def spot(self, frame_bgr):
-        """The spotter's candidate boxes (frame pixels) and heat scores."""
-        return spotting.spot(self.spot_net, frame_bgr, self.spot_width, SPOT_THRESHOLD)
+        """The spotter's candidate boxes (frame pixels) and heat scores: the frame at ``spot_width`` pixels
+        wide, or its own width (to a multiple of 16) when narrower."""
+        width = max(16, min(self.spot_width, frame_bgr.shape[1] // 16 * 16))
+        return spotting.spot(self.spot_net, frame_bgr, width, SPOT_THRESHOLD)
 
     @torch.no_grad()
     def detect(self, frame_bgr, sign_prob=None):
