@@ -127,6 +127,12 @@ def map_class(name):
     return name if name in MAP_CLASSES else OTHER_SIGN
 
 
+def short_name(sign_class):
+    """A label for a map: the name part of ``category--name--gN``, or the whole name (``other-sign``)."""
+    parts = str(sign_class).split("--")
+    return parts[1] if len(parts) >= 2 else parts[0]
+
+
 # the detector's outputs: every map class and one for "no sign here"
 BACKGROUND = "background"
 DET_CLASSES = MAP_CLASSES + [BACKGROUND]

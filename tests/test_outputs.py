@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import sqlite3
 import subprocess
 
 import cv2
@@ -12,7 +13,9 @@ from mapstore.outputs.plots import plot_before_after
 from mapstore.outputs.webmap import web_map
 from mapstore.stages import detect_changes as detect_changes_mod
 from mapstore.stages import promote as promote_mod
+from mapstore.store import gpkg
 from mapstore.store.store import Store
+from mapstore.taxonomy import short_name
 
 
 def _promoted(observed, tmp_path):
@@ -79,3 +82,13 @@ def test_before_after_picture_and_vendor_geojson(observed, tmp_path):
     assert len(doc["features"]) == n > 0
     props = doc["features"][0]["properties"]
     assert {"change_type", "status", "sign_class", "old_class", "from_lon", "from_lat"} <= set(props)
+    # a sign of a class the detector does not know (other-sign: no category--name--gN parts) is drawn too
+    con = sqlite3.connect(path, isolation_level=None)
+    gpkg.register_functions(con)
+    con.execute("UPDATE semantic_signs_current SET sign_class = 'other-sign' WHERE feature_id = "
+                "(SELECT min(feature_id) FROM semantic_signs_current)")
+    con.close()
+    with Store.open(path) as s:
+        assert "other-sign" in set(s.read("semantic_signs")["sign_class"])
+        plot_before_after(s, png, before)
+    assert short_name("other-sign") == "other-sign" and short_name("regulatory--stop--g1") == "stop"

@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 
 from mapstore.evaluation import truth as truth_mod
 from mapstore.geo import LocalFrame  # noqa: E402
-from mapstore.taxonomy import CHANGE_MARKERS, SEG_COLOURS_HEX, SIGN_COLORS, SIGN_COLOURS_HEX
+from mapstore.taxonomy import CHANGE_MARKERS, SEG_COLOURS_HEX, SIGN_COLORS, SIGN_COLOURS_HEX, short_name
 
 
 def plot_world(world_dir, png):
@@ -34,7 +34,7 @@ def plot_world(world_dir, png):
         e, n, _ = frame.to_local(t["lon"], t["lat"], 0.0)
         c = SIGN_COLOURS_HEX.get(SIGN_COLORS.get(t["sign_class"]), "k")
         ax.scatter(e, n, s=40, color=c, edgecolor="k", zorder=3)
-        ax.annotate(t["sign_class"].split("--")[1], (e, n), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        ax.annotate(short_name(t["sign_class"]), (e, n), fontsize=6, xytext=(3, 3), textcoords="offset points")
     changes = truth_mod.changes(world_dir)
     seen = set()
     for f in changes:
@@ -159,7 +159,7 @@ def _draw_signs(ax, store, truth, at, title, changes):
         ax.scatter(se, sn, s=45, c=[SIGN_COLOURS_HEX.get(c, "k") for c in signs["color"]], edgecolor="k", zorder=4,
                    label=f"map signs ({len(signs)})")
         for x, y, c in zip(se, sn, signs["sign_class"]):
-            ax.annotate(c.split("--")[1], (x, y), fontsize=6, xytext=(4, 4), textcoords="offset points")
+            ax.annotate(short_name(c), (x, y), fontsize=6, xytext=(4, 4), textcoords="offset points")
     if changes:
         ch = store.read("changes", at=at)
         seen = set()
