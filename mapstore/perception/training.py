@@ -26,6 +26,7 @@ from mapstore.perception.datasets import (
 from mapstore.perception.detector import (
     CROP_PAD,
     SCORE_THRESHOLD,
+    SPOT_INFER_WIDTH,
     SPOT_THRESHOLD,
     DetectorNet,
     box_iou,
@@ -308,7 +309,8 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
     net.cls.load_state_dict(cls.state_dict())
     net.eval()
     card = dict(model="SpotNet spotter + SignNet classifier", classes=DET_CLASSES, crop=CROP, crop_pad=CROP_PAD,
-                threshold=SCORE_THRESHOLD, spotter=dict(width=SPOT_WIDTH, stride=SPOT_STRIDE, steps=spot_steps),
+                threshold=SCORE_THRESHOLD, spotter=dict(width=SPOT_WIDTH, infer_width=SPOT_INFER_WIDTH, stride=SPOT_STRIDE,
+                                                          steps=spot_steps),
                 training=dict(worlds=[str(w) for w in worlds], gtsdb_frames=len(gtsdb),
                               gtsdb_boxes=sum(len(b) for _, b in gtsdb), gtsrb=str(gtsrb) if gtsrb else None,
                               samples=len(x), hard_negatives=len(hard), real_samples=len(rx), epochs=epochs,
