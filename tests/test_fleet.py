@@ -33,7 +33,8 @@ def test_fleet_world_layout_and_truth(tmp_path):
     k = out["knocked_down"]
     assert k["sign_id"] not in ids[k["day"]] and k["sign_id"] in ids[k["day"] + 1] and k["sign_id"] in ids[1]
     (drive, sign), = out["occluded"].items()
-    assert sign in ids[next(d["day"] for d in out["drives"] if d["drive"] == drive)]
+    day = next(d["day"] for d in out["drives"] if d["drive"] == drive)
+    assert sign in ids[day]
     assert json.loads((w / "truth" / "fleet.json").read_text())["occluded"] == {drive: sign}
     assert (w / "truth" / f"poses_{drive}.csv").exists() and (w / "truth" / f"boxes_{drive}.json").exists()
     # the truth boxes say how much of a plate is in sight: the truck hides the occluded sign on its drive
@@ -41,7 +42,7 @@ def test_fleet_world_layout_and_truth(tmp_path):
     def shares(name):
         boxes = json.loads((w / "truth" / f"boxes_{name}.json").read_text())
         return [b["visible"] for b in boxes if b["sign_id"] == sign and b["box"][3] - b["box"][1] >= 8]
-    other = next(d["drive"] for d in out["drives"] if d["day"] == int(drive[1:3]) and d["drive"] != drive)
+    other = next(d["drive"] for d in out["drives"] if d["day"] == day and d["drive"] != drive)
     hidden, seen = shares(drive), shares(other)
     assert hidden and seen and all(0.0 <= v <= 1.0 for v in hidden + seen)
     assert max(hidden) < 0.5 and sorted(seen)[len(seen) // 2] > 0.9, (hidden, seen)

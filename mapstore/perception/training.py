@@ -1,7 +1,6 @@
 """Training the segmenter and the detector on labelled synthetic worlds (and real crops).
 """
 
-import json
 import math
 import time
 from pathlib import Path
@@ -49,7 +48,7 @@ from mapstore.perception.nets import (
 from mapstore.perception.spotting import scaled, targets
 from mapstore.synth.signs import draw_sign
 from mapstore.synth.world import synth
-from mapstore.synth.writers import in_sight
+from mapstore.synth.writers import boxes_in_sight
 from mapstore.taxonomy import BACKGROUND, DET_CLASSES, SEG_CLASSES, SIGN_CLASSES
 
 
@@ -285,10 +284,7 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
     hard = []
     for w in worlds:
         for bp in sorted(Path(w).glob("truth/boxes_day*.json")):
-            boxes = {}
-            for b in json.loads(bp.read_text()):
-                if in_sight(b):   # a hidden sign's box is the facade in front of it: a fair negative
-                    boxes.setdefault(b["frame"], []).append(b["box"])
+            boxes = boxes_in_sight(bp)   # a hidden sign's box is the facade in front of it: a fair negative
             # every third frame: red cars, facades and shop signs are what the spotter wrongly finds
             day_frames = video_frame_list(Path(w) / bp.stem.split("_")[-1] / "video.mp4", every=3)
             hard += spotter_negatives(miner, day_frames, {j: boxes.get(j * 3, []) for j in range(len(day_frames))})
@@ -433,10 +429,7 @@ def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH):
         out.append((s, [(b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy) for b, _ in boxes]))
     for w in worlds:
         for bp in sorted(Path(w).glob("truth/boxes_day*.json")):
-            by_frame = {}
-            for b in json.loads(bp.read_text()):
-                if in_sight(b):   # not a sign behind a facade or a tree: the spotter would learn walls
-                    by_frame.setdefault(b["frame"], []).append(b["box"])
+            by_frame = boxes_in_sight(bp)   # not signs behind a facade or a tree: the spotter would learn walls
             video = Path(w) / bp.stem.split("_")[-1] / "video.mp4"
             for i, img in video_frames(video, every):
                 s, (sx, sy) = scaled(img, width)

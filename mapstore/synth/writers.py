@@ -88,6 +88,16 @@ def in_sight(box):
     return box.get("visible", 1.0) >= IN_SIGHT
 
 
+def boxes_in_sight(path):
+    """{frame: [box, ...]} of a ``boxes_<drive>.json``: the boxes of the signs :func:`in_sight` (a hidden
+    sign's box is the facade in front of it, not a sign)."""
+    by_frame = {}
+    for b in json.loads(Path(path).read_text()):
+        if in_sight(b):
+            by_frame.setdefault(b["frame"], []).append(b["box"])
+    return by_frame
+
+
 def write_day_truth(truth_dir, day, poses_rows, boxes, signs):
     """One day's truth: ``poses_dayN.csv`` (time, lat, lon, height, qw, qx, qy, qz), ``boxes_dayN.json``
     (every sign's box in every frame) and ``signs_dayN.geojson``."""
