@@ -139,8 +139,10 @@ def _georegister(rec, imgs, gps, tilt=False):
 # Seeds of the mapper's RANSAC and initial-pair choice. One seed is not one model: COLMAP's threads
 # make runs differ, and one run in several of a short forward-moving clip (the GoPro) or a photo walk
 # (Lund) keeps a third of the frames or folds the track so the GPS cannot align it. A retry costs one
-# mapping run, far less than a user finding out downstream.
-MAPPING_SEEDS = (0, 1, 2)
+# mapping run, far less than a user finding out downstream. Five, not three: a 100-degree barrel lens on a
+# gentle street (tests/test_calibration.py) kept 25, 86, 23 and 86 of 89 frames from four first tries, and
+# one CI run's best of three was 74.
+MAPPING_SEEDS = (0, 1, 2, 3, 4)
 GOOD_SHARE = 0.9
 
 
