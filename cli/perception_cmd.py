@@ -47,13 +47,16 @@ def _train_cmd(kind):
                   help="Detector only: training steps of the sign spotter.")
     @click.option("--camvid", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
                   help="Segmenter only: CamVid as SegNet splits it (its train split is used).")
+    @click.option("--loss", type=click.Choice(training_mod.SEG_LOSSES), default="ce", show_default=True,
+                  help="Segmenter only: cross-entropy, or cross-entropy plus soft Dice.")
     @quiet_opt
-    def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, camvid, quiet):
+    def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, camvid, loss,
+            quiet):
         rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
             card, out = training_mod.train(kind, work, out=output, epochs=epochs, worlds=worlds, progress=cb, seed=seed,
                                            coco=coco, mtsd=mtsd, gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb,
-                                           camvid=camvid, spot_steps=spot_steps)
+                                           camvid=camvid, spot_steps=spot_steps, loss=loss)
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
         t = card["training"]
         click.echo(f"trained the {kind} on {t.get('frames', t.get('samples'))} samples in {t['seconds']:.0f} s "

@@ -151,8 +151,9 @@ def test_segmenter_trains_on_camvid_crops_and_is_scored_at_label_resolution(tmp_
     frames, labels = datasets.read_camvid(CAMVID, "train")
     world = tmp_path / "w"
     synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
-    net, card = training.train_segmenter([world], epochs=1, batch=8, real=(frames[:16], labels[:16]))
+    net, card = training.train_segmenter([world], epochs=1, batch=8, real=(frames[:16], labels[:16]), loss="ce+dice")
     assert card["training"]["real_frames"] == 16 and card["training"]["real_share"] == 0.6
+    assert card["training"]["loss"].endswith("+ soft Dice")
     from mapstore.perception import nets
     from mapstore.perception.segmenter import Segmenter
 
@@ -164,3 +165,24 @@ def test_segmenter_trains_on_camvid_crops_and_is_scored_at_label_resolution(tmp_
     # a 4:3 CamVid frame is not squeezed into 16:9: the output keeps its aspect
     prob = Segmenter(tmp_path / "seg").probabilities([vx[0]], keep_aspect=True)
     assert prob.shape[2:] == (120, 160)
+
+
+def test_the_dice_term_scores_each_class_by_its_own_pixels_and_skips_unlabelled_ones():
+    import torch
+
+    t = torch.zeros(1, 4, 8, dtype=torch.long)
+    t[0, :, 7] = 2          # a thin pole: 4 of 32 pixels
+    t[0, 0, :] = 255        # an unlabelled row
+    w = torch.ones(3)
+    right = torch.nn.functional.one_hot(torch.where(t == 255, 0, t), 3).permute(0, 3, 1, 2).float() * 20
+    missed = right.clone()
+    missed[0, :, :, 7] = right[0, :, :, 0]   # the pole called background
+    dice = [training.seg_loss(o, t, w, "ce+dice") - training.seg_loss(o, t, w, "ce") for o in (right, missed)]
+    assert float(dice[0]) < 0.01
+    # the 3 labelled pole pixels missed of 24: the Dice term is 0.4 (the pole's own score 0.75 of its mean)
+    assert float(dice[1]) > 0.35
+    flipped = right.clone()
+    flipped[0, :, 0, :] = -right[0, :, 0, :]  # the unlabelled row predicted anything at all
+    assert float(training.seg_loss(flipped, t, w, "ce+dice")) == pytest.approx(float(training.seg_loss(right, t, w, "ce+dice")), abs=1e-6)
+    with pytest.raises(BadInput, match="unknown segmenter loss"):
+        training.seg_loss(right, t, w, "ohem")

@@ -35,6 +35,7 @@ class Renderer:
         self._ground_quarter = cv2.pyrDown(cv2.pyrDown(scene.ground))
         uu, vv = np.meshgrid(np.arange(width), np.arange(height))
         self._pix = np.stack([uu, vv, np.ones_like(uu)], -1).reshape(-1, 3).astype(np.float64)
+        self.visible = {}   # sign_id -> the share of its plate in sight in the last render()
 
     def render(self, R, C, sky_top=(235, 200, 160), sky_bottom=(250, 235, 215), extra=(), labels=False):
         """The image (float32 BGR) seen from pose (R, C); with ``labels`` also its class map (uint8)."""
