@@ -171,7 +171,7 @@ def test_the_dice_term_scores_each_class_by_its_own_pixels_and_skips_unlabelled_
     import torch
 
     t = torch.zeros(1, 4, 8, dtype=torch.long)
-    t[0, :, 7] = 2          # a thin pole: 4 of 32 pixels
+    t[0, :, 7] = 2          # a thin pole: one column
     t[0, 0, :] = 255        # an unlabelled row
     w = torch.ones(3)
     right = torch.nn.functional.one_hot(torch.where(t == 255, 0, t), 3).permute(0, 3, 1, 2).float() * 20
@@ -179,10 +179,11 @@ def test_the_dice_term_scores_each_class_by_its_own_pixels_and_skips_unlabelled_
     missed[0, :, :, 7] = right[0, :, :, 0]   # the pole called background
     dice = [training.seg_loss(o, t, w, "ce+dice") - training.seg_loss(o, t, w, "ce") for o in (right, missed)]
     assert float(dice[0]) < 0.01
-    # the 3 labelled pole pixels missed of 24: the Dice term is 0.4 (the pole's own score 0.75 of its mean)
+    # 3 labelled pole pixels of 24 missed: the pole's Dice loss is 0.75, the background's 0.07, their mean 0.41
     assert float(dice[1]) > 0.35
     flipped = right.clone()
     flipped[0, :, 0, :] = -right[0, :, 0, :]  # the unlabelled row predicted anything at all
-    assert float(training.seg_loss(flipped, t, w, "ce+dice")) == pytest.approx(float(training.seg_loss(right, t, w, "ce+dice")), abs=1e-6)
+    same = [float(training.seg_loss(o, t, w, "ce+dice")) for o in (flipped, right)]
+    assert same[0] == pytest.approx(same[1], abs=1e-6)
     with pytest.raises(BadInput, match="unknown segmenter loss"):
         training.seg_loss(right, t, w, "ohem")
