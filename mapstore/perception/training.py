@@ -107,16 +107,20 @@ def _real_seg_crops(rng, frames, labels, n):
 SEG_LOSSES = ("ce", "ce+dice")
 
 
+def _check_loss(kind):
+    if kind not in SEG_LOSSES:
+        raise BadInput(f"unknown segmenter loss {kind!r}; use one of: {', '.join(SEG_LOSSES)}")
+    return kind
+
+
 def seg_loss(out, t, weight, kind="ce"):
     """The segmenter's loss: class-weighted cross-entropy (``ce``); ``ce+dice``: plus one minus the soft
     Dice score of each class present in the batch, which weighs a class by its own pixels rather than by
     its share of the image (CamVid val, 40 epochs: mean IoU 0.609 against 0.583, sign and pole no better;
     the hardest quarter of the pixels alone, OHEM, gave 0.332: road was never hard, so never learned)."""
     ce = F.cross_entropy(out, t, weight=weight, ignore_index=255)
-    if kind == "ce":
+    if _check_loss(kind) == "ce":
         return ce
-    if kind != "ce+dice":
-        raise BadInput(f"unknown segmenter loss {kind!r}; use one of: {', '.join(SEG_LOSSES)}")
     valid = (t != 255).unsqueeze(1)
     prob = torch.softmax(out, 1) * valid
     onehot = F.one_hot(torch.where(t == 255, 0, t), out.shape[1]).permute(0, 3, 1, 2) * valid
@@ -133,6 +137,7 @@ def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None
 
     An epoch is one pass over the synthetic frames' count of samples, whatever the mix. Classes are weighted
     by (total / count) ** ``weight_power``: poles and signs are a percent of the pixels and the map needs them."""
+    _check_loss(loss)   # before the minutes of reading frames, not at the first batch
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     x, y = seg_training_data(worlds)
