@@ -18,11 +18,15 @@ from .progress import progress_bar
 @click.option("--detector", default=None,
               help="The detect stage's detector: 'real' (trained on real street frames), weights, or an .onnx model "
                    "(default: the colour-proposal detector).")
+@click.option("--segmenter", default=None,
+              help="The detect stage's segmenter: 'real' (trained on CamVid's real street frames) or weights "
+                   "(default: the one trained on synthetic worlds).")
 @quiet_opt
-def demo(outdir, world, overwrite, detector, quiet):
+def demo(outdir, world, overwrite, detector, segmenter, quiet):
     """Run every pipeline stage on WORLD into OUTDIR (a store, exports, pictures, evaluation)."""
     with progress_bar(quiet) as cb:
-        out = run_demo(outdir, world, overwrite=overwrite, progress=cb, say=click.echo, detector=detector)
+        out = run_demo(outdir, world, overwrite=overwrite, progress=cb, say=click.echo, detector=detector,
+                       segmenter=segmenter)
     click.echo(f"store: {out['store']}  versions: " + ", ".join(f"{i} {c}" for i, c in out["versions"]))
     for l in out["summary"]["layers"]:
         if l["count"]:

@@ -38,9 +38,10 @@ def _train_cmd(kind):
     @click.option("--mtsd", multiple=True, type=click.Path(file_okay=False, path_type=Path),
                   help="Detector only: a folder in the Mapillary Traffic Sign Dataset layout.")
     @click.option("--gtsdb", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
-                  help="Detector only: real frames in the GTSDB layout (gt.txt beside the images).")
+                  help="Real frames in the GTSDB layout (gt.txt beside the images); the segmenter learns the sign "
+                       "class from their boxes.")
     @click.option("--gtsdb-frames", default="100-699", show_default=True,
-                  help="Detector only: the GTSDB frame numbers to train on (hold the rest out).")
+                  help="The GTSDB frame numbers to train on (hold the rest out).")
     @click.option("--gtsrb", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
                   help="Detector only: real sign crops in the GTSRB training layout.")
     @click.option("--spot-steps", type=click.IntRange(min=1), default=3000, show_default=True,
@@ -49,14 +50,22 @@ def _train_cmd(kind):
                   help="Segmenter only: CamVid as SegNet splits it (its train split is used).")
     @click.option("--loss", type=click.Choice(training_mod.SEG_LOSSES), default="ce", show_default=True,
                   help="Segmenter only: cross-entropy, or cross-entropy plus soft Dice.")
+    @click.option("--real-share", type=click.FloatRange(0, 1), default=0.6, show_default=True,
+                  help="Segmenter only, with --camvid: the share of each batch that is real crops (1: real only, "
+                       "as the shipped 'real' segmenter).")
+    @click.option("--box-share", type=click.FloatRange(0, 1), default=0.25, show_default=True,
+                  help="Segmenter only, with --gtsdb: the share of each batch that is box-labelled GTSDB crops.")
+    @click.option("--focus", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+                  help="Segmenter only: the share of real crops centred on a pole or sign pixel.")
     @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, camvid, loss,
-            quiet):
+            real_share, box_share, focus, quiet):
         rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
             card, out = training_mod.train(kind, work, out=output, epochs=epochs, worlds=worlds, progress=cb, seed=seed,
                                            coco=coco, mtsd=mtsd, gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb,
-                                           camvid=camvid, spot_steps=spot_steps, loss=loss)
+                                           camvid=camvid, spot_steps=spot_steps, loss=loss, real_share=real_share,
+                                           focus=focus, box_share=box_share)
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
         t = card["training"]
         click.echo(f"trained the {kind} on {t.get('frames', t.get('samples'))} samples in {t['seconds']:.0f} s "
@@ -78,7 +87,16 @@ def _frame_range(text):
 
 
 def _echo_frames_result(label, r):
-    if "ap_any" in r:
+    if "gate" in r:
+        fa = "-" if r["false_accepted"] is None else f"{r['false_accepted']:.3f}"
+        click.echo(f"{label}: {r['frames']} frames, {r['boxes']} signs: the sign gate (support >= {r['gate']}) "
+                   f"accepts {r['accepted']:.3f} (observe's rule {r['accepted_observe']:.3f}); "
+                   f"{fa} of {r['false_boxes']} boxes without a sign")
+        for w, v in r["by_width"].items():
+            if v["boxes"]:
+                click.echo(f"  {w:<12} {v['boxes']:>5} signs: accepted {v['accepted']:.2f} "
+                           f"(observe {v['accepted_observe']:.2f})")
+    elif "ap_any" in r:
         prop = "" if r["proposal_recall"] is None else f", proposal recall {r['proposal_recall']:.3f}"
         mp = "-" if r["mAP"] is None else f"{r['mAP']:.3f}"
         click.echo(f"{label}: {r['frames']} frames, {r['boxes']} signs: AP@{r['iou']} (any class) {r['ap_any']:.3f}, "
@@ -109,7 +127,7 @@ def _eval_cmd(kind):
                                   indent=1, default=float))
             return
         for w, r in res.items():
-            if "ap_any" in r or kind == "segmenter":
+            if "ap_any" in r or "gate" in r or kind == "segmenter":
                 _echo_frames_result(w, r)
             else:
                 click.echo(f"{w}: mAP@0.4 {r['mAP']:.3f} over {r['frames']} frames")
@@ -120,11 +138,12 @@ def _eval_cmd(kind):
         if real.get("plot"):
             click.echo(f"precision-recall plot: {real['plot']}")
 
+    cmd = click.option("--gtsdb", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+                       help="Real frames in the GTSDB layout (gt.txt beside the images); for the segmenter, how "
+                            "the sign gate treats their boxes.")(cmd)
+    cmd = click.option("--gtsdb-frames", default="700-799", show_default=True,
+                       help="The GTSDB frame numbers to evaluate on.")(cmd)
     if kind == "detector":
-        cmd = click.option("--gtsdb", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
-                           help="Real frames in the GTSDB layout (gt.txt beside the images).")(cmd)
-        cmd = click.option("--gtsdb-frames", default="700-799", show_default=True,
-                           help="The GTSDB frame numbers to evaluate on.")(cmd)
         cmd = click.option("--coco", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
                            help="Real frames of a COCO detection file (Mapillary class names).")(cmd)
         cmd = click.option("--images", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
@@ -137,7 +156,8 @@ def _eval_cmd(kind):
         cmd = click.option("--split", default="val", show_default=True, help="The CamVid split to evaluate on.")(cmd)
     cmd.help = (f"Evaluate the {kind} on WORLDS (synthetic worlds' labelled truth) and on real labelled frames: "
                 + ("--gtsdb DIR or --coco FILE; per-class AP, a precision-recall PNG with --plot."
-                   if kind == "detector" else "--camvid DIR [--split val]; per-class IoU."))
+                   if kind == "detector" else "--camvid DIR [--split val]; per-class IoU; --gtsdb DIR: the sign "
+                   "gate on real signs."))
     return cmd
 
 
@@ -153,7 +173,9 @@ for _k in ("detector", "segmenter"):
               help="Detector: 'real' (the shipped detector trained on real street frames), .safetensors weights "
                    "of mapstore's, or a user's .onnx model (layout in the README). Default: the colour-proposal "
                    "detector.")
-@click.option("--segmenter", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Segmenter weights.")
+@click.option("--segmenter", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Segmenter: 'real' (the shipped segmenter trained on CamVid's real street frames) or weights of "
+                   "mapstore's. Default: the segmenter trained on synthetic worlds.")
 @click.option("--every", type=int, default=1, show_default=True, help="Every N-th frame.")
 @click.option("--fast", is_flag=True,
               help="The sign spotter on a frame 3/4 as wide (the colour baseline: proposals at half size): "

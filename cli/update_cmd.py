@@ -49,6 +49,7 @@ def _say(drive, reports, version):
               help="With --manifest, dask: the drives' ingest, detect and observe as parallel Dask tasks.")
 @scheduler_opt
 @click.option("--detector", default=None, help="The detect step's detector (as mapstore detect --detector).")
+@click.option("--segmenter", default=None, help="The detect step's segmenter (as mapstore detect --segmenter).")
 @click.option("--radius", type=click.FloatRange(min=0, min_open=True), default=20.0, show_default=True,
               help="R of detect-changes (m).")
 @click.option("--min-vehicles", type=click.IntRange(min=1), default=2, show_default=True,
@@ -57,7 +58,7 @@ def _say(drive, reports, version):
               help="Distinct days that must support a change before promote makes it permanent.")
 @quiet_opt
 def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset, manifest, engine, scheduler,
-           detector, radius, min_vehicles, min_days, quiet):
+           detector, segmenter, radius, min_vehicles, min_days, quiet):
     """A later drive through ingest, detect, observe, detect-changes and promote (a version each)."""
     from mapstore.stages import update as update_mod
 
@@ -65,8 +66,8 @@ def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset
         if source or drive or vehicle or gps:
             raise click.UsageError("give either --manifest or SOURCE with --drive and --vehicle, not both")
         with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-            done = update_mod.run_manifest(s, manifest, detector=detector, radius=radius, engine=engine,
-                                           scheduler=scheduler, min_vehicles=min_vehicles, min_days=min_days,
+            done = update_mod.run_manifest(s, manifest, detector=detector, segmenter=segmenter, radius=radius,
+                                           engine=engine, scheduler=scheduler, min_vehicles=min_vehicles, min_days=min_days,
                                            progress=cb, on_drive=lambda r, rep: _say(r["drive"], rep, s.head()))
             v = s.head()
         click.echo(f"{len(done)} drives of {manifest.name} updated; version {v}")
@@ -77,6 +78,6 @@ def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset
         raise click.UsageError("--engine dask runs a --manifest's drives in parallel; one drive runs here")
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
         r = update_mod.run(s, source, drive, vehicle, gps=gps, fps=fps, gps_offset=gps_offset, start_time=start_time,
-                           day=date, detector=detector, radius=radius, min_vehicles=min_vehicles,
+                           day=date, detector=detector, segmenter=segmenter, radius=radius, min_vehicles=min_vehicles,
                            min_days=min_days, progress=cb)
         _say(drive, r, s.head())

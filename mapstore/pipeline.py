@@ -55,6 +55,7 @@ class Walk:
     out: dict = field(default_factory=dict)
     localizer_epochs: int = 20
     detector: str = None                            # the detect stage's --detector (None: the default)
+    segmenter: str = None                           # the detect stage's --segmenter (None: the default)
     products: dict = field(default_factory=dict)   # what observe computed beyond the store, for evaluation
     geometric_version: int = 0                      # the version reconstruct wrote (georegister's "before")
     map_version: int = 0                            # the version build-map wrote (the change picture's "before")
@@ -155,7 +156,8 @@ STAGES = [
     Stage("georegister", lambda w: georegister.run(w.store, ["day2"], progress=w.progress),
           lambda g: "georegister with day2's GPS: moved the model {:+.2f} E, {:+.2f} N, {:+.2f} U m (mean of {} "
           "drives)".format(*g["correction_enu_m"], g["drives_used"]), when=_day2, then=_after_georegister),
-    Stage("detect", lambda w: detect.run(w.store, "day1", detector=w.detector, progress=w.progress),
+    Stage("detect", lambda w: detect.run(w.store, "day1", detector=w.detector, segmenter=w.segmenter,
+                                           progress=w.progress),
           lambda d: f"detect day1: {d['detections']} sign detections in {d['frames']} frames, "
           f"{len(d['per_class'])} classes", first=_geometric_picture),
     Stage("build_map", lambda w: build_map.run(w.store, progress=w.progress),
@@ -164,7 +166,8 @@ STAGES = [
     Stage("train_localizer", lambda w: train_localizer.run(w.store, epochs=w.localizer_epochs, progress=w.progress),
           lambda c: "train localizer: " + ", ".join(f"{row['range']} depth {row['depth_rel']:.0%}"
                                                     for row in c["evaluation"] if row["n"])),
-    Stage("detect_day2", lambda w: detect.run(w.store, "day2", detector=w.detector, progress=w.progress),
+    Stage("detect_day2", lambda w: detect.run(w.store, "day2", detector=w.detector, segmenter=w.segmenter,
+                                                progress=w.progress),
           lambda d: f"detect day2: {d['detections']} sign detections in {d['frames']} frames", when=_day2),
     Stage("observe", lambda w: observe.run(w.store, "day2", progress=w.progress, products=w.products),
           lambda o: f"observe day2: {o['frames_posed']}/{o['frames']} frames posed "
@@ -181,11 +184,11 @@ STAGES = [
 ]
 
 def run_demo(outdir, world, overwrite=False, progress=None, say=None, evaluate=True, localizer_epochs=20,
-             detector=None):
+             detector=None, segmenter=None):
     """Walk ``STAGES`` on ``world`` into ``outdir``; returns a dict of what was made.
 
     ``evaluate`` compares with the world's truth (synthetic worlds only), after each stage, outside it;
-    ``detector``: the detect stage's detector (a shipped name such as ``real``, or weights).
+    ``detector``, ``segmenter``: the detect stage's models (a shipped name such as ``real``, or weights).
     """
     outdir, world = Path(outdir), Path(world)
     say = say or (lambda msg: None)
@@ -201,7 +204,7 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, evaluate=T
     with Store.create(path) as store:
         say(f"init: created {path}")
         w = Walk(store, world, outdir, progress=progress, say=say, evaluate=evaluate,
-                 localizer_epochs=localizer_epochs, detector=detector)
+                 localizer_epochs=localizer_epochs, detector=detector, segmenter=segmenter)
         for stage in STAGES:
             if not stage.when(w):
                 continue

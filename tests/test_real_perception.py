@@ -151,9 +151,14 @@ def test_segmenter_trains_on_camvid_crops_and_is_scored_at_label_resolution(tmp_
     frames, labels = datasets.read_camvid(CAMVID, "train")
     world = tmp_path / "w"
     synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
-    net, card = training.train_segmenter([world], epochs=1, batch=8, real=(frames[:16], labels[:16]), loss="ce+dice")
-    assert card["training"]["real_frames"] == 16 and card["training"]["real_share"] == 0.6
+    boxes = datasets.sign_box_labels([f for f in datasets.read_gtsdb(GTSDB, 100, 110) if f[1]][:4])
+    net, card = training.train_segmenter([world], epochs=1, batch=8, real=(frames[:16], labels[:16]), loss="ce+dice",
+                                         real_share=0.5, boxes=boxes, box_share=0.25, focus=0.5)
+    assert card["training"]["real_frames"] == 16 and card["training"]["real_share"] == 0.5
+    assert card["training"]["box_frames"] == 4 and card["training"]["focus"] == 0.5
     assert card["training"]["loss"].endswith("+ soft Dice")
+    with pytest.raises(BadInput, match="cannot be 0.9 real crops and 0.25 box-labelled"):
+        training.train_segmenter([world], real=(frames[:2], labels[:2]), real_share=0.9, boxes=boxes)
     from mapstore.perception import nets
     from mapstore.perception.segmenter import Segmenter
 
@@ -187,3 +192,59 @@ def test_the_dice_term_scores_each_class_by_its_own_pixels_and_skips_unlabelled_
     assert same[0] == pytest.approx(same[1], abs=1e-6)
     with pytest.raises(BadInput, match="unknown segmenter loss"):
         training.seg_loss(right, t, w, "ohem")
+
+
+def test_gtsdb_boxes_label_the_sign_class_and_the_ring_around_it():
+    """Box labels (issue 14): an ellipse inside each sign box is sign, a ring around it is not-sign, the
+    rest of the frame unknown; crops of them are centred on a sign."""
+    need_realdata()
+    frames = [f for f in datasets.read_gtsdb(GTSDB, 100, 130) if f[1]][:4]
+    x, y = datasets.sign_box_labels(frames)
+    sign = SEG_CLASSES.index("traffic-sign")
+    for (path, boxes), img, lab in zip(frames, x, y):
+        assert img.shape[:2] == lab.shape == (800, 1360)
+        assert set(np.unique(lab)) <= {sign, datasets.NOT_SIGN, 255}
+        for (x0, y0, x1, y1), _ in boxes:
+            cx, cy = int((x0 + x1) / 2), int((y0 + y1) / 2)
+            assert lab[cy, cx] == sign and lab[int(y0), int(x0)] == 255      # centre sign, corner unknown
+            assert lab[cy, min(1359, int(x1 + 0.8 * (x1 - x0)))] in (datasets.NOT_SIGN, sign, 255)
+        assert (lab == sign).sum() < 0.01 * lab.size and (lab == datasets.NOT_SIGN).any()
+        assert lab[0, 0] == 255 or any(b[1] < 2 * (b[3] - b[1]) for b, _ in boxes)
+    crops_x, crops_y = training._real_seg_crops(np.random.default_rng(0), x, y, 12, 1.0, training.rare_pixels(y))
+    assert crops_x.shape == (12, 180, 320, 3) and all((c == sign).any() for c in crops_y)
+
+
+def test_the_not_sign_term_is_the_log_of_every_class_but_sign():
+    import torch
+
+    t = torch.full((1, 2, 3), datasets.NOT_SIGN, dtype=torch.long)
+    logits = torch.zeros(1, len(SEG_CLASSES), 2, 3)
+    # uniform over 8 classes: -log(1 - 1/8)
+    assert float(training.seg_loss(logits, t, torch.ones(len(SEG_CLASSES)))) == pytest.approx(-np.log(7 / 8), abs=1e-6)
+    logits[:, SEG_CLASSES.index("traffic-sign")] = 5.0   # sure of a sign where there is none: a large loss
+    assert float(training.seg_loss(logits, t, torch.ones(len(SEG_CLASSES)))) > 3
+    # one pixel labelled sign, five not-sign: each pixel counts once, the sign pixel's cross-entropy is small
+    t[0, 0, 0] = SEG_CLASSES.index("traffic-sign")
+    z = np.exp(5.0) + 7
+    expected = (-np.log(np.exp(5.0) / z) + 5 * -np.log(7 / z)) / 6
+    assert float(training.seg_loss(logits, t, torch.ones(len(SEG_CLASSES)))) == pytest.approx(expected, abs=1e-5)
+
+
+def test_the_sign_gate_accepts_a_box_the_segmenter_calls_sign_and_not_one_beside_it(tmp_path):
+    """eval_sign_gate's arithmetic on a frame whose segmentation is known: sign exactly inside the true box."""
+    frame = tmp_path / "f.png"
+    cv2.imwrite(str(frame), np.zeros((720, 1280, 3), np.uint8))
+    box = (640.0, 200.0, 720.0, 280.0)
+
+    class KnownSegmentation:
+        def probabilities(self, frames_bgr):
+            p = np.zeros((1, len(SEG_CLASSES), 90, 160), np.float32)
+            p[0, 0] = 1
+            p[0, :, 25:35, 80:90] = 0
+            p[0, SEG_CLASSES.index("traffic-sign"), 25:35, 80:90] = 1
+            return p
+
+    r = eval_perception.eval_sign_gate(KnownSegmentation(), [(frame, [(box, "regulatory--stop--g1")])])
+    assert r["boxes"] == 1 and r["accepted"] == 1.0 and r["accepted_observe"] == 1.0
+    assert r["false_boxes"] == 1 and r["false_accepted"] == 0.0
+    assert r["by_width"]["80+ px"] == dict(boxes=1, accepted=1.0, accepted_observe=1.0)

@@ -12,8 +12,10 @@ from mapstore.errors import BadInput
 from mapstore.perception.datasets import read_camvid, read_coco_frames, read_gtsdb, seg_training_data, video_frames
 from mapstore.perception.detector import box_iou, load_detector, weights_path
 from mapstore.perception.nets import MODELS_DIR, to_tensor, weights_file
-from mapstore.perception.segmenter import Segmenter
+from mapstore.perception.segmenter import Segmenter, box_support
+from mapstore.perception.segmenter import weights_path as seg_weights_path
 from mapstore.synth.writers import in_sight
+from mapstore.perception.tracking import MIN_BOX_SUPPORT
 from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
 
 
@@ -120,7 +122,10 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
         if camvid:
             x, y = read_camvid(camvid, split)
             results[f"camvid {split}"] = eval_segmenter_frames(seg, x, y)
-        path = Path(weights) if weights else MODELS_DIR / "segmenter"
+        if gtsdb:
+            a, b = gtsdb_frames
+            results[f"sign gate, gtsdb {a}-{b}"] = eval_sign_gate(seg, read_gtsdb(gtsdb, a, b))
+        path = seg_weights_path(weights)
     elif kind == "detector":
         seg = Segmenter() if (MODELS_DIR / "segmenter.safetensors").exists() else None
         det = load_detector(weights)
@@ -141,6 +146,49 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
     if record:
         _record(path, results, keep=False)
     return results
+
+
+def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0):
+    """How the sign gate of build-map and observe treats real boxed signs ([(image path, [(box, class)])]).
+
+    The gate keeps a detection track when its boxes are at least MIN_BOX_SUPPORT sign by the segmenter
+    (build-map: cells whose likeliest class is sign; observe: cells of p(sign) over 0.5). Returns the share
+    of true boxes each rule accepts, by box width in the frame's pixels, and the share of boxes of the same
+    size at a random place of the same frame, touching no true box, that it accepts (false acceptances).
+    """
+    rng = np.random.default_rng(seed)
+    true, false, width = [], [], []
+    for path, boxes in frames:
+        img = cv2.imread(str(path))
+        if img is None:
+            raise BadInput(f"cannot read {path}")
+        H, W = img.shape[:2]
+        p = segmenter.probabilities([img])[0]
+        masks = (p.argmax(0) == SEG_SIGN, p[SEG_SIGN] > 0.5)
+        for b, _ in boxes:
+            true.append([box_support(m, b, W, H) for m in masks])
+            width.append(b[2] - b[0])
+            bw, bh = b[2] - b[0], b[3] - b[1]
+            for _ in range(20):   # a place of the frame with no sign, if one is found
+                x0, y0 = rng.uniform(0, W - bw), rng.uniform(0, H - bh)
+                nb = (x0, y0, x0 + bw, y0 + bh)
+                if max(box_iou(nb, t) for t, _ in boxes) == 0:
+                    false.append([box_support(m, nb, W, H) for m in masks])
+                    break
+    true, false, width = np.array(true) >= MIN_BOX_SUPPORT, np.array(false) >= MIN_BOX_SUPPORT, np.array(width)
+    if not len(true):
+        raise BadInput("no boxed sign in these frames to test the sign gate on")
+    edges = (0,) + tuple(widths) + (np.inf,)
+    by_width = {}
+    for a, b in zip(edges[:-1], edges[1:]):
+        m = (width >= a) & (width < b)
+        by_width[f"{a}-{b:g} px" if np.isfinite(b) else f"{a}+ px"] = dict(
+            boxes=int(m.sum()), accepted=float(true[m, 0].mean()) if m.any() else None,
+            accepted_observe=float(true[m, 1].mean()) if m.any() else None)
+    return dict(frames=len(frames), boxes=len(true), gate=MIN_BOX_SUPPORT, accepted=float(true[:, 0].mean()),
+                accepted_observe=float(true[:, 1].mean()), false_boxes=len(false),
+                false_accepted=float(false[:, 0].mean()) if len(false) else None,
+                false_accepted_observe=float(false[:, 1].mean()) if len(false) else None, by_width=by_width)
 
 
 def _record(weights, results, keep=True):
@@ -250,5 +298,11 @@ def held_out(kind, weights, gtsdb=None, gtsdb_range=(100, 699), camvid=None):
             res[f"gtsdb held out ({held[0][0].stem}-{held[-1][0].stem})"] = eval_detector_frames(load_detector(weights), held)
     if kind == "segmenter" and camvid and (Path(camvid) / "val").is_dir():
         res["camvid val"] = eval_segmenter_frames(Segmenter(weights), *read_camvid(camvid, "val"))
+    if kind == "segmenter" and gtsdb:
+        held = [f for f in read_gtsdb(gtsdb) if f[0].stem.isdigit()
+                and not gtsdb_range[0] <= int(f[0].stem) <= gtsdb_range[1]]
+        if held:
+            res[f"sign gate, gtsdb held out ({held[0][0].stem}-{held[-1][0].stem})"] = eval_sign_gate(
+                Segmenter(weights), held)
     _record(weights, res)
     return res

@@ -225,3 +225,36 @@ def read_camvid(root, split="val"):
     if not xs:
         raise BadInput(f"{img_dir}: no frames with a label map in {lab_dir.name}/")
     return xs, ys
+
+
+NOT_SIGN = 254   # a label of box-labelled frames: not a sign, its class unknown (see sign_box_labels)
+
+
+def sign_box_labels(frames, shrink=0.8, margin=1.3, ring=3.0):
+    """Label maps for the segmenter from frames whose signs are boxed (GTSDB's ``read_gtsdb`` rows):
+    (BGR frames, labels). Inside each box an ellipse ``shrink`` of its size is traffic-sign (a disc fills
+    its box; the shrink keeps a triangle's corners out); the rest of the box, and a ``margin`` around it,
+    is unlabelled (255); the ``ring`` around that, up to ``ring`` times the box (its pole, the sky and the
+    trees behind it), is NOT_SIGN; the rest of the frame is unlabelled, since the set boxes only its 43
+    classes and the direction signs over a motorway are signs too.
+
+    Box labels teach the sign class real signs at a dashcam's scale, which CamVid (a few hundred British
+    signs, most of them large) does not."""
+    xs, ys = [], []
+    for path, boxes in frames:
+        img = cv2.imread(str(path))
+        if img is None:
+            raise BadInput(f"cannot read {path}")
+        lab = np.full(img.shape[:2], 255, np.uint8)
+        for k, value in ((ring, NOT_SIGN), (margin, 255)):
+            for (x0, y0, x1, y1), _ in boxes:
+                cx, cy, w, h = (x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0
+                cv2.rectangle(lab, (int(cx - k * w / 2), int(cy - k * h / 2)),
+                              (int(np.ceil(cx + k * w / 2)), int(np.ceil(cy + k * h / 2))), value, -1)
+        for (x0, y0, x1, y1), _ in boxes:
+            cx, cy, w, h = (x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0
+            cv2.ellipse(lab, (int(round(cx)), int(round(cy))), (max(1, int(shrink * w / 2)), max(1, int(shrink * h / 2))),
+                        0, 0, 360, SEG_CLASSES.index("traffic-sign"), -1)
+        xs.append(img)
+        ys.append(lab)
+    return xs, ys

@@ -1,6 +1,8 @@
 """Per-pixel semantic segmentation of frames (step A.2.1): the shipped U-Net at inference.
 """
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import torch
@@ -16,11 +18,27 @@ from mapstore.perception.nets import (
 )
 
 
+# segmenters shipped beside the default, by name: ``--segmenter real``
+NAMED = {"real": "segmenter-real"}
+
+
+def weights_path(weights):
+    """The weights a ``--segmenter`` value names: None (the default), a shipped name (NAMED), or a path."""
+    if weights is None:
+        return MODELS_DIR / "segmenter"
+    if str(weights) in NAMED:
+        return MODELS_DIR / NAMED[str(weights)]
+    return Path(weights)
+
+
 class Segmenter:
-    """Per-pixel class probabilities at a quarter of SEG_INPUT... of the frame (160x90)."""
+    """Per-pixel class probabilities at a quarter of SEG_INPUT... of the frame (160x90).
+
+    ``weights``: None (the default, trained on synthetic worlds), ``real`` (trained on CamVid's real
+    street frames), or a path of weights without suffix."""
 
     def __init__(self, weights=None):
-        path = weights or MODELS_DIR / "segmenter"
+        path = weights_path(weights)
         self.net = SegNet(width=int(read_card(path).get("width", 16)))
         self.card = load_weights(self.net, path)
         self.infer_net = for_inference(self.net)

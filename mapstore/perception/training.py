@@ -13,12 +13,14 @@ from torch.nn import functional as F
 from mapstore.errors import BadInput
 from mapstore.perception import spotting
 from mapstore.perception.datasets import (
+    NOT_SIGN,
     crops_from_coco,
     crops_from_mtsd,
     read_camvid,
     read_gtsdb,
     read_gtsrb,
     seg_training_data,
+    sign_box_labels,
     video_frame_list,
     video_frames,
 )
@@ -49,7 +51,7 @@ from mapstore.perception.spotting import scaled, targets
 from mapstore.synth.signs import draw_sign
 from mapstore.synth.world import synth
 from mapstore.synth.writers import boxes_in_sight
-from mapstore.taxonomy import BACKGROUND, DET_CLASSES, SEG_CLASSES, SIGN_CLASSES
+from mapstore.taxonomy import BACKGROUND, DET_CLASSES, SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
 
 
 def _augment_frames(rng, x):
@@ -87,9 +89,13 @@ def fit_net(net, x, y, epochs, batch, lr, rng, batch_fn, loss_fn, progress=None)
     return net
 
 
-def _real_seg_crops(rng, frames, labels, n):
+def _real_seg_crops(rng, frames, labels, n, focus=0.0, rare=None):
     """``n`` random crops of real frames at SEG_INPUT's aspect (16:9, scale-jittered), resized to SEG_INPUT
-    with labels at half that (255 unlabelled)."""
+    with labels at half that (255 unlabelled).
+
+    ``focus``: the share of crops centred (with jitter) on a random pixel of a ``rare`` class (a list, per
+    frame, of the (row, col) of its pole and sign pixels): they are half a percent of CamVid's pixels, so
+    a uniform crop often holds none of them."""
     W, H = SEG_INPUT
     xs, ys = [], []
     for _ in range(n):
@@ -99,9 +105,24 @@ def _real_seg_crops(rng, frames, labels, n):
         cw = int(min(fw, fh * W / H) * rng.uniform(0.6, 1.0))
         ch = int(cw * H / W)
         x0, y0 = int(rng.integers(0, fw - cw + 1)), int(rng.integers(0, fh - ch + 1))
+        if focus and rare is not None and len(rare[k]) and rng.random() < focus:
+            r, c = rare[k][rng.integers(len(rare[k]))]
+            x0 = int(np.clip(c - cw * rng.uniform(0.25, 0.75), 0, fw - cw))
+            y0 = int(np.clip(r - ch * rng.uniform(0.25, 0.75), 0, fh - ch))
         xs.append(cv2.resize(img[y0:y0 + ch, x0:x0 + cw], SEG_INPUT, interpolation=cv2.INTER_AREA))
         ys.append(cv2.resize(lab[y0:y0 + ch, x0:x0 + cw], (W // 2, H // 2), interpolation=cv2.INTER_NEAREST))
     return np.stack(xs), np.stack(ys).astype(np.int64)
+
+
+def rare_pixels(labels, classes=("pole", "traffic-sign"), per_frame=2000, seed=0):
+    """For each label map, up to ``per_frame`` (row, col) pixels of ``classes``, for focused crops."""
+    rng = np.random.default_rng(seed)
+    ids = [SEG_CLASSES.index(c) for c in classes]
+    out = []
+    for lab in labels:
+        rc = np.argwhere(np.isin(lab, ids))
+        out.append(rc[rng.choice(len(rc), per_frame, replace=False)] if len(rc) > per_frame else rc)
+    return out
 
 
 SEG_LOSSES = ("ce", "ce+dice")
@@ -117,11 +138,24 @@ def seg_loss(out, t, weight, kind="ce"):
     """The segmenter's loss: class-weighted cross-entropy (``ce``); ``ce+dice``: plus one minus the soft
     Dice score of each class present in the batch, which weighs a class by its own pixels rather than by
     its share of the image (CamVid val, 40 epochs: mean IoU 0.609 against 0.583, sign and pole no better;
-    the hardest quarter of the pixels alone, OHEM, gave 0.332: road was never hard, so never learned)."""
-    ce = F.cross_entropy(out, t, weight=weight, ignore_index=255)
-    if _check_loss(kind) == "ce":
+    the hardest quarter of the pixels alone, OHEM, gave 0.332: road was never hard, so never learned).
+
+    Pixels labelled NOT_SIGN (box-labelled frames: any class but sign) add -log(1 - p(sign)), counted
+    as one pixel each beside the cross-entropy's."""
+    _check_loss(kind)
+    not_sign = t == NOT_SIGN
+    t = torch.where(not_sign, 255, t)
+    valid = t != 255
+    ce = F.cross_entropy(out, t, weight=weight, ignore_index=255) if valid.any() else out.sum() * 0
+    if not_sign.any():
+        logp = torch.log_softmax(out, 1)
+        others = torch.cat([logp[:, :SEG_SIGN], logp[:, SEG_SIGN + 1:]], 1)
+        ns = -torch.logsumexp(others, 1)[not_sign]
+        n_ce, n_ns = int(valid.sum()), len(ns)
+        ce = (ce * n_ce + ns.sum()) / (n_ce + n_ns)
+    if kind == "ce":
         return ce
-    valid = (t != 255).unsqueeze(1)
+    valid = valid.unsqueeze(1)
     prob = torch.softmax(out, 1) * valid
     onehot = F.one_hot(torch.where(t == 255, 0, t), out.shape[1]).permute(0, 3, 1, 2) * valid
     inter, total = (prob * onehot).sum((0, 2, 3)), (prob + onehot).sum((0, 2, 3))
@@ -131,28 +165,36 @@ def seg_loss(out, t, weight, kind="ce"):
 
 
 def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None, real=None, real_share=0.6,
-                    width=16, weight_power=0.5, loss="ce"):
+                    width=16, weight_power=0.5, loss="ce", focus=0.0, boxes=None, box_share=0.25):
     """Train the segmenter on labelled synthetic worlds and, with ``real`` = (frames, label maps) such as
     CamVid's, on real crops (``real_share`` of each batch); returns (model, card).
+
+    ``boxes``: real frames with box labels (:func:`sign_box_labels`), ``box_share`` of each batch; the
+    synthetic frames fill the rest. ``focus``: see :func:`_real_seg_crops`.
 
     An epoch is one pass over the synthetic frames' count of samples, whatever the mix. Classes are weighted
     by (total / count) ** ``weight_power``: poles and signs are a percent of the pixels and the map needs them."""
     _check_loss(loss)   # before the minutes of reading frames, not at the first batch
+    if real is not None and boxes is not None and real_share + box_share > 1:
+        raise BadInput(f"a batch cannot be {real_share:g} real crops and {box_share:g} box-labelled crops")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     x, y = seg_training_data(worlds)
     counts = np.bincount(y.ravel(), minlength=len(SEG_CLASSES)).astype(np.float64)
-    if real is not None:
-        for lab in real[1]:
-            counts += np.bincount(lab.ravel(), minlength=256)[:len(SEG_CLASSES)]
+    for lab in (real[1] if real is not None else []) + (boxes[1] if boxes is not None else []):
+        counts += np.bincount(lab.ravel(), minlength=256)[:len(SEG_CLASSES)]
     weight = torch.tensor(((counts.sum() + 1) / (counts + 1)) ** weight_power, dtype=torch.float32)
     weight = weight / weight.mean()
+    # box-labelled frames are labelled only around their signs: every crop of them is centred on one
+    sets = [(s, share, f, rare_pixels(s[1]) if f else None)
+            for s, share, f in ((real, real_share, focus), (boxes, box_share, 1.0)) if s is not None]
 
     def batch_fn(xb, yb):
-        if real is not None:
-            n_real = int(round(real_share * len(xb)))
-            rx, ry = _real_seg_crops(rng, real[0], real[1], n_real)
-            xb, yb = np.concatenate([xb[:len(xb) - n_real], rx]), np.concatenate([yb[:len(yb) - n_real], ry])
+        for (fx, fy), share, f, rare in sets:
+            n = int(round(share * len(xb)))
+            if n:
+                rx, ry = _real_seg_crops(rng, fx, fy, n, f, rare)
+                xb, yb = np.concatenate([xb[:len(xb) - n], rx]), np.concatenate([yb[:len(yb) - n], ry])
         xt, yt = to_tensor(_augment_frames(rng, xb)), torch.from_numpy(yb)
         if rng.random() < 0.5:  # a mirrored street is still a street (sign faces are not mirrored classes here)
             xt, yt = torch.flip(xt, [3]), torch.flip(yt, [2])
@@ -163,7 +205,10 @@ def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None
     card = dict(model="SegNet", classes=SEG_CLASSES, input_size=SEG_INPUT, width=width,
                 output_size=(SEG_INPUT[0] // 2, SEG_INPUT[1] // 2),
                 training=dict(worlds=[str(w) for w in worlds], frames=len(x), real_frames=0 if real is None else len(real[0]),
-                              real_share=real_share if real is not None else 0, epochs=epochs, batch=batch, seed=seed,
+                              real_share=real_share if real is not None else 0, focus=focus,
+                              box_frames=0 if boxes is None else len(boxes[0]),
+                              box_share=box_share if boxes is not None else 0, epochs=epochs,
+                              batch=batch, seed=seed,
                               loss=f"{loss}: class-weighted cross-entropy (weights (total / count) ** {weight_power})"
                                    + (" + soft Dice" if loss == "ce+dice" else ""),
                               optimizer="AdamW + one-cycle 3e-3"))
@@ -362,21 +407,27 @@ def training_worlds(workdir, seeds=TRAINING_SEEDS, length_m=200, progress=None):
 
 
 def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed=0, coco=(), mtsd=(), gtsdb=None,
-          gtsdb_range=(100, 699), gtsrb=None, camvid=None, spot_steps=3000, loss="ce"):
+          gtsdb_range=(100, 699), gtsrb=None, camvid=None, spot_steps=3000, loss="ce", real_share=0.6, focus=0.0,
+          box_share=0.25):
     """``mapstore train detector|segmenter``: train on training worlds and the real labelled sets given,
     save safetensors + card; returns the card.
 
     Detector: ``gtsdb`` (a GTSDB-layout folder; frames numbered within ``gtsdb_range``), ``gtsrb`` (a GTSRB
     folder), ``coco`` (COCO files) and ``mtsd`` (MTSD folders) add real frames and crops. Segmenter:
-    ``camvid`` (CamVid as SegNet splits it; its ``train`` split) adds real frames; ``loss``: see :func:`seg_loss`.
+    ``camvid`` (CamVid as SegNet splits it; its ``train`` split) adds real frames, ``real_share`` of each batch;
+    ``gtsdb`` (frames in ``gtsdb_range``) adds box-labelled frames (:func:`sign_box_labels`), ``box_share``;
+    ``loss``: see :func:`seg_loss`, ``focus``: see :func:`_real_seg_crops`.
     """
     worlds = [Path(w) for w in worlds] if worlds else training_worlds(workdir, progress=progress)
     out = Path(out) if out else MODELS_DIR / kind
     t0 = time.perf_counter()
     if kind == "segmenter":
         real = read_camvid(camvid, "train") if camvid else None
-        net, card = train_segmenter(worlds, epochs=epochs or 12, seed=seed, progress=progress, real=real, loss=loss)
+        boxes = sign_box_labels([f for f in read_gtsdb(gtsdb, *gtsdb_range) if f[1]]) if gtsdb else None
+        net, card = train_segmenter(worlds, epochs=epochs or 12, seed=seed, progress=progress, real=real, loss=loss,
+                                    real_share=real_share, focus=focus, boxes=boxes, box_share=box_share)
         card["training"]["camvid"] = str(camvid) if camvid else None
+        card["training"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None
     elif kind == "detector":
         extra_x, extra_n, skipped = [], [], 0
         for c in coco:

@@ -58,7 +58,8 @@ def done_steps(store, drive):
 
 
 def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start_time=None, day=None,
-        detector=None, radius=20.0, engine=DEFAULT_ENGINE, min_vehicles=2, min_days=2, progress=None, steps=STEPS):
+        detector=None, radius=20.0, engine=DEFAULT_ENGINE, min_vehicles=2, min_days=2, progress=None, steps=STEPS,
+        segmenter=None):
     """One drive through the five steps (one version each). Returns {step: its report}.
 
     A drive already in the store from this same ``source`` continues where it stopped: the steps it has done
@@ -80,7 +81,7 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
     todo = {
         "ingest": lambda: ingest.run(store, source, drive, vehicle, gps=gps, fps=fps, gps_offset=gps_offset,
                                      start_time=start_time, progress=progress),
-        "detect": lambda: detect.run(store, drive, detector=detector, progress=progress),
+        "detect": lambda: detect.run(store, drive, detector=detector, segmenter=segmenter, progress=progress),
         "observe": lambda: observe.run(store, drive, progress=progress),
         "detect-changes": lambda: detect_changes.run(store, drive, radius=radius, engine=engine, day=day),
         "promote": lambda: promote.run(store, min_vehicles=min_vehicles, min_days=min_days, after_drive=drive),
@@ -155,7 +156,7 @@ MAP_STEPS = STEPS[3:]     # the belief's steps: in the manifest's order, each dr
 
 
 def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", scheduler=None, min_vehicles=2,
-                 min_days=2, progress=None, on_drive=None):
+                 min_days=2, progress=None, on_drive=None, segmenter=None):
     """Every drive of ``manifest`` (see :func:`run`), resuming what a stopped batch left. Returns
     [(row, reports)]; ``on_drive(row, reports)`` is called after each drive.
 
@@ -167,7 +168,8 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
         raise BadInput(f"unknown --engine {engine!r}; use local or dask")
     rows = read_manifest(manifest)
     ready(store)
-    kw = dict(detector=detector, radius=radius, engine=DEFAULT_ENGINE, min_vehicles=min_vehicles, min_days=min_days)
+    kw = dict(detector=detector, segmenter=segmenter, radius=radius, engine=DEFAULT_ENGINE, min_vehicles=min_vehicles,
+              min_days=min_days)
     out = []
 
     def finish(r, reports):
@@ -180,8 +182,8 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
             finish(r, _drive(store, r, progress=progress, **kw))
         return out
     with dask_client(scheduler) as client:
-        futures = [client.submit(_perceive, str(store.path), r, detector, key=f"perceive-{r['drive']}", pure=False)
-                   for r in rows]
+        futures = [client.submit(_perceive, str(store.path), r, detector, segmenter, key=f"perceive-{r['drive']}",
+                                 pure=False) for r in rows]
         for r, f in zip(rows, futures):
             try:
                 first = f.result()
@@ -206,8 +208,9 @@ def _drive(store, r, steps=STEPS, progress=None, **kw):
         raise type(e)(_where(r, e)) from None
 
 
-def _perceive(store_path, r, detector):
+def _perceive(store_path, r, detector, segmenter=None):
     """A Dask task: one drive's ingest, detect and observe, on the worker's own connection to the store."""
     with Store.open(store_path, write=True) as s:
         return run(s, r["source"], r["drive"], r["vehicle"], gps=r["gps"], fps=r["fps"], gps_offset=r["gps_offset"],
-                   start_time=r["start_time"], day=r["date"], detector=detector, steps=PERCEPTION)
+                   start_time=r["start_time"], day=r["date"], detector=detector, segmenter=segmenter,
+                   steps=PERCEPTION)
