@@ -70,6 +70,33 @@ def test_detector_on_heldout_frames(heldout_world):
     assert found and right / found > 0.5, (right, found)
 
 
+def test_a_detection_on_a_wholly_hidden_sign_is_false_and_one_on_a_half_hidden_sign_is_not_scored(heldout_world):
+    """A detector that reports every truth box of the day: the boxes in sight are right (AP 1), the boxes of
+    signs wholly behind something nearer (``visible`` 0) are false detections, the half-hidden ignored."""
+    import json
+
+    boxes = json.loads((heldout_world / "truth" / "boxes_day1.json").read_text())
+    assert any(b["visible"] == 0 for b in boxes) and any(0 < b["visible"] < 0.5 for b in boxes)
+
+    class TruthBoxes:
+        def __init__(self, keep):
+            self.frame, self.keep = -1, keep
+
+        def detect(self, img, sign_prob=None):
+            self.frame += 1
+            return [detector_mod.Detection(tuple(b["box"]), b["sign_class"], 0.9) for b in boxes
+                    if b["frame"] == self.frame and self.keep(b)]
+
+    # (not quite 1: a box in sight that overlaps an ignored one is ignored with it)
+    seen = eval_perception.eval_detector(TruthBoxes(lambda b: b["visible"] > 0), heldout_world, day=1)
+    assert seen["mAP"] > 0.98
+    everything = eval_perception.eval_detector(TruthBoxes(lambda b: True), heldout_world, day=1)
+    hidden = {b["sign_class"] for b in boxes if b["visible"] == 0 and b["box"][3] - b["box"][1] >= 10}
+    assert hidden
+    for c in hidden:
+        assert everything["per_class"][c]["precision"] < (seen["per_class"].get(c) or {}).get("precision", 1) - 0.05
+
+
 def test_average_precision_by_hand():
     truths = {0: [(0, 0, 10, 10)], 1: [(0, 0, 10, 10)]}
     dets = [(0, 0.9, (0, 0, 10, 10)), (1, 0.8, (50, 50, 60, 60)), (1, 0.7, (1, 1, 10, 10))]

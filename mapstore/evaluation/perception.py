@@ -76,12 +76,15 @@ def eval_detector(detector, world, day=2, min_box_px=10, every=1, segmenter=None
 
     Signs whose true box is under ``min_box_px`` high are too far to count, and signs mostly hidden behind
     something nearer (the box's ``visible``) cannot be seen: neither is scored, and detections there are ignored.
+    A sign wholly hidden (``visible`` 0) shows only what stands in front of it: a detection there is false.
     """
     world = Path(world)
     boxes = json.loads((world / "truth" / f"boxes_day{day}.json").read_text())
     truth = {}
     small = {}
     for b in boxes:
+        if b.get("visible", 1.0) <= 0:
+            continue
         if b["box"][3] - b["box"][1] < min_box_px or not in_sight(b):
             small.setdefault(b["frame"], []).append(b["box"])
         elif b["frame"] % every == 0:
