@@ -14,8 +14,8 @@ from mapstore.perception.detector import box_iou, load_detector, weights_path
 from mapstore.perception.nets import MODELS_DIR, to_tensor, weights_file
 from mapstore.perception.segmenter import Segmenter, box_support
 from mapstore.perception.segmenter import weights_path as seg_weights_path
-from mapstore.synth.writers import in_sight
 from mapstore.perception.tracking import MIN_BOX_SUPPORT
+from mapstore.synth.writers import in_sight
 from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
 
 

@@ -15,12 +15,12 @@ from mapstore.errors import BadInput
 from mapstore.perception import spotting
 from mapstore.perception.nets import (
     CROP,
-    MODELS_DIR,
     SignNet,
     SpotNet,
     bf16_native,
     for_inference,
     load_weights,
+    named_weights,
     read_card,
     to_tensor,
 )
@@ -271,11 +271,7 @@ NAMED = {"real": "detector-real"}
 
 def weights_path(weights):
     """The weights a ``--detector`` value names: None (the default), a shipped name (NAMED), or a path."""
-    if weights is None:
-        return MODELS_DIR / "detector"
-    if str(weights) in NAMED:
-        return MODELS_DIR / NAMED[str(weights)]
-    return Path(weights)
+    return named_weights(weights, "detector", NAMED)
 
 
 def load_detector(weights=None, fast=False):

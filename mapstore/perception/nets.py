@@ -141,6 +141,16 @@ def read_card(path):
         raise BadInput(f"{card.name} is not a readable model card ({e})") from None
 
 
+def named_weights(weights, default, named):
+    """The weights path a model option names: None (the shipped ``default``), a shipped name (a key of
+    ``named``, the file stem its value), or a path of the user's."""
+    if weights is None:
+        return MODELS_DIR / default
+    if str(weights) in named:
+        return MODELS_DIR / named[str(weights)]
+    return Path(weights)
+
+
 def load_weights(model, path):
     """Load safetensors weights into ``model``; a corrupt or foreign file is a clear BadInput."""
     from safetensors import SafetensorError

@@ -1,22 +1,19 @@
 """Per-pixel semantic segmentation of frames (step A.2.1): the shipped U-Net at inference.
 """
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import torch
 
 from mapstore.perception.nets import (
-    MODELS_DIR,
     SEG_INPUT,
     SegNet,
     for_inference,
     load_weights,
+    named_weights,
     read_card,
     to_tensor,
 )
-
 
 # segmenters shipped beside the default, by name: ``--segmenter real``
 NAMED = {"real": "segmenter-real"}
@@ -24,11 +21,7 @@ NAMED = {"real": "segmenter-real"}
 
 def weights_path(weights):
     """The weights a ``--segmenter`` value names: None (the default), a shipped name (NAMED), or a path."""
-    if weights is None:
-        return MODELS_DIR / "segmenter"
-    if str(weights) in NAMED:
-        return MODELS_DIR / NAMED[str(weights)]
-    return Path(weights)
+    return named_weights(weights, "segmenter", NAMED)
 
 
 class Segmenter:
