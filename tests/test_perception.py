@@ -30,7 +30,7 @@ def heldout_world(tmp_path_factory):
 
 def test_default_weights_are_small_safetensors_with_cards():
     total = 0
-    for name in ("detector", "detector-real", "segmenter"):
+    for name in ("detector", "detector-real", "segmenter", "segmenter-real"):
         st = MODELS / f"{name}.safetensors"
         assert st.exists(), f"{st} missing: run mapstore train {name}"
         total += st.stat().st_size

@@ -108,6 +108,27 @@ def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, ru
     assert res.exit_code == 2 and "give a range of frame numbers such as 100-699" in res.output
 
 
+def test_the_shipped_real_segmenter_sees_real_street_frames(run_cli):
+    """``--segmenter real`` (CamVid train alone) on CamVid val and on GTSDB frames no segmenter trained on:
+    the issue's mean IoU, vehicles the occlusion rule can use, and a sign gate that accepts real signs
+    while it rejects the empty places the default takes for signs (the README has all 100 frames)."""
+    need_realdata()
+    res = run_cli("eval", "segmenter", "--weights", "real", "--camvid", CAMVID, "--gtsdb", GTSDB,
+                  "--gtsdb-frames", "750-799", "--json")
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.stdout)
+    cv, gate = r["camvid val"], r["sign gate, gtsdb 750-799"]
+    assert cv["frames"] == 101 and cv["mean_iou"] >= 0.55 and cv["iou"]["vehicle"] > 0.4, cv
+    assert cv["iou"]["traffic-sign"] > 0.25, cv
+    assert gate["boxes"] >= 50 and gate["accepted"] > 0.25 and gate["false_accepted"] < 0.1, gate
+    from mapstore.perception.segmenter import Segmenter
+
+    default = eval_perception.eval_sign_gate(Segmenter(), datasets.read_gtsdb(GTSDB, 750, 799))
+    assert default["false_accepted"] > gate["false_accepted"] + 0.05, default
+    res = run_cli("eval", "segmenter", "--weights", "real", "--gtsdb", GTSDB, "--gtsdb-frames", "750-751")
+    assert res.exit_code == 0 and "the sign gate (support >= 0.15) accepts" in res.output, res.output
+
+
 def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
     need_realdata()
     photos = tmp_path / "sony"
@@ -128,6 +149,24 @@ def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
     assert len(stop) >= 1, d[["sign_class", "score"]]
     b = stop.iloc[0]
     assert 2900 < (b["box_x0"] + b["box_x1"]) / 2 < 3200 and 1050 < (b["box_y0"] + b["box_y1"]) / 2 < 1330
+    # with the segmenter trained on real frames too: the sign gate of build-map holds the STOP sign's box
+    r = run_cli("detect", s, "--drive", "sony", "--detector", "real", "--segmenter", "real", "-q")
+    assert r.exit_code == 0, r.output
+    from mapstore.perception.segmenter import box_support
+    from mapstore.perception.tracking import MIN_BOX_SUPPORT
+    from mapstore.store.blobs import unpack_probs
+    from mapstore.taxonomy import SEG_SIGN
+
+    with Store.open(s) as store:
+        d = store.read("frame_detections")
+        seg = store.read("frame_segmentations")
+        assert store.versions()[-1]["params"]["segmenter"] == "real"
+    stop = d[(d["frame_index"] == 0) & (d["sign_class"] == "regulatory--stop--g1")]
+    assert len(stop) >= 1
+    p = unpack_probs(seg[seg["frame_index"] == 0].iloc[0]["probs"])
+    b = stop.iloc[0]
+    box = (b["box_x0"], b["box_y0"], b["box_x1"], b["box_y1"])
+    assert box_support(p.argmax(0) == SEG_SIGN, box, 3840, 2160) >= MIN_BOX_SUPPORT
 
 
 def test_detector_training_on_real_and_synthetic_data_tiny(tmp_path):
@@ -156,6 +195,7 @@ def test_segmenter_trains_on_camvid_crops_and_is_scored_at_label_resolution(tmp_
                                          real_share=0.5, boxes=boxes, box_share=0.25, focus=0.5)
     assert card["training"]["real_frames"] == 16 and card["training"]["real_share"] == 0.5
     assert card["training"]["box_frames"] == 4 and card["training"]["focus"] == 0.5
+    assert card["training"]["synthetic_share"] == 0.25
     assert card["training"]["loss"].endswith("+ soft Dice")
     with pytest.raises(BadInput, match="cannot be 0.9 real crops and 0.25 box-labelled"):
         training.train_segmenter([world], real=(frames[:2], labels[:2]), real_share=0.9, boxes=boxes)

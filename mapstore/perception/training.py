@@ -207,7 +207,11 @@ def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None
                 training=dict(worlds=[str(w) for w in worlds], frames=len(x), real_frames=0 if real is None else len(real[0]),
                               real_share=real_share if real is not None else 0, focus=focus,
                               box_frames=0 if boxes is None else len(boxes[0]),
-                              box_share=box_share if boxes is not None else 0, epochs=epochs,
+                              box_share=box_share if boxes is not None else 0,
+                              # at 0 the worlds only set an epoch's length and add to the class counts
+                              synthetic_share=round(1 - (real_share if real is not None else 0)
+                                                    - (box_share if boxes is not None else 0), 6),
+                              epochs=epochs,
                               batch=batch, seed=seed,
                               loss=f"{loss}: class-weighted cross-entropy (weights (total / count) ** {weight_power})"
                                    + (" + soft Dice" if loss == "ce+dice" else ""),
