@@ -67,8 +67,9 @@ def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset
             raise click.UsageError("give either --manifest or SOURCE with --drive and --vehicle, not both")
         with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
             done = update_mod.run_manifest(s, manifest, detector=detector, segmenter=segmenter, radius=radius,
-                                           engine=engine, scheduler=scheduler, min_vehicles=min_vehicles, min_days=min_days,
-                                           progress=cb, on_drive=lambda r, rep: _say(r["drive"], rep, s.head()))
+                                           engine=engine, scheduler=scheduler, min_vehicles=min_vehicles,
+                                           min_days=min_days, progress=cb,
+                                           on_drive=lambda r, rep: _say(r["drive"], rep, s.head()))
             v = s.head()
         click.echo(f"{len(done)} drives of {manifest.name} updated; version {v}")
         return

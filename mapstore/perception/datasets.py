@@ -253,8 +253,8 @@ def sign_box_labels(frames, shrink=0.8, margin=1.3, ring=3.0):
                               (int(np.ceil(cx + k * w / 2)), int(np.ceil(cy + k * h / 2))), value, -1)
         for (x0, y0, x1, y1), _ in boxes:
             cx, cy, w, h = (x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0
-            cv2.ellipse(lab, (int(round(cx)), int(round(cy))), (max(1, int(shrink * w / 2)), max(1, int(shrink * h / 2))),
-                        0, 0, 360, SEG_CLASSES.index("traffic-sign"), -1)
+            axes = (max(1, int(shrink * w / 2)), max(1, int(shrink * h / 2)))
+            cv2.ellipse(lab, (int(round(cx)), int(round(cy))), axes, 0, 0, 360, SEG_CLASSES.index("traffic-sign"), -1)
         xs.append(img)
         ys.append(lab)
     return xs, ys
