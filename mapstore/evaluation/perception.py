@@ -294,18 +294,16 @@ def held_out(kind, weights, gtsdb=None, gtsdb_range=(100, 699), camvid=None):
     """The figures of freshly trained weights on the real frames their training did not see (GTSDB frames
     outside the training range, CamVid's val split), written into the model's card; returns them."""
     res = {}
-    if kind == "detector" and gtsdb:
-        held = [f for f in read_gtsdb(gtsdb) if f[0].stem.isdigit()
-                and not gtsdb_range[0] <= int(f[0].stem) <= gtsdb_range[1]]
+    held = [f for f in read_gtsdb(gtsdb) if f[0].stem.isdigit()
+            and not gtsdb_range[0] <= int(f[0].stem) <= gtsdb_range[1]] if gtsdb else []
+    span = f"({held[0][0].stem}-{held[-1][0].stem})" if held else ""
+    if kind == "detector" and held:
+        res[f"gtsdb held out {span}"] = eval_detector_frames(load_detector(weights), held)
+    if kind == "segmenter":
+        seg = Segmenter(weights)
+        if camvid and (Path(camvid) / "val").is_dir():
+            res["camvid val"] = eval_segmenter_frames(seg, *read_camvid(camvid, "val"))
         if held:
-            res[f"gtsdb held out ({held[0][0].stem}-{held[-1][0].stem})"] = eval_detector_frames(load_detector(weights), held)
-    if kind == "segmenter" and camvid and (Path(camvid) / "val").is_dir():
-        res["camvid val"] = eval_segmenter_frames(Segmenter(weights), *read_camvid(camvid, "val"))
-    if kind == "segmenter" and gtsdb:
-        held = [f for f in read_gtsdb(gtsdb) if f[0].stem.isdigit()
-                and not gtsdb_range[0] <= int(f[0].stem) <= gtsdb_range[1]]
-        if held:
-            res[f"sign gate, gtsdb held out ({held[0][0].stem}-{held[-1][0].stem})"] = eval_sign_gate(
-                Segmenter(weights), held)
+            res[f"sign gate, gtsdb held out {span}"] = eval_sign_gate(seg, held)
     _record(weights, res)
     return res
