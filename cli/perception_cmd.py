@@ -86,16 +86,30 @@ def _frame_range(text):
     return a, b
 
 
+def _share(v):
+    return "-" if v is None else f"{v:.3f}"
+
+
 def _echo_frames_result(label, r):
-    if "gate" in r:
-        fa = "-" if r["false_accepted"] is None else f"{r['false_accepted']:.3f}"
+    if "grid" in r:
+        click.echo(f"{label}: window {r['window_factor']:g} x the box, at least {r['window_min_share']:g} of the "
+                   f"frame's width, chosen ({r['chosen_by']}) of {len(r['grid'])}: accepts {r['accepted']:.3f} of "
+                   f"{r['boxes']} signs, {r['false_accepted']:.3f} of the boxes without a sign; in the card")
+    elif "gate" in r:
         click.echo(f"{label}: {r['frames']} frames, {r['boxes']} signs: the sign gate (support >= {r['gate']}) "
                    f"accepts {r['accepted']:.3f} (observe's rule {r['accepted_observe']:.3f}); "
-                   f"{fa} of {r['false_boxes']} boxes without a sign")
+                   f"{_share(r['false_accepted'])} of {r['false_boxes']} boxes without a sign "
+                   f"({_share(r['false_accepted_observe'])})")
+        if r.get("windowed_gate"):
+            g = r["windowed_gate"]
+            click.echo(f"  the card's windowed gate (window {g['window_factor']:g} x the box, at least "
+                       f"{g['window_min_share']:g} of the frame), both stages: accepts {r['accepted_windowed']:.3f}; "
+                       f"{_share(r['false_accepted_windowed'])} of the boxes without a sign")
         for w, v in r["by_width"].items():
             if v["boxes"]:
+                win = f", windowed {v['accepted_windowed']:.2f}" if "accepted_windowed" in v else ""
                 click.echo(f"  {w:<12} {v['boxes']:>5} signs: accepted {v['accepted']:.2f} "
-                           f"(observe {v['accepted_observe']:.2f})")
+                           f"(observe {v['accepted_observe']:.2f}{win})")
     elif "ap_any" in r:
         prop = "" if r["proposal_recall"] is None else f", proposal recall {r['proposal_recall']:.3f}"
         mp = "-" if r["mAP"] is None else f"{r['mAP']:.3f}"
@@ -119,8 +133,9 @@ def _eval_cmd(kind):
     def cmd(worlds, weights, record, as_json, **real):
         if not worlds and not any(real.get(k) for k in ("gtsdb", "coco", "camvid")):
             raise click.UsageError("give synthetic WORLDS or a real labelled set (see --help)")
-        if "gtsdb_frames" in real:
-            real["gtsdb_frames"] = _frame_range(real["gtsdb_frames"])
+        for k in ("gtsdb_frames", "calibrate_gate"):
+            if real.get(k):
+                real[k] = _frame_range(real[k])
         res = eval_perception.evaluate(kind, worlds, weights=weights, record=record, **real)
         if as_json:
             click.echo(json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "curve"} for k, v in res.items()},
@@ -151,6 +166,9 @@ def _eval_cmd(kind):
         cmd = click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
                            help="Write a precision-recall PNG of the real-frame evaluation here.")(cmd)
     else:
+        cmd = click.option("--calibrate-gate", "calibrate_gate", default=None, metavar="A-B",
+                           help="With --gtsdb: choose the windowed sign gate on GTSDB frames A-B (not those of "
+                                "--gtsdb-frames) and write it into the segmenter's card.")(cmd)
         cmd = click.option("--camvid", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
                            help="Real frames of CamVid as SegNet splits it.")(cmd)
         cmd = click.option("--split", default="val", show_default=True, help="The CamVid split to evaluate on.")(cmd)

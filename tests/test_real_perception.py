@@ -7,6 +7,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+import torch
 from conftest import REALDATA, need_realdata
 
 from mapstore.errors import BadInput
@@ -121,6 +122,9 @@ def test_the_shipped_real_segmenter_sees_real_street_frames(run_cli):
     assert cv["frames"] == 101 and cv["mean_iou"] >= 0.55 and cv["iou"]["vehicle"] > 0.4, cv
     assert cv["iou"]["traffic-sign"] > 0.25, cv
     assert gate["boxes"] >= 50 and gate["accepted"] > 0.25 and gate["false_accepted"] < 0.1, gate
+    # the card's windowed gate, chosen on frames 100-699: far more of the real signs, few more empty places
+    assert gate["windowed_gate"]["chosen_on"] == "gtsdb 100-699", gate
+    assert gate["accepted_windowed"] > gate["accepted"] + 0.2 and gate["false_accepted_windowed"] < 0.1, gate
     from mapstore.perception.segmenter import Segmenter
 
     default = eval_perception.eval_sign_gate(Segmenter(), datasets.read_gtsdb(GTSDB, 750, 799))
@@ -143,6 +147,7 @@ def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
     assert r.exit_code == 0, r.output
     with Store.open(s) as store:
         d = store.read("frame_detections")
+    assert d["sign_support"].isna().all()   # the default segmenter has no windowed gate: the stages use the maps
     d = d[d["frame_index"] == 0]   # DSC00001.JPG, the first by name
     stop = d[d["sign_class"] == "regulatory--stop--g1"]
     # the octagon stands at about x 2980-3110, y 1125-1255 of the 3840x2160 photo
@@ -167,6 +172,8 @@ def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
     b = stop.iloc[0]
     box = (b["box_x0"], b["box_y0"], b["box_x1"], b["box_y1"])
     assert box_support(p.argmax(0) == SEG_SIGN, box, 3840, 2160) >= MIN_BOX_SUPPORT
+    # and the windowed gate's support, which build-map and observe read, is stored with every detection
+    assert d["sign_support"].notna().all() and b["sign_support"] >= MIN_BOX_SUPPORT
 
 
 def test_detector_training_on_real_and_synthetic_data_tiny(tmp_path):
@@ -288,3 +295,45 @@ def test_the_sign_gate_accepts_a_box_the_segmenter_calls_sign_and_not_one_beside
     assert r["boxes"] == 1 and r["accepted"] == 1.0 and r["accepted_observe"] == 1.0
     assert r["false_boxes"] == 1 and r["false_accepted"] == 0.0
     assert r["by_width"]["80+ px"] == dict(boxes=1, accepted=1.0, accepted_observe=1.0)
+
+
+class _RedIsSign(torch.nn.Module):
+    """A segmentation net that calls sign the cells whose input is red, at half the input's size as
+    SegNet's output: what the windowed gate sees is then known from the frame alone."""
+
+    def forward(self, x):
+        red = torch.nn.functional.avg_pool2d(x[:, 0:1] - x[:, 1:2], 2) > 0.3   # RGB in
+        logits = torch.zeros(x.shape[0], len(SEG_CLASSES), x.shape[2] // 2, x.shape[3] // 2)
+        logits[:, SEG_CLASSES.index("other")] = 1.0
+        logits[:, SEG_CLASSES.index("traffic-sign")] = 5.0 * red[:, 0]
+        return logits
+
+
+def test_the_windowed_gate_segments_a_window_around_each_box_and_maps_the_box_into_it():
+    """The window's geometry: a 20 px red sign of a 1280x720 frame, 2.5 cells of the whole frame's map, is
+    8 cells wide in its own window and found there; a box beside it is not sign, nor one at the edge."""
+    from mapstore.perception.segmenter import Segmenter, box_support
+
+    seg = Segmenter()
+    seg.infer_net = _RedIsSign()
+    frame = np.zeros((720, 1280, 3), np.uint8)
+    frame[300:320, 900:920] = (0, 0, 255)
+    sign, beside, edge = (900, 300, 920, 320), (600, 300, 620, 320), (0, 0, 20, 20)
+    win = seg.window_supports(frame, [sign, beside, edge], 6, 0.3)
+    assert win[0] > 0.5 and win[1] == 0 and win[2] == 0, win
+    assert seg.window_supports(frame, [], 6, 0.3) == []
+    seg.sign_gate = dict(window_factor=6, window_min_share=0.3)
+    p = np.zeros((len(SEG_CLASSES), 90, 160), np.float32)   # a whole-frame map that sees nothing
+    assert seg.box_supports(frame, p, [sign, beside]) == win[:2]
+    assert box_support(p.argmax(0) == SEG_CLASSES.index("traffic-sign"), sign, 1280, 720) == 0
+    seg.sign_gate = None
+    assert seg.box_supports(frame, p, [sign]) is None
+
+
+def test_calibrating_the_gate_on_the_frames_it_is_measured_on_is_refused(run_cli):
+    need_realdata()
+    res = run_cli("eval", "segmenter", "--weights", "real", "--gtsdb", GTSDB, "--calibrate-gate", "700-720",
+                  "--gtsdb-frames", "700-799")
+    assert res.exit_code != 0 and "overlaps --gtsdb-frames 700-799" in res.output, res.output
+    res = run_cli("eval", "segmenter", "--weights", "real", "--camvid", CAMVID, "--calibrate-gate", "100-120")
+    assert res.exit_code != 0 and "give --gtsdb DIR" in res.output, res.output

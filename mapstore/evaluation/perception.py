@@ -113,13 +113,29 @@ def eval_detector(detector, world, day=2, min_box_px=10, every=1, segmenter=None
 
 
 def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=(700, 799), coco=None, images=None,
-             plot=None, camvid=None, split="val"):
+             plot=None, camvid=None, split="val", calibrate_gate=None):
     """``mapstore eval detector|segmenter`` on held-out synthetic worlds and real labelled frames (GTSDB,
     COCO, CamVid); ``gtsdb_frames`` is the (first, last) GTSDB frame number; with ``record`` the figures go
-    into the model card, with ``plot`` a precision-recall PNG."""
+    into the model card, with ``plot`` a precision-recall PNG. ``calibrate_gate`` (first, last): the
+    segmenter's windowed sign gate chosen on those GTSDB frames and written into its card first."""
     results = {}
     if kind == "segmenter":
         seg = Segmenter(weights)
+        if calibrate_gate:
+            if not gtsdb:
+                raise BadInput("--calibrate-gate chooses the gate on GTSDB frames: give --gtsdb DIR")
+            a, b = calibrate_gate
+            if a <= gtsdb_frames[1] and gtsdb_frames[0] <= b:
+                raise BadInput(f"the gate would be measured on frames it was chosen on: --calibrate-gate {a}-{b} "
+                               f"overlaps --gtsdb-frames {gtsdb_frames[0]}-{gtsdb_frames[1]}")
+            cal = calibrate_sign_gate(seg, read_gtsdb(gtsdb, a, b))
+            cal["chosen_on"] = f"gtsdb {a}-{b}"
+            card_path = weights_file(seg_weights_path(weights), ".json")
+            card = json.loads(card_path.read_text()) if card_path.exists() else {}
+            card["sign_gate"] = cal
+            card_path.write_text(json.dumps(card, indent=1, default=str))
+            seg = Segmenter(weights)
+            results[f"sign gate calibration, gtsdb {a}-{b}"] = cal
         for w in worlds:
             results[str(w)] = eval_segmenter(seg.net, [w])
         if camvid:
@@ -151,47 +167,98 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
     return results
 
 
-def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0):
-    """How the sign gate of build-map and observe treats real boxed signs ([(image path, [(box, class)])]).
-
-    The gate keeps a detection track when its boxes are at least MIN_BOX_SUPPORT sign by the segmenter
-    (build-map: cells whose likeliest class is sign; observe: cells of p(sign) over 0.5). Returns the share
-    of true boxes each rule accepts, by box width in the frame's pixels, and the share of boxes of the same
-    size at a random place of the same frame, touching no true box, that it accepts (false acceptances).
-    """
+def _gate_boxes(segmenter, frames, seed=0):
+    """Each frame of ``frames`` ([(image path, [(box, class)])]) with its class probabilities, its true
+    boxes, and for each a box of the same size at a random place touching no true box (where one is found)."""
     rng = np.random.default_rng(seed)
-    true, false, width = [], [], []
     for path, boxes in frames:
         img = cv2.imread(str(path))
         if img is None:
             raise BadInput(f"cannot read {path}")
         H, W = img.shape[:2]
-        p = segmenter.probabilities([img])[0]
-        masks = (p.argmax(0) == SEG_SIGN, p[SEG_SIGN] > 0.5)
+        free = []
         for b, _ in boxes:
-            true.append([box_support(m, b, W, H) for m in masks])
-            width.append(b[2] - b[0])
             bw, bh = b[2] - b[0], b[3] - b[1]
             for _ in range(20):   # a place of the frame with no sign, if one is found
                 x0, y0 = rng.uniform(0, W - bw), rng.uniform(0, H - bh)
                 nb = (x0, y0, x0 + bw, y0 + bh)
                 if max(box_iou(nb, t) for t, _ in boxes) == 0:
-                    false.append([box_support(m, nb, W, H) for m in masks])
+                    free.append(nb)
                     break
+        yield img, segmenter.probabilities([img])[0], [b for b, _ in boxes], free
+
+
+def _full_supports(p, boxes, W, H):
+    """(build-map's rule, observe's rule) of each box in the whole frame's map ``p``."""
+    masks = (p.argmax(0) == SEG_SIGN, p[SEG_SIGN] > 0.5)
+    return [[box_support(m, b, W, H) for m in masks] for b in boxes]
+
+
+def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0):
+    """How the sign gate of build-map and observe treats real boxed signs ([(image path, [(box, class)])]).
+
+    The gate keeps a detection track when its boxes are at least MIN_BOX_SUPPORT sign by the segmenter
+    (build-map: cells whose likeliest class is sign; observe: cells of p(sign) over 0.5; a segmenter with a
+    calibrated windowed gate: the larger of the first and the box's share in its own window, for both).
+    Returns the share of true boxes each rule accepts, by box width in the frame's pixels, and the share of
+    boxes of the same size at a random place of the same frame, touching no true box, that it accepts
+    (false acceptances).
+    """
+    gate = getattr(segmenter, "sign_gate", None)
+    true, false, width = [], [], []
+    for img, p, boxes, free in _gate_boxes(segmenter, frames, seed):
+        H, W = img.shape[:2]
+        rows = _full_supports(p, boxes + free, W, H)
+        if gate:
+            for r, s in zip(rows, segmenter.box_supports(img, p, boxes + free)):
+                r.append(s)
+        true += rows[:len(boxes)]
+        false += rows[len(boxes):]
+        width += [b[2] - b[0] for b in boxes]
     true, false, width = np.array(true) >= MIN_BOX_SUPPORT, np.array(false) >= MIN_BOX_SUPPORT, np.array(width)
     if not len(true):
         raise BadInput("no boxed sign in these frames to test the sign gate on")
+    rules = dict(accepted=0, accepted_observe=1, **({"accepted_windowed": 2} if gate else {}))
     edges = (0,) + tuple(widths) + (np.inf,)
     by_width = {}
     for a, b in zip(edges[:-1], edges[1:]):
         m = (width >= a) & (width < b)
         by_width[f"{a}-{b:g} px" if np.isfinite(b) else f"{a}+ px"] = dict(
-            boxes=int(m.sum()), accepted=float(true[m, 0].mean()) if m.any() else None,
-            accepted_observe=float(true[m, 1].mean()) if m.any() else None)
-    return dict(frames=len(frames), boxes=len(true), gate=MIN_BOX_SUPPORT, accepted=float(true[:, 0].mean()),
-                accepted_observe=float(true[:, 1].mean()), false_boxes=len(false),
-                false_accepted=float(false[:, 0].mean()) if len(false) else None,
-                false_accepted_observe=float(false[:, 1].mean()) if len(false) else None, by_width=by_width)
+            boxes=int(m.sum()), **{k: float(true[m, i].mean()) if m.any() else None for k, i in rules.items()})
+    out = dict(frames=len(frames), boxes=len(true), gate=MIN_BOX_SUPPORT, false_boxes=len(false), by_width=by_width,
+               windowed_gate=dict(gate) if gate else None)
+    for k, i in rules.items():
+        out[k] = float(true[:, i].mean())
+        out["false_" + k] = float(false[:, i].mean()) if len(false) else None
+    return out
+
+
+def calibrate_sign_gate(segmenter, frames, factors=(3, 6, 9), min_shares=(0.18, 0.24, 0.3, 0.36), seed=0):
+    """Choose the windowed sign gate's window on real boxed signs: of each (factor, min share) the share of
+    true boxes its gate accepts less the share of sign-free boxes it accepts (Youden's J), the best kept.
+
+    The frames must be ones that neither the segmenter nor the evaluation reported afterwards uses (the
+    shipped card: GTSDB 100-699, which no segmenter trained on; the evaluation: 700-799)."""
+    grid = [(f, m) for f in factors for m in min_shares]
+    tp, fp = np.zeros(len(grid)), np.zeros(len(grid))
+    n_true = n_false = 0
+    for img, p, boxes, free in _gate_boxes(segmenter, frames, seed):
+        H, W = img.shape[:2]
+        full = np.array([r[0] for r in _full_supports(p, boxes + free, W, H)])
+        for k, (f, m) in enumerate(grid):
+            acc = np.maximum(full, segmenter.window_supports(img, boxes + free, f, m)) >= MIN_BOX_SUPPORT
+            tp[k] += acc[:len(boxes)].sum()
+            fp[k] += acc[len(boxes):].sum()
+        n_true, n_false = n_true + len(boxes), n_false + len(free)
+    if not n_true or not n_false:
+        raise BadInput("no boxed sign (or no sign-free place) in these frames to calibrate the sign gate on")
+    j = tp / n_true - fp / n_false
+    best = int(np.argmax(j))
+    return dict(window_factor=grid[best][0], window_min_share=grid[best][1], rule="max(whole frame, window) >= "
+                f"{MIN_BOX_SUPPORT}", chosen_by="Youden's J on true and sign-free boxes", boxes=n_true,
+                accepted=float(tp[best] / n_true), false_accepted=float(fp[best] / n_false),
+                grid=[dict(window_factor=f, window_min_share=m, accepted=float(t / n_true),
+                           false_accepted=float(q / n_false)) for (f, m), t, q in zip(grid, tp, fp)])
 
 
 def _record(weights, results, keep=True):

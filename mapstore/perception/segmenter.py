@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 import torch
 
+from mapstore.errors import BadInput
 from mapstore.perception.nets import (
     SEG_INPUT,
     SegNet,
@@ -14,6 +15,7 @@ from mapstore.perception.nets import (
     read_card,
     to_tensor,
 )
+from mapstore.taxonomy import SEG_SIGN
 
 # segmenters shipped beside the default, by name: ``--segmenter real``
 NAMED = {"real": "segmenter-real"}
@@ -35,6 +37,8 @@ class Segmenter:
         self.net = SegNet(width=int(read_card(path).get("width", 16)))
         self.card = load_weights(self.net, path)
         self.infer_net = for_inference(self.net)
+        # the windowed sign gate the card's calibration chose on real signs (None: the full-frame gate only)
+        self.sign_gate = _gate_of(self.card)
 
     @torch.no_grad()
     def probabilities(self, frames_bgr, keep_aspect=False):
@@ -48,6 +52,54 @@ class Segmenter:
             size = (SEG_INPUT[0], int(round(SEG_INPUT[0] * h / w / 2)) * 2)
         x = to_tensor([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames_bgr])
         return torch.softmax(self.infer_net(x.contiguous(memory_format=torch.channels_last)), 1).contiguous().numpy()
+
+
+    @torch.no_grad()
+    def window_supports(self, frame_bgr, boxes, factor, min_share):
+        """Sign share of each box (frame pixels) segmented in a window around it alone: ``factor`` times
+        the box's width, at least ``min_share`` of the frame's width, 16:9, scaled to the segmenter's input.
+
+        A far sign is 3 or 4 cells of the whole frame's 160x90 map, too few to be called sign; in a window
+        it is as large as the signs the segmenter learned. One batch for all the boxes of a frame."""
+        if not len(boxes):
+            return []
+        H, W = frame_bgr.shape[:2]
+        crops, cells = [], []
+        for x0, y0, x1, y1 in boxes:
+            ww = max(factor * (x1 - x0), min_share * W)
+            wh = ww * SEG_INPUT[1] / SEG_INPUT[0]
+            ox, oy = (x0 + x1 - ww) / 2, (y0 + y1 - wh) / 2
+            sx, sy = SEG_INPUT[0] / ww, SEG_INPUT[1] / wh
+            M = np.array([[sx, 0, -ox * sx], [0, sy, -oy * sy]])
+            # outside the frame: its edge mirrored, so a sign at the border keeps a window of street around it
+            crops.append(cv2.warpAffine(frame_bgr, M, SEG_INPUT, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT))
+            cells.append(((x0 - ox) / ww, (y0 - oy) / wh, (x1 - ox) / ww, (y1 - oy) / wh))
+        x = to_tensor(crops)
+        p = torch.softmax(self.infer_net(x.contiguous(memory_format=torch.channels_last)), 1).numpy()
+        sign = p.argmax(1) == SEG_SIGN
+        return [box_support(m, c, 1.0, 1.0) for m, c in zip(sign, cells)]
+
+    def box_supports(self, frame_bgr, probs, boxes):
+        """The gate's support of each box by the card's windowed rule: the larger of the box's sign share in
+        the whole frame's map (``probs``, all classes) and in its own window; None without a calibrated gate
+        (the stages then read the stored maps as before)."""
+        if self.sign_gate is None:
+            return None
+        full = probs.argmax(0) == SEG_SIGN
+        H, W = frame_bgr.shape[:2]
+        win = self.window_supports(frame_bgr, boxes, self.sign_gate["window_factor"], self.sign_gate["window_min_share"])
+        return [max(box_support(full, b, W, H), w) for b, w in zip(boxes, win)]
+
+
+def _gate_of(card):
+    g = card.get("sign_gate")
+    if g is None:
+        return None
+    try:
+        return dict(g, window_factor=float(g["window_factor"]), window_min_share=float(g["window_min_share"]))
+    except (KeyError, TypeError, ValueError):
+        raise BadInput("the segmenter's card has a sign_gate without window_factor and window_min_share; "
+                       "calibrate it again with mapstore eval segmenter --calibrate-gate") from None
 
 
 def box_support(sign_mask, box, width, height):

@@ -93,7 +93,7 @@ def label_points(store, obs, point_ids, progress=None):
     n_obs = np.zeros(len(point_ids), np.int32)
     dets = defaultdict(list)
     for row in store.stream("frame_detections", ["feature_id", "image", "sign_class", "score",
-                                                 "box_x0", "box_y0", "box_x1", "box_y1"]):
+                                                 "box_x0", "box_y0", "box_x1", "box_y1", "sign_support"]):
         if row[1] in obs:
             dets[row[1]].append(row)
     n_seg = store.count("frame_segmentations")
@@ -124,8 +124,9 @@ def label_points(store, obs, point_ids, progress=None):
         # (the building behind a sign) gives no vote
         on_sign = vals.argmax(axis=1) == SEG_SIGN
         seg_sign = p.argmax(axis=0) == SEG_SIGN
-        for fid, _, cls, score, x0, y0, x1, y1 in dets.get(image, ()):
-            support[int(fid)] = box_support(seg_sign, (x0, y0, x1, y1), width, height)
+        for fid, _, cls, score, x0, y0, x1, y1, stored in dets.get(image, ()):
+            # detect's windowed gate where the segmenter has one, else the box's share of this map
+            support[int(fid)] = stored if stored is not None else box_support(seg_sign, (x0, y0, x1, y1), width, height)
             inside = on_sign & (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
             for i in idx[inside]:
                 votes.append((int(i), int(fid), cls, float(score), image))

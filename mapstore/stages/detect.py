@@ -35,10 +35,13 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
             imgs.append(img)
         probs = seg.probabilities(imgs)
         for r, img, p in zip(chunk, imgs, probs):
-            for d in det.detect(img, p[SEG_SIGN]):
+            found = det.detect(img, p[SEG_SIGN])
+            support = seg.box_supports(img, p, [d.box for d in found]) or [None] * len(found)
+            for d, sup in zip(found, support):
                 det_rows.append(dict(drive=drive, frame_index=int(r.frame_index), image=r.image, sign_class=d.sign_class,
                                      score=d.score, box_x0=d.box[0], box_y0=d.box[1], box_x1=d.box[2],
-                                     box_y1=d.box[3], model="default" if detector is None else str(detector)))
+                                     box_y1=d.box[3], model="default" if detector is None else str(detector),
+                                     sign_support=sup))
                 counts[d.sign_class] = counts.get(d.sign_class, 0) + 1
             seg_rows.append(dict(drive=drive, frame_index=int(r.frame_index), image=r.image,
                                  classes=json.dumps(SEG_CLASSES), width=p.shape[2], height=p.shape[1],
@@ -46,6 +49,7 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
         if progress:
             progress("detect", min(i + batch, len(rows)), len(rows))
     report = dict(drive=drive, frames=len(rows), detections=len(det_rows), per_class=counts,
+                  sign_gate="windowed" if seg.sign_gate else "full frame",
                   classifier_precision="bfloat16" if getattr(det, "bf16", False) else "float32")
     with store.stage("detect", dict(drive=drive, every=every, detector=str(detector), segmenter=str(segmenter),
                                     fast=fast)) as w:

@@ -53,7 +53,7 @@ def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, trackin
     span = "drive = ? AND frame_index >= ? AND frame_index <= ?"
     dets = defaultdict(list)
     for row in store.stream("frame_detections", ["frame_index", "sign_class", "score", "box_x0", "box_y0", "box_x1",
-                                                 "box_y1"], where=span, args=(drive, f0, f1)):
+                                                 "box_y1", "sign_support"], where=span, args=(drive, f0, f1)):
         dets[row[0]].append(row)
     segs = {}   # compressed sign maps, a few tens of kB a frame
     for fi, blob in store.stream("frame_segmentations", ["frame_index", "probs"], where=span, args=(drive, f0, f1)):
@@ -91,9 +91,12 @@ def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, trackin
         B = loc.predict(net, [img])[0]
         sp = unpack_probs(segs[fi])[SEG_SIGN] if fi in segs else None
         timings["localize_s"] += time.perf_counter() - t3
-        for _, cls, score, x0, y0, x1, y1 in fd:
+        for _, cls, score, x0, y0, x1, y1, stored in fd:
             b = box_offset(B, (x0, y0, x1, y1), width, height, sp)
-            support = box_support(sp > 0.5, (x0, y0, x1, y1), width, height) if sp is not None else 1.0
+            if stored is not None:   # detect's windowed gate
+                support = stored
+            else:
+                support = box_support(sp > 0.5, (x0, y0, x1, y1), width, height) if sp is not None else 1.0
             dist = float(np.linalg.norm(b))
             P = R.T @ b + C       # P = R^T B + C
             per_frame.append(dict(frame_index=fi, time=r["time"], sign_class=cls, score=float(score),
