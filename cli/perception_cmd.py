@@ -131,11 +131,18 @@ def _eval_cmd(kind):
     @click.option("--record", is_flag=True, help="Write the figures into the model's card.")
     @json_opt
     def cmd(worlds, weights, record, as_json, **real):
-        if not worlds and not any(real.get(k) for k in ("gtsdb", "coco", "camvid")):
+        if not worlds and not any(real.get(k) for k in ("gtsdb", "coco", "camvid", "calibrate_gate")):
             raise click.UsageError("give synthetic WORLDS or a real labelled set (see --help)")
-        for k in ("gtsdb_frames", "calibrate_gate"):
-            if real.get(k):
-                real[k] = _frame_range(real[k])
+        real["gtsdb_frames"] = _frame_range(real["gtsdb_frames"])
+        cal = real.get("calibrate_gate")
+        if cal:   # a frame range of GTSDB, or a synthetic world's folder
+            if Path(cal).is_dir():
+                real["calibrate_gate"] = Path(cal)
+            elif "-" in cal and not Path(cal).exists():
+                real["calibrate_gate"] = _frame_range(cal)
+            else:
+                raise click.BadParameter(f"{cal!r}: give GTSDB frame numbers such as 100-699 or a synthetic "
+                                         f"world's folder", param_hint="--calibrate-gate")
         res = eval_perception.evaluate(kind, worlds, weights=weights, record=record, **real)
         if as_json:
             click.echo(json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "curve"} for k, v in res.items()},
@@ -166,9 +173,10 @@ def _eval_cmd(kind):
         cmd = click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
                            help="Write a precision-recall PNG of the real-frame evaluation here.")(cmd)
     else:
-        cmd = click.option("--calibrate-gate", "calibrate_gate", default=None, metavar="A-B",
-                           help="With --gtsdb: choose the windowed sign gate on GTSDB frames A-B (not those of "
-                                "--gtsdb-frames) and write it into the segmenter's card.")(cmd)
+        cmd = click.option("--calibrate-gate", "calibrate_gate", default=None, metavar="A-B|WORLD",
+                           help="Choose the windowed sign gate and write it into the segmenter's card: on GTSDB "
+                                "frames A-B (with --gtsdb; not those of --gtsdb-frames), or on day 1 of a "
+                                "synthetic WORLD's true boxes (not one of the WORLDS evaluated).")(cmd)
         cmd = click.option("--camvid", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
                            help="Real frames of CamVid as SegNet splits it.")(cmd)
         cmd = click.option("--split", default="val", show_default=True, help="The CamVid split to evaluate on.")(cmd)

@@ -337,3 +337,21 @@ def test_calibrating_the_gate_on_the_frames_it_is_measured_on_is_refused(run_cli
     assert res.exit_code != 0 and "overlaps --gtsdb-frames 700-799" in res.output, res.output
     res = run_cli("eval", "segmenter", "--weights", "real", "--camvid", CAMVID, "--calibrate-gate", "100-120")
     assert res.exit_code != 0 and "give --gtsdb DIR" in res.output, res.output
+
+
+def test_the_gate_is_calibrated_on_a_synthetic_worlds_true_boxes(small_world, run_cli):
+    """The default segmenter's windowed gate takes the small world's far signs that its whole-frame map
+    misses, and a world is not both where the gate is chosen and where it is measured."""
+    from mapstore.perception.segmenter import Segmenter
+
+    frames = eval_perception.world_sign_frames(small_world, every=6)
+    assert frames and all(b[3] - b[1] >= 10 for _, boxes in frames for b, _ in boxes)
+    seg = Segmenter()
+    whole = eval_perception.eval_sign_gate(seg, frames)
+    cal = eval_perception.calibrate_sign_gate(seg, frames, factors=(3,), min_shares=(0.24,))
+    assert (cal["window_factor"], cal["window_min_share"], cal["boxes"]) == (3, 0.24, whole["boxes"])
+    assert cal["accepted"] > whole["accepted"] and cal["false_accepted"] < 0.1, (cal, whole)
+    res = run_cli("eval", "segmenter", small_world, "--calibrate-gate", small_world)
+    assert res.exit_code != 0 and "the world it was chosen on" in res.output, res.output
+    res = run_cli("eval", "segmenter", "--calibrate-gate", "nowhere")
+    assert res.exit_code == 2 and "or a synthetic world's folder" in res.output, res.output

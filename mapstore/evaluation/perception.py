@@ -117,25 +117,33 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
     """``mapstore eval detector|segmenter`` on held-out synthetic worlds and real labelled frames (GTSDB,
     COCO, CamVid); ``gtsdb_frames`` is the (first, last) GTSDB frame number; with ``record`` the figures go
     into the model card, with ``plot`` a precision-recall PNG. ``calibrate_gate`` (first, last): the
-    segmenter's windowed sign gate chosen on those GTSDB frames and written into its card first."""
+    segmenter's windowed sign gate chosen on those GTSDB frames (or, a path, on that synthetic world's day 1)
+    and written into its card first."""
     results = {}
     if kind == "segmenter":
         seg = Segmenter(weights)
         if calibrate_gate:
-            if not gtsdb:
-                raise BadInput("--calibrate-gate chooses the gate on GTSDB frames: give --gtsdb DIR")
-            a, b = calibrate_gate
-            if a <= gtsdb_frames[1] and gtsdb_frames[0] <= b:
-                raise BadInput(f"the gate would be measured on frames it was chosen on: --calibrate-gate {a}-{b} "
-                               f"overlaps --gtsdb-frames {gtsdb_frames[0]}-{gtsdb_frames[1]}")
-            cal = calibrate_sign_gate(seg, read_gtsdb(gtsdb, a, b))
-            cal["chosen_on"] = f"gtsdb {a}-{b}"
+            if isinstance(calibrate_gate, (str, Path)):
+                if any(Path(w).resolve() == Path(calibrate_gate).resolve() for w in worlds):
+                    raise BadInput(f"the gate would be measured on the world it was chosen on: {calibrate_gate} is "
+                                   f"also one of the WORLDS")
+                frames, where = world_sign_frames(calibrate_gate), f"world {Path(calibrate_gate).name} day 1"
+            else:
+                if not gtsdb:
+                    raise BadInput("--calibrate-gate A-B chooses the gate on GTSDB frames: give --gtsdb DIR")
+                a, b = calibrate_gate
+                if a <= gtsdb_frames[1] and gtsdb_frames[0] <= b:
+                    raise BadInput(f"the gate would be measured on frames it was chosen on: --calibrate-gate "
+                                   f"{a}-{b} overlaps --gtsdb-frames {gtsdb_frames[0]}-{gtsdb_frames[1]}")
+                frames, where = read_gtsdb(gtsdb, a, b), f"gtsdb {a}-{b}"
+            cal = calibrate_sign_gate(seg, frames)
+            cal["chosen_on"] = where
             card_path = weights_file(seg_weights_path(weights), ".json")
             card = json.loads(card_path.read_text()) if card_path.exists() else {}
             card["sign_gate"] = cal
             card_path.write_text(json.dumps(card, indent=1, default=str))
             seg = Segmenter(weights)
-            results[f"sign gate calibration, gtsdb {a}-{b}"] = cal
+            results[f"sign gate calibration, {where}"] = cal
         for w in worlds:
             results[str(w)] = eval_segmenter(seg.net, [w])
         if camvid:
@@ -167,12 +175,26 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
     return results
 
 
+def world_sign_frames(world, day=1, every=3, min_px=10):
+    """Every ``every``-th frame of a synthetic world's day that shows a sign, with its true boxes in sight
+    and at least ``min_px`` high: [(frame, [(box, class)])], as the GTSDB reader gives (frames as arrays)."""
+    world = Path(world)
+    path = world / "truth" / f"boxes_day{day}.json"
+    if not path.exists():
+        raise BadInput(f"{world} has no truth/boxes_day{day}.json: give a world that mapstore synth wrote")
+    by = {}
+    for b in json.loads(path.read_text()):
+        if in_sight(b) and b["box"][3] - b["box"][1] >= min_px and b["frame"] % every == 0:
+            by.setdefault(b["frame"], []).append((tuple(b["box"]), b["sign_class"]))
+    return [(img, by[i]) for i, img in video_frames(world / f"day{day}" / "video.mp4") if i in by]
+
+
 def _gate_boxes(segmenter, frames, seed=0):
-    """Each frame of ``frames`` ([(image path, [(box, class)])]) with its class probabilities, its true
-    boxes, and for each a box of the same size at a random place touching no true box (where one is found)."""
+    """Each frame of ``frames`` ([(image path or array, [(box, class)])]) with its class probabilities, its
+    true boxes, and for each a box of the same size at a random place touching no true box (if one is found)."""
     rng = np.random.default_rng(seed)
     for path, boxes in frames:
-        img = cv2.imread(str(path))
+        img = path if isinstance(path, np.ndarray) else cv2.imread(str(path))
         if img is None:
             raise BadInput(f"cannot read {path}")
         H, W = img.shape[:2]
@@ -234,11 +256,12 @@ def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0):
 
 
 def calibrate_sign_gate(segmenter, frames, factors=(3, 6, 9), min_shares=(0.18, 0.24, 0.3, 0.36), seed=0):
-    """Choose the windowed sign gate's window on real boxed signs: of each (factor, min share) the share of
-    true boxes its gate accepts less the share of sign-free boxes it accepts (Youden's J), the best kept.
+    """Choose the windowed sign gate's window on boxed signs (real frames, or a synthetic world's): of each
+    (factor, min share) the share of true boxes its gate accepts less the share of sign-free boxes it
+    accepts (Youden's J), the best kept.
 
     The frames must be ones that neither the segmenter nor the evaluation reported afterwards uses (the
-    shipped card: GTSDB 100-699, which no segmenter trained on; the evaluation: 700-799)."""
+    `real` card: GTSDB 100-699, which no segmenter trained on, measured on 700-799)."""
     grid = [(f, m) for f in factors for m in min_shares]
     tp, fp = np.zeros(len(grid)), np.zeros(len(grid))
     n_true = n_false = 0

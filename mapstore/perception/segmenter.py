@@ -37,7 +37,8 @@ class Segmenter:
         self.net = SegNet(width=int(read_card(path).get("width", 16)))
         self.card = load_weights(self.net, path)
         self.infer_net = for_inference(self.net)
-        # the windowed sign gate the card's calibration chose on real signs (None: the full-frame gate only)
+        # the windowed sign gate the card's calibration chose (eval segmenter --calibrate-gate; None: the
+        # whole-frame gate only)
         self.sign_gate = _gate_of(self.card)
 
     @torch.no_grad()
@@ -52,7 +53,6 @@ class Segmenter:
             size = (SEG_INPUT[0], int(round(SEG_INPUT[0] * h / w / 2)) * 2)
         x = to_tensor([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames_bgr])
         return torch.softmax(self.infer_net(x.contiguous(memory_format=torch.channels_last)), 1).contiguous().numpy()
-
 
     @torch.no_grad()
     def window_supports(self, frame_bgr, boxes, factor, min_share):
@@ -72,7 +72,8 @@ class Segmenter:
             sx, sy = SEG_INPUT[0] / ww, SEG_INPUT[1] / wh
             M = np.array([[sx, 0, -ox * sx], [0, sy, -oy * sy]])
             # outside the frame: its edge mirrored, so a sign at the border keeps a window of street around it
-            crops.append(cv2.warpAffine(frame_bgr, M, SEG_INPUT, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT))
+            # (warpAffine has no area interpolation: it would take INTER_AREA as linear, so say linear)
+            crops.append(cv2.warpAffine(frame_bgr, M, SEG_INPUT, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
             cells.append(((x0 - ox) / ww, (y0 - oy) / wh, (x1 - ox) / ww, (y1 - oy) / wh))
         x = to_tensor(crops)
         p = torch.softmax(self.infer_net(x.contiguous(memory_format=torch.channels_last)), 1).numpy()
