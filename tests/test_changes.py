@@ -374,3 +374,57 @@ def test_points_without_coordinates_pair_with_nothing():
     for engine in ("grid", "geopandas"):
         got = joins.candidate_pairs(None, obs, signs, 5.0, engine)
         assert [(i, f) for i, f, _ in got] == [(0, 1), (3, 3)], engine
+
+
+def test_two_changes_at_one_place_are_each_paired_with_their_own_record(tmp_path):
+    """A sign replaced on day 3 and removed on day 6 at the same place: the removal's record lies nearer to
+    the replacement's true place, yet each true change is paired with the record of its own type."""
+    import json
+
+    from mapstore.evaluation import changes as eval_changes
+
+    world = tmp_path / "w"
+    (world / "truth").mkdir(parents=True)
+    lon, lat, _ = F.to_wgs84(4.0, 40.0, 2.0)
+    feats = [dict(type="Feature", id=i, geometry=dict(type="Point", coordinates=[float(lon), float(lat)]),
+                  properties=dict(change_type=t, sign_class="regulatory--stop--g1", day=d))
+             for i, (t, d) in enumerate((("replaced", 3), ("removed", 6)), 1)]
+    (world / "truth" / "changes.geojson").write_text(json.dumps(dict(type="FeatureCollection", features=feats)))
+    s = Store.create(tmp_path / "m.gpkg")
+    with s.stage("promote", {}) as w:
+        w.add("changes", [dict(geometry=_p(4.5, 40.1), change_type="replaced", status="permanent",
+                               sign_class="regulatory--stop--g1"),
+                          dict(geometry=_p(4.3, 40.1), change_type="removed", status="permanent",
+                               sign_class="regulatory--stop--g1")])
+    r = eval_changes.evaluate(s, world, statuses=("permanent",))
+    assert r["correct"] == 2 and r["f1"] == 1.0, r["pairs"]
+    assert sorted((p["change_type"], p["found"]) for p in r["pairs"]) == [("removed", "removed"),
+                                                                         ("replaced", "replaced")]
+    # a record of another type is still paired (a wrong type, not a miss) where none of the right type is near
+    r = eval_changes.evaluate(s, world, statuses=("permanent",), until_day=3)
+    assert r["true_changes"] == 1 and r["correct"] == 1 and r["found_changes"] == 2 and r["precision"] == 0.5
+    s.close()
+
+
+def test_a_moved_sign_is_refined_at_its_new_place_not_pulled_back_by_its_old_observations(tmp_path):
+    """Drives confirm the stop sign at (4, 40) for days; then it stands 40 m up the street. Once the move
+    is permanent, the next drive's confirmation refines it where it now stands, and reports no second move."""
+    s = _street_store(tmp_path / "m.gpkg")
+    stop = int(s.read("semantic_signs")["feature_id"].iloc[0])
+    for k in range(4):   # its history at the old place
+        _drive(s, f"old{k}", f"v{k % 2}", f"2026-02-0{k + 1}", [(4.1, 40.1, "regulatory--stop--g1")])
+        assert detect_changes_mod.run(s, f"old{k}")["refined"] == 1
+    for k, day in enumerate(("2026-02-06", "2026-02-07")):   # moved: two vehicles on two days
+        _drive(s, f"new{k}", f"v{k}", day, [(-4, 80, "regulatory--stop--g1")])
+        detect_changes_mod.run(s, f"new{k}")
+    assert promote_mod.run(s)["promoted"] == {"moved": 1}
+    assert s.read("sign_observations").empty   # the old place's observations are closed with it
+    _drive(s, "after", "v0", "2026-02-08", [(-4.2, 80.3, "regulatory--stop--g1")])
+    r = detect_changes_mod.run(s, "after")
+    assert r["events"] == {} and r["refined"] == 1, r
+    sem = s.read("semantic_signs").set_index("feature_id").loc[stop]
+    e, n, _ = F.to_local(sem.geometry.x, sem.geometry.y, sem.geometry.z)
+    assert float(np.hypot(e + 4, n - 80)) < 0.5, (e, n)
+    t = s.read("temporary_signs").set_index("semantic_feature_id").loc[stop]
+    assert t.status == "confirmed" and t.geometry.equals(sem.geometry)
+    s.close()

@@ -3,6 +3,9 @@
 
 from collections import defaultdict
 
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
 from mapstore.errors import BadInput
 from mapstore.evaluation import truth as truth_mod
 from mapstore.geo import distance_m
@@ -23,26 +26,35 @@ def evaluate(store, truth, match_radius=None, statuses=("pending", "permanent"),
     ch = ch[ch["status"].isin(list(statuses))].reset_index(drop=True)
     match_radius = match_radius or 10.0
     types = ["added", "removed", "replaced", "moved"]
-    used = set()
     conf = defaultdict(int)   # (truth type or none, found type or none)
     pairs = []
-    for t in tr:
+    # one-to-one: of the store's changes of the same class within the radius, the assignment with the most
+    # of the same type, then the least distance (a place can change twice: a sign replaced on day 3 and
+    # removed on day 6; nearest-first could pair each with the other's record)
+    NO, OTHER_TYPE = 1e9, 1e6
+    cost, dist = np.full((len(tr), len(ch)), NO), np.zeros((len(tr), len(ch)))
+    for i, t in enumerate(tr):
         tp = t["properties"]
         lon, lat = t["geometry"]["coordinates"][:2]
-        best = None
         for k, r in ch.iterrows():
-            if k in used or r["sign_class"] != tp["sign_class"]:
+            if r["sign_class"] != tp["sign_class"]:
                 continue
-            d = float(distance_m(lon, lat, r.geometry.x, r.geometry.y))
-            if d <= match_radius and (best is None or d < best[1]):
-                best = (k, d)
-        if best is None:
+            d = dist[i, k] = float(distance_m(lon, lat, r.geometry.x, r.geometry.y))
+            if d <= match_radius:
+                cost[i, k] = d + (0.0 if r["change_type"] == tp["change_type"] else OTHER_TYPE)
+    rows, cols = linear_sum_assignment(cost) if cost.size else (np.zeros(0, int), np.zeros(0, int))
+    match = {int(i): int(k) for i, k in zip(rows, cols) if cost[i, k] < NO}
+    for i, t in enumerate(tr):
+        tp = t["properties"]
+        if i not in match:
             conf[(tp["change_type"], "none")] += 1
-        else:
-            used.add(best[0])
-            conf[(tp["change_type"], ch.loc[best[0], "change_type"])] += 1
-            pairs.append(dict(change_type=tp["change_type"], found=ch.loc[best[0], "change_type"], error_m=best[1],
-                              truth_id=t.get("id"), change_feature_id=int(ch.loc[best[0], "feature_id"])))
+            continue
+        k = match[i]
+        conf[(tp["change_type"], ch.loc[k, "change_type"])] += 1
+        pairs.append(dict(change_type=tp["change_type"], found=ch.loc[k, "change_type"],
+                          error_m=float(dist[i, k]), truth_id=t.get("id"),
+                          change_feature_id=int(ch.loc[k, "feature_id"])))
+    used = set(match.values())
     for k, r in ch.iterrows():
         if k not in used:
             conf[("none", r["change_type"])] += 1

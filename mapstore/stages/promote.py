@@ -7,6 +7,7 @@ decided changes are read once and written in one batch a layer (a store with 10^
 promotes in seconds: ``bench/promote.py``).
 """
 
+import json
 from collections import defaultdict
 
 import pandas as pd
@@ -109,6 +110,10 @@ def run(store, min_vehicles=2, min_days=2, after_drive=None):
             w.update("changes", changes)
         if sem_removed:
             w.remove("semantic_signs", sem_removed)
+            # what was seen of a sign that is gone, or has moved, is of its old place: a moved sign keeps its
+            # identity, and its old observations would pull its refined position back there
+            w.remove_where("sign_observations", "semantic_feature_id IN (SELECT value FROM json_each(?))",
+                           (json.dumps(sem_removed),))
         if temp_removed:
             w.remove("temporary_signs", temp_removed)
         ids = []
