@@ -11,11 +11,11 @@ import torch
 from mapstore.errors import BadInput
 from mapstore.perception.datasets import read_camvid, read_coco_frames, read_gtsdb, seg_training_data, video_frames
 from mapstore.perception.detector import box_iou, load_detector, weights_path
-from mapstore.perception.nets import MODELS_DIR, to_tensor, weights_file
+from mapstore.perception.nets import MODELS_DIR, read_card, to_tensor, weights_file
 from mapstore.perception.segmenter import Segmenter, box_support
 from mapstore.perception.segmenter import weights_path as seg_weights_path
 from mapstore.perception.tracking import MIN_BOX_SUPPORT
-from mapstore.synth.writers import in_sight
+from mapstore.synth.writers import boxes_in_sight, in_sight
 from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
 
 
@@ -123,25 +123,8 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
     if kind == "segmenter":
         seg = Segmenter(weights)
         if calibrate_gate:
-            if isinstance(calibrate_gate, (str, Path)):
-                if any(Path(w).resolve() == Path(calibrate_gate).resolve() for w in worlds):
-                    raise BadInput(f"the gate would be measured on the world it was chosen on: {calibrate_gate} is "
-                                   f"also one of the WORLDS")
-                frames, where = world_sign_frames(calibrate_gate), f"world {Path(calibrate_gate).name} day 1"
-            else:
-                if not gtsdb:
-                    raise BadInput("--calibrate-gate A-B chooses the gate on GTSDB frames: give --gtsdb DIR")
-                a, b = calibrate_gate
-                if a <= gtsdb_frames[1] and gtsdb_frames[0] <= b:
-                    raise BadInput(f"the gate would be measured on frames it was chosen on: --calibrate-gate "
-                                   f"{a}-{b} overlaps --gtsdb-frames {gtsdb_frames[0]}-{gtsdb_frames[1]}")
-                frames, where = read_gtsdb(gtsdb, a, b), f"gtsdb {a}-{b}"
-            cal = calibrate_sign_gate(seg, frames)
-            cal["chosen_on"] = where
-            card_path = weights_file(seg_weights_path(weights), ".json")
-            card = json.loads(card_path.read_text()) if card_path.exists() else {}
-            card["sign_gate"] = cal
-            card_path.write_text(json.dumps(card, indent=1, default=str))
+            where, cal = _calibrate(seg, calibrate_gate, worlds, gtsdb, gtsdb_frames)
+            _update_card(seg_weights_path(weights), sign_gate=cal)
             seg = Segmenter(weights)
             results[f"sign gate calibration, {where}"] = cal
         for w in worlds:
@@ -177,16 +160,14 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
 
 def world_sign_frames(world, day=1, every=3, min_px=10):
     """Every ``every``-th frame of a synthetic world's day that shows a sign, with its true boxes in sight
-    and at least ``min_px`` high: [(frame, [(box, class)])], as the GTSDB reader gives (frames as arrays)."""
+    and at least ``min_px`` high: [(frame, [(box, None)])], as the GTSDB reader gives (frames as arrays)."""
     world = Path(world)
     path = world / "truth" / f"boxes_day{day}.json"
     if not path.exists():
         raise BadInput(f"{world} has no truth/boxes_day{day}.json: give a world that mapstore synth wrote")
-    by = {}
-    for b in json.loads(path.read_text()):
-        if in_sight(b) and b["box"][3] - b["box"][1] >= min_px and b["frame"] % every == 0:
-            by.setdefault(b["frame"], []).append((tuple(b["box"]), b["sign_class"]))
-    return [(img, by[i]) for i, img in video_frames(world / f"day{day}" / "video.mp4") if i in by]
+    by = {f: [(tuple(b), None) for b in boxes if b[3] - b[1] >= min_px]   # the gate needs no class
+          for f, boxes in boxes_in_sight(path).items() if f % every == 0}
+    return [(img, by[i]) for i, img in video_frames(world / f"day{day}" / "video.mp4") if by.get(i)]
 
 
 def _gate_boxes(segmenter, frames, seed=0):
@@ -284,14 +265,39 @@ def calibrate_sign_gate(segmenter, frames, factors=(3, 6, 9), min_shares=(0.18, 
                            false_accepted=float(q / n_false)) for (f, m), t, q in zip(grid, tp, fp)])
 
 
+def _calibrate(seg, calibrate_gate, worlds, gtsdb, gtsdb_frames):
+    """(where, the chosen gate) of ``--calibrate-gate``: GTSDB frames (first, last) or a synthetic world's
+    folder, refused where the same command then measures the gate."""
+    if isinstance(calibrate_gate, (str, Path)):
+        if any(Path(w).resolve() == Path(calibrate_gate).resolve() for w in worlds):
+            raise BadInput(f"the gate would be measured on the world it was chosen on: {calibrate_gate} is "
+                           f"also one of the WORLDS")
+        frames, where = world_sign_frames(calibrate_gate), f"world {Path(calibrate_gate).name} day 1"
+    else:
+        if not gtsdb:
+            raise BadInput("--calibrate-gate A-B chooses the gate on GTSDB frames: give --gtsdb DIR")
+        a, b = calibrate_gate
+        if a <= gtsdb_frames[1] and gtsdb_frames[0] <= b:
+            raise BadInput(f"the gate would be measured on frames it was chosen on: --calibrate-gate "
+                           f"{a}-{b} overlaps --gtsdb-frames {gtsdb_frames[0]}-{gtsdb_frames[1]}")
+        frames, where = read_gtsdb(gtsdb, a, b), f"gtsdb {a}-{b}"
+    return where, dict(calibrate_sign_gate(seg, frames), chosen_on=where)
+
+
+def _update_card(weights, **fields):
+    """Set ``fields`` in the JSON card of ``weights`` (made if missing), the rest of it kept."""
+    card_path = weights_file(weights, ".json")
+    card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    card.update(fields)
+    card_path.write_text(json.dumps(card, indent=1, default=str))
+
+
 def _record(weights, results, keep=True):
     """Write ``results`` (less their plot points) into the card of ``weights``; ``keep``: beside the
     figures the card already holds."""
-    card_path = weights_file(weights, ".json")
-    card = json.loads(card_path.read_text()) if card_path.exists() else {}
     new = {k: {kk: vv for kk, vv in v.items() if kk != "curve"} for k, v in results.items()}
-    card["evaluation"] = {**card.get("evaluation", {}), **new} if keep else new
-    card_path.write_text(json.dumps(card, indent=1, default=str))
+    old = read_card(weights).get("evaluation", {}) if keep else {}
+    _update_card(weights, evaluation={**old, **new})
 
 
 def eval_detector_frames(detector, frames, iou_thr=0.5, min_class_boxes=5):
