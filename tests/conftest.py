@@ -129,27 +129,32 @@ def mapped(reconstructed, small_world, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def observed(mapped, small_world, tmp_path_factory):
-    """The mapped store after day 2 is ingested, the localizer trained, and day 2 detected and observed."""
-    from mapstore.stages import detect, ingest, observe, train_localizer
-
-    path = copy_store(mapped[0], tmp_path_factory.mktemp("observed"))
-    with Store.open(path, write=True) as s:
-        ingest.run(s, small_world / "day2" / "video.mp4", "day2", "v2", gps=small_world / "day2" / "track.nmea")
-        card = train_localizer.run(s, epochs=12)
-        detect.run(s, "day2")
-        products = {}
-        report = observe.run(s, "day2", products=products)
-        report["truth"] = eval_signs.observed(products, small_world, "day2")
-    return path, report, card
-
-
-@pytest.fixture(scope="session")
-def trained(mapped, tmp_path_factory):
-    """The mapped store with its localizer trained: ready for later drives (mapstore update)."""
+def trained_card(mapped, tmp_path_factory):
+    """The mapped store with its localizer trained (it learns day 1's reference images alone), and its card."""
     from mapstore.stages import train_localizer
 
     path = copy_store(mapped[0], tmp_path_factory.mktemp("trained"))
     with Store.open(path, write=True) as s:
-        train_localizer.run(s, epochs=12)
-    return path
+        card = train_localizer.run(s, epochs=12)
+    return path, card
+
+
+@pytest.fixture(scope="session")
+def trained(trained_card):
+    """The trained store: ready for later drives (mapstore update)."""
+    return trained_card[0]
+
+
+@pytest.fixture(scope="session")
+def observed(trained_card, small_world, tmp_path_factory):
+    """The trained store after day 2 is ingested, detected and observed (one training serves both)."""
+    from mapstore.stages import detect, ingest, observe
+
+    path = copy_store(trained_card[0], tmp_path_factory.mktemp("observed"))
+    with Store.open(path, write=True) as s:
+        ingest.run(s, small_world / "day2" / "video.mp4", "day2", "v2", gps=small_world / "day2" / "track.nmea")
+        detect.run(s, "day2")
+        products = {}
+        report = observe.run(s, "day2", products=products)
+        report["truth"] = eval_signs.observed(products, small_world, "day2")
+    return path, report, trained_card[1]

@@ -86,3 +86,23 @@ def test_build_map_needs_a_model_and_segmentation(store_path, reconstructed, tmp
         with pytest.raises(BadInput, match="mapstore detect"):
             build_map.run(s)
         assert s.head() == head
+
+
+def test_one_sign_seen_on_two_passes_is_one_sign_and_a_pair_side_by_side_stays_two():
+    """A drive that comes back along a street sees a sign twice, in box groups no frame shares: one sign.
+    Two signs of one class 2.5 m apart, seen in separate boxes of the same frames, stay two."""
+    rng = np.random.default_rng(1)
+    X = np.vstack([rng.normal([0, 0, 2], 0.2, (10, 3)), rng.normal([0.2, 0, 2], 0.2, (10, 3)),
+                   rng.normal([2.5, 0, 2], 0.2, (10, 3))])
+    votes = []
+    for g, images in enumerate((("a1", "a2", "a3"), ("b1", "b2", "b3"), ("a1", "a2", "a3"))):
+        for k, image in enumerate(images):
+            fid = 10 * g + k
+            votes += [(i, fid, "s", 0.9, image) for i in range(10 * g, 10 * g + 10)]
+    signs = build_map.sign_clusters(X, votes, np.ones(len(X), bool), td=3.0, min_points=3, min_images=2)
+    assert len(signs) == 2
+    one = min(signs, key=lambda s: abs(s["centre"][0]))
+    assert len(one["members"]) == 20 and one["n_images"] == 6 and abs(one["centre"][0] - 0.1) < 0.2
+    # the same two passes further apart than the T_D rule allows stay two signs
+    X[10:20, 0] += 9.0
+    assert len(build_map.sign_clusters(X, votes, np.ones(len(X), bool), 3.0, 3, 2)) == 3

@@ -185,8 +185,34 @@ def sign_clusters(X, votes, is_sign, td, min_points, min_images):
             share = sum(mine) / max(sum(s for _, s in all_votes), 1e-9)
             radius = float(np.linalg.norm(X[m] - centres[c], axis=1).max())
             signs.append(dict(sign_class=cls, centre=centres[c], members=m, n_images=len(imgs),
-                              confidence=float(share * np.mean(mine)), radius=radius))
-    return signs
+                              confidence=float(share * np.mean(mine)), radius=radius, images=imgs,
+                              votes=all_votes))
+    return _merge_passes(X, signs, td)
+
+
+def _merge_passes(X, signs, td):
+    """One sign seen on two passes (a drive that comes back along a street) gives two box-linked groups at one
+    place: merge groups of one class whose points together keep the T_D rule and that no image saw both of
+    (two signs side by side are seen, in separate boxes, in the same frames)."""
+    out = []
+    for s in sorted(signs, key=lambda s: -len(s["members"])):
+        for m in out:
+            if m["sign_class"] != s["sign_class"] or m["images"] & s["images"]:
+                continue
+            members = np.concatenate([m["members"], s["members"]])
+            centre = X[members].mean(axis=0)
+            radius = float(np.linalg.norm(X[members] - centre, axis=1).max())
+            if radius < td:
+                votes = m["votes"] + s["votes"]
+                mine = [v for c, v in votes if c == m["sign_class"]]
+                share = sum(mine) / max(sum(v for _, v in votes), 1e-9)
+                m.update(centre=centre, members=members, radius=radius, images=m["images"] | s["images"],
+                         n_images=len(m["images"] | s["images"]), votes=votes,
+                         confidence=float(share * np.mean(mine)))
+                break
+        else:
+            out.append(s)
+    return out
 
 
 def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=40.0, min_support=MIN_BOX_SUPPORT):
@@ -223,24 +249,44 @@ def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=
         centres = np.array([im.projection_center() for im in ims])
         if np.median(np.linalg.norm(centres[inl] - xyz, axis=1)) > max_range_m:
             continue
-        near = [(s["sign_class"], np.linalg.norm(s["centre"] - xyz)) for s in signs + out]
-        if any(d < td or (c == t.sign_class and d < 2 * td) for c, d in near):
+        # a sign of its class within 2 T_D is a duplicate of it, unless both tracks saw them in the same
+        # frames: two signs side by side (a pair of delineators either side of an island)
+        frames = {d["frame_index"] for d in t.items}
+        near = [(s["sign_class"], np.linalg.norm(s["centre"] - xyz), s.get("frames", set())) for s in signs + out]
+        if any(d < td or (c == t.sign_class and d < 2 * td and not frames & f) for c, d, f in near):
             continue
         facing = (centres[inl] - xyz).mean(axis=0)
         facing /= max(np.linalg.norm(facing), 1e-9)
-        seen, hit = _reprojection_support(xyz, t.sign_class, images, by_image, facing)
+        seen, hit = _reprojection_support(xyz, t.sign_class, images, by_image, facing,
+                                          size=_size(t.items, ims, xyz))
         if seen < 3 or hit < 0.5 * seen:
             continue
         scores = [d["score"] for d in t.items]
         out.append(dict(sign_class=t.sign_class, centre=xyz, members=np.zeros(0, int), n_images=int(inl.sum()),
-                        confidence=float(np.mean(scores)) * float(inl.mean()), radius=0.0, method="triangulated"))
+                        confidence=float(np.mean(scores)) * float(inl.mean()), radius=0.0, method="triangulated",
+                        frames=frames))
     return out
 
 
-def _reprojection_support(xyz, cls, images, by_image, facing, max_range_m=25.0):
+def _size(items, ims, xyz):
+    """The sign's size in metres (its boxes' median, scaled by depth) and the smallest box (px) that found it."""
+    sizes, px = [], []
+    for d, im in zip(items, ims):
+        x0, y0, x1, y1 = d["box"]
+        s = max(x1 - x0, y1 - y0)
+        pose = im.cam_from_world()
+        z = (pose.rotation.matrix() @ xyz + pose.translation)[2]
+        sizes.append(s * z / im.camera.mean_focal_length())
+        px.append(s)
+    return float(np.median(sizes)), float(min(px))
+
+
+def _reprojection_support(xyz, cls, images, by_image, facing, max_range_m=25.0, size=None):
     """In how many reference images the point should be seen (in front, in frame, in range, from the side its
     track saw it: a sign has a face and a back), and in how many of those a detection of its class covers it.
-    A real sign is detected in most frames that see its face near."""
+    A real sign is detected in most frames that see its face near. ``size`` (metres, px): a frame where the
+    sign would look smaller than the smallest box that found it does not count; a small sign (a delineator)
+    is found only near, and a 25 m range alone would count its far frames as misses."""
     seen = hit = 0
     for name, im in images.items():
         ray = im.projection_center() - xyz
@@ -252,6 +298,8 @@ def _reprojection_support(xyz, cls, images, by_image, facing, max_range_m=25.0):
             continue
         uv = im.camera.img_from_cam(xc)
         if uv is None or not (0 <= uv[0] < im.camera.width and 0 <= uv[1] < im.camera.height):
+            continue
+        if size is not None and size[0] * im.camera.mean_focal_length() / xc[2] < size[1]:
             continue
         seen += 1
         for d in by_image.get(name, ()):
