@@ -184,11 +184,13 @@ STAGES = [
 ]
 
 def run_demo(outdir, world, overwrite=False, progress=None, say=None, evaluate=True, localizer_epochs=20,
-             detector=None, segmenter=None):
+             detector=None, segmenter=None, on_stage=None):
     """Walk ``STAGES`` on ``world`` into ``outdir``; returns a dict of what was made.
 
     ``evaluate`` compares with the world's truth (synthetic worlds only), after each stage, outside it;
-    ``detector``, ``segmenter``: the detect stage's models (a shipped name such as ``real``, or weights).
+    ``detector``, ``segmenter``: the detect stage's models (a shipped name such as ``real``, or weights);
+    ``on_stage(key, report)`` is called after each stage's version is written and evaluated (the store is
+    closed to writes then: a copy of ``outdir/map.gpkg`` is the store as that stage left it).
     """
     outdir, world = Path(outdir), Path(world)
     say = say or (lambda msg: None)
@@ -215,6 +217,10 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, evaluate=T
             out[stage.key] = r
             if stage.then:
                 stage.then(w, r)
+            if on_stage:
+                on_stage(stage.key, r)
+        if "observe_truth" in w.out:
+            out["observe_truth"] = w.out["observe_truth"]
         _outputs(w, out)
     if (world / "world.png").exists():
         shutil.copy(world / "world.png", outdir / "world.png")

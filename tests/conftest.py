@@ -81,7 +81,7 @@ def file_digest(path):
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-# One small two-day world, reconstructed once for the whole session: the
+# One small two-day world for the whole session: the demo runs on it once (demo_run), and the
 # geometric, semantic, real-time and change tests build on it.
 @pytest.fixture(scope="session")
 def small_world(tmp_path_factory):
@@ -90,19 +90,6 @@ def small_world(tmp_path_factory):
     out = tmp_path_factory.mktemp("w640") / "w"
     synth(out, seed=5, length_m=160, days=2, width=640, height=360, fps=10, labels_every=0)
     return out
-
-
-@pytest.fixture(scope="session")
-def reconstructed(small_world, tmp_path_factory):
-    from mapstore.stages import ingest, reconstruct
-
-    d = tmp_path_factory.mktemp("rec")
-    s = Store.create(d / "m.gpkg")
-    ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx")
-    report = reconstruct.run(s, ["day1"])
-    report["truth"] = eval_geometric.cameras(s, small_world)   # evaluation after the stage, outside it
-    s.close()
-    return d / "m.gpkg", report
 
 
 def copy_store(path, dst_dir):
@@ -116,27 +103,47 @@ def copy_store(path, dst_dir):
 
 
 @pytest.fixture(scope="session")
-def mapped(reconstructed, small_world, tmp_path_factory):
-    """The small world's store after detect and build-map on day 1 (a copy, shared read-only)."""
-    from mapstore.stages import build_map, detect
+def demo_run(small_world, tmp_path_factory):
+    """The demo on the small world, once for the session: test_pipeline reads what it made, and the tests of
+    each stage start from copies of its store as reconstruct, build-map, train-localizer and observe left it.
+    Returns (outdir, run_demo's result, {stage key: store copy})."""
+    from mapstore.pipeline import run_demo
 
-    path = copy_store(reconstructed[0], tmp_path_factory.mktemp("mapped"))
-    with Store.open(path, write=True) as s:
-        detect.run(s, "day1")
-        report = build_map.run(s)
-        report["truth"] = eval_signs.semantic_layer(s, small_world)
-    return path, report
+    outdir = tmp_path_factory.mktemp("demo") / "demo"
+    after = tmp_path_factory.mktemp("after")
+    kept = {}
+
+    def keep(key, report):
+        if key in ("reconstruct", "build_map", "train_localizer", "observe"):
+            kept[key] = copy_store(outdir / "map.gpkg", after / key)
+
+    out = run_demo(outdir, small_world, localizer_epochs=12, on_stage=keep)
+    return outdir, out, kept
 
 
 @pytest.fixture(scope="session")
-def trained_card(mapped, tmp_path_factory):
-    """The mapped store with its localizer trained (it learns day 1's reference images alone), and its card."""
-    from mapstore.stages import train_localizer
+def reconstructed(demo_run, small_world):
+    """The small world's store after reconstruct (both days ingested, day 1 reconstructed), and its report."""
+    _, out, kept = demo_run
+    with Store.open(kept["reconstruct"]) as s:
+        truth = eval_geometric.cameras(s, small_world)   # evaluation after the stage, outside it
+    return kept["reconstruct"], dict(out["reconstruct"], truth=truth)
 
-    path = copy_store(mapped[0], tmp_path_factory.mktemp("trained"))
-    with Store.open(path, write=True) as s:
-        card = train_localizer.run(s, epochs=12)
-    return path, card
+
+@pytest.fixture(scope="session")
+def mapped(demo_run, small_world):
+    """The store after georegister with day 2, detect and build-map on day 1 (shared read-only)."""
+    _, out, kept = demo_run
+    with Store.open(kept["build_map"]) as s:
+        truth = eval_signs.semantic_layer(s, small_world)
+    return kept["build_map"], dict(out["build_map"], truth=truth)
+
+
+@pytest.fixture(scope="session")
+def trained_card(demo_run):
+    """The mapped store with its localizer trained, and its card."""
+    _, out, kept = demo_run
+    return kept["train_localizer"], out["train_localizer"]
 
 
 @pytest.fixture(scope="session")
@@ -146,15 +153,7 @@ def trained(trained_card):
 
 
 @pytest.fixture(scope="session")
-def observed(trained_card, small_world, tmp_path_factory):
-    """The trained store after day 2 is ingested, detected and observed (one training serves both)."""
-    from mapstore.stages import detect, ingest, observe
-
-    path = copy_store(trained_card[0], tmp_path_factory.mktemp("observed"))
-    with Store.open(path, write=True) as s:
-        ingest.run(s, small_world / "day2" / "video.mp4", "day2", "v2", gps=small_world / "day2" / "track.nmea")
-        detect.run(s, "day2")
-        products = {}
-        report = observe.run(s, "day2", products=products)
-        report["truth"] = eval_signs.observed(products, small_world, "day2")
-    return path, report, trained_card[1]
+def observed(demo_run):
+    """The trained store after day 2 is detected and observed, before detect-changes."""
+    _, out, kept = demo_run
+    return kept["observe"], dict(out["observe"], truth=out["observe_truth"]), out["train_localizer"]

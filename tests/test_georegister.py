@@ -7,16 +7,15 @@ import pytest
 from conftest import copy_store
 
 from mapstore.geometry.sfm import load_model
-from mapstore.stages import ingest
 from mapstore.store.store import Store
 
 
 @pytest.fixture(scope="module")
-def with_day2(reconstructed, small_world, tmp_path_factory):
-    path = copy_store(reconstructed[0], tmp_path_factory.mktemp("geo"))
-    with Store.open(path, write=True) as s:
-        ingest.run(s, small_world / "day2" / "video.mp4", "day2", "v2", gps=small_world / "day2" / "track.nmea")
-    return path
+def with_day2(reconstructed):
+    """Day 1 reconstructed, day 2 ingested (as the demo runs them), before georegister."""
+    with Store.open(reconstructed[0]) as s:
+        assert set(s.read("drives")["drive"]) == {"day1", "day2"} and s.versions()[-1]["command"] == "reconstruct"
+    return reconstructed[0]
 
 
 def test_georegister_moves_cameras_points_and_model_together(with_day2, small_world, tmp_path, run_cli):

@@ -13,9 +13,11 @@ from mapstore.store.store import Store
 
 
 @pytest.mark.slow
-def test_whole_pipeline_walks_every_stage_on_a_small_world(small_world, tmp_path):
-    """run_demo walks STAGES for real: reconstruct, detect, build-map, train localizer, observe, changes, promote."""
-    out = run_demo(tmp_path / "demo", small_world, localizer_epochs=8)
+def test_whole_pipeline_walks_every_stage_on_a_small_world(demo_run, small_world):
+    """run_demo walks STAGES for real: reconstruct, detect, build-map, train localizer, observe, changes, promote
+    (the session's run, whose stores after the stages the tests of each stage start from)."""
+    outdir, out, kept = demo_run
+    assert set(kept) == {"reconstruct", "build_map", "train_localizer", "observe"}
     assert [c for _, c in out["versions"]] == [
         "init", "ingest", "ingest", "reconstruct", "georegister", "detect", "build-map", "train-localizer", "detect",
         "observe", "detect-changes", "promote"]
@@ -30,15 +32,15 @@ def test_whole_pipeline_walks_every_stage_on_a_small_world(small_world, tmp_path
         drives = s.read("drives")
         assert sorted(drives["drive"]) == ["day1", "day2"]
         assert s.count("frames") == int(drives["n_frames"].sum())
-        assert s.count("semantic_signs") == json.loads((tmp_path / "demo" / "semantic_signs.geojson").read_text()
+        assert s.count("semantic_signs") == json.loads((outdir / "semantic_signs.geojson").read_text()
                                                        )["features"].__len__()
-    geo = json.loads((tmp_path / "demo" / "frames.geojson").read_text())
+    geo = json.loads((outdir / "frames.geojson").read_text())
     assert len(geo["features"]) == s_count(out)
     for png in ("geometric.png", "semantic.png", "changes.png"):
-        assert (tmp_path / "demo" / png).stat().st_size > 10_000, png
-    assert "change detection:" in (tmp_path / "demo" / "evaluation.txt").read_text()
+        assert (outdir / png).stat().st_size > 10_000, png
+    assert "change detection:" in (outdir / "evaluation.txt").read_text()
     with pytest.raises(StoreExists, match="not empty; pass --overwrite"):
-        run_demo(tmp_path / "demo", small_world)
+        run_demo(outdir, small_world)
 
 
 def test_demo_refuses_a_folder_that_is_not_a_world(tmp_path):

@@ -32,7 +32,7 @@ def test_reconstruction_registers_and_georegisters(reconstructed, small_world):
 def test_geometric_layer_in_the_store(reconstructed):
     path, r = reconstructed
     with Store.open(path) as s:
-        assert [v["command"] for v in s.versions()] == ["init", "ingest", "reconstruct"]
+        assert [v["command"] for v in s.versions()] == ["init", "ingest", "ingest", "reconstruct"]   # the demo's order
         cams = s.read("geometric_cameras")
         pts = s.read("geometric_points")
         assert len(cams) == r["frames_registered"] and len(pts) == r["points"]

@@ -20,12 +20,13 @@ def test_update_runs_a_drive_through_the_five_stages_once(trained, small_world, 
     with Store.open(path) as s:
         head = s.head()
     day2 = small_world / "day2"
-    args = ["update", path, day2 / "video.mp4", "--gps", day2 / "track.nmea", "--drive", "day2", "--vehicle", "v2",
+    # the store has day 2's video ingested already (the demo's order), but never observed: a second vehicle
+    args = ["update", path, day2 / "video.mp4", "--gps", day2 / "track.nmea", "--drive", "u2", "--vehicle", "v2",
             "--min-vehicles", "1", "--min-days", "1", "-q"]
     r = run_cli(*args)
     assert r.exit_code == 0, r.output
-    assert "update day2: " in r.output and "confirmed" in r.output and "promoted" in r.output
-    assert _versions_since(path, head) == [(c, "day2") for c in update.STEPS]
+    assert "update u2: " in r.output and "confirmed" in r.output and "promoted" in r.output
+    assert _versions_since(path, head) == [(c, "u2") for c in update.STEPS]
     with Store.open(path) as s:
         c = eval_report.evaluate(s, small_world)["changes"]
         after = s.head()
@@ -37,8 +38,8 @@ def test_update_runs_a_drive_through_the_five_stages_once(trained, small_world, 
         assert s.head() == after
     # another video under a drive name the store has is refused
     r = run_cli("update", path, small_world / "day1" / "video.mp4", "--gps", small_world / "day1" / "track.gpx",
-                "--drive", "day2", "--vehicle", "v2")
-    assert r.exit_code == 8 and "drive 'day2' is already in m.gpkg, from" in r.output, r.output
+                "--drive", "u2", "--vehicle", "v2")
+    assert r.exit_code == 8 and "drive 'u2' is already in m.gpkg, from" in r.output, r.output
 
 
 def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(trained, small_world, tmp_path,
