@@ -7,6 +7,7 @@ import pytest
 from conftest import copy_store
 
 from mapstore.geometry.sfm import load_model
+from mapstore.stages import ingest
 from mapstore.store.store import Store
 
 
@@ -80,28 +81,44 @@ def test_georegister_bad_input_leaves_the_store_unchanged(with_day2, mapped, tmp
         assert s.head() == head
 
 
-def test_georegister_with_map_moves_the_map_with_the_model(observed, tmp_path, run_cli):
+def _shifted_gpx(src, dst, north_m):
+    """``src``'s track moved ``north_m`` metres north: a GPS with another bias than the drives the model has seen."""
+    import gpxpy
+
+    gpx = gpxpy.parse(src.read_text())
+    for track in gpx.tracks:
+        for seg in track.segments:
+            for p in seg.points:
+                p.latitude += north_m / 111_320.0
+    dst.write_text(gpx.to_xml())
+    return dst
+
+
+def test_georegister_with_map_moves_the_map_with_the_model(observed, small_world, tmp_path, run_cli):
     """After build-map, --with-map moves the signs, the belief, the observations and what refined the signs
     by the model's correction; a sign edited by hand stays where the person put it."""
     from mapstore.stages import detect_changes
     from mapstore.store import edits
 
     path = copy_store(observed[0], tmp_path / "w")
+    day2 = small_world / "day2"
     with Store.open(path, write=True) as s:
         detect_changes.run(s, "day2")          # the signs day 2 confirmed gather sign_observations
+        # the store was geo-registered with day 2's GPS already; a drive whose GPS sits 3 m north moves it again
+        ingest.run(s, day2 / "video.mp4", "north", "v3", gps=_shifted_gpx(day2 / "track.gpx", tmp_path / "n.gpx", 3.0))
         first, second = s.read("semantic_signs")["feature_id"].iloc[:2]
         g = s.read("semantic_signs").set_index("feature_id").loc[int(second)].geometry
         edits.edit(s, "semantic_signs", int(second), move=(g.x + 1e-5, g.y))
         before = {k: s.read(k) for k in ("semantic_signs", "temporary_signs", "realtime_observations")}
         ob0 = s.read("sign_observations")
         head = s.head()
-    r = run_cli("georegister", path, "--drive", "day2", "--with-map", "-q")
+    r = run_cli("georegister", path, "--drive", "north", "--with-map", "-q")
     assert r.exit_code == 0 and "moved with it:" in r.output, r.output
     with Store.open(path) as s:
         assert s.head() == head + 1
         rec, frame, model = load_model(s)
         t = np.array(json.loads(model["report"])["georegistration_refined"]["correction_enu_m"])
-        assert np.linalg.norm(t) > 0.05
+        assert t[1] > 0.3 and abs(t[0]) < 0.3, t     # northwards, by a share of the 3 m
         for layer, b in before.items():
             a = s.read(layer).set_index("feature_id")
             b = b.set_index("feature_id")

@@ -39,7 +39,7 @@ def test_update_runs_a_drive_through_the_five_stages_once(trained, small_world, 
     # another video under a drive name the store has is refused
     r = run_cli("update", path, small_world / "day1" / "video.mp4", "--gps", small_world / "day1" / "track.gpx",
                 "--drive", "u2", "--vehicle", "v2")
-    assert r.exit_code == 8 and "drive 'u2' is already in m.gpkg, from" in r.output, r.output
+    assert r.exit_code == 8 and f"drive 'u2' is already in {path.name}, from" in r.output, r.output
 
 
 def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(trained, small_world, tmp_path,
