@@ -215,6 +215,11 @@ def _merge_passes(X, signs, td):
     return out
 
 
+# the smallest traffic sign face (a complementary plate, a delineator's width) is about 0.3 m and more; a
+# track whose boxes at its triangulated depth would be smaller is a wrong triangulation or no sign
+MIN_SIGN_SIZE_M = 0.3
+
+
 def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=40.0, min_support=MIN_BOX_SUPPORT):
     """Signs the detector tracks across reference frames but no point cluster explains: triangulate their boxes.
 
@@ -255,10 +260,12 @@ def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=
         near = [(s["sign_class"], np.linalg.norm(s["centre"] - xyz), s.get("frames", set())) for s in signs + out]
         if any(d < td or (c == t.sign_class and d < 2 * td and not frames & f) for c, d, f in near):
             continue
+        size = _size(t.items, ims, xyz)
+        if size[0] < MIN_SIGN_SIZE_M:     # boxes that small at that depth are no sign: a wrong triangulation
+            continue
         facing = (centres[inl] - xyz).mean(axis=0)
         facing /= max(np.linalg.norm(facing), 1e-9)
-        seen, hit = _reprojection_support(xyz, t.sign_class, images, by_image, facing,
-                                          size=_size(t.items, ims, xyz))
+        seen, hit = _reprojection_support(xyz, t.sign_class, images, by_image, facing, size=size)
         if seen < 3 or hit < 0.5 * seen:
             continue
         scores = [d["score"] for d in t.items]
