@@ -37,12 +37,13 @@ def _street_store(path):
     return s
 
 
-def _drive(s, drive, vehicle, day, observations):
-    """A drive up the street (frames every 2 m, heading north) and its observations, as ingest and observe write."""
+def _drive(s, drive, vehicle, day, observations, start=0):
+    """A drive up the street from ``start`` m (frames every 2 m, heading north) and its observations, as ingest
+    and observe write."""
     with s.stage("ingest", {"drive": drive}) as w:
         w.add("drives", [dict(drive=drive, vehicle=vehicle, start_time=f"{day}T10:00:00.000Z")])
         w.add("frames", [dict(geometry=_p(0, n, 1.4), drive=drive, frame_index=k, time=f"{day}T10:00:{k:02d}.000Z",
-                              image=f"x/{k}.jpg", heading_deg=0.0) for k, n in enumerate(range(0, 100, 2))])
+                              image=f"x/{k}.jpg", heading_deg=0.0) for k, n in enumerate(range(start, 100, 2))])
     with s.stage("observe", {"drive": drive, "model": None}) as w:
         w.add("realtime_observations", [dict(geometry=_p(e, n), drive=drive, vehicle=vehicle, time=f"{day}T10:00:05Z",
                                              sign_class=c, n_frames=20, method="triangulated", distance_min=2.0,
@@ -112,6 +113,21 @@ def test_replaced_and_moved(tmp_path):
     stop = sem[sem["sign_class"] == "regulatory--stop--g1"]
     assert len(stop) == 1 and stop.geometry.iloc[0].distance(_p(-4, 80)) < 1e-9   # moved, same identity
     assert int(stop["feature_id"].iloc[0]) == 1
+
+
+def test_a_replacement_beside_the_start_of_a_drive_is_seen_by_its_observation(tmp_path):
+    # the drive starts 2 m short of the stop sign: its GPS corridor never has the sign in view, yet the drive
+    # observed a yield sign where the stop sign stood, so it saw that place
+    s = _street_store(tmp_path / "m.gpkg")
+    _drive(s, "a", "v1", "2026-02-01", [(4.4, 40.3, "regulatory--yield--g1")], start=38)
+    r = detect_changes_mod.run(s, "a")
+    assert r["in_corridor"] == 0 and r["events"] == {"replaced": 1}
+    c = s.read("changes").iloc[0]
+    assert (c["sign_class"], c["old_class"]) == ("regulatory--yield--g1", "regulatory--stop--g1")
+    # with nothing observed there, the sign it never had in view is not reported removed
+    s2 = _street_store(tmp_path / "m2.gpkg")
+    _drive(s2, "a", "v1", "2026-02-01", [], start=38)
+    assert detect_changes_mod.run(s2, "a")["events"] == {}
 
 
 @pytest.mark.parametrize("engine", ["grid", "geopandas", "dask"])

@@ -95,11 +95,11 @@ def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
     assert r["runs"] == -(-r["frames"] // 60) and r["engine"] == "dask"
     assert r["pose_counts"]["method1"] >= r["runs"]
     assert abs(r["frames_posed"] - local["frames_posed"]) <= 2
-    # each run registers anew, so the poses differ by centimetres, and two tracks of one class in the same
-    # frames (a second box on one sign) that merge at 3.1 m locally may lie 3.5 m apart: one sign more or less
-    assert abs(r["signs"] - local["signs"]) <= 1 and r["signs"] == len(obs)
+    # each run registers anew, so the poses differ by centimetres; the signs are the same. The world's two
+    # speed-limit signs 3.5 m apart are seen side by side in the same frames, so they never merge into one
+    assert r["signs"] == local["signs"] == len(obs)
     a, b = r["truth"]["signs"], local["truth"]["signs"]
-    assert a["found"] == b["found"] and abs(a["false"] - b["false"]) <= 1
+    assert (a["found"], a["false"]) == (b["found"], b["false"])
     assert abs(a["error_median_m"] - b["error_median_m"]) < 0.5
 
 

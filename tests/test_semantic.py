@@ -42,6 +42,25 @@ def test_tracks_follow_boxes_of_one_class():
     assert len(tracks) == 1 and tracks[0].sign_class == "s" and len(tracks[0].items) == 6
 
 
+def test_a_near_sign_sweeping_past_a_small_far_one_keeps_its_track():
+    # boxes measured on a synthetic world in a turn: a keep-left sign (K) near the car sweeps 20-35 px a frame
+    # to the left beside a small, far stop sign (S); each misses a frame. The nearest box alone swapped the
+    # two tracks five times and split the keep-left sign in two
+    seq = {369: [("K", (613, 136, 634, 154)), ("S", (606, 144, 614, 155))],
+           370: [("K", (603, 135, 624, 153)), ("S", (592, 143, 603, 154))],
+           371: [("K", (572, 135, 592, 152)), ("S", (558, 143, 568, 154))],
+           372: [("K", (545, 134, 564, 152)), ("S", (528, 143, 538, 153))],
+           373: [("K", (531, 134, 550, 152)), ("S", (510, 143, 520, 153))],
+           374: [("K", (494, 135, 512, 152))], 375: [("S", (456, 144, 465, 154))],
+           376: [("K", (453, 135, 472, 153)), ("S", (427, 145, 436, 155))],
+           377: [("K", (428, 135, 447, 153))], 378: [("K", (418, 134, 438, 153))],
+           379: [("K", (403, 134, 422, 153))], 380: [("K", (396, 132, 420, 156))]}
+    dets = [dict(frame_index=f, sign_class=c, score=0.95, box=b) for f, seen in seq.items() for c, b in seen]
+    tracks = track_detections(dets, max_gap=4)
+    assert sorted((t.sign_class, len(t.items)) for t in tracks) == [("K", 11), ("S", 7)]
+    assert all({d["sign_class"] for d in t.items} == {t.sign_class} for t in tracks)
+
+
 def test_build_map_finds_the_signs_of_the_world(mapped):
     path, r = mapped
     # the geo-registration inherits the GPS's slow bias (about 1.5 m); the signs' relative geometry is tighter

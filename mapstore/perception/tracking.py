@@ -42,16 +42,37 @@ TRACK_MAX_GAP = 4
 MIN_BOX_SUPPORT = 0.15
 
 
+# association cost: a box size's change and a class change weigh as much as this many box sizes of motion
+SIZE_COST = 1.0     # per unit of |log size ratio|: a sign's box grows smoothly, a box twice the size is another sign
+CLASS_COST = 0.5    # another class costs half a box size: a far sign's misreading still joins its track
+
+
+def _predicted(t, f):
+    """Where track ``t``'s box centre should be in frame ``f``: its mean image velocity over its last four boxes
+    (a sign near the car sweeps 20-30 px a frame in a turn, more than the gap to a neighbour's box; one box's
+    jitter would throw a two-box velocity off)."""
+    c = _centre(t.last["box"])
+    first = t.items[max(0, len(t.items) - 4)]
+    df = t.last["frame_index"] - first["frame_index"]
+    if df <= 0:
+        return c
+    return c + (c - _centre(first["box"])) / df * (f - t.last["frame_index"])
+
+
 def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
-    """Group detections into tracks: greedy association in frame order.
+    """Group detections into tracks: greedy association in frame order, cheapest pairs first.
 
     ``dets``: dicts with ``frame_index``, ``sign_class``, ``score``, ``box``
-    (x0, y0, x1, y1). A detection joins the track whose last box (at most
-    ``max_gap`` frames back) is nearest, if its centre moved less than
-    ``reach`` box sizes plus ``min_px`` (boxes of near signs move fast).
-    Association ignores the class unless ``by_class``: a far sign read as
-    no-parking in one frame and no-stopping in the next is one sign, and its
-    track takes the class with the highest summed score.
+    (x0, y0, x1, y1). A detection may join a track whose last box (at most
+    ``max_gap`` frames back) is near: its centre less than ``reach`` box sizes
+    plus ``min_px`` from that box or from where the track's motion puts it
+    (boxes of near signs move fast). Of the tracks it may join it takes the
+    cheapest: its distance from where the track's motion puts it, in box
+    sizes, plus the change of box size and of class (SIZE_COST, CLASS_COST),
+    so that a sign passing a smaller one of another type keeps its own track. Association needs no class agreement unless
+    ``by_class``: a far sign read as no-parking in one frame and no-stopping
+    in the next is one sign, and its track takes the class with the highest
+    summed score.
     """
     tracks, open_ = [], []
     by_frame = {}
@@ -62,14 +83,18 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
         open_ = [t for t in open_ if f - t.last["frame_index"] <= max_gap]
         cands = []
         for i, d in enumerate(here):
+            c = _centre(d["box"])
             for j, t in enumerate(open_):
                 if (by_class and t.sign_class != d["sign_class"]) or t.last["frame_index"] == f:
                     continue
-                dist = np.linalg.norm(_centre(d["box"]) - _centre(t.last["box"]))
-                if dist < reach * max(_size(d["box"]), _size(t.last["box"])) + min_px:
-                    cands.append((dist, i, j))
+                size = max(_size(d["box"]), _size(t.last["box"]))
+                ahead = np.linalg.norm(c - _predicted(t, f))
+                if min(ahead, np.linalg.norm(c - _centre(t.last["box"]))) < reach * size + min_px:
+                    ratio = abs(np.log(max(_size(d["box"]), 1.0) / max(_size(t.last["box"]), 1.0)))
+                    cost = ahead / size + SIZE_COST * ratio + CLASS_COST * (d["sign_class"] != t.last["sign_class"])
+                    cands.append((cost, i, j))
         used_d, used_t = set(), set()
-        for dist, i, j in sorted(cands):
+        for cost, i, j in sorted(cands):
             if i in used_d or j in used_t:
                 continue
             open_[j].items.append(here[i])

@@ -9,8 +9,9 @@ observation, plus equality of type.
   stands at the same place, or **moved** when a map sign of its type that the
   drive did not confirm stands within a few R;
 - a map sign inside the drive's visibility corridor (within the distance
-  range and field of view of enough frames) that no observation matched:
-  **removed**; a sign the drive never passed is never reported removed;
+  range and field of view of enough frames, or where the drive observed a
+  sign of another type) that no observation matched: **removed**; a sign the
+  drive never passed is never reported removed;
 - matched: **confirmed**, with their distance.
 
 Two engines compute the join and agree: ``gpkg`` asks the GeoPackage's own
@@ -178,8 +179,12 @@ def classify(obs, believed, pairs, seen, radius, same_place):
     # two signs of one type closer than the drive can tell apart may come out as one observation: a map sign
     # with an observation of its type at the same place is not reported removed
     ambiguous = {fid for i, fid, d in pairs if d <= same_place and cls_of[fid] == obs["sign_class"].iloc[i]}
-    missing = [fid for fid in believed["feature_id"] if fid in seen and fid not in confirmed_signs
-               and fid not in ambiguous]
+    # a map sign the drive's GPS corridor misses (the drive starts beside it, its heading is off) was still seen
+    # where the drive observed another, unconfirmed sign at its place: that observation is the proof
+    witnessed = {fid for i, fid, d in pairs if i not in confirmed and d <= same_place
+                 and cls_of[fid] != obs["sign_class"].iloc[i]}
+    missing = [fid for fid in believed["feature_id"] if (fid in seen or fid in witnessed)
+               and fid not in confirmed_signs and fid not in ambiguous]
     unmatched = [i for i in range(len(obs)) if i not in confirmed]
     # an unmatched observation on a better-seen confirmed observation of another type is a misreading of it
     conf = [(obs.geometry.iloc[i], obs["n_frames"].iloc[i]) for i in confirmed]

@@ -226,6 +226,10 @@ def _write(store, params, vehicle, frame, obs, per_frame, report):
         w.report = report
 
 
+def _touch(a, b):
+    return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
+
+
 def merge(obs, radius):
     """Tracks of one class within ``radius`` of each other are one sign (a track broken by a missed frame)."""
     merged = []
@@ -235,8 +239,18 @@ def merge(obs, radius):
         # a track broken in two (a missed frame, a class misread) never overlaps itself in time, while two
         # signs side by side are seen together: pieces that follow each other merge up to half the radius
         frames_o = {d["frame_index"] for d in o["members"]}
+        boxes_o = defaultdict(list)
+        for d in o["members"]:
+            boxes_o[d["frame_index"]].append(d["box"])
+
+        def side_by_side(m):
+            # seen in one image as boxes that do not touch: two signs, however near their estimates
+            shared = [d for d in m["members"] if d["frame_index"] in boxes_o]
+            return bool(shared) and not any(_touch(d["box"], b) for d in shared for b in boxes_o[d["frame_index"]])
 
         def same(m):
+            if side_by_side(m):
+                return False
             d = np.linalg.norm(m["P"][:2] - o["P"][:2])
             if d <= min(radius, 2 * np.hypot(m["expected_error_m"], o["expected_error_m"]) + 0.5):
                 return True

@@ -26,6 +26,7 @@ FACADE_OFFSET = 9.5
 
 
 CHANGE_RADIUS = 20.0  # the paper's R; a moved sign moves further than this
+MOVE_RADIUS = 5 * CHANGE_RADIUS   # detect-changes' default move radius (MOVE_FACTOR R)
 
 
 KIND_CLASS = {"facade": 3, "fence": 0, "tree": 4, "pole": 5, "sign": 6, "signback": 0, "vehicle": 7}
@@ -332,6 +333,12 @@ def make_changes(rng, signs, xy, s):
         if k is None:
             continue
         cls = str(rng.choice(SIGN_CLASSES))
+        # a sign of the type of one taken away within the move radius is that sign moved, to any observer
+        # (detect-changes reads it so): an added sign never has such a type
+        while any(ch["sign_class"] == cls and ch["change_type"] in ("removed", "moved") and np.hypot(
+                pos[0] - ch.get("from_e", ch["e"]), pos[1] - ch.get("from_n", ch["n"])) <= MOVE_RADIUS
+                for ch in changes):
+            cls = str(rng.choice(SIGN_CLASSES))
         c = dict(id=next_id, e=float(pos[0]), n=float(pos[1]), k=int(k), facing=(float(-t[k][0]), float(-t[k][1])),
                  sign_class=cls, z=float(rng.uniform(2.0, 2.6)), size=float(rng.uniform(0.65, 0.8)))
         next_id += 1
