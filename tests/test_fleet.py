@@ -2,9 +2,14 @@
 
 import json
 
+import numpy as np
+import pytest
+
 from mapstore.evaluation import truth as truth_mod
 from mapstore.stages import update
 from mapstore.synth.fleet import fleet
+from mapstore.synth.scene import MOVE_RADIUS, make_changes
+from mapstore.synth.world import street
 
 
 def test_fleet_world_layout_and_truth(tmp_path):
@@ -46,3 +51,18 @@ def test_fleet_world_layout_and_truth(tmp_path):
     hidden, seen = shares(drive), shares(other)
     assert hidden and seen and all(0.0 <= v <= 1.0 for v in hidden + seen)
     assert max(hidden) < 0.5 and sorted(seen)[len(seen) // 2] > 0.9, (hidden, seen)
+
+
+@pytest.mark.parametrize("seed", [506, 509])
+def test_an_added_sign_never_has_the_type_of_one_taken_away_nearby(seed):
+    # seeds whose second day once added a sign of a removed sign's type 22 m from it: to any observer (and to
+    # detect-changes) that is the sign moved, so the truth could not be found
+    rng = np.random.default_rng(seed)
+    _, xy, s, _, first = street(rng, seed, 300.0, "loop")
+    _, changes = make_changes(rng, first, xy, s)
+    gone = [(c["sign_class"], c.get("from_e", c["e"]), c.get("from_n", c["n"])) for c in changes
+            if c["change_type"] in ("removed", "moved")]
+    added = [c for c in changes if c["change_type"] == "added"]
+    assert added and gone
+    for a in added:
+        assert all(cls != a["sign_class"] or np.hypot(a["e"] - e, a["n"] - n) > MOVE_RADIUS for cls, e, n in gone)

@@ -22,7 +22,7 @@ from sklearn.cluster import KMeans
 
 from mapstore.errors import BadInput
 from mapstore.geometry.sfm import load_model
-from mapstore.geometry.triangulation import triangulate
+from mapstore.geometry.triangulation import triangulate, triangulation_error
 from mapstore.perception.segmenter import box_support
 from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, track_detections
 from mapstore.store.blobs import unpack_probs
@@ -226,7 +226,8 @@ def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=
     A sign of plain colour can give SfM almost no keypoints on its face, so
     the labelled point cloud misses it although every frame sees it. Its
     detection track, triangulated with the reference poses, places it; it
-    counts only when the segmenter agrees that its boxes hold a sign and no
+    counts only when its rays place it within T_D, the segmenter agrees
+    that its boxes hold a sign and no
     point-cluster sign lies within T_D of it (of its class: 2 T_D), which
     would make it a class confusion or a duplicate.
     """
@@ -253,6 +254,11 @@ def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=
         xyz, inl = r
         centres = np.array([im.projection_center() for im in ims])
         if np.median(np.linalg.norm(centres[inl] - xyz, axis=1)) > max_range_m:
+            continue
+        # rays with too little parallax (a far sign seen over a few metres of forward motion) place it only
+        # along the line of sight: metres off, a second sign of a mapped one. The bundle-adjusted poses are
+        # exact next to the boxes' pixels, so the pixel error alone decides
+        if triangulation_error(xyz, centres, inl, focal=ims[0].camera.mean_focal_length(), angle_sigma_deg=0.0) > td:
             continue
         # a sign of its class within 2 T_D is a duplicate of it, unless both tracks saw them in the same
         # frames: two signs side by side (a pair of delineators either side of an island)
