@@ -125,3 +125,14 @@ def test_one_sign_seen_on_two_passes_is_one_sign_and_a_pair_side_by_side_stays_t
     # the same two passes further apart than the T_D rule allows stay two signs
     X[10:20, 0] += 9.0
     assert len(build_map.sign_clusters(X, votes, np.ones(len(X), bool), 3.0, 3, 2)) == 3
+
+
+def test_rays_of_forward_motion_place_a_far_sign_only_along_the_line_of_sight():
+    # build-map keeps a triangulated track only when its rays place it within T_D (3 m): the case of a plate
+    # 25 m ahead seen over 4 m of driving, beside a sign 9 m away seen over 16 m
+    from mapstore.geometry.triangulation import triangulation_error
+    cams = np.array([[0.0, n, 1.4] for n in np.linspace(0, 4, 5)])
+    far = triangulation_error(np.array([2.0, 29.0, 2.0]), cams, np.ones(5, bool), focal=430.0, angle_sigma_deg=0.0)
+    cams = np.array([[0.0, n, 1.4] for n in np.linspace(0, 16, 9)])
+    near = triangulation_error(np.array([4.0, 20.0, 2.0]), cams, np.ones(9, bool), focal=430.0, angle_sigma_deg=0.0)
+    assert far > 3.0 > 1.0 > near
