@@ -147,3 +147,16 @@ def test_registration_on_a_scaled_frame_finds_the_same_pose(observed):
     for (Ra, Ca, _), (Rb, Cb, _) in pairs:
         assert np.linalg.norm(Ca - Cb) < 0.3
         assert np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))) < 1.0
+
+
+def test_tracks_seen_side_by_side_in_one_image_stay_two_signs():
+    def track(e, x0):
+        members = [dict(frame_index=f, box=(x0 + 3 * f, 100, x0 + 3 * f + 20, 120)) for f in range(10)]
+        return dict(sign_class="regulatory--maximum-speed-limit-30--g1", P=np.array([e, 20.0, 2.0]),
+                    expected_error_m=1.2, n_frames=10, score=0.9, time=None, members=members)
+    # 2.5 m apart, within 2 * hypot(1.2, 1.2) + 0.5 of each other: one sign, unless one image shows both apart
+    assert len(observe_stage.merge([track(0.0, 300), track(2.5, 360)], 10.0)) == 2
+    assert len(observe_stage.merge([track(0.0, 300), track(2.5, 310)], 10.0)) == 1   # boxes on one object
+    late = track(2.5, 360)
+    late["members"] = [dict(m, frame_index=m["frame_index"] + 12) for m in late["members"]]
+    assert len(observe_stage.merge([track(0.0, 300), late], 10.0)) == 1   # one track broken in two

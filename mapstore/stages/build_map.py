@@ -181,13 +181,18 @@ def sign_clusters(X, votes, is_sign, td, min_points, min_images):
             if len(m) < min_points or len(imgs) < min_images:
                 continue
             all_votes = [v for i in m for v in score_of[i]]
-            mine = [s for c_, s in all_votes if c_ == cls]
-            share = sum(mine) / max(sum(s for _, s in all_votes), 1e-9)
             radius = float(np.linalg.norm(X[m] - centres[c], axis=1).max())
             signs.append(dict(sign_class=cls, centre=centres[c], members=m, n_images=len(imgs),
-                              confidence=float(share * np.mean(mine)), radius=radius, images=imgs,
+                              confidence=_confidence(all_votes, cls), radius=radius, images=imgs,
                               votes=all_votes))
     return _merge_passes(X, signs, td)
+
+
+def _confidence(votes, cls):
+    """A sign's confidence from its points' (class, score) votes: the share of the score that names its class,
+    times the mean score of those votes."""
+    mine = [v for c, v in votes if c == cls]
+    return float(sum(mine) / max(sum(v for _, v in votes), 1e-9) * np.mean(mine))
 
 
 def _merge_passes(X, signs, td):
@@ -204,11 +209,9 @@ def _merge_passes(X, signs, td):
             radius = float(np.linalg.norm(X[members] - centre, axis=1).max())
             if radius < td:
                 votes = m["votes"] + s["votes"]
-                mine = [v for c, v in votes if c == m["sign_class"]]
-                share = sum(mine) / max(sum(v for _, v in votes), 1e-9)
                 m.update(centre=centre, members=members, radius=radius, images=m["images"] | s["images"],
                          n_images=len(m["images"] | s["images"]), votes=votes,
-                         confidence=float(share * np.mean(mine)))
+                         confidence=_confidence(votes, m["sign_class"]))
                 break
         else:
             out.append(s)

@@ -227,6 +227,7 @@ def _write(store, params, vehicle, frame, obs, per_frame, report):
 
 
 def _touch(a, b):
+    """Whether boxes ``a`` and ``b`` (x0, y0, x1, y1) overlap or touch."""
     return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
 
 
@@ -238,8 +239,7 @@ def merge(obs, radius):
         # a few metres apart (two crossings, one each side) stay two
         # a track broken in two (a missed frame, a class misread) never overlaps itself in time, while two
         # signs side by side are seen together: pieces that follow each other merge up to half the radius
-        frames_o = {d["frame_index"] for d in o["members"]}
-        boxes_o = defaultdict(list)
+        boxes_o = defaultdict(list)    # frame -> boxes
         for d in o["members"]:
             boxes_o[d["frame_index"]].append(d["box"])
 
@@ -254,7 +254,7 @@ def merge(obs, radius):
             d = np.linalg.norm(m["P"][:2] - o["P"][:2])
             if d <= min(radius, 2 * np.hypot(m["expected_error_m"], o["expected_error_m"]) + 0.5):
                 return True
-            return d <= radius / 2 and not frames_o & {x["frame_index"] for x in m["members"]}
+            return d <= radius / 2 and not any(x["frame_index"] in boxes_o for x in m["members"])
 
         m = next((m for m in merged if m["sign_class"] == o["sign_class"] and same(m)), None)
         if m is None:
