@@ -113,7 +113,7 @@ def _residuals(imgs, gps):
     res = np.linalg.norm(aligned - gps, axis=1)
     res_h = np.linalg.norm(aligned[:, :2] - gps[:, :2], axis=1)
     return dict(residual_median_m=float(np.median(res)), residual_p90_m=float(np.percentile(res, 90)),
-                horizontal_median_m=float(np.median(res_h)))
+                horizontal_median_m=float(np.median(res_h)), aligned=int((res_h < ALIGN_M).sum()))
 
 
 def _georegister(rec, imgs, gps, tilt=False):
@@ -144,12 +144,13 @@ def _georegister(rec, imgs, gps, tilt=False):
 # one CI run's best of three was 74.
 MAPPING_SEEDS = (0, 1, 2, 3, 4)
 GOOD_SHARE = 0.9
+ALIGN_M = 6.0     # gravity_aligned_sim3's inlier distance: a frame further from its GPS fix is off the model's fit
 
 
 def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu, progress, photos,
                       refine_focal=True):
     """Map and geo-register, retrying with the next seed until a model holds GOOD_SHARE of the frames
-    and aligns with the GPS; the best attempt wins (aligned first, then frames registered).
+    within ALIGN_M of their GPS fixes; the best attempt wins (most such frames, then frames registered).
     Returns (rec, others, (T, georegistration report), attempts)."""
     tag = "" if refine_focal else "fixed"
     by_name = {n: i for i, n in enumerate(frames["image"])}
@@ -171,14 +172,18 @@ def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu,
                                  outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames, not aligned to the GPS"))
             error = e
             continue
-        attempts.append(dict(seed=seed, registered=rec.num_reg_images(),
-                             outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames"))
-        tried.append((rec.num_reg_images(), -seed, (rec, others, geo)))
-        if rec.num_reg_images() >= GOOD_SHARE * n:
+        # the frames that count are those registered where their GPS puts them: a model bent in one stretch
+        # (a 300 m loop whose last 80 frames swung 13-30 m off) registers every frame and fits the rest
+        agree = geo[1]["aligned"]
+        attempts.append(dict(seed=seed, registered=rec.num_reg_images(), agree=agree,
+                             outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames"
+                             + (f", {agree} within {ALIGN_M:.0f} m of their GPS" if agree < rec.num_reg_images() else "")))
+        tried.append((agree, rec.num_reg_images(), -seed, (rec, others, geo)))
+        if agree >= GOOD_SHARE * n:
             break
     if not tried:
         raise error
-    rec, others, geo = max(tried, key=lambda t: t[:2])[2]
+    rec, others, geo = max(tried, key=lambda t: t[:3])[3]
     return rec, others, geo, attempts
 
 
@@ -475,6 +480,12 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
         report["timings"] = timings
         imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
         T, report["georegistration"] = geo
+        off = rec.num_reg_images() - geo[1]["aligned"]
+        if off > (1 - GOOD_SHARE) * rec.num_reg_images():
+            report["warnings"].append(
+                f"{off} of {rec.num_reg_images()} frames sit more than {ALIGN_M:.0f} m from their GPS fixes "
+                f"(p90 {geo[1]['residual_p90_m']:.1f} m): the model is bent there, and so is every layer built "
+                "on it; reconstruct again, or with --chunk-frames to map the drive in pieces")
         for drive, (_, refined, _) in _focal_drift(rec, frames, by_name, report["focal"]).items():
             report["focal"][drive]["refined_focal_px"] = refined
 
