@@ -113,7 +113,8 @@ def _residuals(imgs, gps):
     res = np.linalg.norm(aligned - gps, axis=1)
     res_h = np.linalg.norm(aligned[:, :2] - gps[:, :2], axis=1)
     return dict(residual_median_m=float(np.median(res)), residual_p90_m=float(np.percentile(res, 90)),
-                horizontal_median_m=float(np.median(res_h)), aligned=int((res_h < ALIGN_M).sum()))
+                horizontal_median_m=float(np.median(res_h)),
+                aligned=int((res_h < max(ALIGN_M, ALIGN_MEDIANS * np.median(res_h))).sum()))
 
 
 def _georegister(rec, imgs, gps, tilt=False):
@@ -144,13 +145,17 @@ def _georegister(rec, imgs, gps, tilt=False):
 # one CI run's best of three was 74.
 MAPPING_SEEDS = (0, 1, 2, 3, 4)
 GOOD_SHARE = 0.9
-ALIGN_M = 6.0     # gravity_aligned_sim3's inlier distance: a frame further from its GPS fix is off the model's fit
+# a frame further from its GPS fix than this (gravity_aligned_sim3's inlier distance) and than five times the
+# median frame is off the model's fit: GPS noise puts a frame there almost never (a phone's EXIF GPS, 10 m
+# accuracy: the Lund photos' furthest 3 of 29 sit 8.9 m off, at 3.1 times their median)
+ALIGN_M = 6.0
+ALIGN_MEDIANS = 5.0
 
 
 def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu, progress, photos,
                       refine_focal=True):
     """Map and geo-register, retrying with the next seed until a model holds GOOD_SHARE of the frames
-    within ALIGN_M of their GPS fixes; the best attempt wins (most such frames, then frames registered).
+    where their GPS fixes put them (ALIGN_M); the best attempt wins (most such frames, then frames registered).
     Returns (rec, others, (T, georegistration report), attempts)."""
     tag = "" if refine_focal else "fixed"
     by_name = {n: i for i, n in enumerate(frames["image"])}
@@ -177,7 +182,7 @@ def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu,
         agree = geo[1]["aligned"]
         attempts.append(dict(seed=seed, registered=rec.num_reg_images(), agree=agree,
                              outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames"
-                             + (f", {agree} within {ALIGN_M:.0f} m of their GPS" if agree < rec.num_reg_images() else "")))
+                             + (f", {agree} where their GPS puts them" if agree < rec.num_reg_images() else "")))
         tried.append((agree, rec.num_reg_images(), -seed, (rec, others, geo)))
         if agree >= GOOD_SHARE * n:
             break
@@ -483,9 +488,10 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
         off = rec.num_reg_images() - geo[1]["aligned"]
         if off > (1 - GOOD_SHARE) * rec.num_reg_images():
             report["warnings"].append(
-                f"{off} of {rec.num_reg_images()} frames sit more than {ALIGN_M:.0f} m from their GPS fixes "
-                f"(p90 {geo[1]['residual_p90_m']:.1f} m): the model is bent there, and so is every layer built "
-                "on it; reconstruct again, or with --chunk-frames to map the drive in pieces")
+                f"{off} of {rec.num_reg_images()} frames sit far from their GPS fixes (more than {ALIGN_M:.0f} m and "
+                f"{ALIGN_MEDIANS:.0f} times the median; p90 {geo[1]['residual_p90_m']:.1f} m): the model is bent "
+                "there, and so is every layer built on it; reconstruct again, or with a smaller --chunk-frames "
+                "(for instance 100) to map the drive in pieces")
         for drive, (_, refined, _) in _focal_drift(rec, frames, by_name, report["focal"]).items():
             report["focal"][drive]["refined_focal_px"] = refined
 
