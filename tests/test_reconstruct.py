@@ -239,3 +239,24 @@ def test_a_split_drive_is_merged_with_each_part_on_its_gps(small_world, tmp_path
     left, _ = reconstruct_mod._merge_split(first, [(third.num_reg_images(), third)], frames, enu, geo2, {})
     assert left == [third.num_reg_images()] and first.num_reg_images() == n1 + n2
     s.close()
+
+
+def test_a_bent_stretch_is_off_the_fit_and_a_phones_gps_noise_is_not():
+    _residuals = reconstruct_mod._residuals
+
+    class Image:
+        def __init__(self, c):
+            self.c = c
+
+        def projection_center(self):
+            return self.c
+
+    rng = np.random.default_rng(0)
+    gps = np.column_stack([np.zeros(300), np.arange(300.0), np.zeros(300)])
+    noisy = gps + rng.normal(0, 1.2, gps.shape)
+    bent = noisy.copy()
+    bent[220:, 0] += np.linspace(13, 30, 80)      # the last 80 frames swung 13-30 m off, as a fresh world's were
+    assert _residuals([Image(c) for c in bent], gps)["aligned"] == 220
+    # a phone's EXIF GPS of 10 m accuracy: far frames, but none five medians off
+    phone = gps + rng.normal(0, 3.0, gps.shape)
+    assert _residuals([Image(c) for c in phone], gps)["aligned"] == 300
