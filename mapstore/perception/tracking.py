@@ -69,10 +69,10 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
     (boxes of near signs move fast). Of the tracks it may join it takes the
     cheapest: its distance from where the track's motion puts it, in box
     sizes, plus the change of box size and of class (SIZE_COST, CLASS_COST),
-    so that a sign passing a smaller one of another type keeps its own track. Association needs no class agreement unless
-    ``by_class``: a far sign read as no-parking in one frame and no-stopping
-    in the next is one sign, and its track takes the class with the highest
-    summed score.
+    so that a sign passing a smaller one of another type keeps its own track.
+    Association needs no class agreement unless ``by_class``: a far sign read
+    as no-parking in one frame and no-stopping in the next is one sign, and
+    its track takes the class with the highest summed score.
     """
     tracks, open_ = [], []
     by_frame = {}
