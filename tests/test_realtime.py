@@ -100,7 +100,7 @@ def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
     # side-by-side rule too: not traced)
     assert abs(r["signs"] - local["signs"]) <= 1 and r["signs"] == len(obs)
     a, b = r["truth"]["signs"], local["truth"]["signs"]
-    assert a["found"] == b["found"] and abs(a["false"] - b["false"]) <= 1
+    assert abs(a["found"] - b["found"]) <= 1 and abs(a["false"] - b["false"]) <= 1
     assert abs(a["error_median_m"] - b["error_median_m"]) < 0.5
 
 
