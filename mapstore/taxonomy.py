@@ -119,6 +119,18 @@ for _c in MAP_CLASSES[len(SIGN_CLASSES):]:
                        else "white" if "end-of" in _c or _c == OTHER_SIGN else "red")
 
 
+def face_aspect(sign_class):
+    """A sign face's width over its height, seen head on: 2/sqrt(3) for the triangles (warning signs, yield),
+    1 for the discs, octagon, squares and diamond of every other class of the map; None for the plates
+    (``complementary--``: a delineator is tall, a one-way arrow wide) and other-sign, of no one shape.
+    A vertical plate seen off its axis only narrows, so its box is no wider than this."""
+    if sign_class == OTHER_SIGN or str(sign_class).startswith("complementary--"):
+        return None
+    if str(sign_class).startswith("warning--") or "--yield--" in str(sign_class):
+        return 2 / 3 ** 0.5
+    return 1.0
+
+
 def map_class(name):
     """A class name as the map keeps it: a known Mapillary name, a GTSRB id (int or digit string),
     or anything else as other-sign."""

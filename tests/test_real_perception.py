@@ -66,6 +66,16 @@ def test_gtsdb_reader_keeps_the_split_and_every_frame(tmp_path):
         datasets.read_gtsdb(tmp_path)
 
 
+def test_every_real_sign_of_gtsdb_has_its_class_shape():
+    """The shape rule that drops a banner read as a stop sign keeps every one of GTSDB's 931 real signs (boxes
+    of 1.0-1.26 width over height, the triangles the widest)."""
+    from mapstore.perception.tracking import DetectionTrack, shape_fits
+    need_realdata()
+    boxes = [b for _, bs in datasets.read_gtsdb(GTSDB) for b in bs]
+    assert len(boxes) == 931
+    assert all(shape_fits(DetectionTrack(c, [dict(box=b)]), 1360, 800) for b, c in boxes)
+
+
 def test_gtsrb_and_camvid_readers():
     need_realdata()
     x, names = datasets.read_gtsrb(REALDATA / "gtsrb_subset")

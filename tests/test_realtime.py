@@ -95,12 +95,11 @@ def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
     assert r["runs"] == -(-r["frames"] // 60) and r["engine"] == "dask"
     assert r["pose_counts"]["method1"] >= r["runs"]
     assert abs(r["frames_posed"] - local["frames_posed"]) <= 2
-    # each run registers anew, so the poses differ by centimetres, and a track of the world's two speed-limit
-    # signs 3.5 m apart may come out one sign more or less (the strict test failed in CI with merge's
-    # side-by-side rule too: not traced)
-    assert abs(r["signs"] - local["signs"]) <= 1 and r["signs"] == len(obs)
+    # each run registers anew, so the poses differ by centimetres; the signs are the same (the world's two
+    # 30 limits 3.5 m apart stay two: one image shows them apart)
+    assert r["signs"] == local["signs"] and r["signs"] == len(obs)
     a, b = r["truth"]["signs"], local["truth"]["signs"]
-    assert abs(a["found"] - b["found"]) <= 1 and abs(a["false"] - b["false"]) <= 1
+    assert a["found"] == b["found"] and a["false"] == b["false"]
     assert abs(a["error_median_m"] - b["error_median_m"]) < 0.5
 
 
@@ -158,6 +157,10 @@ def test_tracks_seen_side_by_side_in_one_image_stay_two_signs():
     # 2.5 m apart, within 2 * hypot(1.2, 1.2) + 0.5 of each other: one sign, unless one image shows both apart
     assert len(observe_stage.merge([track(0.0, 300), track(2.5, 360)], 10.0)) == 2
     assert len(observe_stage.merge([track(0.0, 300), track(2.5, 310)], 10.0)) == 1   # boxes on one object
+    # the pair lines up as it passes out of view: boxes that overlap in its last frames, apart in the others
+    lined_up = track(2.5, 360)
+    lined_up["members"][-1] = dict(lined_up["members"][-1], box=(330, 100, 350, 120))
+    assert len(observe_stage.merge([track(0.0, 300), lined_up], 10.0)) == 2
     late = track(2.5, 360)
     late["members"] = [dict(m, frame_index=m["frame_index"] + 12) for m in late["members"]]
     assert len(observe_stage.merge([track(0.0, 300), late], 10.0)) == 1   # one track broken in two

@@ -5,7 +5,7 @@ import pytest
 from conftest import assert_signs_found, copy_store
 
 from mapstore.errors import BadInput
-from mapstore.perception.tracking import track_detections
+from mapstore.perception.tracking import DetectionTrack, shape_fits, track_detections
 from mapstore.stages import build_map
 from mapstore.store.store import Store
 
@@ -59,6 +59,25 @@ def test_a_near_sign_sweeping_past_a_small_far_one_keeps_its_track():
     tracks = track_detections(dets, max_gap=4)
     assert sorted((t.sign_class, len(t.items)) for t in tracks) == [("K", 11), ("S", 7)]
     assert all({d["sign_class"] for d in t.items} == {t.sign_class} for t in tracks)
+
+
+def test_a_banner_read_as_a_stop_sign_has_no_stop_signs_shape():
+    # boxes measured on a synthetic world (640x360, day 2): a red shop banner on a facade at the image's left
+    # edge, read as a stop sign in five frames, and the true stop sign of that world passing out at the right
+    def track(cls, boxes):
+        return DetectionTrack(cls, [dict(frame_index=k, box=b) for k, b in enumerate(boxes)])
+    banner = [(56, 112, 84, 128), (0, 107, 23, 132), (0, 100, 84, 132), (0, 100, 68, 132), (4, 96, 80, 128)]
+    stop = [(623, 96, 639, 132), (596, 92, 639, 144), (562, 96, 601, 131), (556, 92, 604, 140),
+            (524, 92, 568, 140), (500, 92, 552, 140), (488, 84, 540, 132), (580, 24, 639, 112)]
+    assert not shape_fits(track("regulatory--stop--g1", banner), 640, 360)
+    assert shape_fits(track("regulatory--stop--g1", stop), 640, 360)
+    # a triangle's box is wider than a disc's; a plate (complementary) or other-sign has no one shape
+    tri = [(100, 100, 158, 150)] * 3                                      # 1.16 wide: a warning sign head on
+    assert shape_fits(track("warning--roadworks--g1", tri), 640, 360)
+    assert not shape_fits(track("warning--roadworks--g1", [(100, 100, 220, 150)] * 3), 640, 360)
+    assert shape_fits(track("complementary--one-direction-right--g1", [(100, 100, 220, 150)] * 3), 640, 360)
+    # cut by the border, a box tells nothing of the shape: with no other box, it is all there is
+    assert not shape_fits(track("regulatory--stop--g1", [(0, 100, 84, 132)] * 3), 640, 360)
 
 
 def test_build_map_finds_the_signs_of_the_world(mapped):

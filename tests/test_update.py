@@ -70,12 +70,12 @@ def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(tr
         dc = [v["params"]["day"] for v in s.versions() if v["command"] == "detect-changes"]
     assert dc == ["2026-03-02", "2026-03-03"] and set(ev["day"]) == {"2026-03-02", "2026-03-03"}
     assert perm["f1"] >= 0.95, perm                      # promoted on the second day, not before
-    # every map sign both drives confirmed was refined by both; of the small world's three, the Dask runs'
-    # poses (each run registers anew) have once left one unconfirmed by a drive, so two at least
+    # every map sign both drives confirmed was refined by both: the small world's three (once, before observe
+    # kept two signs an image shows apart as two, a Dask run merged its two 30 limits and left one unconfirmed)
     both = obs[obs["source"] == "drive"].groupby("semantic_feature_id")["drive"].agg(set)
     both = {int(k) for k, v in both.items() if v == {"a", "b"}}
     seen_twice = sem[sem["feature_id"].isin(both)]
-    assert len(seen_twice) >= 2 and set(seen_twice["n_observations"]) == {2}
+    assert len(seen_twice) >= 3 and set(seen_twice["n_observations"]) == {2}
     assert set(seen_twice["last_seen"]) == {"2026-03-03"}
 
 

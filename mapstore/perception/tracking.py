@@ -5,6 +5,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mapstore.taxonomy import face_aspect
+
 
 @dataclass
 class DetectionTrack:
@@ -41,6 +43,11 @@ TRACK_MAX_GAP = 4
 # a track is a sign when its best three boxes are at least this much sign by the segmenter
 MIN_BOX_SUPPORT = 0.15
 
+
+# a track's boxes may be at most this much wider than its class's face (detector boxes are loose: the colour
+# proposals' median on true signs of ten synthetic worlds reached 1.43, the real detector's boxes on GTSDB's
+# held-out frames 1.11 box by box); a red shop banner read as a stop sign was 2.1-2.4
+SHAPE_SLACK = 1.5
 
 # association cost: a box size's change and a class change weigh as much as this many box sizes of motion
 SIZE_COST = 1.0     # per unit of |log size ratio|: a sign's box grows smoothly, a box twice the size is another sign
@@ -112,3 +119,15 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
         t.sign_class = max(votes.items(), key=lambda kv: kv[1])[0]
         t.class_share = votes[t.sign_class] / sum(votes.values())
     return tracks
+
+
+def shape_fits(track, width, height):
+    """Whether a track's boxes have its class's shape: their median width over height at most SHAPE_SLACK
+    times its face's (:func:`mapstore.taxonomy.face_aspect`). Boxes the image's border cuts are left out
+    (there is no telling their shape) unless no other is left; a class of no one shape always fits."""
+    face = face_aspect(track.sign_class)
+    if face is None:
+        return True
+    boxes = [d["box"] for d in track.items]
+    inner = [b for b in boxes if b[0] > 1 and b[1] > 1 and b[2] < width - 2 and b[3] < height - 2] or boxes
+    return float(np.median([(b[2] - b[0]) / max(b[3] - b[1], 1.0) for b in inner])) <= SHAPE_SLACK * face

@@ -24,7 +24,7 @@ from mapstore.errors import BadInput
 from mapstore.geometry.sfm import load_model
 from mapstore.geometry.triangulation import triangulate, triangulation_error
 from mapstore.perception.segmenter import box_support
-from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, track_detections
+from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, shape_fits, track_detections
 from mapstore.store.blobs import unpack_probs
 from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_COLORS
 
@@ -249,8 +249,10 @@ def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=
         # far boxes are a cell or two of the probability map, so ask for agreement in the nearest few frames
         if np.mean(sorted(supports.get(d["fid"], 0.0) for d in t.items)[-3:]) < min_support:
             continue
-        pts = [((d["box"][0] + d["box"][2]) / 2, (d["box"][1] + d["box"][3]) / 2) for d in t.items]
         ims = [images[d["image"]] for d in t.items]
+        if not shape_fits(t, ims[0].camera.width, ims[0].camera.height):   # wider than the class's face
+            continue
+        pts = [((d["box"][0] + d["box"][2]) / 2, (d["box"][1] + d["box"][3]) / 2) for d in t.items]
         r = triangulate(pts, [im.cam_from_world() for im in ims], [im.camera for im in ims])
         if r is None or r[1].sum() < max(min_images, 3):
             continue

@@ -35,7 +35,7 @@ from mapstore.perception import localizer as loc
 from mapstore.perception.localizer import box_offset
 from mapstore.perception.nets import for_inference
 from mapstore.perception.segmenter import box_support
-from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, track_detections
+from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, shape_fits, track_detections
 from mapstore.store.blobs import unpack_probs
 from mapstore.store.store import Store
 from mapstore.taxonomy import SEG_SIGN
@@ -244,9 +244,15 @@ def merge(obs, radius):
             boxes_o[d["frame_index"]].append(d["box"])
 
         def side_by_side(m):
-            # seen in one image as boxes that do not touch: two signs, however near their estimates
-            shared = [d for d in m["members"] if d["frame_index"] in boxes_o]
-            return bool(shared) and not any(_touch(d["box"], b) for d in shared for b in boxes_o[d["frame_index"]])
+            # one image that shows both as boxes that do not touch: two signs, however near their estimates.
+            # One image is enough (one sign makes one box an image); in the others the two may line up, their
+            # boxes overlapping, as they pass out of view (two 30 limits 3.5 m apart did: merged or not by
+            # centimetres of pose, run to run)
+            boxes_m = defaultdict(list)
+            for d in m["members"]:
+                if d["frame_index"] in boxes_o:
+                    boxes_m[d["frame_index"]].append(d["box"])
+            return any(not any(_touch(a, b) for a in boxes for b in boxes_o[f]) for f, boxes in boxes_m.items())
 
         def same(m):
             if side_by_side(m):
@@ -277,6 +283,8 @@ def group(per_frame, poses, camera, card, radius, min_frames=5, min_support=MIN_
             continue
         # as in build-map: the segmenter must agree, in the nearest few frames, that the boxes hold a sign
         if np.mean(sorted(d["support"] for d in t.items)[-3:]) < min_support:
+            continue
+        if not shape_fits(t, camera.width, camera.height):   # boxes wider than the class's face: not that sign
             continue
         inr = [d for d in t.items if d["in_range"]]
         cand = []
