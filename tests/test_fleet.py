@@ -1,12 +1,13 @@
 """A fleet world (mapstore synth --vehicles) and the map a fleet's drives keep (mapstore update)."""
 
+import inspect
 import json
 
 import numpy as np
 import pytest
 
 from mapstore.evaluation import truth as truth_mod
-from mapstore.stages import update
+from mapstore.stages import detect_changes, update
 from mapstore.synth.fleet import fleet
 from mapstore.synth.scene import MOVE_RADIUS, make_changes
 from mapstore.synth.world import street
@@ -64,5 +65,7 @@ def test_an_added_sign_never_has_the_type_of_one_taken_away_nearby(seed):
             if c["change_type"] in ("removed", "moved")]
     added = [c for c in changes if c["change_type"] == "added"]
     assert added and gone
+    # the generator's move radius is detect-changes' default (synth may not import the stages)
+    assert MOVE_RADIUS == detect_changes.MOVE_FACTOR * inspect.signature(detect_changes.run).parameters["radius"].default
     for a in added:
         assert all(cls != a["sign_class"] or np.hypot(a["e"] - e, a["n"] - n) > MOVE_RADIUS for cls, e, n in gone)

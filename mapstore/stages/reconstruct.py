@@ -283,7 +283,7 @@ def _map_chunks(db, root, workdir, frames, enu, ranges, progress, report):
     geo = (first_geo[0], dict(
         method=f"{len(ranges)} chunks of {ranges[0][1] - ranges[0][0]} key frames, each part a gravity-constrained "
                "2D similarity (RANSAC) + height offset on its GPS and the frames it shares, merged",
-        inliers=int((res < 6.0).sum()), scale=first_geo[1]["scale"], **_residuals(imgs, gps)))
+        inliers=int((res < ALIGN_M).sum()), scale=first_geo[1]["scale"], **_residuals(imgs, gps)))
     retried = [f"chunk {k + 1}: seed {c['seed']} kept, {c['registered']}/{c['frames'][1] - c['frames'][0] + 1} frames"
                for k, c in enumerate(chunks) if c["seed"]]
     if retried:
