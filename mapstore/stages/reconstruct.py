@@ -500,8 +500,8 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
         cam_rows, point_rows = layer_rows(rec, imgs, frames, by_name, frame)
 
     params = dict(drives=drives, matching=asked, camera_model=camera_model, focal_px=focal_px,
-                  refine_focal=refine_focal, max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
-                  min_baseline_m=min_baseline_m, chunk_frames=chunk_frames)
+                  refine_focal=refine_focal, max_features=max_features, refine_distortion=refine_distortion,
+                  mapper=mapper, min_baseline_m=min_baseline_m, chunk_frames=chunk_frames)
     with store.stage("reconstruct", params) as w:
         w.replace_all("geometric_cameras", cam_rows)
         w.replace_all("geometric_points", point_rows)
