@@ -115,6 +115,20 @@ def test_replaced_and_moved(tmp_path):
     assert int(stop["feature_id"].iloc[0]) == 1
 
 
+def test_a_replacement_and_an_addition_of_the_old_type_further_on_are_no_move(tmp_path):
+    # the stop sign replaced by a yield sign at its place, and a stop sign added 50 m on: the yield sign at
+    # the old place makes it a replacement, and the new stop sign an addition (taken first, it once read as
+    # the stop sign moved and the yield sign added)
+    s = _street_store(tmp_path / "m.gpkg")
+    _drive(s, "a", "v1", "2026-02-01", [(-4, 90, "regulatory--stop--g1"), (4.4, 40.3, "regulatory--yield--g1")])
+    r = detect_changes_mod.run(s, "a")
+    assert r["events"] == {"replaced": 1, "added": 1}
+    ch = s.read("changes").set_index("change_type")
+    assert (ch.loc["replaced", "sign_class"], ch.loc["replaced", "old_class"]) == ("regulatory--yield--g1",
+                                                                                   "regulatory--stop--g1")
+    assert ch.loc["added", "sign_class"] == "regulatory--stop--g1"
+
+
 def test_a_replacement_beside_the_start_of_a_drive_is_seen_by_its_observation(tmp_path):
     # the drive starts 2 m short of the stop sign: its GPS corridor never has the sign in view, yet the drive
     # observed a yield sign where the stop sign stood, so it saw that place

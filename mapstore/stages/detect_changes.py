@@ -188,9 +188,8 @@ def classify(obs, believed, pairs, seen, radius, same_place):
     unmatched = [i for i in range(len(obs)) if i not in confirmed]
     # an unmatched observation on a better-seen confirmed observation of another type is a misreading of it
     conf = [(obs.geometry.iloc[i], obs["n_frames"].iloc[i]) for i in confirmed]
-    events = []
+    new = []          # the unmatched observations that are new signs: neither a misreading nor a duplicate
     report_dups = []
-    used_missing = set()
     for i in sorted(unmatched, key=lambda i: -obs["n_frames"].iloc[i]):
         g = obs.geometry.iloc[i]
         if any(distance_m(g.x, g.y, p.x, p.y) <= MISREAD_M and n > obs["n_frames"].iloc[i] for p, n in conf):
@@ -200,19 +199,23 @@ def classify(obs, believed, pairs, seen, radius, same_place):
                for j, fid, d in pairs):
             report_dups.append(i)
             continue
-        cls = obs["sign_class"].iloc[i]
-        near = sorted((d, fid) for j, fid, d in pairs if j == i and fid in missing and fid not in used_missing
-                      and status_of[fid] != PENDING_REMOVAL)
-        repl = [(d, fid) for d, fid in near if d <= same_place and cls_of[fid] != cls]
-        moved = [(d, fid) for d, fid in near if cls_of[fid] == cls]
-        if repl:
-            used_missing.add(repl[0][1])
-            events.append(dict(change_type="replaced", obs=i, old=repl[0][1], distance=repl[0][0]))
-        elif moved:
-            used_missing.add(moved[0][1])
-            events.append(dict(change_type="moved", obs=i, old=moved[0][1], distance=moved[0][0]))
-        else:
-            events.append(dict(change_type="added", obs=i, old=None, distance=None))
+        new.append(i)
+    # each new sign takes a missing one: first a sign of another type at its very place (replaced), then one of
+    # its type within the move radius (moved), nearest first. Replacements go first because the place is the
+    # stronger evidence: a keep-left replaced and a keep-left added 61 m on were once read, the newer sign
+    # taking the old one first, as the keep-left moved and the replacement an addition
+    is_new, missing_set = set(new), set(missing)
+    cands = [(d, i, fid) for i, fid, d in pairs
+             if i in is_new and fid in missing_set and status_of[fid] != PENDING_REMOVAL]
+    kind, used_missing = {}, set()
+    for change, fits in (("replaced", lambda d, i, fid: d <= same_place and cls_of[fid] != obs["sign_class"].iloc[i]),
+                         ("moved", lambda d, i, fid: cls_of[fid] == obs["sign_class"].iloc[i])):
+        for d, i, fid in sorted(c for c in cands if fits(*c)):
+            if i not in kind and fid not in used_missing:
+                kind[i] = (change, fid, d)
+                used_missing.add(fid)
+    events = [dict(change_type=kind[i][0], obs=i, old=kind[i][1], distance=kind[i][2]) if i in kind
+              else dict(change_type="added", obs=i, old=None, distance=None) for i in new]
     for fid in missing:
         # a pending sign this drive missed is evidence on its change (supports a removal, contradicts an
         # addition), not a removal of its own
