@@ -70,8 +70,8 @@ def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(tr
         dc = [v["params"]["day"] for v in s.versions() if v["command"] == "detect-changes"]
     assert dc == ["2026-03-02", "2026-03-03"] and set(ev["day"]) == {"2026-03-02", "2026-03-03"}
     assert perm["f1"] >= 0.95, perm                      # promoted on the second day, not before
-    # every map sign both drives confirmed was refined by both: the small world's three (once, before observe
-    # kept two signs an image shows apart as two, a Dask run merged its two 30 limits and left one unconfirmed)
+    # every map sign both drives confirmed was refined by both: the small world's three (once a Dask run left
+    # one unconfirmed; most likely its two 30 limits merged, before observe kept two an image shows apart)
     both = obs[obs["source"] == "drive"].groupby("semantic_feature_id")["drive"].agg(set)
     both = {int(k) for k, v in both.items() if v == {"a", "b"}}
     seen_twice = sem[sem["feature_id"].isin(both)]
