@@ -260,3 +260,25 @@ def test_a_bent_stretch_is_off_the_fit_and_a_phones_gps_noise_is_not():
     # a phone's EXIF GPS of 10 m accuracy: far frames, but none five medians off
     phone = gps + rng.normal(0, 3.0, gps.shape)
     assert _residuals([Image(c) for c in phone], gps)["aligned"] == 300
+
+
+def test_a_focal_moved_far_by_bundle_adjustment_turns_the_burden_onto_the_refined_model(reconstructed):
+    import pandas as pd
+    from mapstore.geometry.sfm import load_model
+    with Store.open(reconstructed[0]) as s:
+        rec, _, _ = load_model(s)
+    names = sorted(im.name for im in rec.images.values() if im.has_pose)
+    frames = pd.DataFrame(dict(image=names, drive="day1"))
+    by_name = {n: i for i, n in enumerate(names)}
+    f = float(next(iter(rec.cameras.values())).mean_focal_length())
+    far = reconstruct_mod._far_drifts
+    # an estimate of 2 % uncertainty: a model 5 % away refined it; one 12 % away left it (FAR_DRIFT times 2 %)
+    assert far(rec, frames, by_name, {"day1": dict(focal_px=f / 1.05, uncertainty=0.02)}) == []
+    assert [d for d, _ in far(rec, frames, by_name, {"day1": dict(focal_px=f / 1.12, uncertainty=0.02)})] == ["day1"]
+    assert far(rec, frames, by_name, {"day1": dict(focal_px=f / 1.12, uncertainty=0.05)}) == []
+    wins = reconstruct_mod._fixed_wins
+    # near: the refined model stays unless the fixed one fits the GPS clearly better
+    assert not wins(86, 1.83, 86, 1.93, far=False) and wins(86, 1.83, 86, 1.70, far=False)
+    # far: the fixed one stays unless it fits clearly worse, or lost a fifth of the frames
+    assert wins(86, 1.83, 86, 1.90, far=True) and not wins(86, 1.83, 86, 2.10, far=True)
+    assert not wins(86, 1.83, 60, 1.50, far=True)

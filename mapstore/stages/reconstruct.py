@@ -153,10 +153,11 @@ ALIGN_MEDIANS = 5.0
 
 
 def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu, progress, photos,
-                      refine_focal=True):
+                      refine_focal=True, focal=None):
     """Map and geo-register, retrying with the next seed until a model holds GOOD_SHARE of the frames
-    where their GPS fixes put them (ALIGN_M); the best attempt wins (most such frames, then frames registered).
-    Returns (rec, others, (T, georegistration report), attempts)."""
+    where their GPS fixes put them (ALIGN_M) and, with ``focal`` (the report's estimates), keeps every focal
+    within FAR_DRIFT of its estimate; the best attempt wins (focals held, most such frames, then frames
+    registered). Returns (rec, others, (T, georegistration report), attempts)."""
     tag = "" if refine_focal else "fixed"
     by_name = {n: i for i, n in enumerate(frames["image"])}
     n = len(frames)
@@ -180,15 +181,17 @@ def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu,
         # the frames that count are those registered where their GPS puts them: a model bent in one stretch
         # (a 300 m loop whose last 80 frames swung 13-30 m off) registers every frame and fits the rest
         agree = geo[1]["aligned"]
+        far = _far_drifts(rec, frames, by_name, focal) if focal else []
         attempts.append(dict(seed=seed, registered=rec.num_reg_images(), agree=agree,
                              outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames"
-                             + (f", {agree} where their GPS puts them" if agree < rec.num_reg_images() else "")))
-        tried.append((agree, rec.num_reg_images(), -seed, (rec, others, geo)))
-        if agree >= GOOD_SHARE * n:
+                             + (f", {agree} where their GPS puts them" if agree < rec.num_reg_images() else "")
+                             + "".join(f", the focal of {d} moved {m:.0%}" for d, m in far)))
+        tried.append((not far, agree, rec.num_reg_images(), -seed, (rec, others, geo)))
+        if agree >= GOOD_SHARE * n and not far:
             break
     if not tried:
         raise error
-    rec, others, geo = max(tried, key=lambda t: t[:3])[3]
+    rec, others, geo = max(tried, key=lambda t: t[:4])[4]
     return rec, others, geo, attempts
 
 
@@ -308,6 +311,19 @@ def _focal_drift(rec, frames, by_name, focal):
     return out
 
 
+# A refinement that moves the focal this many times the estimate's uncertainty (8 % at the least) has left
+# the estimate's basin for the degenerate solutions of forward motion, not corrected it. On the 100-degree
+# gentle-street world of tests/test_calibration.py three runs moved a sweep's 271-279 px focal 0.8-4.1 %,
+# each nearer the truth (268.5 px); one CI run's moved it 29 %, to 193 px, and that model was kept.
+FAR_DRIFT = 4.0
+
+
+def _far_drifts(rec, frames, by_name, focal):
+    """[(drive, share moved)] of the drives whose focal moved beyond FAR_DRIFT times its uncertainty."""
+    return [(d, moved) for d, (_, _, moved) in _focal_drift(rec, frames, by_name, focal).items()
+            if moved > FAR_DRIFT * focal[d].get("uncertainty", MIN_UNCERTAINTY)]
+
+
 def _calibration_warnings(rec, geo, frames, by_name, focal):
     """What says the refined focal (or the model it gave) is not to be trusted: a focal moved beyond its
     estimate's uncertainty, a residual far above the GPS's noise."""
@@ -326,10 +342,18 @@ def _calibration_warnings(rec, geo, frames, by_name, focal):
 FIXED_MARGIN = 0.05
 
 
-def _or_fixed(report, refined, doubted, map_fixed):
+def _fixed_wins(refined_frames, refined_res, fixed_frames, fixed_res, far):
+    """Whether the model mapped with the focal fixed is kept over the refined one (see :func:`_or_fixed`)."""
+    return fixed_frames >= 0.8 * refined_frames and \
+        fixed_res < (1 + FIXED_MARGIN if far else 1 - FIXED_MARGIN) * refined_res
+
+
+def _or_fixed(report, refined, doubted, far, map_fixed):
     """The refined mapping, or the one with the focal fixed (``map_fixed()``) when it fits the GPS clearly
     better (a bent model shows in its residual: FIXED_MARGIN lower) and holds at least 80 % of the other's
-    frames; noted in the report (``focal_check``), and as a warning when the refined one was ``doubted``."""
+    frames; noted in the report (``focal_check``), and as a warning when the refined one was ``doubted``.
+    When the refinement moved the focal ``far`` (FAR_DRIFT), the burden turns: the fixed one is kept unless
+    it fits the GPS clearly worse."""
     rec, geo = refined[0], refined[2]
     r_res = geo[1]["residual_median_m"]
     try:
@@ -342,7 +366,7 @@ def _or_fixed(report, refined, doubted, map_fixed):
     f_res = fixed[2][1]["residual_median_m"]
     # the GPS noise (metres) dwarfs a centimetre between two good models: the refined one (every frame's
     # evidence on the focal) stays unless the fixed one fits clearly better
-    better = fixed[0].num_reg_images() >= 0.8 * rec.num_reg_images() and f_res < (1 - FIXED_MARGIN) * r_res
+    better = _fixed_wins(rec.num_reg_images(), r_res, fixed[0].num_reg_images(), f_res, far)
     report["focal_check"] = dict(refined_residual_m=r_res, refined_frames=rec.num_reg_images(),
                                  fixed_residual_m=f_res, fixed_frames=fixed[0].num_reg_images(),
                                  kept="fixed" if better else "refined")
@@ -447,8 +471,10 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
             rec, others, geo, attempts = _map_chunks(db, store.root, Path(workdir), frames, enu, ranges, progress,
                                                      report)
         else:
+            estimated = {d: h for d, h in report["focal"].items() if not h.get("given")}
             rec, others, geo, attempts = _map_and_register(db, store.root, Path(workdir), mapper, distortion,
-                                                           frames, enu, progress, photos, refine_focal=refine)
+                                                           frames, enu, progress, photos, refine_focal=refine,
+                                                           focal=estimated if refine else None)
             report["focal_fixed"] = not refine
         if refine and mapper == "incremental" and len(ranges) == 1:
             doubts = _calibration_warnings(rec, geo, frames, by_name, report["focal"])
@@ -457,7 +483,8 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
             # (which the images never saw) judges between them. One 50-degree world gave 1.4 m and 3.8 m
             # camera errors from two runs of the refined mapping alone.
             if doubts or not all(h.get("given") for h in report["focal"].values()):
-                rec, others, geo, attempts = _or_fixed(report, (rec, others, geo, attempts), bool(doubts),
+                far = bool(_far_drifts(rec, frames, by_name, report["focal"]))
+                rec, others, geo, attempts = _or_fixed(report, (rec, others, geo, attempts), bool(doubts), far,
                                                        lambda: _map_and_register(
                                                            db, store.root, Path(workdir), mapper, distortion, frames,
                                                            enu, progress, photos, refine_focal=False))
