@@ -146,6 +146,22 @@ def test_one_sign_seen_on_two_passes_is_one_sign_and_a_pair_side_by_side_stays_t
     assert len(build_map.sign_clusters(X, votes, np.ones(len(X), bool), 3.0, 3, 2)) == 3
 
 
+def test_points_scattered_off_a_sign_along_its_boxes_are_no_second_sign():
+    """A box frames one sign. Points that K-means splits off a sign's group (scattered 6 m along the rays,
+    as on seed 516's day 1) share every box with the sign, which holds more points in each: no sign of
+    their own. The same points in boxes of their own are a second sign."""
+    rng = np.random.default_rng(2)
+    X = np.vstack([rng.normal([0, 0, 2], 0.2, (12, 3)), rng.normal([6, 0, 2], 0.2, (3, 3))])
+    votes = []
+    for k in range(6):
+        votes += [(i, k, "s", 0.9, f"f{k}") for i in range(12)]
+        votes += [(i, k, "s", 0.9, f"f{k}") for i in range(12, 15) if k in (2, 3, 4)]
+    signs = build_map.sign_clusters(X, votes, np.ones(len(X), bool), td=3.0, min_points=3, min_images=2)
+    assert len(signs) == 1 and abs(signs[0]["centre"][0]) < 0.3
+    votes += [(i, 10 + k, "s", 0.9, f"f{k}") for i in range(12, 15) for k in (2, 3)]
+    assert len(build_map.sign_clusters(X, votes, np.ones(len(X), bool), 3.0, 3, 2)) == 2
+
+
 def test_rays_of_forward_motion_place_a_far_sign_only_along_the_line_of_sight():
     # build-map keeps a triangulated track only when its rays place it within T_D (3 m): the case of a plate
     # 25 m ahead seen over 4 m of driving, beside a sign 9 m away seen over 16 m

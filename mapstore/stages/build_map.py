@@ -24,7 +24,7 @@ from mapstore.errors import BadInput
 from mapstore.geometry.sfm import load_model
 from mapstore.geometry.triangulation import triangulate, triangulation_error
 from mapstore.perception.segmenter import box_support
-from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, shape_fits, track_detections
+from mapstore.perception.tracking import TRACK_MAX_GAP, shape_fits, track_detections
 from mapstore.store.blobs import unpack_probs
 from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_COLORS
 
@@ -185,7 +185,33 @@ def sign_clusters(X, votes, is_sign, td, min_points, min_images):
             signs.append(dict(sign_class=cls, centre=centres[c], members=m, n_images=len(imgs),
                               confidence=_confidence(all_votes, cls), radius=radius, images=imgs,
                               votes=all_votes))
-    return _merge_passes(X, signs, td)
+    return _merge_passes(X, _box_owners(signs, votes, min_images), td)
+
+
+def _box_owners(signs, votes, min_images):
+    """The signs that hold the most points of their class in boxes of at least ``min_images`` images.
+
+    One box frames one sign. A box-linked group that K-means splits is one sign and a few points scattered
+    off it along the rays (seen in two frames, 4-15 m off: seed 516's day 1 gave two false turn-right signs
+    of 3 and 4 points this way); in every box those few share with the sign, the sign has more points."""
+    of = {}
+    for k, sg in enumerate(signs):
+        for i in sg["members"]:
+            of[int(i)] = k
+    count = defaultdict(lambda: defaultdict(int))
+    image_of = {}
+    for i, fid, cls, _, image in votes:
+        k = of.get(i)
+        if k is not None and signs[k]["sign_class"] == cls:
+            count[fid][k] += 1
+            image_of[fid] = image
+    owned = defaultdict(set)
+    for fid, by_sign in count.items():
+        top = max(by_sign.values())
+        for k, n in by_sign.items():
+            if n == top:
+                owned[k].add(image_of[fid])
+    return [sg for k, sg in enumerate(signs) if len(owned[k]) >= min_images]
 
 
 def _confidence(votes, cls):
@@ -223,7 +249,16 @@ def _merge_passes(X, signs, td):
 MIN_SIGN_SIZE_M = 0.3
 
 
-def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=40.0, min_support=MIN_BOX_SUPPORT):
+# A triangulated track must also land within T_D, look its size and be detected where it should be seen
+# (below), so its segmenter gate can be lower than observe's MIN_BOX_SUPPORT. Of the tracks passing every other
+# test on fifteen dev worlds' day 1 (seeds 502-516), the true signs' supports went down to 0.12 and 0.14 (yield
+# signs, which the synthetic segmenter sees poorly: 0.12-0.31 on four worlds), the one false sign far off any
+# sign had 0.03.
+TRIANGULATED_MIN_SUPPORT = 0.08
+
+
+def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=40.0,
+                       min_support=TRIANGULATED_MIN_SUPPORT):
     """Signs the detector tracks across reference frames but no point cluster explains: triangulate their boxes.
 
     A sign of plain colour can give SfM almost no keypoints on its face, so
@@ -247,7 +282,8 @@ def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=
         if len(t.items) < max(min_images, 3):
             continue
         # far boxes are a cell or two of the probability map, so ask for agreement in the nearest few frames
-        if np.mean(sorted(supports.get(d["fid"], 0.0) for d in t.items)[-3:]) < min_support:
+        support = float(np.mean(sorted(supports.get(d["fid"], 0.0) for d in t.items)[-3:]))
+        if support < min_support:
             continue
         ims = [images[d["image"]] for d in t.items]
         if not shape_fits(t, ims[0].camera.width, ims[0].camera.height):   # wider than the class's face
@@ -282,7 +318,7 @@ def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=
         scores = [d["score"] for d in t.items]
         out.append(dict(sign_class=t.sign_class, centre=xyz, members=np.zeros(0, int), n_images=int(inl.sum()),
                         confidence=float(np.mean(scores)) * float(inl.mean()), radius=0.0, method="triangulated",
-                        frames=frames))
+                        frames=frames, support=support))
     return out
 
 
