@@ -26,8 +26,8 @@ def evaluate(store, truth):
     out["realtime"] = {}
     for drive in sorted(set(obs["drive"])):
         o = obs[obs["drive"] == drive]
-        r = evaluate_observations([dict(geometry=g, sign_class=c) for g, c in zip(o.geometry, o["sign_class"])],
-                                  truth, drive)
+        r = evaluate_observations([dict(geometry=g, sign_class=c, method=m, expected_error_m=e) for g, c, m, e in
+                                   zip(o.geometry, o["sign_class"], o["method"], o["expected_error_m"])], truth, drive)
         if r is not None:
             out["realtime"][drive] = r
     return out
@@ -59,5 +59,8 @@ def to_text(r):
         line = f"{name}: {s['found']}/{s['true']} signs found, {s['false']} false"
         if "error_median_m" in s:
             line += f", localization error median {s['error_median_m']:.2f} m, std {s['error_std_m']:.2f} m"
+        if s.get("error_over_expected"):
+            line += "; error over expected, median: " + ", ".join(
+                f"{m} {v['median']:.2f} ({v['n']})" for m, v in s["error_over_expected"].items())
         lines.append(line)
     return "\n".join(lines)

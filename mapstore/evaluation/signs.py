@@ -48,7 +48,16 @@ def evaluate_signs(found, truth, match_radius=5.0):
     if len(errs):
         out.update(error_median_m=float(np.median(errs)), error_std_m=float(np.std(errs)),
                    error_max_m=float(np.max(errs)), error_3d_median_m=float(np.median(d3[rows, cols])))
-    out["pairs"] = [dict(sign_class=truth[j]["sign_class"], error_m=float(d[i, j])) for i, j in zip(rows, cols)]
+    out["pairs"] = [dict(sign_class=truth[j]["sign_class"], error_m=float(d[i, j]),
+                         **{k: found[i][k] for k in ("method", "expected_error_m") if found[i].get(k) is not None})
+                    for i, j in zip(rows, cols)]
+    # how well each method's expected error predicts its true error: the share its found signs erred by
+    ratios = defaultdict(list)
+    for p in out["pairs"]:
+        if p.get("expected_error_m") and np.isfinite(p["expected_error_m"]):
+            ratios[p.get("method", "")].append(p["error_m"] / p["expected_error_m"])
+    if ratios:
+        out["error_over_expected"] = {m: dict(n=len(v), median=float(np.median(v))) for m, v in sorted(ratios.items())}
     return out
 
 

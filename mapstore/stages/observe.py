@@ -275,6 +275,14 @@ def merge(obs, radius):
     return merged
 
 
+# The localizer card's error table is measured on the map drive's own held-out frames, at all of their SfM
+# points. A later drive's sign is a few pixels of another drive, seen from a pose of its own: on day 2 of
+# fifteen dev worlds (seeds 502-516) the localizer's 34 sign observations erred a median 1.87 times the table's
+# figure, the triangulated ones 1.11 times their expected error (`mapstore evaluate` prints both ratios). The
+# expected error weighs an observation against the other candidate, in the merge and in the fleet's mean.
+LOCALIZER_DRIVE_FACTOR = 1.9
+
+
 def group(per_frame, poses, camera, card, radius, min_frames=5, min_support=MIN_BOX_SUPPORT):
     """One observation a sign: tracks of detections, averaged within ``radius``, or triangulated."""
     out = []
@@ -295,7 +303,7 @@ def group(per_frame, poses, camera, card, radius, min_frames=5, min_support=MIN_
             P_loc = P[near].mean(axis=0) if near.any() else med
             dist = float(np.median([d["distance"] for d in inr]))
             # not divided by the number of frames: the network's errors along one track are not independent
-            cand.append((loc.expected_error(card, dist), "localizer", P_loc, dist))
+            cand.append((LOCALIZER_DRIVE_FACTOR * loc.expected_error(card, dist), "localizer", P_loc, dist))
         if len(t.items) >= 3:
             pts = [((d["box"][0] + d["box"][2]) / 2, (d["box"][1] + d["box"][3]) / 2) for d in t.items]
             cams = [pycolmap.Rigid3d(pycolmap.Rotation3d(d["R"]), -d["R"] @ d["C"]) for d in t.items]
