@@ -96,7 +96,8 @@ def test_a_wide_lens_on_a_street_without_a_corner_calibrates_itself(wide_gentle_
     assert rep["distortion_refined"] and -0.07 < f["params"][3] < -0.03, f["params"]
     # the battery (bench/calibration.py) measures the 3 % of issue 15 on five worlds; one test run on this short
     # world has more spread: +5.5 % once (both sweep windows high, 283 and 277 px for 268.5), in a CI run that
-    # shared the two cores with a demo (COLMAP's threads make runs differ)
+    # shared the two cores with a demo (COLMAP's threads make runs differ). Another CI run's refinement took
+    # the sweep's 273 px to 193 px and kept it: reconstruct's FAR_DRIFT rule now retries and then holds it fixed
     assert abs(f["refined_focal_px"] - cam["fx"]) / cam["fx"] < 0.08, (f, cam["fx"])
     assert rep["frames_registered"] >= 0.85 * rep["frames_total"]
     assert rep["truth"]["position_error_median_m"] < 2.5
