@@ -4,11 +4,13 @@ import json
 import sqlite3
 
 import numpy as np
+import pandas as pd
 import pycolmap
 import pytest
 
 from mapstore.errors import StageFailed
 from mapstore.evaluation import geometric as eval_geometric
+from mapstore.geometry.sfm import load_model
 from mapstore.stages import ingest
 from mapstore.stages import reconstruct as reconstruct_mod
 from mapstore.store import blobs
@@ -263,8 +265,6 @@ def test_a_bent_stretch_is_off_the_fit_and_a_phones_gps_noise_is_not():
 
 
 def test_a_focal_moved_far_by_bundle_adjustment_turns_the_burden_onto_the_refined_model(reconstructed):
-    import pandas as pd
-    from mapstore.geometry.sfm import load_model
     with Store.open(reconstructed[0]) as s:
         rec, _, _ = load_model(s)
     names = sorted(im.name for im in rec.images.values() if im.has_pose)
