@@ -282,3 +282,22 @@ def test_a_focal_moved_far_by_bundle_adjustment_turns_the_burden_onto_the_refine
     # far: the fixed one stays unless it fits clearly worse, or lost a fifth of the frames
     assert wins(86, 1.83, 86, 1.90, far=True) and not wins(86, 1.83, 86, 2.10, far=True)
     assert not wins(86, 1.83, 60, 1.50, far=True)
+
+
+def test_frames_off_their_gps_are_taken_out_of_the_model_with_the_points_they_saw(reconstructed):
+    with Store.open(reconstructed[0]) as s:
+        rec, _, _ = load_model(s)
+    imgs = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    by_name = {im.name: k for k, im in enumerate(imgs)}
+    enu = np.array([im.projection_center() for im in imgs])
+    # GPS where the model has its frames: nothing is off
+    assert reconstruct_mod._drop_off_gps(rec, enu.copy(), by_name) == (0, 0)
+    # a stretch of 8 frames the GPS puts 20 m from where the model has them (as seed 519's were)
+    enu[40:48, 0] += 20.0
+    bad = {im.image_id for im in imgs[40:48]}
+    touched = {pid for pid, p in rec.points3D.items() if any(e.image_id in bad for e in p.track.elements)}
+    n_points, n_frames = rec.num_points3D(), rec.num_reg_images()
+    assert reconstruct_mod._drop_off_gps(rec, enu, by_name) == (8, len(touched)) and touched
+    assert rec.num_reg_images() == n_frames - 8 and rec.num_points3D() == n_points - len(touched)
+    assert not any(rec.images[i].has_pose for i in bad)
+    assert not any(e.image_id in bad for p in rec.points3D.values() for e in p.track.elements)

@@ -113,8 +113,36 @@ def _residuals(imgs, gps):
     res = np.linalg.norm(aligned - gps, axis=1)
     res_h = np.linalg.norm(aligned[:, :2] - gps[:, :2], axis=1)
     return dict(residual_median_m=float(np.median(res)), residual_p90_m=float(np.percentile(res, 90)),
-                horizontal_median_m=float(np.median(res_h)),
-                aligned=int((res_h < max(ALIGN_M, ALIGN_MEDIANS * np.median(res_h))).sum()))
+                horizontal_median_m=float(np.median(res_h)), aligned=int((~_off_fit(res_h)).sum()))
+
+
+def _off_fit(res_h):
+    """Which horizontal residuals (m) put a frame off the model's fit to its GPS (ALIGN_M, ALIGN_MEDIANS)."""
+    return res_h >= max(ALIGN_M, ALIGN_MEDIANS * np.median(res_h))
+
+
+def _drop_off_gps(rec, enu, by_name):
+    """Take the frames that sit off the fit to their GPS out of the model, with every 3D point they saw.
+
+    A stretch the mapper placed wrong carries into every layer: on a fresh world (seed 519) 13 frames sat
+    6-30 m from their fixes, within the share a model may have off, and the sign points they triangulated
+    made a false 40 limit 13 m from any sign. Returns (frames, points) taken out."""
+    imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
+    if len(imgs) < 3:
+        return 0, 0
+    centres = np.array([im.projection_center() for im in imgs])
+    gps = enu[[by_name[im.name] for im in imgs]]
+    off = _off_fit(np.linalg.norm(centres[:, :2] - gps[:, :2], axis=1))
+    bad = {im.image_id for im, o in zip(imgs, off) if o}
+    if not bad:
+        return 0, 0
+    seen = [pid for pid, p in rec.points3D.items() if any(e.image_id in bad for e in p.track.elements)]
+    for pid in seen:
+        rec.delete_point3D(pid)
+    for im in imgs:
+        if im.image_id in bad:
+            rec.deregister_frame(im.frame_id)
+    return len(bad), len(seen)
 
 
 def _georegister(rec, imgs, gps, tilt=False):
@@ -517,10 +545,20 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
             report["warnings"].append(
                 f"{off} of {rec.num_reg_images()} frames sit far from their GPS fixes (more than {ALIGN_M:.0f} m and "
                 f"{ALIGN_MEDIANS:.0f} times the median; p90 {geo[1]['residual_p90_m']:.1f} m): the model is bent "
-                "there, and so is every layer built on it; reconstruct again, or with a smaller --chunk-frames "
+                "there (those frames are left out of it); reconstruct again, or with a smaller --chunk-frames "
                 "(for instance 100) to map the drive in pieces")
         for drive, (_, refined, _) in _focal_drift(rec, frames, by_name, report["focal"]).items():
             report["focal"][drive]["refined_focal_px"] = refined
+        n_off, n_points = _drop_off_gps(rec, enu, by_name)
+        if n_off:
+            report["off_gps_dropped"] = dict(frames=n_off, points=n_points)
+            report["warnings"].append(
+                f"{n_off} frames sat far from their GPS fixes (a stretch the mapper placed wrong); they and the "
+                f"{n_points} points they saw are left out of the model, so that no layer is built on them")
+            report["frames_registered"] = rec.num_reg_images()
+            report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())
+            report["points"] = rec.num_points3D()
+            imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
 
         blobs = model_columns(rec)
         refs = reference_features(db, rec, frames, by_name)
