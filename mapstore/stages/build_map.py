@@ -318,7 +318,7 @@ def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=
         scores = [d["score"] for d in t.items]
         out.append(dict(sign_class=t.sign_class, centre=xyz, members=np.zeros(0, int), n_images=int(inl.sum()),
                         confidence=float(np.mean(scores)) * float(inl.mean()), radius=0.0, method="triangulated",
-                        frames=frames, support=support))
+                        frames=frames))
     return out
 
 
