@@ -48,6 +48,10 @@ def _say(drive, reports, version):
 @click.option("--engine", type=click.Choice(["local", "dask"]), default="local", show_default=True,
               help="With --manifest, dask: the drives' ingest, detect and observe as parallel Dask tasks.")
 @scheduler_opt
+@click.option("--georegister", "georeg", is_flag=True,
+              help="With --manifest: once the batch is in, average its drives' GPS into the geo-registration "
+                   "(georegister --with-map with them, one more version): the map's place becomes the mean of "
+                   "every drive's GPS so far.")
 @click.option("--detector", default=None, help="The detect step's detector (as mapstore detect --detector).")
 @click.option("--segmenter", default=None, help="The detect step's segmenter (as mapstore detect --segmenter).")
 @click.option("--radius", type=click.FloatRange(min=0, min_open=True), default=20.0, show_default=True,
@@ -58,7 +62,7 @@ def _say(drive, reports, version):
               help="Distinct days that must support a change before promote makes it permanent.")
 @quiet_opt
 def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset, manifest, engine, scheduler,
-           detector, segmenter, radius, min_vehicles, min_days, quiet):
+           georeg, detector, segmenter, radius, min_vehicles, min_days, quiet):
     """A later drive through ingest, detect, observe, detect-changes and promote (a version each)."""
     from mapstore.stages import update as update_mod
 
@@ -69,10 +73,14 @@ def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset
             done = update_mod.run_manifest(s, manifest, detector=detector, segmenter=segmenter, radius=radius,
                                            engine=engine, scheduler=scheduler, min_vehicles=min_vehicles,
                                            min_days=min_days, progress=cb,
-                                           on_drive=lambda r, rep: _say(r["drive"], rep, s.head()))
+                                           on_drive=lambda r, rep: _say(r["drive"], rep, s.head()),
+                                           georegister=georeg, on_georegister=_said_georegister)
             v = s.head()
         click.echo(f"{len(done)} drives of {manifest.name} updated; version {v}")
         return
+    if georeg:
+        raise click.UsageError("--georegister averages a --manifest's drives; for one drive run mapstore "
+                               "georegister MAP --drive NAME --with-map")
     if source is None or not drive or not vehicle:
         raise click.UsageError("give SOURCE (a video or image folder) with --drive and --vehicle, or --manifest")
     if engine != "local":
@@ -82,3 +90,12 @@ def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset
                            day=date, detector=detector, segmenter=segmenter, radius=radius, min_vehicles=min_vehicles,
                            min_days=min_days, progress=cb)
         _say(drive, r, s.head())
+
+
+def _said_georegister(report):
+    if report is None:
+        click.echo("georegister: every drive of the batch is averaged in already; nothing moved")
+        return
+    t = report["correction_enu_m"]
+    click.echo(f"georegister: the map moved {t[0]:+.2f} m east, {t[1]:+.2f} m north, {t[2]:+.2f} m up "
+               f"(the mean of {report['drives_used']} drives' GPS)")

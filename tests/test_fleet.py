@@ -5,9 +5,12 @@ import json
 
 import numpy as np
 import pytest
+from conftest import copy_store
+from shapely.geometry import Point
 
 from mapstore.evaluation import truth as truth_mod
 from mapstore.stages import detect_changes, update
+from mapstore.store.store import Store
 from mapstore.synth.fleet import fleet
 from mapstore.synth.scene import MOVE_RADIUS, make_changes
 from mapstore.synth.world import street
@@ -69,3 +72,37 @@ def test_an_added_sign_never_has_the_type_of_one_taken_away_nearby(seed):
     assert MOVE_RADIUS == detect_changes.MOVE_FACTOR * inspect.signature(detect_changes.run).parameters["radius"].default
     for a in added:
         assert all(cls != a["sign_class"] or np.hypot(a["e"] - e, a["n"] - n) > MOVE_RADIUS for cls, e, n in gone)
+
+
+def test_a_shared_offset_of_the_signs_is_told_apart_from_each_signs_own_error():
+    from mapstore.evaluation.signs import evaluate_signs
+
+    truth = [dict(sign_class="regulatory--stop--g1", lon=13.4 + i * 3e-4, lat=52.5, h=40.0) for i in range(5)]
+    # every sign 1 m north of its truth (one offset: the GPS the map was registered to), and each 0.1 m east or
+    # west of that (its own error)
+    found = [dict(sign_class=t["sign_class"], geometry=Point(t["lon"] + (-1) ** i * 0.1 / 67800, t["lat"] + 1 / 111250,
+                                                             40.0)) for i, t in enumerate(truth)]
+    r = evaluate_signs(found, truth)
+    assert r["found"] == 5 and r["error_median_m"] == pytest.approx(1.005, abs=0.01)
+    assert r["common_offset_enu_m"][1] == pytest.approx(1.0, abs=0.01)
+    assert r["error_median_offset_removed_m"] == pytest.approx(0.1, abs=0.02)
+
+
+def test_the_gps_floor_is_the_mean_bias_of_the_drives_the_model_is_registered_to(mapped, small_world, tmp_path):
+    from mapstore.evaluation import fleet as fleet_eval
+
+    path = copy_store(mapped[0], tmp_path / "m")
+    with Store.open(path, write=True) as s:
+        before = fleet_eval.gps_floor(s, small_world)
+        # day 1 reconstructed, day 2 averaged in by georegister: the map keeps the mean of their biases
+        assert before["drives"] == 2 and before["floor_m"] < 3.0, before
+        frames = s.read("frames")
+        day2 = frames[frames["drive"] == "day2"].copy()
+        lat = day2.geometry.iloc[0].y
+        east = 4.0 / (111320.0 * np.cos(np.radians(lat)))    # day 2's GPS 4 m further east
+        day2["geometry"] = [Point(g.x + east, g.y) for g in day2.geometry]
+        with s.stage("test: day 2's GPS shifted") as w:
+            w.update("frames", day2)
+        after = fleet_eval.gps_floor(s, small_world)
+    assert after["offset_enu_m"][0] - before["offset_enu_m"][0] == pytest.approx(2.0, abs=0.03)
+    assert after["offset_enu_m"][1] == pytest.approx(before["offset_enu_m"][1], abs=0.03)

@@ -1,5 +1,7 @@
 """mapstore update: a later drive through the five stages of the map update, and a manifest of drives."""
 
+import json
+
 import pytest
 from conftest import copy_store, file_digest
 
@@ -46,7 +48,8 @@ def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(tr
                                                                                run_cli):
     """Two vehicles on two days (day 2's video driven twice): the batch stopped after the first drive's
     ingest; run again on Dask it finishes, counts no drive twice, and the second day's drive promotes the
-    changes the first one found (the paper's rule: 2 vehicles, 2 days) and refines the signs both saw."""
+    changes the first one found (the paper's rule: 2 vehicles, 2 days) and refines the signs both saw. With
+    --georegister the batch's GPS is then averaged into the geo-registration, the map moving with it, once."""
     path = copy_store(trained, tmp_path / "b")
     day2 = small_world / "day2"
     with Store.open(path, write=True) as s:
@@ -56,10 +59,22 @@ def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(tr
     manifest.write_text("source,gps,drive,vehicle,date\n"
                         f"{day2 / 'video.mp4'},{day2 / 'track.nmea'},a,v2,2026-03-02\n"
                         f"{day2 / 'video.mp4'},{day2 / 'track.nmea'},b,v3,2026-03-03\n")
-    r = run_cli("update", path, "--manifest", manifest, "--engine", "dask", "-q")
+    r = run_cli("update", path, "--manifest", manifest, "--engine", "dask", "--georegister", "-q")
     assert r.exit_code == 0, r.output
     assert "update a: ingest done before;" in r.output and "2 drives of night.csv updated" in r.output
-    steps = _versions_since(path, head)
+    assert "georegister: the map moved" in r.output and "(the mean of 4 drives' GPS)" in r.output, r.output
+    with Store.open(path) as s:
+        last = s.versions()[-1]
+        model = s.read("geometric_models").iloc[-1]
+    assert last["command"] == "georegister" and last["params"]["drives"] == ["a", "b"] and last["params"]["with_map"]
+    refined = json.loads(model["report"])["georegistration_refined"]
+    assert set(refined["offsets_from_fit_enu_m"]) == {"day2", "a", "b"}   # the demo averaged day 2 in
+    # the same batch again: every drive done and averaged in, nothing written
+    r = run_cli("update", path, "--manifest", manifest, "--georegister", "-q")
+    assert r.exit_code == 0 and "nothing moved" in r.output, r.output
+    with Store.open(path) as s:
+        assert s.versions()[-1]["id"] == last["id"]
+    steps = [x for x in _versions_since(path, head) if x[0] != "georegister"]
     assert sorted(steps) == sorted([(c, d) for c in update.STEPS for d in "ab"])
     assert [x for x in steps if x[0] in update.MAP_STEPS] == [(c, d) for d in "ab" for c in update.MAP_STEPS]
     with Store.open(path) as s:

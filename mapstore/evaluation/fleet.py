@@ -8,10 +8,12 @@ sign that still stood (an occlusion or a missed detection made permanent: there 
 import json
 from pathlib import Path
 
+import numpy as np
+
 from mapstore.evaluation import changes as eval_changes
 from mapstore.evaluation import truth as truth_mod
 from mapstore.evaluation.signs import evaluate_signs
-from mapstore.geo import distance_m
+from mapstore.geo import LocalFrame, distance_m
 
 
 def fleet_truth(world):
@@ -59,21 +61,67 @@ def day_report(store, world, day, at=None):
     wrong = [int(r.feature_id) for r in perm.itertuples()
              if any(t["sign_class"] == r.sign_class and distance_m(t["lon"], t["lat"], r.geometry.x, r.geometry.y) < 5
                     for t in standing)]
+    floor = gps_floor(store, world, at=at)
     return dict(day=day, f1=c["f1"], precision=c["precision"], recall=c["recall"], true_changes=c["true_changes"],
                 permanent=c["found_changes"], correct=c["correct"], pairs=c["pairs"],
                 pending=store.count("changes", at=at, where="status = 'pending'"), version=at,
                 signs_found=s.get("found"), signs_true=s.get("true"), signs_false=s.get("false"),
-                error_median_m=s.get("error_median_m"), wrong_removals=wrong)
+                error_median_m=s.get("error_median_m"), wrong_removals=wrong,
+                common_offset_enu_m=s.get("common_offset_enu_m"),
+                error_median_offset_removed_m=s.get("error_median_offset_removed_m"),
+                gps_floor_m=floor.get("floor_m"), gps_drives=floor.get("drives"))
+
+
+def gps_floor(store, world, at=None, every=10):
+    """What the GPS lets the map reach: each drive the geo-registration used by version ``at`` (the
+    reconstruction's and those ``georegister`` averaged in) has a bias, the median over every ``every``-th
+    frame of its GPS minus the true camera centre (east, north); their mean is the offset a map registered to
+    those drives' GPS keeps, however well each sign is placed. Returns dict(floor_m, offset_enu_m, drives)."""
+    models = store.read("geometric_models", at=at)
+    if not len(models):
+        return {}
+    m = models.iloc[-1]
+    used = list(json.loads(m["drives"]))
+    refined = (json.loads(m["report"]) if m["report"] else {}).get("georegistration_refined", {})
+    used += [d for d in refined.get("offsets_from_fit_enu_m", {}) if d not in used]
+    truth = truth_mod.all_poses(world)
+    frames = store.read("frames", at=at)
+    frames = frames[frames["drive"].isin(used)]
+    if not truth or not len(frames):
+        return {}
+    t0 = next(iter(truth.values()))
+    f0 = LocalFrame(float(t0["lon"]), float(t0["lat"]))
+    biases = []
+    for _, fr in frames.sort_values(["drive", "frame_index"]).groupby("drive"):
+        rows = [(g, truth[t]) for g, t in zip(fr.geometry.iloc[::every], fr["time"].iloc[::every]) if t in truth]
+        if not rows:
+            continue
+        gps = np.column_stack(f0.to_local([g.x for g, _ in rows], [g.y for g, _ in rows]))[:, :2]
+        true = np.column_stack(f0.to_local([float(r["lon"]) for _, r in rows], [float(r["lat"]) for _, r in rows]))[:, :2]
+        biases.append(np.median(gps - true, axis=0))
+    if not biases:
+        return {}
+    mean = np.mean(biases, axis=0)
+    return dict(floor_m=float(np.linalg.norm(mean)), offset_enu_m=[round(float(v), 3) for v in mean],
+                drives=len(biases))
 
 
 def to_text(h):
     lines = [f"{'day':>4} {'version':>7} {'permanent F1':>12} {'correct/true':>12} {'pending':>7} "
-             f"{'signs found':>11} {'false':>5} {'median error':>12} {'wrong removals':>14}"]
+             f"{'signs found':>11} {'false':>5} {'median error':>12} {'offset removed':>14} {'GPS floor':>9} "
+             f"{'wrong removals':>14}"]
+
+    def m(v):
+        return f"{v:.2f} m" if v is not None else "-"
+
     for d in h["days"]:
-        err = f"{d['error_median_m']:.2f} m" if d.get("error_median_m") is not None else "-"
         lines.append(f"{d['day']:>4} {d['version'] or '':>7} {d['f1']:>12.1%} {d['correct']:>5}/{d['true_changes']:<6} "
-                     f"{d['pending']:>7} {d['signs_found']:>5}/{d['signs_true']:<5} {d['signs_false']:>5} {err:>12} "
-                     f"{len(d['wrong_removals']):>14}")
+                     f"{d['pending']:>7} {d['signs_found']:>5}/{d['signs_true']:<5} {d['signs_false']:>5} "
+                     f"{m(d.get('error_median_m')):>12} {m(d.get('error_median_offset_removed_m')):>14} "
+                     f"{m(d.get('gps_floor_m')):>9} {len(d['wrong_removals']):>14}")
+    lines.append("offset removed: the median error once the signs' mean error (an offset they share) is taken out; "
+                 "GPS floor: the mean GPS bias of the drives the model is registered to, which no sign position "
+                 "can beat")
     lat = [x for x in h["latencies"]]
     if lat:
         lines.append("latency from a change's first day to its promotion:")
@@ -93,6 +141,12 @@ def plot(h, png):
     days = [d["day"] for d in h["days"]]
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     ax.plot(days, [d["error_median_m"] for d in h["days"]], "o-", color="#1f77b4", label="median sign error (m)")
+    if any(d.get("gps_floor_m") is not None for d in h["days"]):
+        ax.plot(days, [d.get("gps_floor_m") for d in h["days"]], ":", color="#1f77b4",
+                label="GPS floor: the registered drives' mean bias (m)")
+        ax.plot(days, [d.get("error_median_offset_removed_m") for d in h["days"]], "^-", color="#9ecae1",
+                label="median error, common offset removed (m)")
+        ax.legend(loc="upper right", fontsize=7)
     ax.set_xlabel("day")
     ax.set_ylabel("median sign error (m)", color="#1f77b4")
     ax2 = ax.twinx()

@@ -48,6 +48,12 @@ def evaluate_signs(found, truth, match_radius=5.0):
     if len(errs):
         out.update(error_median_m=float(np.median(errs)), error_std_m=float(np.std(errs)),
                    error_max_m=float(np.max(errs)), error_3d_median_m=float(np.median(d3[rows, cols])))
+        # the map's absolute error against its relative one: the mean error vector is an offset every sign
+        # shares (the GPS the model was registered to), what is left is each sign's own
+        e = F[rows, :2] - T[cols, :2]
+        offset = e.mean(0)
+        out.update(common_offset_enu_m=[round(float(v), 3) for v in offset],
+                   error_median_offset_removed_m=float(np.median(np.linalg.norm(e - offset, axis=1))))
     out["pairs"] = [dict(sign_class=truth[j]["sign_class"], error_m=float(d[i, j]),
                          **{k: found[i][k] for k in ("method", "expected_error_m") if found[i].get(k) is not None})
                     for i, j in zip(rows, cols)]

@@ -9,6 +9,7 @@ done are read from the store's versions and skipped, so no drive is counted twic
 """
 
 import csv
+import json
 import logging
 import re
 from pathlib import Path
@@ -156,9 +157,13 @@ MAP_STEPS = STEPS[3:]     # the belief's steps: in the manifest's order, each dr
 
 
 def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", scheduler=None, min_vehicles=2,
-                 min_days=2, progress=None, on_drive=None, segmenter=None):
+                 min_days=2, progress=None, on_drive=None, segmenter=None, georegister=False, on_georegister=None):
     """Every drive of ``manifest`` (see :func:`run`), resuming what a stopped batch left. Returns
     [(row, reports)]; ``on_drive(row, reports)`` is called after each drive.
+
+    ``georegister``: once every drive is in, the batch's GPS is averaged into the geo-registration
+    (``mapstore georegister --with-map`` with its drives, one more version; see :func:`georegister_batch`),
+    and ``on_georegister(report)`` is called with its report (None when nothing was left to average).
 
     ``engine`` "dask": the drives' ingest, detect and observe run as parallel Dask tasks (a local cluster,
     or ``scheduler`` with the store on a disk the workers share); their writes are serialised by the
@@ -180,18 +185,39 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
     if engine == "local":
         for r in rows:
             finish(r, _drive(store, r, progress=progress, **kw))
-        return out
-    with dask_client(scheduler) as client:
-        futures = [client.submit(_perceive, str(store.path), r, detector, segmenter, key=f"perceive-{r['drive']}",
-                                 pure=False) for r in rows]
-        for r, f in zip(rows, futures):
-            try:
-                first = f.result()
-            except MapstoreError as e:   # a worker's refusal, raised here: name the drive it belongs to
-                raise type(e)(_where(r, e)) from None
-            reports = dict(first, **_drive(store, r, steps=MAP_STEPS, **kw))
-            finish(r, reports)
+    else:
+        with dask_client(scheduler) as client:
+            futures = [client.submit(_perceive, str(store.path), r, detector, segmenter, key=f"perceive-{r['drive']}",
+                                     pure=False) for r in rows]
+            for r, f in zip(rows, futures):
+                try:
+                    first = f.result()
+                except MapstoreError as e:   # a worker's refusal, raised here: name the drive it belongs to
+                    raise type(e)(_where(r, e)) from None
+                reports = dict(first, **_drive(store, r, steps=MAP_STEPS, **kw))
+                finish(r, reports)
+    if georegister:
+        g = georegister_batch(store, [r["drive"] for r in rows], progress=progress)
+        if on_georegister:
+            on_georegister(g)
     return out
+
+
+def georegister_batch(store, drives, progress=None):
+    """After a batch: ``georegister --with-map`` with its drives, so that the map's place is the mean of
+    every drive's GPS so far (one drive's GPS bias, a metre or two, is what the first model inherits; a
+    fleet of n drives leaves about 1/sqrt(n) of it). Run after the batch rather than after each drive: the
+    average does not depend on the order, and the drives' observations are all in by then (a Dask batch
+    observes them in parallel), so every layer moves once. A batch run again whose drives the
+    geo-registration has all measured writes nothing (returns None)."""
+    from mapstore.stages import georegister
+
+    model = store.read("geometric_models").iloc[-1]
+    refined = (json.loads(model["report"]) if model["report"] else {}).get("georegistration_refined", {})
+    measured = set(refined.get("offsets_from_fit_enu_m", {})) | set(refined.get("drives", {}))
+    if set(drives) <= measured:
+        return None
+    return georegister.run(store, list(drives), progress=progress, with_map=True)
 
 
 def _where(r, e):
