@@ -115,8 +115,9 @@ def georegister(store, drives, every, truth, with_map, quiet):
                    (f"GPS offset {', '.join(f'{x:+.2f}' for x in e['offset_enu_m'])} m (E, N, U)"
                     if "offset_enu_m" in e else e["skipped"]))
     c = r["correction_enu_m"]
-    click.echo(f"moved the geometric layer by {c[0]:+.2f} E, {c[1]:+.2f} N, {c[2]:+.2f} U m "
-               f"(mean of {r['drives_used']} drives)")
+    click.echo(f"moved the geometric layer by {c[0]:+.2f} E, {c[1]:+.2f} N, {c[2]:+.2f} U m, turned it "
+               f"{r['correction_heading_deg']:+.3f} degrees and scaled it by {r['correction_scale'] - 1:+.3%} "
+               f"(the similarity that fits {r['drives_used']} drives' GPS)")
     if r.get("map_moved"):
         click.echo("moved with it: " + ", ".join(f"{n} {k}" for k, n in r["map_moved"].items()))
     if t and t["before"].get("matched"):

@@ -97,5 +97,5 @@ def _said_georegister(report):
         click.echo("georegister: every drive of the batch is averaged in already; nothing moved")
         return
     t = report["correction_enu_m"]
-    click.echo(f"georegister: the map moved {t[0]:+.2f} m east, {t[1]:+.2f} m north, {t[2]:+.2f} m up "
-               f"(the mean of {report['drives_used']} drives' GPS)")
+    click.echo(f"georegister: the map moved {t[0]:+.2f} m east, {t[1]:+.2f} m north, {t[2]:+.2f} m up and turned "
+               f"{report['correction_heading_deg']:+.3f} degrees (fit to {report['drives_used']} drives' GPS)")

@@ -154,8 +154,9 @@ STAGES = [
           f"{r['points']} points, {r['mean_reprojection_error_px']:.2f} px, focal {_focal(r)}, "
           f"geo-registration median {r['georegistration']['residual_median_m']:.2f} m", then=_after_reconstruct),
     Stage("georegister", lambda w: georegister.run(w.store, ["day2"], progress=w.progress),
-          lambda g: "georegister with day2's GPS: moved the model {:+.2f} E, {:+.2f} N, {:+.2f} U m (mean of {} "
-          "drives)".format(*g["correction_enu_m"], g["drives_used"]), when=_day2, then=_after_georegister),
+          lambda g: "georegister with day2's GPS: moved the model {:+.2f} E, {:+.2f} N, {:+.2f} U m, turned it {:+.3f} "
+          "degrees (fit to {} drives)".format(*g["correction_enu_m"], g["correction_heading_deg"], g["drives_used"]),
+          when=_day2, then=_after_georegister),
     Stage("detect", lambda w: detect.run(w.store, "day1", detector=w.detector, segmenter=w.segmenter,
                                            progress=w.progress),
           lambda d: f"detect day1: {d['detections']} sign detections in {d['frames']} frames, "

@@ -62,7 +62,7 @@ def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(tr
     r = run_cli("update", path, "--manifest", manifest, "--engine", "dask", "--georegister", "-q")
     assert r.exit_code == 0, r.output
     assert "update a: ingest done before;" in r.output and "2 drives of night.csv updated" in r.output
-    assert "georegister: the map moved" in r.output and "(the mean of 4 drives' GPS)" in r.output, r.output
+    assert "georegister: the map moved" in r.output and "(fit to 4 drives' GPS)" in r.output, r.output
     with Store.open(path) as s:
         last = s.versions()[-1]
         model = s.read("geometric_models").iloc[-1]
