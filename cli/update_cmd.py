@@ -74,7 +74,7 @@ def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset
                                            engine=engine, scheduler=scheduler, min_vehicles=min_vehicles,
                                            min_days=min_days, progress=cb,
                                            on_drive=lambda r, rep: _say(r["drive"], rep, s.head()),
-                                           georegister=georeg, on_georegister=_said_georegister)
+                                           then_georegister=georeg, on_georegister=_said_georegister)
             v = s.head()
         click.echo(f"{len(done)} drives of {manifest.name} updated; version {v}")
         return

@@ -17,7 +17,7 @@ from pathlib import Path
 from mapstore.cluster import dask_client
 from mapstore.errors import BadInput, MapstoreError
 from mapstore.geometry.joins import DEFAULT_ENGINE
-from mapstore.stages import detect, detect_changes, ingest, observe, promote
+from mapstore.stages import detect, detect_changes, georegister, ingest, observe, promote
 from mapstore.store.store import Store
 
 log = logging.getLogger(__name__)
@@ -157,11 +157,11 @@ MAP_STEPS = STEPS[3:]     # the belief's steps: in the manifest's order, each dr
 
 
 def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", scheduler=None, min_vehicles=2,
-                 min_days=2, progress=None, on_drive=None, segmenter=None, georegister=False, on_georegister=None):
+                 min_days=2, progress=None, on_drive=None, segmenter=None, then_georegister=False, on_georegister=None):
     """Every drive of ``manifest`` (see :func:`run`), resuming what a stopped batch left. Returns
     [(row, reports)]; ``on_drive(row, reports)`` is called after each drive.
 
-    ``georegister``: once every drive is in, the batch's GPS is averaged into the geo-registration
+    ``then_georegister``: once every drive is in, the batch's GPS is averaged into the geo-registration
     (``mapstore georegister --with-map`` with its drives, one more version; see :func:`georegister_batch`),
     and ``on_georegister(report)`` is called with its report (None when nothing was left to average).
 
@@ -196,7 +196,7 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
                     raise type(e)(_where(r, e)) from None
                 reports = dict(first, **_drive(store, r, steps=MAP_STEPS, **kw))
                 finish(r, reports)
-    if georegister:
+    if then_georegister:
         g = georegister_batch(store, [r["drive"] for r in rows], progress=progress)
         if on_georegister:
             on_georegister(g)
@@ -210,8 +210,6 @@ def georegister_batch(store, drives, progress=None):
     average does not depend on the order, and the drives' observations are all in by then (a Dask batch
     observes them in parallel), so every layer moves once. A batch run again whose drives the
     geo-registration has all measured writes nothing (returns None)."""
-    from mapstore.stages import georegister
-
     model = store.read("geometric_models").iloc[-1]
     refined = (json.loads(model["report"]) if model["report"] else {}).get("georegistration_refined", {})
     measured = set(refined.get("offsets_from_fit_enu_m", {})) | set(refined.get("drives", {}))
