@@ -49,9 +49,9 @@ def _say(drive, reports, version):
               help="With --manifest, dask: the drives' ingest, detect and observe as parallel Dask tasks.")
 @scheduler_opt
 @click.option("--georegister", "georeg", is_flag=True,
-              help="With --manifest: once the batch is in, average its drives' GPS into the geo-registration "
-                   "(georegister --with-map with them, one more version): the map's place becomes the mean of "
-                   "every drive's GPS so far.")
+              help="With --manifest: once the batch is in, fit the geo-registration to its drives' GPS too "
+                   "(georegister --with-map with them, one more version): the map's place, heading and scale "
+                   "become the fit to every drive's GPS so far.")
 @click.option("--detector", default=None, help="The detect step's detector (as mapstore detect --detector).")
 @click.option("--segmenter", default=None, help="The detect step's segmenter (as mapstore detect --segmenter).")
 @click.option("--radius", type=click.FloatRange(min=0, min_open=True), default=20.0, show_default=True,

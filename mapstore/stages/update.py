@@ -161,7 +161,7 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
     """Every drive of ``manifest`` (see :func:`run`), resuming what a stopped batch left. Returns
     [(row, reports)]; ``on_drive(row, reports)`` is called after each drive.
 
-    ``then_georegister``: once every drive is in, the batch's GPS is averaged into the geo-registration
+    ``then_georegister``: once every drive is in, the geo-registration is fitted to the batch's GPS too
     (``mapstore georegister --with-map`` with its drives, one more version; see :func:`georegister_batch`),
     and ``on_georegister(report)`` is called with its report (None when nothing was left to average).
 
@@ -204,10 +204,10 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
 
 
 def georegister_batch(store, drives, progress=None):
-    """After a batch: ``georegister --with-map`` with its drives, so that the map's place is the mean of
-    every drive's GPS so far (one drive's GPS bias, a metre or two, is what the first model inherits; a
-    fleet of n drives leaves about 1/sqrt(n) of it). Run after the batch rather than after each drive: the
-    average does not depend on the order, and the drives' observations are all in by then (a Dask batch
+    """After a batch: ``georegister --with-map`` with its drives, so that the map's place, heading and scale
+    are the fit to every drive's GPS so far (one drive's GPS bias, a metre or two, is what the first model
+    inherits; a fleet of n drives leaves about 1/sqrt(n) of it). Run after the batch rather than after each
+    drive: the fit does not depend on the order, and the drives' observations are all in by then (a Dask batch
     observes them in parallel), so every layer moves once. A batch run again whose drives the
     geo-registration has all measured writes nothing (returns None)."""
     model = store.read("geometric_models").iloc[-1]
