@@ -14,6 +14,7 @@ from mapstore.evaluation import changes as eval_changes
 from mapstore.evaluation import truth as truth_mod
 from mapstore.evaluation.signs import evaluate_signs
 from mapstore.geo import LocalFrame, distance_m
+from mapstore.stages.georegister import registered_drives
 
 
 def fleet_truth(world):
@@ -80,10 +81,7 @@ def gps_floor(store, world, at=None, every=10):
     models = store.read("geometric_models", at=at)
     if not len(models):
         return {}
-    m = models.iloc[-1]
-    used = list(json.loads(m["drives"]))
-    refined = (json.loads(m["report"]) if m["report"] else {}).get("georegistration_refined", {})
-    used += [d for d in refined.get("offsets_from_fit_enu_m", {}) if d not in used]
+    used = registered_drives(models.iloc[-1])
     truth = truth_mod.all_poses(world)
     frames = store.read("frames", at=at)
     frames = frames[frames["drive"].isin(used)]

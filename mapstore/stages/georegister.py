@@ -113,6 +113,14 @@ def _apply(A, t, X):
     return np.asarray(X, float) @ A.T + t
 
 
+def registered_drives(model):
+    """The drives a ``geometric_models`` row is geo-registered to: those it was reconstructed from, then
+    those ``georegister`` fitted in (the report's layout is this module's)."""
+    used = list(json.loads(model["drives"]))
+    refined = (json.loads(model["report"]) if model["report"] else {}).get("georegistration_refined", {})
+    return used + [d for d in refined.get("offsets_from_fit_enu_m", {}) if d not in used]
+
+
 # what the map is made of besides the geometric layer: it moves with the model (with_map)
 MAP_LAYERS = ("semantic_signs", "temporary_signs", "realtime_observations", "realtime_detections", "changes",
               "cautionary_areas")

@@ -9,7 +9,6 @@ done are read from the store's versions and skipped, so no drive is counted twic
 """
 
 import csv
-import json
 import logging
 import re
 from pathlib import Path
@@ -209,11 +208,8 @@ def georegister_batch(store, drives, progress=None):
     inherits; a fleet of n drives leaves about 1/sqrt(n) of it). Run after the batch rather than after each
     drive: the fit does not depend on the order, and the drives' observations are all in by then (a Dask batch
     observes them in parallel), so every layer moves once. A batch run again whose drives the
-    geo-registration has all measured writes nothing (returns None)."""
-    model = store.read("geometric_models").iloc[-1]
-    refined = (json.loads(model["report"]) if model["report"] else {}).get("georegistration_refined", {})
-    measured = set(refined.get("offsets_from_fit_enu_m", {})) | set(refined.get("drives", {}))
-    if set(drives) <= measured:
+    geo-registration is fitted to already writes nothing (returns None)."""
+    if set(drives) <= set(georegister.registered_drives(store.read("geometric_models").iloc[-1])):
         return None
     return georegister.run(store, list(drives), progress=progress, with_map=True)
 
