@@ -7,11 +7,12 @@ import math
 import geopandas as gpd
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation as Rot
 from shapely.geometry import Point
 
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame
-from mapstore.geometry.sfm import _shifted, _sweep_windows, track_headings
+from mapstore.geometry.sfm import _shifted, _sweep_windows, track_headings, travel_downs
 from mapstore.stages import ingest
 from mapstore.store.store import Store
 from mapstore.synth.lens import Lens, distort, focal_for_fov
@@ -102,6 +103,8 @@ def test_a_wide_lens_on_a_street_without_a_corner_calibrates_itself(wide_gentle_
     assert rep["frames_registered"] >= 0.85 * rep["frames_total"]
     assert rep["truth"]["position_error_median_m"] < 2.5
     assert rep["focal_check"]["kept"] in ("fixed", "refined")
+    # levelled by the way the car moves: the camera's pitch on its mount found, not left in as a slope
+    assert abs(rep["georegistration"]["mount_pitch_deg"]["day1"] - cam["mount_pitch_deg"]) < 1.0, rep["georegistration"]
     # a given focal is held fixed: tests/test_reconstruct.py (a hint 5 % off is kept) and the battery (5 of 5
     # worlds with the true focal given). Mapping this wide world with the focal fixed found no model on any
     # seed in one CI run, so it is not asked here (the closing note of session 7 says so)
@@ -113,3 +116,41 @@ def test_shifted_windows_stay_on_the_drive():
     assert left == names[17:57] and right == names[43:83]
     assert _shifted(names, names[:40]) == [names[13:53]]        # nothing before the start
     assert _shifted(names[:40], names[:40]) == []                # the window is the drive
+
+
+def _dashcam(centres, pitch_deg, yaw_deg=0.0):
+    """cam_from_world rotations of cameras looking along the track through ``centres`` (ENU, z up), pitched
+    and yawed on their mount; camera axes x right, y down, z forward."""
+    out = []
+    f = np.gradient(centres, axis=0)
+    for d in f:
+        h = math.atan2(d[0], d[1]) + math.radians(yaw_deg)
+        p = math.radians(pitch_deg) + math.atan2(d[2], math.hypot(d[0], d[1]))
+        z = np.array([math.sin(h) * math.cos(p), math.cos(h) * math.cos(p), math.sin(p)])
+        x = np.array([math.cos(h), -math.sin(h), 0.0])
+        out.append(np.stack([x, np.cross(z, x), z]))
+    return np.array(out)
+
+
+def test_a_pitched_dashcam_is_levelled_by_the_way_it_travels():
+    # a gentle bend on a flat street, every camera 2.5 degrees down and 2 degrees aside on its mount, and a
+    # stop of five frames in the middle; the model frame is the street turned and tilted arbitrarily
+    a = np.linspace(0, 0.6, 60)
+    c = np.column_stack([80 * np.sin(a), 80 * (1 - np.cos(a)), np.zeros_like(a)])
+    c = np.vstack([c[:30], np.repeat(c[30:31], 5, 0), c[30:]])
+    R = _dashcam(c, -2.5, yaw_deg=2.0)
+    names = [f"d/day1/{k:06d}.jpg" for k in range(len(c))]
+    turn = Rot.from_rotvec([0.3, -0.2, 1.1]).as_matrix()   # model from world
+    downs, pitch = travel_downs(names, R @ turn.T, c @ turn.T)
+    assert pitch["d/day1"] == pytest.approx(-2.5, abs=0.05)
+    world_down = np.array([0.0, 0.0, -1.0]) @ turn.T
+    assert np.degrees(np.arccos(np.clip(downs @ world_down, -1, 1))).max() < 0.1
+    # the cameras' own down axes are 2.5 degrees off the vertical: a model levelled by them is tilted
+    own = (R @ turn.T)[:, 1, :]
+    assert np.degrees(np.arccos(own @ world_down)).min() > 2.4
+    # photos, each looking its own way (a sixth of them within 30 degrees of the way the walk goes): no
+    # pitch of a mount, the cameras' downs kept
+    rng = np.random.default_rng(0)
+    Rp = np.array([Rot.from_euler("y", rng.uniform(-180, 180), degrees=True).as_matrix() @ r for r in R])
+    downs, pitch = travel_downs(names, Rp, c)
+    assert pitch == {} and np.allclose(downs, Rp[:, 1, :])

@@ -29,6 +29,8 @@ def test_reconstruction_registers_and_georegisters(reconstructed, small_world):
     assert g["residual_median_m"] < 3.0 and g["residual_p90_m"] < 5.0
     assert r["truth"]["matched"] == r["frames_registered"]
     assert r["truth"]["position_error_median_m"] < 3.0  # 1.5 m GPS noise plus a 1.5 m slow bias
+    cam = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]
+    assert abs(g["mount_pitch_deg"]["day1"] - cam["mount_pitch_deg"]) < 1.0, g
 
 
 def test_geometric_layer_in_the_store(reconstructed):

@@ -469,6 +469,58 @@ def _tilt(points, heights, prior_deg=TILT_PRIOR_DEG, noise_m=HEIGHT_NOISE_M):
     return g[:2]
 
 
+# Cameras whose step to their neighbours is within these shares of the median step, and whose optical axis
+# is within TRAVEL_MAX_DEG of the way they move, measure their mount's pitch; a stop, a gap in the
+# registered frames or a head turned aside does not.
+TRAVEL_STEP_SHARES = (0.3, 3.0)
+TRAVEL_MAX_DEG = 30.0
+TRAVEL_MIN_CAMERAS = 5
+
+
+def travel_downs(names, rotations, centres):
+    """The vehicle's down axis at each camera (model frame): the camera's down axis turned about its right
+    axis by its drive's mount pitch, the median angle between its optical axis and the direction of travel.
+
+    A dashcam is pitched on its mount (0-3 degrees down is common) and the mean of the cameras' own down
+    axes then levels the model with that pitch: along a drive in one direction it is a slope, 3 degrees
+    of it 7 m of height over 140 m (a 120-degree battery world: its cameras 2.07 m off, the heights
+    ramping -3.2 to +3.6 m; levelled by the travel, 1.12 m). A car moves along its road, so the
+    direction of travel is square to the vehicle's down. Drives are the images' folders; a drive with too
+    few cameras that move looking the way they go keeps its cameras' downs.
+    ``rotations``: cam_from_world 3x3 matrices. Returns (downs, {drive folder: mount pitch, degrees up})."""
+    rotations, centres = np.asarray(rotations, float), np.asarray(centres, float)
+    downs = rotations[:, 1, :].copy()
+    pitches = {}
+    groups = {}
+    for k, n in enumerate(names):
+        groups.setdefault(str(Path(n).parent), []).append(k)
+    for folder, ks in groups.items():
+        ks = sorted(ks, key=lambda k: names[k])
+        if len(ks) < TRAVEL_MIN_CAMERAS:
+            continue
+        c = centres[ks]
+        f = np.gradient(c, axis=0)
+        step = np.linalg.norm(f, axis=1)
+        x, y, z = (rotations[ks, i, :] for i in range(3))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            fu = f / step[:, None]
+            lo, hi = (share * np.median(step) for share in TRAVEL_STEP_SHARES)
+            ok = (step >= lo) & (step <= hi) & (np.einsum("ij,ij->i", fu, z) >= math.cos(math.radians(TRAVEL_MAX_DEG)))
+        # a drive whose cameras mostly do not look the way they move (photos, a side camera) has no mount pitch
+        if ok.sum() < max(TRAVEL_MIN_CAMERAS, len(ks) / 2):
+            continue
+        # the travel in the camera's up-forward plane, and the vehicle's down square to it
+        fp = fu[ok] - np.einsum("ij,ij->i", fu[ok], x[ok])[:, None] * x[ok]
+        v = np.cross(fp, x[ok])
+        v /= np.linalg.norm(v, axis=1)[:, None]
+        theta = float(np.median(np.arctan2(np.einsum("ij,ij->i", np.cross(y[ok], v), x[ok]),
+                                           np.einsum("ij,ij->i", y[ok], v))))
+        # the down axis turned about the right axis by theta (Rodrigues; x is square to y, x cross y is z)
+        downs[ks] = y * math.cos(theta) + z * math.sin(theta)
+        pitches[folder] = -math.degrees(theta)
+    return downs, pitches
+
+
 def gravity_aligned_sim3(centres, downs, enu, threshold_m=6.0, tilt=False):
     """A similarity (3x4 matrix, model to local ENU) from model camera centres to their GPS positions.
 

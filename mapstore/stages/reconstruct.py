@@ -31,6 +31,7 @@ from mapstore.geometry.sfm import (
     model_columns,
     reference_features,
     sanity_check,
+    travel_downs,
     widen_cameras,
 )
 from mapstore.io import frames as frames_mod
@@ -78,7 +79,7 @@ def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=Fa
     return rec, sorted((o for o in others if o[0]), key=lambda o: o[0], reverse=True)
 
 
-def _merge_split(rec, others, frames, enu, geo, report):
+def _merge_split(rec, others, frames, enu, geo, report, travel=True):
     """The other models of a split drive (``others`` from :func:`_map`), each geo-registered on its own GPS
     and merged into ``rec`` when it has MIN_PART_FRAMES frames and the kept model's camera (a focal
     refined apart is another camera: its poses would not fit). Returns the frame counts of the models
@@ -93,7 +94,7 @@ def _merge_split(rec, others, frames, enu, geo, report):
             left.append(n)
             continue
         try:
-            _georegister(part, imgs, enu[[by_name[im.name] for im in imgs]])
+            _georegister(part, imgs, enu[[by_name[im.name] for im in imgs]], travel=travel)
         except StageFailed:
             left.append(n)
             continue
@@ -145,14 +146,16 @@ def _drop_off_gps(rec, enu, by_name):
     return len(bad), len(seen)
 
 
-def _georegister(rec, imgs, gps, tilt=False):
+def _georegister(rec, imgs, gps, tilt=False, travel=True):
     """Move ``rec`` into the local ENU frame of the GPS (``gps``: the registered images' positions there)
-    by the gravity-constrained similarity (``tilt``: tilted by the GPS heights too); returns the 4x4
-    transform and the residual figures."""
+    by the gravity-constrained similarity (``tilt``: tilted by the GPS heights too; ``travel``: levelled by
+    the vehicle's down, :func:`travel_downs`, not the cameras' own: false for photos, which are not taken
+    looking the way their taker walks); returns the 4x4 transform and the residual figures."""
     centres = np.array([im.projection_center() for im in imgs])
-    downs = np.array([im.cam_from_world().rotation.matrix().T @ np.array([0.0, 1.0, 0.0]) for im in imgs])
+    rotations = np.array([im.cam_from_world().rotation.matrix() for im in imgs])
     if len(imgs) < 3:
         raise StageFailed("fewer than 3 registered frames: too few to geo-register the model")
+    downs, pitches = travel_downs([im.name for im in imgs], rotations, centres) if travel else (rotations[:, 1, :], {})
     T, inl = gravity_aligned_sim3(centres, downs, gps, tilt=tilt)
     if inl.mean() < 0.5:
         raise StageFailed(
@@ -161,6 +164,9 @@ def _georegister(rec, imgs, gps, tilt=False):
         )
     rec.transform(pycolmap.Sim3d(T))
     return T, dict(method="gravity-constrained 2D similarity (RANSAC) + height offset",
+                   levelled_by="the direction of travel (each drive's mount pitch)" if pitches else
+                   "the cameras' down axes",
+                   mount_pitch_deg={Path(k).name: round(v, 2) for k, v in pitches.items()},
                    inliers=int(inl.sum()), scale=float(np.cbrt(abs(np.linalg.det(T[:, :3])))),
                    **_residuals(imgs, gps))
 
@@ -200,7 +206,7 @@ def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu,
             continue
         imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
         try:
-            geo = _georegister(rec, imgs, enu[[by_name[im.name] for im in imgs]])
+            geo = _georegister(rec, imgs, enu[[by_name[im.name] for im in imgs]], travel=not photos)
         except StageFailed as e:
             attempts.append(dict(seed=seed, registered=rec.num_reg_images(),
                                  outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames, not aligned to the GPS"))
@@ -211,6 +217,7 @@ def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu,
         agree = geo[1]["aligned"]
         far = _far_drifts(rec, frames, by_name, focal) if focal else []
         attempts.append(dict(seed=seed, registered=rec.num_reg_images(), agree=agree,
+                             focal_px={int(c): float(cam.mean_focal_length()) for c, cam in rec.cameras.items()},
                              outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames"
                              + (f", {agree} where their GPS puts them" if agree < rec.num_reg_images() else "")
                              + "".join(f", the focal of {d} moved {m:.0%}" for d, m in far)))
@@ -219,8 +226,27 @@ def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu,
             break
     if not tried:
         raise error
-    rec, others, geo = max(tried, key=lambda t: t[:4])[4]
-    return rec, others, geo, attempts
+    return (*_middle_of_equals(tried), attempts)
+
+
+def _middle_of_equals(tried):
+    """The attempt to keep of ``tried`` ((focals held, frames where their GPS puts them, frames registered,
+    -seed, (rec, others, geo))): the best by the first three; among three or more equal ones, the one whose
+    focals are nearest the middle of theirs, else the first seed.
+
+    Equal models of one drive still differ in their focal, by COLMAP's draw of its initial pair and threads:
+    four seeds of a 120-degree gentle street, each 111/136 frames, refined it to 176.9, 178.7, 178.8 and
+    177.9 px (true 184.8), the first seed furthest from the others; any seed may be the outlier."""
+    best = max(t[:3] for t in tried)
+    tied = sorted((t for t in tried if t[:3] == best), key=lambda t: -t[3])
+    if len(tied) < 3:
+        return tied[0][4]
+    ids = sorted(set.intersection(*(set(t[4][0].cameras) for t in tied)))
+    if not ids:
+        return tied[0][4]
+    focals = np.array([[t[4][0].cameras[c].mean_focal_length() for c in ids] for t in tied])
+    off = np.abs(focals / np.median(focals, axis=0) - 1).sum(axis=1)
+    return tied[int(np.argmin(off))][4]
 
 
 # The smallest part of a split chunk that is geo-registered and merged: 20 frames are about 30 m of
@@ -517,7 +543,7 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
                                                            db, store.root, Path(workdir), mapper, distortion, frames,
                                                            enu, progress, photos, refine_focal=False))
         kept = rec.num_reg_images()
-        others, geo = _merge_split(rec, others, frames, enu, geo, report)
+        others, geo = _merge_split(rec, others, frames, enu, geo, report, travel=not photos)
         timings["map_s"] = time.perf_counter() - t0
         if len(attempts) > 1:
             report["warnings"].append("mapping was retried with other seeds: " +
