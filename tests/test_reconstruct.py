@@ -303,3 +303,12 @@ def test_frames_off_their_gps_are_taken_out_of_the_model_with_the_points_they_sa
     assert rec.num_reg_images() == n_frames - 8 and rec.num_points3D() == n_points - len(touched)
     assert not any(rec.images[i].has_pose for i in bad)
     assert not any(e.image_id in bad for p in rec.points3D.values() for e in p.track.elements)
+
+
+def test_a_short_clip_that_does_not_map_is_told_of_the_baseline():
+    # the GoPro's 11 m walk: 14 key frames of 104 at the default 1 m, which one mapping run in several fails on
+    hint = reconstruct_mod._baseline_hint(14, 104, 1.0)
+    assert "14 of the 104 frames" in hint and "--min-baseline-m" in hint
+    # every frame a key frame, or a drive long enough: nothing to suggest
+    assert reconstruct_mod._baseline_hint(12, 12, 1.0) == ""
+    assert reconstruct_mod._baseline_hint(300, 3000, 1.0) == ""

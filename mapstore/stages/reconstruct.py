@@ -67,6 +67,19 @@ def _models(db, root, out, mapper, refine_distortion, n_frames, progress, photos
     return recs
 
 
+def _baseline_hint(n_key, n_all, min_baseline_m):
+    """What to add to a mapping failure when the key frames were few of many: a short clip (the GoPro's
+    11 m walk: 104 frames, too few key frames at 1 m to map) maps with a smaller baseline."""
+    if n_key >= KEY_HINT_FRAMES or n_key * 2 > n_all:
+        return ""
+    return (f"; only {n_key} of the {n_all} frames were key frames (one every {min_baseline_m:g} m of travel): "
+            f"a short or slow clip may map with a smaller --min-baseline-m, such as 0.3")
+
+
+# below this many key frames a mapping failure suggests a smaller --min-baseline-m
+KEY_HINT_FRAMES = 40
+
+
 def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0, refine_focal=True):
     """The largest sane model of :func:`_models`, and the others of a split drive as (frames the kept
     model lacks, model), most first."""
@@ -521,15 +534,18 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
         # one drive's video in chunks when long (a photo folder, or drives of one street, map as one)
         ranges = chunk_ranges(len(frames), chunk_frames) \
             if mapper == "incremental" and len(drives) == 1 and not photos else [(0, len(frames))]
-        if len(ranges) > 1:
-            rec, others, geo, attempts = _map_chunks(db, store.root, Path(workdir), frames, enu, ranges, progress,
-                                                     report)
-        else:
-            estimated = {d: h for d, h in report["focal"].items() if not h.get("given")}
-            rec, others, geo, attempts = _map_and_register(db, store.root, Path(workdir), mapper, distortion,
-                                                           frames, enu, progress, photos, refine_focal=refine,
-                                                           focal=estimated if refine else None)
-            report["focal_fixed"] = not refine
+        try:
+            if len(ranges) > 1:
+                rec, others, geo, attempts = _map_chunks(db, store.root, Path(workdir), frames, enu, ranges,
+                                                         progress, report)
+            else:
+                estimated = {d: h for d, h in report["focal"].items() if not h.get("given")}
+                rec, others, geo, attempts = _map_and_register(db, store.root, Path(workdir), mapper, distortion,
+                                                               frames, enu, progress, photos, refine_focal=refine,
+                                                               focal=estimated if refine else None)
+                report["focal_fixed"] = not refine
+        except StageFailed as e:
+            raise StageFailed(str(e) + _baseline_hint(len(frames), len(all_frames), min_baseline_m)) from None
         if refine and mapper == "incremental" and len(ranges) == 1:
             doubts = _calibration_warnings(rec, geo, frames, by_name, report["focal"])
             report["warnings"] += doubts
