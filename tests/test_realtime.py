@@ -100,10 +100,10 @@ def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
     assert r["signs"] == local["signs"] and r["signs"] == len(obs)
     a, b = r["truth"]["signs"], local["truth"]["signs"]
     assert a["found"] == b["found"] and a["false"] == b["false"]
-    # not the same error, though: a run's first frames have no track to follow, and of the day's four signs the
-    # dask run once put one of the two 30 limits 3.8 m off and 2.2 m low (median 1.01 m against the local 0.42;
-    # another run 2.03 against 1.04, on a model levelled 0.2 degrees otherwise). A known weakness of the runs'
-    # edges (the closing note of session 21), bounded here rather than hidden
+    # not the same error, though. Of the day's four signs, one dask run put one of the two 30 limits 3.8 m off
+    # and 2.2 m low: median 1.01 m against the local run's 0.42 (a CI run: 2.03 against 1.04). It came with the
+    # model levelled by the travel, 0.2 degrees from before, so the runs' edges are fragile rather than broken
+    # by it; the closing note of session 21 leaves it open. Bounded here, not hidden
     assert a["error_median_m"] - b["error_median_m"] < 1.5
 
 
