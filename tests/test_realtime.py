@@ -101,9 +101,9 @@ def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
     a, b = r["truth"]["signs"], local["truth"]["signs"]
     assert a["found"] == b["found"] and a["false"] == b["false"]
     # not the same error, though. Of the day's four signs, one dask run put one of the two 30 limits 3.8 m off
-    # and 2.2 m low: median 1.01 m against the local run's 0.42 (a CI run: 2.03 against 1.04). It came with the
-    # model levelled by the travel, 0.2 degrees from before, so the runs' edges are fragile rather than broken
-    # by it; the closing note of session 21 leaves it open. Bounded here, not hidden
+    # and 2.2 m low: median 1.01 m against the local run's 0.42 (a CI run: 2.03 against 1.04). Its frames'
+    # observations agreed with the local run's within 0.1 m (and the focal within 0.1 %): the grouping of the
+    # two 30 limits flipped on that. The closing note of session 21 leaves it open. Bounded here, not hidden
     assert a["error_median_m"] - b["error_median_m"] < 1.5
 
 
