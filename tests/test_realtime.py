@@ -100,11 +100,11 @@ def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
     assert r["signs"] == local["signs"] and r["signs"] == len(obs)
     a, b = r["truth"]["signs"], local["truth"]["signs"]
     assert a["found"] == b["found"] and a["false"] == b["false"]
-    # not the same error, though. Of the day's four signs, one dask run put one of the two 30 limits 3.8 m off
-    # and 2.2 m low: median 1.01 m against the local run's 0.42 (a CI run: 2.03 against 1.04). Its frames'
-    # observations agreed with the local run's within 0.1 m (and the focal within 0.1 %): the grouping of the
-    # two 30 limits flipped on that. The closing note of session 21 leaves it open. Bounded here, not hidden
-    assert a["error_median_m"] - b["error_median_m"] < 1.5
+    # and the same error: a dask run once put one of the two 30 limits 3.8 m off (median 1.01 m against 0.42)
+    # on frames that agreed within 0.1 m; the tracker, cheapest pair first, had swapped the two signs' tracks
+    # at the end of a turn, and which of them the triangulation kept flipped. Its frames' pairs are now
+    # chosen together (test_two_signs_of_one_class_keep_their_tracks_at_the_end_of_a_turn)
+    assert abs(a["error_median_m"] - b["error_median_m"]) < 0.5
 
 
 def test_observe_bad_inputs(observed, mapped, tmp_path, run_cli):

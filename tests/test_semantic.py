@@ -61,6 +61,24 @@ def test_a_near_sign_sweeping_past_a_small_far_one_keeps_its_track():
     assert all({d["sign_class"] for d in t.items} == {t.sign_class} for t in tracks)
 
 
+def test_two_signs_of_one_class_keep_their_tracks_at_the_end_of_a_turn():
+    # boxes measured on the small test world's second day (observe): two 30 limits 3.5 m apart, the near one
+    # (N) sweeping left in a turn that ends at frame 94, the far one (F) small beside it. Cheapest pair
+    # first, N's track, still moving at the turn's speed, took F's box at frame 94 and the tracks swapped
+    N = {90: (529, 118, 560, 147), 91: (489, 119, 518, 148), 92: (461, 117, 492, 148), 93: (452, 115, 484, 146),
+         94: (456, 112, 492, 148), 95: (464, 104, 508, 144), 96: (476, 96, 524, 140), 97: (488, 88, 544, 136),
+         98: (508, 76, 572, 132), 99: (528, 64, 592, 128), 100: (556, 48, 632, 120)}
+    F = {91: (467, 140, 490, 168), 92: (436, 141, 460, 164), 93: (424, 140, 448, 164), 94: (428, 132, 452, 160),
+         95: (430, 136, 457, 163), 96: (432, 132, 464, 160), 97: (441, 129, 472, 160), 98: (444, 124, 484, 160),
+         99: (456, 120, 496, 156), 100: (464, 116, 504, 156), 101: (472, 112, 528, 160), 102: (480, 104, 540, 160),
+         103: (504, 100, 560, 164), 104: (524, 88, 592, 160), 105: (552, 76, 632, 156)}
+    dets = [dict(frame_index=f, sign_class="s", score=0.97, box=b, sign=name)
+            for name, boxes in (("N", N), ("F", F)) for f, b in boxes.items()]
+    tracks = track_detections(dets, max_gap=4)
+    assert sorted((len(t.items), {d["sign"] for d in t.items}.pop()) for t in tracks) == [(11, "N"), (15, "F")]
+    assert all(len({d["sign"] for d in t.items}) == 1 for t in tracks)
+
+
 def test_a_banner_read_as_a_stop_sign_has_no_stop_signs_shape():
     # boxes measured on a synthetic world (640x360, day 2): a red shop banner on a facade at the image's left
     # edge, read as a stop sign in five frames, and the true stop sign of that world passing out at the right

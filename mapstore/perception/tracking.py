@@ -4,6 +4,7 @@
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from mapstore.taxonomy import face_aspect
 
@@ -67,7 +68,8 @@ def _predicted(t, f):
 
 
 def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
-    """Group detections into tracks: greedy association in frame order, cheapest pairs first.
+    """Group detections into tracks: in frame order, each frame's detections assigned to the open tracks
+    at the least total cost (the Hungarian method, scipy's ``linear_sum_assignment``).
 
     ``dets``: dicts with ``frame_index``, ``sign_class``, ``score``, ``box``
     (x0, y0, x1, y1). A detection may join a track whose last box (at most
@@ -77,6 +79,10 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
     cheapest: its distance from where the track's motion puts it, in box
     sizes, plus the change of box size and of class (SIZE_COST, CLASS_COST),
     so that a sign passing a smaller one of another type keeps its own track.
+    The frame's pairs are chosen together, not cheapest first: two 30 limits 3.5 m apart, their boxes 34 px
+    apart at the end of a turn, swapped tracks when the near sign's track, still moving at the turn's
+    speed, took the far sign's box as its cheapest (0.65 against 0.99) and left the near box to the far
+    sign's track (2.15): 2.80 in all against 2.06 the right way round.
     Association needs no class agreement unless ``by_class``: a far sign read
     as no-parking in one frame and no-stopping in the next is one sign, and
     its track takes the class with the highest summed score.
@@ -88,25 +94,27 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
     for f in sorted(by_frame):
         here = _distinct(by_frame[f])
         open_ = [t for t in open_ if f - t.last["frame_index"] <= max_gap]
-        cands = []
+        cost = np.full((len(here), len(open_)), np.inf)
         for i, d in enumerate(here):
             c = _centre(d["box"])
             for j, t in enumerate(open_):
-                if (by_class and t.sign_class != d["sign_class"]) or t.last["frame_index"] == f:
+                if by_class and t.sign_class != d["sign_class"]:
                     continue
                 size = max(_size(d["box"]), _size(t.last["box"]))
                 ahead = np.linalg.norm(c - _predicted(t, f))
                 if min(ahead, np.linalg.norm(c - _centre(t.last["box"]))) < reach * size + min_px:
                     ratio = abs(np.log(max(_size(d["box"]), 1.0) / max(_size(t.last["box"]), 1.0)))
-                    cost = ahead / size + SIZE_COST * ratio + CLASS_COST * (d["sign_class"] != t.last["sign_class"])
-                    cands.append((cost, i, j))
-        used_d, used_t = set(), set()
-        for cost, i, j in sorted(cands):
-            if i in used_d or j in used_t:
-                continue
-            open_[j].items.append(here[i])
-            used_d.add(i)
-            used_t.add(j)
+                    cost[i, j] = (ahead / size + SIZE_COST * ratio
+                                  + CLASS_COST * (d["sign_class"] != t.last["sign_class"]))
+        used_d = set()
+        if np.isfinite(cost).any():
+            # pairs out of reach cost more than any set of pairs in reach: as many joins as can be, then the
+            # cheapest of those; an out-of-reach pair the method still pairs is dropped
+            big = 1.0 + len(here) * np.nanmax(np.where(np.isfinite(cost), cost, np.nan))
+            for i, j in zip(*linear_sum_assignment(np.where(np.isfinite(cost), cost, big))):
+                if np.isfinite(cost[i, j]):
+                    open_[j].items.append(here[i])
+                    used_d.add(i)
         for i, d in enumerate(here):
             if i not in used_d:
                 t = DetectionTrack(d["sign_class"], [d])
