@@ -57,15 +57,18 @@ def _train_cmd(kind):
                   help="Segmenter only, with --gtsdb: the share of each batch that is box-labelled GTSDB crops.")
     @click.option("--focus", type=click.FloatRange(0, 1), default=0.0, show_default=True,
                   help="Segmenter only: the share of real crops centred on a pole or sign pixel.")
+    @click.option("--paste", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+                  help="Segmenter only: the share of real frames given 1-3 poles and signs of other frames "
+                       "(copy-paste augmentation).")
     @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, camvid, loss,
-            real_share, box_share, focus, quiet):
+            real_share, box_share, focus, paste, quiet):
         rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
             card, out = training_mod.train(kind, work, out=output, epochs=epochs, worlds=worlds, progress=cb, seed=seed,
                                            coco=coco, mtsd=mtsd, gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb,
                                            camvid=camvid, spot_steps=spot_steps, loss=loss, real_share=real_share,
-                                           focus=focus, box_share=box_share)
+                                           focus=focus, box_share=box_share, paste=paste)
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
         t = card["training"]
         click.echo(f"trained the {kind} on {t.get('frames', t.get('samples'))} samples in {t['seconds']:.0f} s "

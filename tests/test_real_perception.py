@@ -271,6 +271,25 @@ def test_gtsdb_boxes_label_the_sign_class_and_the_ring_around_it():
     assert crops_x.shape == (12, 180, 320, 3) and all((c == sign).any() for c in crops_y)
 
 
+def test_poles_and_signs_pasted_into_other_frames_keep_their_row_and_pixels():
+    """Copy-paste augmentation (``--paste``): a pole with its sign, cut by its label, lands in another frame
+    at its own rows, image and label together."""
+    pole, sign, road = (SEG_CLASSES.index(c) for c in ("pole", "traffic-sign", "road"))
+    src_i, src_l = np.zeros((60, 80, 3), np.uint8), np.full((60, 80), road, np.int64)
+    src_l[10:50, 40:42], src_i[10:50, 40:42] = pole, 200          # a pole with a sign on top
+    src_l[5:12, 37:45], src_i[5:12, 37:45] = sign, 90
+    src_l[52:55, 5:7] = pole                                       # 3 px tall: too small to paste
+    objects = training.cutouts([src_l])
+    assert len(objects) == 1 and objects[0][1:3] == (37, 5) and objects[0][3].shape == (45, 8)
+    dst_i, dst_l = np.full((60, 80, 3), 30, np.uint8), np.full((60, 80), road, np.int64)
+    img, lab = training.paste_objects(np.random.default_rng(3), dst_i, dst_l, [src_i], [src_l], objects, 2)
+    assert (dst_l == road).all() and (dst_i == 30).all()           # the frame itself is not changed
+    rows = np.where((lab == pole).any(1))[0]
+    assert rows.min() == 12 and rows.max() == 49 and (lab == sign).any()
+    assert (img[lab == pole] == 200).all() and (img[lab == sign] == 90).all()
+    assert (img[lab == road] == 30).all()
+
+
 def test_the_not_sign_term_is_the_log_of_every_class_but_sign():
     import torch
 

@@ -89,18 +89,58 @@ def fit_net(net, x, y, epochs, batch, lr, rng, batch_fn, loss_fn, progress=None)
     return net
 
 
-def _real_seg_crops(rng, frames, labels, n, focus=0.0, rare=None):
+def cutouts(labels, classes=("pole", "traffic-sign"), min_height=12):
+    """The objects of ``classes`` in label maps, for :func:`paste_objects`: a list of (frame index, x, y,
+    mask) per connected component of their union at least ``min_height`` pixels tall (a sign stays on its
+    pole)."""
+    ids = [SEG_CLASSES.index(c) for c in classes]
+    out = []
+    for k, lab in enumerate(labels):
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(np.isin(lab, ids).astype(np.uint8), connectivity=8)
+        for c in range(1, n):
+            x, y, w, h = stats[c, :4]
+            if h >= min_height:
+                out.append((k, int(x), int(y), comp[y:y + h, x:x + w] == c))
+    return out
+
+
+def paste_objects(rng, img, lab, frames, labels, objects, count):
+    """Copies of ``img`` and ``lab`` with ``count`` objects of other frames (:func:`cutouts`) pasted in at a
+    random column, at their own row and size (the same street camera), mirrored half the time.
+
+    Copy-paste augmentation (Ghiasi et al., CVPR 2021): a pole seen in front of only 367 frames' buildings
+    and trees is learned with them (the shipped net gives val's pole pixels to building and vegetation)."""
+    img, lab = img.copy(), lab.copy()
+    fh, fw = lab.shape
+    for _ in range(count):
+        k, x, y, m = objects[rng.integers(len(objects))]
+        h, w = m.shape
+        if y + h > fh or w > fw:
+            continue
+        src_i, src_l = frames[k][y:y + h, x:x + w], labels[k][y:y + h, x:x + w]
+        if rng.random() < 0.5:
+            src_i, src_l, m = src_i[:, ::-1], src_l[:, ::-1], m[:, ::-1]
+        nx = int(rng.integers(0, fw - w + 1))
+        img[y:y + h, nx:nx + w][m] = src_i[m]
+        lab[y:y + h, nx:nx + w][m] = src_l[m]
+    return img, lab
+
+
+def _real_seg_crops(rng, frames, labels, n, focus=0.0, rare=None, paste=0.0, objects=None):
     """``n`` random crops of real frames at SEG_INPUT's aspect (16:9, scale-jittered), resized to SEG_INPUT
     with labels at half that (255 unlabelled).
 
     ``focus``: the share of crops centred (with jitter) on a random pixel of a ``rare`` class (a list, per
     frame, of the (row, col) of its pole and sign pixels): they are half a percent of CamVid's pixels, so
-    a uniform crop often holds none of them."""
+    a uniform crop often holds none of them. ``paste``: the share of frames given 1-3 ``objects`` of
+    other frames first (:func:`paste_objects`)."""
     W, H = SEG_INPUT
     xs, ys = [], []
     for _ in range(n):
         k = rng.integers(len(frames))
         img, lab = frames[k], labels[k]
+        if paste and objects and rng.random() < paste:
+            img, lab = paste_objects(rng, img, lab, frames, labels, objects, int(rng.integers(1, 4)))
         fh, fw = img.shape[:2]
         cw = int(min(fw, fh * W / H) * rng.uniform(0.6, 1.0))
         ch = int(cw * H / W)
@@ -165,12 +205,12 @@ def seg_loss(out, t, weight, kind="ce"):
 
 
 def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None, real=None, real_share=0.6,
-                    width=16, weight_power=0.5, loss="ce", focus=0.0, boxes=None, box_share=0.25):
+                    width=16, weight_power=0.5, loss="ce", focus=0.0, boxes=None, box_share=0.25, paste=0.0):
     """Train the segmenter on labelled synthetic worlds and, with ``real`` = (frames, label maps) such as
     CamVid's, on real crops (``real_share`` of each batch); returns (model, card).
 
     ``boxes``: real frames with box labels (:func:`sign_box_labels`), ``box_share`` of each batch; the
-    synthetic frames fill the rest. ``focus``: see :func:`_real_seg_crops`.
+    synthetic frames fill the rest. ``focus`` and ``paste`` (real frames only): see :func:`_real_seg_crops`.
 
     An epoch is one pass over the synthetic frames' count of samples, whatever the mix. Classes are weighted
     by (total / count) ** ``weight_power``: poles and signs are a percent of the pixels and the map needs them."""
@@ -186,14 +226,14 @@ def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None
     weight = torch.tensor(((counts.sum() + 1) / (counts + 1)) ** weight_power, dtype=torch.float32)
     weight = weight / weight.mean()
     # box-labelled frames are labelled only around their signs: every crop of them is centred on one
-    sets = [(s, share, f, rare_pixels(s[1]) if f else None)
-            for s, share, f in ((real, real_share, focus), (boxes, box_share, 1.0)) if s is not None]
+    sets = [(s, share, f, rare_pixels(s[1]) if f else None, p, cutouts(s[1]) if p else None)
+            for s, share, f, p in ((real, real_share, focus, paste), (boxes, box_share, 1.0, 0.0)) if s is not None]
 
     def batch_fn(xb, yb):
-        for (fx, fy), share, f, rare in sets:
+        for (fx, fy), share, f, rare, p, objects in sets:
             n = int(round(share * len(xb)))
             if n:
-                rx, ry = _real_seg_crops(rng, fx, fy, n, f, rare)
+                rx, ry = _real_seg_crops(rng, fx, fy, n, f, rare, p, objects)
                 xb, yb = np.concatenate([xb[:len(xb) - n], rx]), np.concatenate([yb[:len(yb) - n], ry])
         xt, yt = to_tensor(_augment_frames(rng, xb)), torch.from_numpy(yb)
         if rng.random() < 0.5:  # a mirrored street is still a street (sign faces are not mirrored classes here)
@@ -206,6 +246,7 @@ def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None
                 output_size=(SEG_INPUT[0] // 2, SEG_INPUT[1] // 2),
                 training=dict(worlds=[str(w) for w in worlds], frames=len(x), real_frames=0 if real is None else len(real[0]),
                               real_share=real_share if real is not None else 0, focus=focus,
+                              paste=paste if real is not None else 0,
                               box_frames=0 if boxes is None else len(boxes[0]),
                               box_share=box_share if boxes is not None else 0,
                               # at 0 the worlds only set an epoch's length and add to the class counts
@@ -412,7 +453,7 @@ def training_worlds(workdir, seeds=TRAINING_SEEDS, length_m=200, progress=None):
 
 def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed=0, coco=(), mtsd=(), gtsdb=None,
           gtsdb_range=(100, 699), gtsrb=None, camvid=None, spot_steps=3000, loss="ce", real_share=0.6, focus=0.0,
-          box_share=0.25):
+          box_share=0.25, paste=0.0):
     """``mapstore train detector|segmenter``: train on training worlds and the real labelled sets given,
     save safetensors + card; returns the card.
 
@@ -420,7 +461,7 @@ def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed
     folder), ``coco`` (COCO files) and ``mtsd`` (MTSD folders) add real frames and crops. Segmenter:
     ``camvid`` (CamVid as SegNet splits it; its ``train`` split) adds real frames, ``real_share`` of each batch;
     ``gtsdb`` (frames in ``gtsdb_range``) adds box-labelled frames (:func:`sign_box_labels`), ``box_share``;
-    ``loss``: see :func:`seg_loss`, ``focus``: see :func:`_real_seg_crops`.
+    ``loss``: see :func:`seg_loss`, ``focus`` and ``paste``: see :func:`_real_seg_crops`.
     """
     worlds = [Path(w) for w in worlds] if worlds else training_worlds(workdir, progress=progress)
     out = Path(out) if out else MODELS_DIR / kind
@@ -429,7 +470,8 @@ def train(kind, workdir, out=None, epochs=None, worlds=None, progress=None, seed
         real = read_camvid(camvid, "train") if camvid else None
         boxes = sign_box_labels([f for f in read_gtsdb(gtsdb, *gtsdb_range) if f[1]]) if gtsdb else None
         net, card = train_segmenter(worlds, epochs=epochs or 12, seed=seed, progress=progress, real=real, loss=loss,
-                                    real_share=real_share, focus=focus, boxes=boxes, box_share=box_share)
+                                    real_share=real_share, focus=focus, boxes=boxes, box_share=box_share,
+                                    paste=paste)
         card["training"]["camvid"] = str(camvid) if camvid else None
         card["training"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None
     elif kind == "detector":
