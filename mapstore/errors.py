@@ -96,6 +96,10 @@ class StageFailed(MapstoreError, RuntimeError):
     exit_code = EXIT_STAGE_FAILED
 
 
+class GpsMisfit(StageFailed):
+    """A model was built but its frames' GPS could not align it (the track, not the frames, is at fault)."""
+
+
 class DiskFull(StageFailed):
     """The disk filled up while a stage wrote: nothing of the stage was kept."""
 

@@ -8,7 +8,7 @@ import pandas as pd
 import pycolmap
 import pytest
 
-from mapstore.errors import StageFailed
+from mapstore.errors import GpsMisfit, StageFailed
 from mapstore.evaluation import geometric as eval_geometric
 from mapstore.geometry.sfm import load_model
 from mapstore.stages import ingest
@@ -303,6 +303,17 @@ def test_frames_off_their_gps_are_taken_out_of_the_model_with_the_points_they_sa
     assert rec.num_reg_images() == n_frames - 8 and rec.num_points3D() == n_points - len(touched)
     assert not any(rec.images[i].has_pose for i in bad)
     assert not any(e.image_id in bad for p in rec.points3D.values() for e in p.track.elements)
+
+
+def test_a_model_its_gps_cannot_align_is_the_tracks_fault_not_the_baseline(reconstructed):
+    with Store.open(reconstructed[0]) as s:
+        rec, _, _ = load_model(s)
+    imgs = [im for im in rec.images.values() if im.has_pose]
+    scattered = np.random.default_rng(0).uniform(-300, 300, (len(imgs), 3))   # a track of some other place
+    with pytest.raises(GpsMisfit, match="GPS is too noisy") as e:
+        reconstruct_mod._georegister(rec, imgs, scattered)
+    # a StageFailed, so the exit code is the stage's; reconstruct adds no key-frame hint to it
+    assert isinstance(e.value, StageFailed) and "--min-baseline-m" not in str(e.value)
 
 
 def test_a_short_clip_that_does_not_map_is_told_of_the_baseline():

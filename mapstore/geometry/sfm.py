@@ -14,7 +14,7 @@ import numpy as np
 import pycolmap
 from shapely.geometry import Point
 
-from mapstore.errors import BadInput, StageFailed
+from mapstore.errors import BadInput, GpsMisfit, StageFailed
 from mapstore.geo import LocalFrame, lon_lat_h
 from mapstore.store.blobs import npy_bytes
 
@@ -538,7 +538,7 @@ def gravity_aligned_sim3(centres, downs, enu, threshold_m=6.0, tilt=False):
                                          method=cv2.RANSAC, ransacReprojThreshold=threshold_m, maxIters=5000,
                                          confidence=0.999, refineIters=50)
     if M is None:
-        raise StageFailed("the GPS is too noisy to align the model (no consistent similarity found)")
+        raise GpsMisfit("the GPS is too noisy to align the model (no consistent similarity found)")
     inl = inl.ravel().astype(bool)
     s = math.hypot(M[0, 0], M[1, 0])
     R2 = M[:, :2] / s

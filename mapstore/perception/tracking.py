@@ -75,10 +75,11 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
     (x0, y0, x1, y1). A detection may join a track whose last box (at most
     ``max_gap`` frames back) is near: its centre less than ``reach`` box sizes
     plus ``min_px`` from that box or from where the track's motion puts it
-    (boxes of near signs move fast). Of the tracks it may join it takes the
-    cheapest: its distance from where the track's motion puts it, in box
-    sizes, plus the change of box size and of class (SIZE_COST, CLASS_COST),
-    so that a sign passing a smaller one of another type keeps its own track.
+    (boxes of near signs move fast). A pair's cost is the box's distance from
+    where the track's motion puts it, in box sizes, plus the change of box
+    size and of class (SIZE_COST, CLASS_COST), so that a sign passing a
+    smaller one of another type keeps its own track. As many pairs in reach
+    are made as can be, at the least total cost.
     The frame's pairs are chosen together, not cheapest first: two 30 limits 3.5 m apart, their boxes 34 px
     apart at the end of a turn, swapped tracks when the near sign's track, still moving at the turn's
     speed, took the far sign's box as its cheapest (0.65 against 0.99) and left the near box to the far

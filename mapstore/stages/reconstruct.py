@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from mapstore.errors import BadInput, StageFailed
+from mapstore.errors import BadInput, GpsMisfit, StageFailed
 from mapstore.geo import LocalFrame, lon_lat_h
 from mapstore.geometry.chunks import CHUNK_FRAMES, MIN_CHUNK_FRAMES, chunk_ranges, merge
 from mapstore.geometry.sfm import (
@@ -171,7 +171,7 @@ def _georegister(rec, imgs, gps, tilt=False, travel=True):
     downs, pitches = travel_downs([im.name for im in imgs], rotations, centres) if travel else (rotations[:, 1, :], {})
     T, inl = gravity_aligned_sim3(centres, downs, gps, tilt=tilt)
     if inl.mean() < 0.5:
-        raise StageFailed(
+        raise GpsMisfit(
             f"the GPS is too noisy to align the model: only {inl.sum()} of {len(inl)} frames agree "
             f"within 6 m; check the track or its --gps-offset"
         )
@@ -544,6 +544,8 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
                                                                frames, enu, progress, photos, refine_focal=refine,
                                                                focal=estimated if refine else None)
                 report["focal_fixed"] = not refine
+        except GpsMisfit:
+            raise      # a model was built: more key frames are not what it needs
         except StageFailed as e:
             raise StageFailed(str(e) + _baseline_hint(len(frames), len(all_frames), min_baseline_m)) from None
         if refine and mapper == "incremental" and len(ranges) == 1:
