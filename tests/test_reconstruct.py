@@ -314,6 +314,11 @@ def test_a_model_its_gps_cannot_align_is_the_tracks_fault_not_the_baseline(recon
         reconstruct_mod._georegister(rec, imgs, scattered)
     # a StageFailed, so the exit code is the stage's; reconstruct adds no key-frame hint to it
     assert isinstance(e.value, StageFailed) and "--min-baseline-m" not in str(e.value)
+    raised = reconstruct_mod._mapping_failure(e.value, 14, 104, 1.0)
+    assert raised is e.value and "--min-baseline-m" not in str(raised)
+    # a mapping that built no model, from the same few key frames, is told of the baseline
+    failed = reconstruct_mod._mapping_failure(StageFailed("no model could be built"), 14, 104, 1.0)
+    assert str(failed).startswith("no model could be built; only 14 of the 104 frames")
 
 
 def test_a_short_clip_that_does_not_map_is_told_of_the_baseline():

@@ -111,7 +111,7 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
         if np.isfinite(cost).any():
             # pairs out of reach cost more than any set of pairs in reach: as many joins as can be, then the
             # cheapest of those; an out-of-reach pair the method still pairs is dropped
-            big = 1.0 + len(here) * np.nanmax(np.where(np.isfinite(cost), cost, np.nan))
+            big = 1.0 + len(here) * cost[np.isfinite(cost)].max()
             for i, j in zip(*linear_sum_assignment(np.where(np.isfinite(cost), cost, big))):
                 if np.isfinite(cost[i, j]):
                     open_[j].items.append(here[i])

@@ -67,6 +67,12 @@ def _models(db, root, out, mapper, refine_distortion, n_frames, progress, photos
     return recs
 
 
+def _mapping_failure(e, n_key, n_all, min_baseline_m):
+    """The error to raise for a failed mapping ``e``: with :func:`_baseline_hint` added, unless a model was
+    built and its GPS could not align it (GpsMisfit: more key frames are not what it needs)."""
+    return e if isinstance(e, GpsMisfit) else StageFailed(str(e) + _baseline_hint(n_key, n_all, min_baseline_m))
+
+
 def _baseline_hint(n_key, n_all, min_baseline_m):
     """What to add to a mapping failure when the key frames were few of many: a short clip (the GoPro's
     11 m walk: 104 frames, too few key frames at 1 m to map) maps with a smaller baseline."""
@@ -544,10 +550,8 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
                                                                frames, enu, progress, photos, refine_focal=refine,
                                                                focal=estimated if refine else None)
                 report["focal_fixed"] = not refine
-        except GpsMisfit:
-            raise      # a model was built: more key frames are not what it needs
         except StageFailed as e:
-            raise StageFailed(str(e) + _baseline_hint(len(frames), len(all_frames), min_baseline_m)) from None
+            raise _mapping_failure(e, len(frames), len(all_frames), min_baseline_m) from None
         if refine and mapper == "incremental" and len(ranges) == 1:
             doubts = _calibration_warnings(rec, geo, frames, by_name, report["focal"])
             report["warnings"] += doubts
