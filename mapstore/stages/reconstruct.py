@@ -23,6 +23,7 @@ from mapstore.geometry.sfm import (
     check_matching,
     estimate_focals,
     extract,
+    first_octave,
     gravity_aligned_sim3,
     keyframes,
     layer_rows,
@@ -487,12 +488,14 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     frame = LocalFrame(float(np.mean(lon)), float(np.mean(lat)), float(np.mean(hgt)))
     enu = np.column_stack(frame.to_local(lon, lat, hgt))
     # photo folders (no frame rate: images, not a video) are few frames far apart
-    photos = all(r["fps"] is None for r in store.rows("drives") if r["drive"] in drives)
+    drive_rows = [r for r in store.rows("drives") if r["drive"] in drives]
+    photos = all(r["fps"] is None for r in drive_rows)
+    octave = first_octave(photos, [(r["width"], r["height"]) for r in drive_rows])
     asked = matching
     if matching == "auto":
         matching = ("exhaustive" if len(frames) <= EXHAUSTIVE_PHOTOS else "spatial") if photos else "sequential"
     report = dict(drives=drives, matching=matching, mapper=mapper, frames_ingested=len(all_frames),
-                  frames_total=len(frames), min_baseline_m=min_baseline_m, warnings=[])
+                  frames_total=len(frames), min_baseline_m=min_baseline_m, sift_first_octave=octave, warnings=[])
     timings = {}
     with tempfile.TemporaryDirectory(prefix="mapstore-sfm-") as workdir:
         db = Path(workdir) / "database.db"
@@ -501,7 +504,7 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
             progress("extract", 0, 1)
         extract(db, store.root, frames["image"], "SIMPLE_RADIAL" if camera_model == "auto" else camera_model,
                 max_features, max_image_size,
-                first_octave=-1 if photos else 0)
+                first_octave=octave)
         timings["extract_s"] = time.perf_counter() - t0
         if progress:
             progress("extract", 1, 1)
