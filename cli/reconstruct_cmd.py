@@ -33,7 +33,9 @@ from .progress import progress_bar
 @click.option("--refine-focal", is_flag=True,
               help="Let bundle adjustment refine a given focal (--focal-px or EXIF); a move beyond 2 % is warned "
                    "about and mapped again with it fixed.")
-@click.option("--max-features", type=int, default=4096, show_default=True, help="SIFT features per image.")
+@click.option("--max-features", type=int, default=None,
+              help="SIFT features per image [default: 4096; 1200 on video frames under 960 px, which SIFT sees "
+                   "upsampled].")
 @click.option("--refine-distortion", is_flag=True, help="Refine lens distortion (calibrated-looking cameras only).")
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental", show_default=True)
 @click.option("--chunk-frames", type=click.IntRange(min=0), default=CHUNK_FRAMES, show_default=True,

@@ -12,7 +12,7 @@ from shapely.geometry import Point
 
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame
-from mapstore.geometry.sfm import _shifted, _sweep_windows, first_octave, track_headings, travel_downs
+from mapstore.geometry.sfm import _shifted, _sweep_windows, sift_settings, track_headings, travel_downs
 from mapstore.stages import ingest
 from mapstore.store.store import Store
 from mapstore.synth.lens import Lens, distort, focal_for_fov
@@ -74,13 +74,14 @@ def test_turn_windows_come_from_the_track_not_from_a_noisy_course():
 
 
 def test_small_frames_and_photos_get_the_finer_sift_octave():
-    # 640x360 frames at octave 0 biased the 120-degree world's focal by 4 % (sfm.first_octave)
-    assert first_octave(False, [(640, 360)]) == -1
-    assert first_octave(False, [(1280, 720), (640, 480)]) == -1   # one model, one octave: the finer
-    assert first_octave(False, [(1280, 720)]) == 0
-    assert first_octave(False, [(960, 540)]) == 0
-    assert first_octave(True, [(4000, 3000)]) == -1
-    assert first_octave(False, [(None, None)]) == 0   # a drive of unknown size keeps the fast default
+    # 640x360 frames at octave 0 biased the 120-degree world's focal by 4 % (sfm.sift_settings)
+    assert sift_settings(False, [(640, 360)]) == (-1, 1200)
+    assert sift_settings(False, [(1280, 720), (640, 480)]) == (-1, 1200)   # one model, one octave: the finer
+    assert sift_settings(False, [(1280, 720)]) == (0, 4096)
+    assert sift_settings(False, [(960, 540)]) == (0, 4096)
+    assert sift_settings(True, [(640, 480)]) == (-1, 4096)   # photos: as measured on the Lund photos
+    assert sift_settings(False, [(None, None)]) == (0, 4096)   # a drive of unknown size keeps the fast default
+    assert sift_settings(False, [(640, 360)], max_features=3000) == (-1, 3000)   # --max-features is kept
 
 
 @pytest.fixture(scope="session")

@@ -105,28 +105,36 @@ def keyframes(frames, min_baseline_m, turn_deg_per_m=1.5):
     return frames.loc[keep].reset_index(drop=True)
 
 
-# Frames whose long side is under this many pixels get SIFT's finer first octave (see first_octave)
+# Frames whose long side is under this many pixels get SIFT's finer first octave (see sift_settings)
 SMALL_FRAME_PX = 960
+DEFAULT_FEATURES = 4096
+SMALL_FRAME_FEATURES = 1200
 
 
-def first_octave(photos, sizes):
-    """SIFT's first octave for a model of frames of ``sizes`` ((width, height) per drive): 0 (the frame as it
-    is) for video frames, -1 (the frame upsampled, COLMAP's default) for photos and small frames.
+def sift_settings(photos, sizes, max_features=None):
+    """SIFT's first octave and feature budget for a model of frames of ``sizes`` ((width, height) per drive):
+    octave 0 (the frame as it is) for video frames, -1 (the frame upsampled, COLMAP's default) for photos and
+    small frames; ``max_features`` unless None, else DEFAULT_FEATURES, SMALL_FRAME_FEATURES on small video
+    frames.
 
     At octave 0, 960x540 video frames registered as well as at -1 in a fifth of the time. Real photographs
     a few metres apart need the finer scale: the 29 Lund phone photos gave no model at octave 0 and 27
-    registered at -1. So do small frames: on the 640x360 frames of the 120-degree calibration world, octave
-    0 gave 0.61 px of reprojection error and a model whose free bundle adjustment moved the true focal to
-    3.8 % below it (the estimate from no hint: -1.4 to -4.1 % over seven runs); octave -1 gave 0.35 px, the
-    true focal stayed within 0.4 %, 130 frames registered instead of 111.
+    registered at -1. So do small frames: on the 640x360 frames of the 120-degree calibration world (about
+    800 features a frame at octave 0), octave 0 gave 0.61 px of reprojection error and a model whose free
+    bundle adjustment moved the true focal to 3.8 % below it (the estimate from no hint: -1.4 to -4.1 % over
+    seven runs); octave -1 gave 0.35 px with 4096 features (about 2,900 found) and 0.40 px with 1200, the
+    true focal moving +0.4 % and +1.4 %. The 1200: 2,900 features made the test suite's reconstructions
+    three times slower (matching and mapping grow with them).
     """
-    small = any(w and h and max(w, h) < SMALL_FRAME_PX for w, h in sizes)
-    return -1 if photos or small else 0
+    small = not photos and any(w and h and max(w, h) < SMALL_FRAME_PX for w, h in sizes)
+    if max_features is None:
+        max_features = SMALL_FRAME_FEATURES if small else DEFAULT_FEATURES
+    return (-1 if photos or small else 0), int(max_features)
 
 
 def extract(db, root, names, camera_model, max_features, max_image_size, first_octave=0):
     """SIFT features of the frames into the database, one camera per drive folder, from ``first_octave``
-    (:func:`first_octave`)."""
+    (:func:`sift_settings`)."""
     eo = pycolmap.FeatureExtractionOptions()
     eo.sift.max_num_features = max_features
     eo.sift.first_octave = first_octave

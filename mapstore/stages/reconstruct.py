@@ -23,7 +23,6 @@ from mapstore.geometry.sfm import (
     check_matching,
     estimate_focals,
     extract,
-    first_octave,
     gravity_aligned_sim3,
     keyframes,
     layer_rows,
@@ -32,6 +31,7 @@ from mapstore.geometry.sfm import (
     model_columns,
     reference_features,
     sanity_check,
+    sift_settings,
     travel_downs,
     widen_cameras,
 )
@@ -452,7 +452,7 @@ def _or_fixed(report, refined, doubted, far, map_fixed):
     return fixed if better else refined
 
 
-def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_features=4096,
+def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_features=None,
         max_image_size=None, refine_distortion=False, mapper="incremental", progress=None,
         min_baseline_m=1.0, refine_focal=False, chunk_frames=CHUNK_FRAMES):
     """Reconstruct ``drives`` into one model and write it as one new version of the geometric layer.
@@ -490,12 +490,13 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     # photo folders (no frame rate: images, not a video) are few frames far apart
     drive_rows = [r for r in store.rows("drives") if r["drive"] in drives]
     photos = all(r["fps"] is None for r in drive_rows)
-    octave = first_octave(photos, [(r["width"], r["height"]) for r in drive_rows])
+    octave, n_features = sift_settings(photos, [(r["width"], r["height"]) for r in drive_rows], max_features)
     asked = matching
     if matching == "auto":
         matching = ("exhaustive" if len(frames) <= EXHAUSTIVE_PHOTOS else "spatial") if photos else "sequential"
     report = dict(drives=drives, matching=matching, mapper=mapper, frames_ingested=len(all_frames),
-                  frames_total=len(frames), min_baseline_m=min_baseline_m, sift_first_octave=octave, warnings=[])
+                  frames_total=len(frames), min_baseline_m=min_baseline_m, sift_first_octave=octave,
+                  sift_max_features=n_features, warnings=[])
     timings = {}
     with tempfile.TemporaryDirectory(prefix="mapstore-sfm-") as workdir:
         db = Path(workdir) / "database.db"
@@ -503,7 +504,7 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
         if progress:
             progress("extract", 0, 1)
         extract(db, store.root, frames["image"], "SIMPLE_RADIAL" if camera_model == "auto" else camera_model,
-                max_features, max_image_size,
+                n_features, max_image_size,
                 first_octave=octave)
         timings["extract_s"] = time.perf_counter() - t0
         if progress:
