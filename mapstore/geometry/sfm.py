@@ -123,8 +123,10 @@ def sift_settings(photos, sizes, max_features=None):
     800 features a frame at octave 0), octave 0 gave 0.61 px of reprojection error and a model whose free
     bundle adjustment moved the true focal to 3.8 % below it (the estimate from no hint: -1.4 to -4.1 % over
     seven runs); octave -1 gave 0.35 px with 4096 features (about 2,900 found) and 0.40 px with 1200, the
-    true focal moving +0.4 % and +1.4 %. The 1200: 2,900 features made the test suite's reconstructions
-    three times slower (matching and mapping grow with them).
+    true focal moving +0.4 % and +1.4 % (600: 0.54 px, -1.5 %). The 1200: 2,900 features made the test
+    suite's reconstructions three times slower. Even so, the upsampled frame costs time. The test suite's
+    small world (116 frames, focal given, global mapper) took 99 s against 37 s at octave 0: extraction
+    32 s against 10, matching 17 against 7, mapping 49 against 19.
     """
     small = not photos and any(w and h and max(w, h) < SMALL_FRAME_PX for w, h in sizes)
     if max_features is None:
