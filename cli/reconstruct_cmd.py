@@ -36,6 +36,9 @@ from .progress import progress_bar
 @click.option("--max-features", type=int, default=None,
               help="SIFT features per image [default: 4096; 1200 on video frames under 960 px, which SIFT sees "
                    "upsampled].")
+@click.option("--first-octave", type=click.IntRange(-1, 3), default=None,
+              help="SIFT's first octave: -1 upsamples the frame (finer features, about 3x the time), 0 takes it as "
+                   "it is [default: -1 for photos and video frames under 960 px, else 0].")
 @click.option("--refine-distortion", is_flag=True, help="Refine lens distortion (calibrated-looking cameras only).")
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental", show_default=True)
 @click.option("--chunk-frames", type=click.IntRange(min=0), default=CHUNK_FRAMES, show_default=True,
@@ -48,14 +51,14 @@ from .progress import progress_bar
               help="A synthetic world's folder: report the camera position error against its true poses.")
 @quiet_opt
 @json_opt
-def reconstruct(store, drives, matching, camera_model, focal_px, refine_focal, max_features, refine_distortion, mapper,
-                chunk_frames, min_baseline_m, truth, quiet, as_json):
+def reconstruct(store, drives, matching, camera_model, focal_px, refine_focal, max_features, first_octave,
+                refine_distortion, mapper, chunk_frames, min_baseline_m, truth, quiet, as_json):
     """Reconstruct drives with COLMAP, geo-register to WGS84, write the geometric layer."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
         r = reconstruct_mod.run(s, list(drives), matching=matching, camera_model=camera_model, focal_px=focal_px,
                         max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
                         progress=cb, min_baseline_m=min_baseline_m, refine_focal=refine_focal,
-                        chunk_frames=chunk_frames)
+                        chunk_frames=chunk_frames, first_octave=first_octave)
         v = s.head()
         t = eval_geometric.cameras(s, truth) if truth else {}
     for w in r["warnings"]:

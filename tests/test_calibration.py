@@ -82,6 +82,7 @@ def test_small_frames_and_photos_get_the_finer_sift_octave():
     assert sift_settings(True, [(640, 480)]) == (-1, 4096)   # photos: as measured on the Lund photos
     assert sift_settings(False, [(None, None)]) == (0, 4096)   # a drive of unknown size keeps the fast default
     assert sift_settings(False, [(640, 360)], max_features=3000) == (-1, 3000)   # --max-features is kept
+    assert sift_settings(False, [(640, 360)], first_octave=0) == (0, 1200)   # and so is --first-octave
 
 
 @pytest.fixture(scope="session")

@@ -85,16 +85,25 @@ def test_export_colmap_model(reconstructed, tmp_path, run_cli):
     assert np.allclose(np.sort(c[:, 0]), np.sort(cams["local_x"].to_numpy()), atol=1e-6)
 
 
+# The tests of matching and mapping below extract at SIFT's octave 0: the default for these 640x360 frames
+# (octave -1, the frame upsampled) costs about 3x the time and is what the demo fixture and the calibration
+# tests run (sfm.sift_settings).
+
+
 def test_spatial_matching_with_a_focal_hint(small_world, tmp_path):
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.nmea", fps=5)
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
     # a given focal is the camera's: held where it was given, even 5 % off the truth (issue 15)
-    r = reconstruct_mod.run(s, ["day1"], matching="spatial", focal_px=true_f * 1.05)
+    r = reconstruct_mod.run(s, ["day1"], matching="spatial", focal_px=true_f * 1.05, first_octave=0)
     assert r["focal"]["day1"]["method"] == "hint (--focal-px)"
     assert r["frames_registered"] >= 0.9 * r["frames_total"]
     assert r["focal_fixed"] and r["focal"]["day1"]["refined_focal_px"] == pytest.approx(true_f * 1.05, rel=1e-6)
     assert s.versions()[-1]["params"]["refine_focal"] is False
+    # the octave asked for is the one used, and the version records what SIFT ran with
+    assert (r["sift_first_octave"], r["sift_max_features"]) == (0, 1200)
+    assert {k: s.versions()[-1]["params"][k] for k in ("first_octave", "max_features")} == dict(
+        first_octave=0, max_features=1200)
     s.close()
 
 
@@ -139,7 +148,7 @@ def test_two_drives_with_different_cameras_into_one_model(small_world, tmp_path)
         ingest.run(s, small_world / f"day{day}" / "video.mp4", f"day{day}", f"v{day}",
                    gps=small_world / f"day{day}" / "track.gpx", fps=5)
     world = json.loads((small_world / "world.json").read_text())
-    r = reconstruct_mod.run(s, ["day1", "day2"], matching="custom")
+    r = reconstruct_mod.run(s, ["day1", "day2"], matching="custom", first_octave=0)
     r["truth"] = eval_geometric.cameras(s, small_world)
     assert r["frames_registered"] >= 0.9 * r["frames_total"]
     for day in (1, 2):
@@ -155,7 +164,7 @@ def test_global_mapper(small_world, tmp_path):
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx", fps=5)
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
-    r = reconstruct_mod.run(s, ["day1"], mapper="global", focal_px=true_f)
+    r = reconstruct_mod.run(s, ["day1"], mapper="global", focal_px=true_f, first_octave=0)
     r["truth"] = eval_geometric.cameras(s, small_world)
     assert r["mapper"] == "global" and r["frames_registered"] >= 0.9 * r["frames_total"]
     assert r["mean_reprojection_error_px"] < 1.0 and r["truth"]["position_error_median_m"] < 3.0
@@ -181,7 +190,7 @@ def test_a_drive_mapped_in_chunks_is_one_consistent_model(small_world, tmp_path)
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx")
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
-    r = reconstruct_mod.run(s, ["day1"], focal_px=true_f, chunk_frames=50)
+    r = reconstruct_mod.run(s, ["day1"], focal_px=true_f, chunk_frames=50, first_octave=0)
     r["truth"] = eval_geometric.cameras(s, small_world)
     assert len(r["chunks"]) >= 2 and not any("failed" in c for c in r["chunks"]), r["chunks"]
     assert all(c["shared"] >= 8 for c in r["chunks"][1:]), r["chunks"]

@@ -84,7 +84,8 @@ def keyframes(frames, min_baseline_m, turn_deg_per_m=1.5):
         lon, lat = g.geometry.x.to_numpy(), g.geometry.y.to_numpy()
         e, n, _ = LocalFrame(float(lon[0]), float(lat[0])).to_local(lon, lat, 0.0)
         if g["time"].notna().all():
-            t = np.array([np.datetime64(x.rstrip("Z")) for x in g["time"]]).astype("datetime64[ms]").astype(float) / 1000
+            t = np.array([np.datetime64(x.rstrip("Z")) for x in g["time"]]).astype("datetime64[ms]")
+            t = t.astype(float) / 1000
             dt_med = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
             w = max(1, int(round(2.0 / max(dt_med, 1e-3))))
         else:   # images without times (placed by their own GPS): their neighbours in file order
@@ -111,27 +112,24 @@ DEFAULT_FEATURES = 4096
 SMALL_FRAME_FEATURES = 1200
 
 
-def sift_settings(photos, sizes, max_features=None):
+def sift_settings(photos, sizes, max_features=None, first_octave=None):
     """SIFT's first octave and feature budget for a model of frames of ``sizes`` ((width, height) per drive):
     octave 0 (the frame as it is) for video frames, -1 (the frame upsampled, COLMAP's default) for photos and
-    small frames; ``max_features`` unless None, else DEFAULT_FEATURES, SMALL_FRAME_FEATURES on small video
-    frames.
+    small video frames (long side under SMALL_FRAME_PX); ``max_features`` unless None, else DEFAULT_FEATURES,
+    SMALL_FRAME_FEATURES on small video frames; ``first_octave`` unless None.
 
-    At octave 0, 960x540 video frames registered as well as at -1 in a fifth of the time. Real photographs
-    a few metres apart need the finer scale: the 29 Lund phone photos gave no model at octave 0 and 27
-    registered at -1. So do small frames: on the 640x360 frames of the 120-degree calibration world (about
-    800 features a frame at octave 0), octave 0 gave 0.61 px of reprojection error and a model whose free
-    bundle adjustment moved the true focal to 3.8 % below it (the estimate from no hint: -1.4 to -4.1 % over
-    seven runs); octave -1 gave 0.35 px with 4096 features (about 2,900 found) and 0.40 px with 1200, the
-    true focal moving +0.4 % and +1.4 % (600: 0.54 px, -1.5 %). The 1200: 2,900 features made the test
-    suite's reconstructions three times slower. Even so, the upsampled frame costs time. The test suite's
-    small world (116 frames, focal given, global mapper) took 99 s against 37 s at octave 0: extraction
-    32 s against 10, matching 17 against 7, mapping 49 against 19.
+    Why: real photographs a few metres apart need the finer scale (the 29 Lund phone photos: no model at
+    octave 0, 27 registered at -1), and so do small frames. On 640x360 frames octave 0 gave 0.61 px of
+    reprojection error and a focal biased 1.4-4.1 % low on a 120-degree lens; octave -1 gave 0.40 px and
+    +1.4 % at 1200 features (4096: 0.35 px, +0.4 %, but three times the time). The README's calibration
+    rows have the battery's figures.
     """
     small = not photos and any(w and h and max(w, h) < SMALL_FRAME_PX for w, h in sizes)
     if max_features is None:
         max_features = SMALL_FRAME_FEATURES if small else DEFAULT_FEATURES
-    return (-1 if photos or small else 0), int(max_features)
+    if first_octave is None:
+        first_octave = -1 if photos or small else 0
+    return int(first_octave), int(max_features)
 
 
 def extract(db, root, names, camera_model, max_features, max_image_size, first_octave=0):
@@ -275,7 +273,8 @@ def track_headings(group):
     # than the street (each adds its noise)
     m = max(1, len(e) // 20)
     idx = np.unique(np.r_[np.arange(0, len(e), m), len(e) - 1])
-    arc = np.interp(np.arange(len(e)), idx, np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(e[idx]), np.diff(n[idx])))]))
+    steps = np.hypot(np.diff(e[idx]), np.diff(n[idx]))
+    arc = np.interp(np.arange(len(e)), idx, np.concatenate([[0.0], np.cumsum(steps)]))
     if arc[-1] < 2 * HEADING_SPAN_M:
         return None
     ahead = np.clip(arc + HEADING_SPAN_M, 0, arc[-1])
@@ -394,8 +393,9 @@ def _shifted(all_names, names):
 
 
 # Windows the focal is estimated on: the sweep's, the same turn shifted either way, then CHECK_WINDOWS more
-# spread along the drive, each mapped once from the sweep's focal. Their spread is the estimate's uncertainty (a single window of a
-# gentle bend can be 2 % off, and nothing said so); the final mapping must not move the focal further.
+# spread along the drive, each mapped once from the sweep's focal. Their spread is the estimate's uncertainty
+# (a single window of a gentle bend can be 2 % off, and nothing said so); the final mapping must not move the
+# focal further.
 CHECK_WINDOWS = 2
 TRIAL_MAX_FORWARD = 0.995
 TRIAL_MIN_TRI_ANGLE = 6.0

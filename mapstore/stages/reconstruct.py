@@ -454,7 +454,7 @@ def _or_fixed(report, refined, doubted, far, map_fixed):
 
 def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_features=None,
         max_image_size=None, refine_distortion=False, mapper="incremental", progress=None,
-        min_baseline_m=1.0, refine_focal=False, chunk_frames=CHUNK_FRAMES):
+        min_baseline_m=1.0, refine_focal=False, chunk_frames=CHUNK_FRAMES, first_octave=None):
     """Reconstruct ``drives`` into one model and write it as one new version of the geometric layer.
 
     Returns the report: frames registered / total, mean reprojection error,
@@ -464,7 +464,8 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     clearly better (:func:`_or_fixed`); a refinement that moved the focal beyond the estimate's
     uncertainty, or a model far from the GPS, is warned about. One drive of more than 3 ``chunk_frames``
     key frames is mapped in overlapping chunks, each geo-registered, and merged (:func:`_map_chunks`;
-    0: never). Evaluation against a world's truth is
+    0: never). ``max_features`` and ``first_octave``: SIFT's, None for :func:`sift_settings`' choice.
+    Evaluation against a world's truth is
     :func:`mapstore.evaluation.geometric.cameras`, after the stage.
     """
     # COLMAP logs every image it touches; keep its log for -vv (debug) runs
@@ -490,7 +491,8 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     # photo folders (no frame rate: images, not a video) are few frames far apart
     drive_rows = [r for r in store.rows("drives") if r["drive"] in drives]
     photos = all(r["fps"] is None for r in drive_rows)
-    octave, n_features = sift_settings(photos, [(r["width"], r["height"]) for r in drive_rows], max_features)
+    octave, n_features = sift_settings(photos, [(r["width"], r["height"]) for r in drive_rows], max_features,
+                                       first_octave)
     asked = matching
     if matching == "auto":
         matching = ("exhaustive" if len(frames) <= EXHAUSTIVE_PHOTOS else "spatial") if photos else "sequential"
@@ -617,7 +619,8 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
         cam_rows, point_rows = layer_rows(rec, imgs, frames, by_name, frame)
 
     params = dict(drives=drives, matching=asked, camera_model=camera_model, focal_px=focal_px,
-                  refine_focal=refine_focal, max_features=max_features, refine_distortion=refine_distortion,
+                  refine_focal=refine_focal, max_features=n_features, first_octave=octave,
+                  refine_distortion=refine_distortion,
                   mapper=mapper, min_baseline_m=min_baseline_m, chunk_frames=chunk_frames)
     with store.stage("reconstruct", params) as w:
         w.replace_all("geometric_cameras", cam_rows)
