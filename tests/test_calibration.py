@@ -83,6 +83,9 @@ def test_small_frames_and_photos_get_the_finer_sift_octave():
     assert sift_settings(False, [(None, None)]) == (0, 4096)   # a drive of unknown size keeps the fast default
     assert sift_settings(False, [(640, 360)], max_features=3000) == (-1, 3000)   # --max-features is kept
     assert sift_settings(False, [(640, 360)], first_octave=0) == (0, 1200)   # and so is --first-octave
+    # small as SIFT sees it: a 1920x1080 drive extracted at 800 px is a small frame, at 1600 px it is not
+    assert sift_settings(False, [(1920, 1080)], max_image_size=800) == (-1, 1200)
+    assert sift_settings(False, [(1920, 1080)], max_image_size=1600) == (0, 4096)
 
 
 @pytest.fixture(scope="session")

@@ -112,11 +112,12 @@ DEFAULT_FEATURES = 4096
 SMALL_FRAME_FEATURES = 1200
 
 
-def sift_settings(photos, sizes, max_features=None, first_octave=None):
+def sift_settings(photos, sizes, max_features=None, first_octave=None, max_image_size=None):
     """SIFT's first octave and feature budget for a model of frames of ``sizes`` ((width, height) per drive):
     octave 0 (the frame as it is) for video frames, -1 (the frame upsampled, COLMAP's default) for photos and
     small video frames (long side under SMALL_FRAME_PX); ``max_features`` unless None, else DEFAULT_FEATURES,
-    SMALL_FRAME_FEATURES on small video frames; ``first_octave`` unless None.
+    SMALL_FRAME_FEATURES on small video frames; ``first_octave`` unless None. A frame is small as SIFT sees
+    it: scaled down to ``max_image_size`` on its long side where that is given.
 
     Why: real photographs a few metres apart need the finer scale (the 29 Lund phone photos: no model at
     octave 0, 27 registered at -1), and so do small frames. On 640x360 frames octave 0 gave 0.61 px of
@@ -124,7 +125,8 @@ def sift_settings(photos, sizes, max_features=None, first_octave=None):
     +1.4 % at 1200 features (4096: 0.35 px, +0.4 %, but three times the time). The README's calibration
     rows have the battery's figures.
     """
-    small = not photos and any(w and h and max(w, h) < SMALL_FRAME_PX for w, h in sizes)
+    small = not photos and any(w and h and min(max(w, h), max_image_size or max(w, h)) < SMALL_FRAME_PX
+                               for w, h in sizes)
     if max_features is None:
         max_features = SMALL_FRAME_FEATURES if small else DEFAULT_FEATURES
     if first_octave is None:

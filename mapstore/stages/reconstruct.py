@@ -492,7 +492,7 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     drive_rows = [r for r in store.rows("drives") if r["drive"] in drives]
     photos = all(r["fps"] is None for r in drive_rows)
     octave, n_features = sift_settings(photos, [(r["width"], r["height"]) for r in drive_rows], max_features,
-                                       first_octave)
+                                       first_octave, max_image_size)
     asked = matching
     if matching == "auto":
         matching = ("exhaustive" if len(frames) <= EXHAUSTIVE_PHOTOS else "spatial") if photos else "sequential"
