@@ -56,6 +56,7 @@ class Walk:
     localizer_epochs: int = 20
     detector: str = None                            # the detect stage's --detector (None: the default)
     segmenter: str = None                           # the detect stage's --segmenter (None: the default)
+    first_octave: int = None                        # reconstruct's SIFT octave (None: sift_settings' choice)
     products: dict = field(default_factory=dict)   # what observe computed beyond the store, for evaluation
     geometric_version: int = 0                      # the version reconstruct wrote (georegister's "before")
     map_version: int = 0                            # the version build-map wrote (the change picture's "before")
@@ -149,7 +150,7 @@ def _ingested(r):
 STAGES = [
     Stage("ingest_day1", _ingest("day1"), _ingested, when=lambda w: w.has("day1")),
     Stage("ingest_day2", _ingest("day2"), _ingested, when=_day2),
-    Stage("reconstruct", lambda w: reconstruct.run(w.store, ["day1"], progress=w.progress),
+    Stage("reconstruct", lambda w: reconstruct.run(w.store, ["day1"], progress=w.progress, first_octave=w.first_octave),
           lambda r: f"reconstruct day1: {r['frames_registered']}/{r['frames_total']} reference frames, "
           f"{r['points']} points, {r['mean_reprojection_error_px']:.2f} px, focal {_focal(r)}, "
           f"geo-registration median {r['georegistration']['residual_median_m']:.2f} m", then=_after_reconstruct),
@@ -185,11 +186,12 @@ STAGES = [
 ]
 
 def run_demo(outdir, world, overwrite=False, progress=None, say=None, evaluate=True, localizer_epochs=20,
-             detector=None, segmenter=None, on_stage=None):
+             detector=None, segmenter=None, on_stage=None, first_octave=None):
     """Walk ``STAGES`` on ``world`` into ``outdir``; returns a dict of what was made.
 
     ``evaluate`` compares with the world's truth (synthetic worlds only), after each stage, outside it;
     ``detector``, ``segmenter``: the detect stage's models (a shipped name such as ``real``, or weights);
+    ``first_octave``: reconstruct's SIFT octave (None: :func:`mapstore.geometry.sfm.sift_settings`' choice);
     ``on_stage(key, report)`` is called after each stage's version is written and evaluated (the store is
     closed to writes then: a copy of ``outdir/map.gpkg`` is the store as that stage left it).
     """
@@ -207,7 +209,7 @@ def run_demo(outdir, world, overwrite=False, progress=None, say=None, evaluate=T
     with Store.create(path) as store:
         say(f"init: created {path}")
         w = Walk(store, world, outdir, progress=progress, say=say, evaluate=evaluate,
-                 localizer_epochs=localizer_epochs, detector=detector, segmenter=segmenter)
+                 localizer_epochs=localizer_epochs, detector=detector, segmenter=segmenter, first_octave=first_octave)
         for stage in STAGES:
             if not stage.when(w):
                 continue

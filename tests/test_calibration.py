@@ -106,6 +106,8 @@ def test_a_wide_lens_on_a_street_without_a_corner_calibrates_itself(wide_gentle_
     r = run_cli("reconstruct", p, "--drive", "day1", "--json", "-q", "--truth", world)
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output[r.output.index("{"):])
+    # 640x360 frames: SIFT on the frame upsampled, 1200 features, by default (sfm.sift_settings)
+    assert (rep["sift_first_octave"], rep["sift_max_features"]) == (-1, 1200)
     f = rep["focal"]["day1"]
     # a barrel lens seen as a pinhole looks narrower: the auto camera model takes RADIAL and finds k1
     assert f["method"].startswith("field-of-view sweep") and f["camera_model"] == "RADIAL", f

@@ -21,8 +21,9 @@ def test_reconstruction_registers_and_georegisters(reconstructed, small_world):
     path, r = reconstructed
     assert r["frames_registered"] >= 0.95 * r["frames_total"]
     assert r["mean_reprojection_error_px"] < 1.0
-    # 640x360 frames: SIFT on the frame upsampled, 1200 features (sfm.sift_settings)
-    assert (r["sift_first_octave"], r["sift_max_features"]) == (-1, 1200)
+    # the demo fixture asks for octave 0 (conftest.demo_run); 1200 features are sift_settings' choice for
+    # these 640x360 frames (the default octave there, -1: tests/test_calibration.py)
+    assert (r["sift_first_octave"], r["sift_max_features"]) == (0, 1200)
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
     f = r["focal"]["day1"]
     assert f["method"].startswith("field-of-view sweep")
