@@ -23,8 +23,9 @@ system-deps:
 demo: venv
 	$(BIN)/mapstore demo $(DEMO_DIR) --overwrite
 
+# two processes (pytest-xdist): the demo's tests on one, the rest file by file (tests/conftest.py)
 test: venv system-deps
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
 bench: venv
 	$(BIN)/python bench/store.py

@@ -21,6 +21,18 @@ VALIDATE_GPKG = Path("/usr/lib/python3/dist-packages/osgeo_utils/samples/validat
 SYSTEM_PYTHON = "/usr/bin/python3"
 
 
+# `make test` runs the suite on two processes (pytest-xdist, -n 2 --dist loadgroup). A session or module
+# fixture is made once per process, so every test that reads the demo run's stores goes to one process (the
+# demo is minutes), and the rest go file by file (a file's module fixtures are made once).
+DEMO_FIXTURES = {"demo_run", "reconstructed", "mapped", "trained_card", "trained", "observed"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        group = "demo" if DEMO_FIXTURES & set(getattr(item, "fixturenames", ())) else item.path.name
+        item.add_marker(pytest.mark.xdist_group(group))
+
+
 def need(condition, what):
     """Skip when a real client is missing on a developer's machine; fail in CI, which installs it."""
     if condition:
