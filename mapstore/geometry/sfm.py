@@ -613,18 +613,25 @@ def reference_features(db, rec, frames, by_name):
     return rows
 
 
+def orientation_columns(im):
+    """The geometric_cameras columns of an image's orientation: its cam_from_world quaternion and the
+    compass heading of its viewing direction (degrees from north, the model's y)."""
+    R = im.cam_from_world().rotation
+    q = R.quat  # x, y, z, w
+    view = R.matrix().T @ np.array([0.0, 0.0, 1.0])
+    return dict(qw=float(q[3]), qx=float(q[0]), qy=float(q[1]), qz=float(q[2]),
+                heading_deg=float(math.degrees(math.atan2(view[0], view[1])) % 360))
+
+
 def layer_rows(rec, imgs, frames, by_name, frame):
     cams = []
     C = np.array([im.projection_center() for im in imgs])
     lon, lat, h = frame.to_wgs84(C[:, 0], C[:, 1], C[:, 2])
     for k, im in enumerate(imgs):
-        q = im.cam_from_world().rotation.quat  # x, y, z, w
-        view = im.cam_from_world().rotation.matrix().T @ np.array([0.0, 0.0, 1.0])
         row = frames.iloc[by_name[im.name]]
         cam = im.camera
         cams.append(dict(
-            drive=row["drive"], image=im.name, frame_time=row["time"], qw=float(q[3]), qx=float(q[0]),
-            qy=float(q[1]), qz=float(q[2]), heading_deg=float(math.degrees(math.atan2(view[0], view[1])) % 360),
+            drive=row["drive"], image=im.name, frame_time=row["time"], **orientation_columns(im),
             camera_model=cam.model_name, width=int(cam.width), height=int(cam.height),
             focal_px=float(cam.mean_focal_length()), params=json.dumps([float(v) for v in cam.params]),
             local_x=float(C[k, 0]), local_y=float(C[k, 1]), local_z=float(C[k, 2]),

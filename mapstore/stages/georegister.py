@@ -30,7 +30,7 @@ from shapely.geometry import Point
 from mapstore.errors import BadInput
 from mapstore.geo import lon_lat_h
 from mapstore.geometry.registration import PoseEstimator, Reference, quiet_colmap
-from mapstore.geometry.sfm import model_columns
+from mapstore.geometry.sfm import model_columns, orientation_columns
 from mapstore.io import frames as frames_mod
 
 MIN_REGISTERED = 5   # frames a drive needs registered for its offset to count
@@ -200,8 +200,8 @@ def run(store, drives, every=10, progress=None, with_map=False):
     report["total_correction_sim3"] = np.column_stack([A1, t1]).tolist()
     Cfit = _apply(Ai, ti, C0)
     report["total_correction_enu_m"] = [float(v) for v in (_apply(A1, t1, Cfit) - Cfit).mean(0)]
-    report["offsets_from_fit_enu_m"] = {d: [float(x) for x in np.median(g - X, axis=0)] for d, (X, g) in from_fit.items()
-                                        if d not in built_from}
+    report["offsets_from_fit_enu_m"] = {d: [float(x) for x in np.median(g - X, axis=0)]
+                                        for d, (X, g) in from_fit.items() if d not in built_from}
     report["pairs_from_fit"] = {d: np.round(np.column_stack([X, g]), 3).tolist() for d, (X, g) in from_fit.items()
                                 if d not in built_from}
     report["drives_used"] = len(from_fit)
@@ -243,11 +243,8 @@ def _turn_cameras(cams, rec):
         im = rec.find_image_with_name(name)
         if im is None or not im.has_pose:
             continue
-        R = im.cam_from_world().rotation
-        q = R.quat  # x, y, z, w
-        view = R.matrix().T @ np.array([0.0, 0.0, 1.0])
-        cams.loc[i, ["qw", "qx", "qy", "qz"]] = [float(q[3]), float(q[0]), float(q[1]), float(q[2])]
-        cams.loc[i, "heading_deg"] = float(math.degrees(math.atan2(view[0], view[1])) % 360)
+        cols = orientation_columns(im)
+        cams.loc[i, list(cols)] = list(cols.values())
 
 
 def _move_map(w, store, frame, A, t):
