@@ -130,7 +130,7 @@ def demo_run(small_world, tmp_path_factory):
             kept[key] = copy_store(outdir / "map.gpkg", after / key)
 
     # SIFT at octave 0: the default for these 640x360 frames (-1, the frame upsampled) is about 3x the
-    # reconstruction's time; the calibration tests and `make demo` run it
+    # reconstruction's time; the wide-lens calibration test and the GoPro test (848x480) run it
     out = run_demo(outdir, small_world, localizer_epochs=12, on_stage=keep, first_octave=0)
     return outdir, out, kept
 

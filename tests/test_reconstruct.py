@@ -87,8 +87,8 @@ def test_export_colmap_model(reconstructed, tmp_path, run_cli):
 
 
 # The tests of matching and mapping below extract at SIFT's octave 0: the default for these 640x360 frames
-# (octave -1, the frame upsampled) costs about 3x the time and is what the demo fixture and the calibration
-# tests run (sfm.sift_settings).
+# (octave -1, the frame upsampled) costs about 3x the time and is what the wide-lens calibration test and the
+# GoPro test (848x480) run (sfm.sift_settings).
 
 
 def test_spatial_matching_with_a_focal_hint(small_world, tmp_path):
