@@ -1,4 +1,11 @@
 import os
+
+# Two pytest-xdist processes on two cores: OpenMP's threads (torch's) spin while they wait, and each
+# process's spinning takes the cores the other needs; passive waiting made a training loop run in two
+# processes side by side 3x faster (15 s to 4.7 s each). Set before torch is imported.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import shutil
 import subprocess
 import sys

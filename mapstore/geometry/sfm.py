@@ -125,13 +125,20 @@ def sift_settings(photos, sizes, max_features=None, first_octave=None, max_image
     +1.4 % at 1200 features (4096: 0.35 px, +0.4 %, but three times the time). The README's calibration
     rows have the battery's figures.
     """
-    small = not photos and any(w and h and min(max(w, h), max_image_size or max(w, h)) < SMALL_FRAME_PX
+    small = not photos and any(w and h and _seen_long_side(w, h, max_image_size) < SMALL_FRAME_PX
                                for w, h in sizes)
     if max_features is None:
         max_features = SMALL_FRAME_FEATURES if small else DEFAULT_FEATURES
     if first_octave is None:
         first_octave = -1 if photos or small else 0
     return int(first_octave), int(max_features)
+
+
+def _seen_long_side(width, height, max_image_size=None):
+    """A frame's long side in pixels as SIFT sees it: COLMAP scales a frame down (never up) to
+    ``max_image_size`` on its long side."""
+    long_side = max(width, height)
+    return min(long_side, max_image_size) if max_image_size else long_side
 
 
 def extract(db, root, names, camera_model, max_features, max_image_size, first_octave=0):
