@@ -1,8 +1,8 @@
 import os
 
 # Two pytest-xdist processes on two cores: OpenMP's threads (torch's) spin while they wait, and each
-# process's spinning takes the cores the other needs; passive waiting made a training loop run in two
-# processes side by side 3x faster (15 s to 4.7 s each). Set before torch is imported.
+# process's spinning takes the cores the other needs: two training loops side by side took 15.3 s
+# spinning, 8.3 s waiting passively (python bench/omp_wait.py). Set before torch is imported.
 if os.environ.get("PYTEST_XDIST_WORKER"):
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
