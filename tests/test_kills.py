@@ -26,10 +26,7 @@ def _snapshot(store, dst):
     return dst
 
 
-@pytest.mark.parametrize("stage,at", [("ingest", "empty"), ("build-map", "mapped"), ("detect-changes", "observed"),
-                                      ("edit", "observed")])
-def test_stage_survives_ten_kills(stage, at, small_world, mapped, observed, tmp_path, store_path):
-    store = {"empty": store_path, "mapped": mapped[0], "observed": observed[0]}[at]
+def _ten_kills(stage, store, small_world, tmp_path):
     snap = _snapshot(store, tmp_path / "snap")
     args = ARGS[stage]
     if stage == "build-map":
@@ -37,6 +34,16 @@ def test_stage_survives_ten_kills(stage, at, small_world, mapped, observed, tmp_
     r = killtest.run_stage(stage, args, snap, tmp_path, small_world, 10, random.Random(1))
     assert r["kills"] >= 8 and not r["failures"], r      # a kill may come after the stage has ended
     assert r["survived"] == r["kills"]
+
+
+def test_ingest_survives_ten_kills(small_world, tmp_path, store_path):
+    # an empty store: no demo run needed (tests/conftest.py runs it beside the demo's tests)
+    _ten_kills("ingest", store_path, small_world, tmp_path)
+
+
+@pytest.mark.parametrize("stage,at", [("build-map", "mapped"), ("detect-changes", "observed"), ("edit", "observed")])
+def test_stage_survives_ten_kills(stage, at, small_world, mapped, observed, tmp_path):
+    _ten_kills(stage, {"mapped": mapped[0], "observed": observed[0]}[at], small_world, tmp_path)
 
 
 def test_promote_survives_ten_kills(small_world, observed, tmp_path, run_cli):
