@@ -111,6 +111,7 @@ def test_a_wide_lens_on_a_street_without_a_corner_calibrates_itself(wide_gentle_
     f = rep["focal"]["day1"]
     # a barrel lens seen as a pinhole looks narrower: the auto camera model takes RADIAL and finds k1
     assert f["method"].startswith("field-of-view sweep") and f["camera_model"] == "RADIAL", f
+    # (one CI run in session 26 found k1 -0.072 with k2 +0.005 and the focal 0.6 % low: k1 and k2 trade)
     assert rep["distortion_refined"] and -0.07 < f["params"][3] < -0.03, f["params"]
     # the battery (bench/calibration.py) measures the 3 % of issue 15 on five worlds; one test run on this short
     # world has more spread: +5.5 % once (both sweep windows high, 283 and 277 px for 268.5), in a CI run that

@@ -332,7 +332,9 @@ def test_photos_without_capture_times_are_placed_by_their_own_gps(tmp_path, run_
     r = run_cli("reconstruct", s, "--drive", "lund", "-q", "--json")
     assert r.exit_code == 0, r.output
     rep = json.loads(r.stdout)
-    assert rep["frames_registered"] >= 27 and rep["matching"] == "exhaustive"
+    # the attempts and warnings say why a run fell short (one CI run of 23/29: COLMAP's threads make runs differ)
+    assert rep["frames_registered"] >= 27 and rep["matching"] == "exhaustive", (
+        rep["frames_registered"], rep.get("mapping_attempts"), rep.get("warnings"))
     # phone GPS (EXIF GPSDOP 10): the residual is printed, and is of the GPS's order, not the street's
     assert 0 < rep["georegistration"]["residual_median_m"] < 25
 
