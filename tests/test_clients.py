@@ -94,7 +94,7 @@ def test_qgis_opens_lists_and_renders(filled_store, tmp_path):
         for lay in s.layers().values():
             for name in (lay.name, lay.current_view):
                 assert seen[name]["valid"], name
-    assert seen["semantic_signs_current"]["features"] == 15
+    assert seen["semantic_signs_current"]["features"] == seen["semantic_signs_current"]["drawn"] == 15
     assert seen["semantic_signs"]["features"] == 20
     assert seen["semantic_signs_current"]["crs"] == "EPSG:4326"
     assert seen["cautionary_areas_current"]["geometry"].startswith("Polygon")

@@ -189,3 +189,28 @@ def test_two_writers_and_five_readers_never_see_half_a_version(tmp_path):
     res = dict(kv.split("=") for kv in r.stdout.strip().splitlines()[-1].split()[1:])
     assert int(res["writes"]) >= 2 and int(res["reads"]) >= 4, r.stdout
     assert res["half_versions"] == "0" and res["read_errors"] == "0" and res["integrity"] == "1", r.stdout
+
+
+def test_a_ctrl_c_while_the_filling_marker_is_written_leaves_no_marker(tmp_path, monkeypatch):
+    """Ctrl-C lands after the marker file exists but before its text is in (what the Ctrl-C test's
+    watcher can see): the marker goes all the same; one a killed process left half written goes on open."""
+    from mapstore.store import folders
+
+    store, folder = tmp_path / "m.gpkg", tmp_path / ".d1.ingest"
+    folder.mkdir()
+    real = Path.write_text
+
+    def interrupted(self, text, *a, **k):
+        real(self, "", *a, **k)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Path, "write_text", interrupted)
+    with pytest.raises(KeyboardInterrupt), folders.filling(store, folder):
+        pass
+    monkeypatch.undo()
+    assert list(tmp_path.glob(".m.gpkg.filling-*")) == []
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    left = tmp_path / f".m.gpkg.filling-{int(dead.stdout)}-1.json"
+    left.write_text("")   # killed mid-write: no JSON, the pid only in the name
+    folders._clear_abandoned(store)
+    assert not left.exists()

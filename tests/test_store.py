@@ -272,3 +272,23 @@ def test_reads_inside_a_stage_never_go_through_gdal(store_path, monkeypatch):
     assert len(_both_reads(other, "semantic_signs", monkeypatch)[1]) == 30
     s.close()
     other.close()
+
+
+def test_no_read_goes_through_gdal_while_qgis_has_the_file_in_wal_mode(store_path, monkeypatch):
+    """A QGIS edit session switches the GeoPackage to WAL mode; GDAL's own copy of SQLite closing the file
+    then would drop this process's WAL locks, so reads stay on the store's connection until it is back."""
+    s = Store.open(store_path, write=True)
+    with s.stage("one") as w:
+        w.add("semantic_signs", [sign(i) for i in range(30)])
+    assert not gpkg.in_wal_mode(store_path)
+    qgis = sqlite3.connect(store_path)
+    assert qgis.execute("PRAGMA journal_mode=WAL").fetchone()[0] == "wal"
+    assert gpkg.in_wal_mode(store_path)
+    by_sqlite, during, asked = _both_reads(s, "semantic_signs", monkeypatch)
+    assert len(during) == len(by_sqlite) == 30 and not asked
+    s.close()   # SQLite leaves WAL mode only when no other connection has the file open
+    assert qgis.execute("PRAGMA journal_mode=DELETE").fetchone()[0] == "delete"   # QGIS closes the layer
+    qgis.close()
+    assert not gpkg.in_wal_mode(store_path)
+    with Store.open(store_path) as s:
+        assert _both_reads(s, "semantic_signs", monkeypatch)[2]

@@ -81,8 +81,10 @@ def filling(store_path, folder):
     """A stage fills ``folder`` beside the store: a marker names it, so that if the process is killed the
     next open of the store removes the half-filled folder (:func:`recover`)."""
     marker = _filling_marker(store_path, os.getpid())
-    marker.write_text(json.dumps(dict(pid=os.getpid(), folder=str(folder))))
     try:
+        # written inside the try: a Ctrl-C that lands while the marker is being written (the file exists,
+        # its text not yet) or just after must still remove it
+        marker.write_text(json.dumps(dict(pid=os.getpid(), folder=str(folder))))
         yield folder
     finally:
         marker.unlink(missing_ok=True)
@@ -105,10 +107,22 @@ def _clear_abandoned(store_path):
             data = json.loads(marker.read_text())
             pid, folder = int(data["pid"]), Path(data["folder"])
         except (ValueError, KeyError, TypeError, OSError):
-            continue
+            # a process killed while writing its marker: the name still says whose it was
+            pid, folder = _pid_in_name(marker), None
+            if pid is None:
+                continue
         if pid != os.getpid() and not _alive(pid):
-            shutil.rmtree(folder, ignore_errors=True)
+            if folder is not None:
+                shutil.rmtree(folder, ignore_errors=True)
             marker.unlink(missing_ok=True)
+
+
+def _pid_in_name(marker):
+    # .NAME.filling-PID-THREAD.json
+    try:
+        return int(marker.name.rsplit(".filling-", 1)[1].split("-", 1)[0])
+    except (IndexError, ValueError):
+        return None
 
 
 def recover(store_path, committed):

@@ -67,6 +67,14 @@ def read_header(path):
     return True, application_id, user_version
 
 
+def in_wal_mode(path):
+    """Whether the SQLite file is in WAL mode now (its header's format versions, bytes 18 and 19, are 2):
+    QGIS puts a GeoPackage in WAL mode while a user edits it and back when it closes it."""
+    with open(path, "rb") as f:
+        head = f.read(20)
+    return len(head) == 20 and head.startswith(SQLITE_MAGIC) and (head[18] == 2 or head[19] == 2)
+
+
 def encode(geoms, srs_id=WGS84, z=False):
     """Encode an array of shapely geometries as GeoPackage binary blobs.
 

@@ -564,14 +564,16 @@ class Store:
     def _read_arrow(self, lay):
         """The current state of a feature layer read by GDAL (pyogrio, Arrow) through the layer's
         ``<layer>_current`` view, the one QGIS opens; the same frame as the sqlite3 path of :meth:`read`.
-        None when another process's commit keeps the file locked longer than GDAL waits: the caller
-        then reads through its own connection, which waits up to the store's lock timeout."""
+        None when another process's commit keeps the file locked longer than GDAL waits, or while the file
+        is in WAL mode (a QGIS edit session): the caller then reads through its own connection, which
+        waits up to the store's lock timeout. In WAL mode GDAL's own copy of SQLite closing the file would
+        drop every WAL lock this process holds on it (POSIX locks belong to the process)."""
         import geopandas as gpd
         import pyogrio
 
         cols = ["feature_id"] + lay.columns
         with _file_lock(self.path):
-            if self._locked_here():
+            if self._locked_here() or gpkg.in_wal_mode(self.path):
                 return None
             try:
                 meta, table = pyogrio.read_arrow(self.path, layer=lay.current_view, columns=cols)

@@ -2,7 +2,8 @@
 
 Run with Debian's python3 (which has the qgis module):
     QT_QPA_PLATFORM=offscreen /usr/bin/python3 qgis_render.py STORE OUT.png
-Prints one JSON object: {layer name: {"valid": bool, "features": n, "geometry": type}}.
+Prints one JSON object: {layer name: {"valid": bool, "features": n, "geometry": type, ...}}; a
+``_current`` layer also has "drawn", the features its iterator yields.
 """
 
 import json
@@ -41,6 +42,8 @@ for sub in meta.querySublayers(path):
         and hasattr(lyr.renderer(), "categories") else 0,
     }
     if lyr.isValid() and lyr.isSpatial() and name.endswith("_current"):
+        # the features QGIS's iterator yields: what a user sees drawn, beside the count it reports
+        result[name]["drawn"] = sum(1 for _ in lyr.getFeatures())
         layers.append(lyr)
 settings = QgsMapSettings()
 settings.setLayers(layers)
