@@ -201,7 +201,8 @@ MAPPING_SEEDS = (0, 1, 2, 3, 4)
 GOOD_SHARE = 0.9
 # a frame further from its GPS fix than this (gravity_aligned_sim3's inlier distance) and than five times the
 # median frame is off the model's fit: GPS noise puts a frame there almost never (a phone's EXIF GPS, 10 m
-# accuracy: the Lund photos' furthest 3 of 29 sit 8.9 m off, at 3.1 times their median)
+# accuracy: when this was chosen the Lund photos' furthest 3 of 29 sat 8.9 m off, at 3.1 times their median;
+# two runs in session 29 had a stretch 15-30 m off, at 4-6 times, a different stretch in each: the model's)
 ALIGN_M = 6.0
 ALIGN_MEDIANS = 5.0
 
