@@ -202,7 +202,8 @@ GOOD_SHARE = 0.9
 # a frame further from its GPS fix than this (gravity_aligned_sim3's inlier distance) and than five times the
 # median frame is off the model's fit: GPS noise puts a frame there almost never (a phone's EXIF GPS, 10 m
 # accuracy: when this was chosen the Lund photos' furthest 3 of 29 sat 8.9 m off, at 3.1 times their median;
-# two runs in session 29 had a stretch 15-30 m off, at 4-6 times, a different stretch in each: the model's)
+# two runs in session 29 had a stretch 15-30 m off, at 4-6 times, a different stretch in each: a bend of the
+# model, not the GPS's noise)
 ALIGN_M = 6.0
 ALIGN_MEDIANS = 5.0
 
