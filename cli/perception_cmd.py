@@ -200,7 +200,7 @@ for _k in ("detector", "segmenter"):
 @click.option("--drive", required=True)
 @click.option("--detector", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Detector: 'real' (the shipped detector trained on real street frames), .safetensors weights "
-                   "of mapstore's, or a user's .onnx model (layout in the README). Default: the colour-proposal "
+                   "of mapstore's, or a user's .onnx model (layout in docs/models.md). Default: the colour-proposal "
                    "detector.")
 @click.option("--segmenter", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Segmenter: 'real' (the shipped segmenter trained on CamVid's real street frames) or weights of "
@@ -208,7 +208,7 @@ for _k in ("detector", "segmenter"):
 @click.option("--every", type=int, default=1, show_default=True, help="Every N-th frame.")
 @click.option("--fast", is_flag=True,
               help="The sign spotter on a frame 3/4 as wide (the colour baseline: proposals at half size): "
-                   "quicker, fewer far signs (see README).")
+                   "quicker, fewer far signs (docs/measurements.md).")
 @quiet_opt
 def detect(store, drive, detector, segmenter, every, fast, quiet):
     """Detect traffic signs and segment the frames of a drive (one version)."""

@@ -133,7 +133,8 @@ def diff(store, since, until, layer, fmt, output, overwrite):
               help="geojson (RFC 7946, mapstore's own writer), or through GDAL: gpkg, fgb (FlatGeobuf), "
                    "shp (ESRI Shapefile), csv (WKT geometry), kml; GDAL's driver names work too. mapillary-json: "
                    "the map's signs as Mapillary-style map features with their supporting detections; osc: the "
-                   "map's changes since --since as an OpenStreetMap osmChange file.")
+                   "map's changes since --since as an OpenStreetMap osmChange file; html: the map as an offline Leaflet "
+                   "page (map.html).")
 @click.option("--at", default=None, help="Export the layer as it was at this version or date.")
 @click.option("--since", default=None, help="With --format osc: the changes of the map since this version or date.")
 @click.option("--country", default=None, help="With --format osc: traffic_sign values of this country (DE); "

@@ -1,7 +1,7 @@
-"""Every refusal exits with the code the README promises, for every command that takes a store.
+"""Every refusal exits with the code the docs promise, for every command that takes a store.
 
-The README's list of exit codes is a contract scripts rely on (`if [ $? -eq 6 ]; then retry`),
-so the codes are read from the README itself, not repeated here.
+The list of exit codes in docs/cli.md is a contract scripts rely on (`if [ $? -eq 6 ]; then retry`),
+so the codes are read from that page itself, not repeated here.
 """
 
 import os
@@ -48,16 +48,16 @@ WRITERS = {
 COMMANDS = {**READERS, **WRITERS}
 
 
-def readme_codes():
-    """{name: code} from the README's 'exit code (2 usage, 3 not found, ...)' sentence."""
-    text = " ".join((ROOT / "README.md").read_text().split())
+def documented_codes():
+    """{name: code} from docs/cli.md's 'exit code (2 usage, 3 not found, ...)' sentence."""
+    text = " ".join((ROOT / "docs" / "cli.md").read_text().split())
     m = re.search(r"exit code \(([^)]*)\)", text)
-    assert m, "the README no longer lists the exit codes"
+    assert m, "docs/cli.md no longer lists the exit codes"
     return {name.strip(): int(code) for code, name in re.findall(r"(\d+) ([A-Za-z -]+?)(?:,|$)", m.group(1))}
 
 
-def test_the_readme_lists_the_codes_the_code_uses():
-    codes = readme_codes()
+def test_the_docs_list_the_codes_the_code_uses():
+    codes = documented_codes()
     assert codes["usage"] == errors.EXIT_USAGE == 2
     assert codes["not found"] == errors.EXIT_NOT_FOUND
     assert codes["not a mapstore GeoPackage"] == errors.EXIT_BAD_STORE
@@ -93,7 +93,7 @@ def _too_new(p):
 
 @pytest.mark.parametrize("cmd", list(COMMANDS))
 def test_store_problems_exit_with_the_readme_code_for_every_command(cmd, tmp_path, run_cli):
-    codes = readme_codes()
+    codes = documented_codes()
     missing = tmp_path / "nope.gpkg"
     _assert_refused(_run(run_cli, cmd, missing, tmp_path), codes["not found"], "no store at")
     assert not missing.exists()
@@ -113,7 +113,7 @@ def test_a_read_only_store_exits_7_for_every_writing_command(cmd, tmp_path, run_
     real_access = os.access   # root ignores permission bits: make the check see what a user would
     monkeypatch.setattr(os, "access",
                         lambda q, mode: False if (mode & os.W_OK and Path(q) == p) else real_access(q, mode))
-    _assert_refused(_run(run_cli, cmd, p, tmp_path), readme_codes()["read-only"], "is read-only")
+    _assert_refused(_run(run_cli, cmd, p, tmp_path), documented_codes()["read-only"], "is read-only")
 
 
 @pytest.mark.parametrize("cmd", ["edit", "ingest"])
@@ -126,7 +126,7 @@ def test_a_store_another_process_writes_exits_6(cmd, tmp_path, run_cli, monkeypa
     holder = sqlite3.connect(p)
     holder.execute("BEGIN IMMEDIATE")   # another writer in the middle of its transaction
     try:
-        _assert_refused(_run(run_cli, cmd, p, tmp_path), readme_codes()["locked"], "is being written by another process")
+        _assert_refused(_run(run_cli, cmd, p, tmp_path), documented_codes()["locked"], "is being written by another process")
     finally:
         holder.rollback()
         holder.close()
@@ -146,7 +146,7 @@ def test_ctrl_c_mid_stage_exits_130_and_keeps_the_previous_version(tmp_path):
         time.sleep(0.02)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
-    assert proc.returncode == readme_codes()["interrupted"], err
+    assert proc.returncode == documented_codes()["interrupted"], err
     assert "Interrupted: nothing was written; the store is at its previous version." in err
     assert "Traceback" not in err
     assert file_digest(p) == before

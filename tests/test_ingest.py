@@ -311,7 +311,7 @@ def test_photos_without_capture_times_are_placed_by_their_own_gps(tmp_path, run_
     """Issue 19: 29 real phone photos (EXIF GPS, no capture time) ingest as they are and reconstruct.
 
     One mapping run of these photos registered 29/29 in 7 of 10 runs; with reconstruct's retries on other
-    seeds, 8 of 8 runs registered 29/29 (README, Measured).
+    seeds, 8 of 8 runs registered 29/29 (docs/measurements.md).
     """
     need_realdata()
     s = tmp_path / "m.gpkg"

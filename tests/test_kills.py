@@ -1,7 +1,7 @@
 """Every kind of writing stage survives SIGKILL at random points (scripts/killtest.py, on the small world).
 
 CI runs the stages that share the small world's session stores (ingest, build-map, detect-changes, promote,
-edit), 10 kills each; ``python scripts/killtest.py`` runs every stage of the pipeline (README, Measured).
+edit), 10 kills each; ``python scripts/killtest.py`` runs every stage of the pipeline (docs/measurements.md).
 """
 
 import importlib.util

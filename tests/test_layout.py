@@ -113,8 +113,8 @@ def test_the_checker_sees_a_wrong_way_import(tmp_path):
     assert ("mapstore.evaluation.signs", 1, False) in imps and ("mapstore.outputs.plots", 4, True) in imps
 
 
-def test_readme_layout_draws_every_folder():
-    readme = (REPO / "README.md").read_text()
-    layout = readme[readme.index("## Layout"):]
+def test_architecture_page_draws_every_folder():
+    page = (REPO / "docs" / "architecture.md").read_text()
+    layout = page[page.index("## Folders"):]
     for d in sorted(p.name for p in LIB.iterdir() if p.is_dir() and (p / "__init__.py").exists()):
-        assert re.search(rf"^\s*{d}/", layout, re.M), f"mapstore/{d}/ is not drawn in the README's Layout"
+        assert re.search(rf"^\s*{d}/", layout, re.M), f"mapstore/{d}/ is not drawn in docs/architecture.md"

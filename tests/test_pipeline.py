@@ -23,7 +23,7 @@ def test_whole_pipeline_walks_every_stage_on_a_small_world(demo_run, small_world
         "observe", "detect-changes", "promote"]
     assert out["reconstruct"]["frames_registered"] >= 0.9 * out["reconstruct"]["frames_total"]
     ev = out["evaluation"]
-    # the small world's figures (README): every sign of the map, every change of day 2
+    # the small world's figures (docs/measurements.md): every sign of the map, every change of day 2
     assert ev["semantic"]["found"] >= ev["semantic"]["true"] - 1 and ev["semantic"]["false"] <= 1, ev["semantic"]
     assert ev["semantic"]["error_median_m"] < 1.5
     assert ev["changes"]["f1"] >= 0.8, ev["changes"]
@@ -52,15 +52,15 @@ def s_count(out):
     return next(l["count"] for l in out["summary"]["layers"] if l["name"] == "frames")
 
 
-def test_every_command_has_help_and_is_in_the_readme(run_cli):
-    readme = (REPO / "README.md").read_text()
+def test_every_command_has_help_and_is_in_the_command_reference(run_cli):
+    readme = (REPO / "docs" / "cli.md").read_text()
     names = cli.list_commands(None)
     assert len(names) >= 22
     for name in names:
         cmd = cli.get_command(None, name)
         r = run_cli(name, "--help")
         assert r.exit_code == 0 and cmd.help, name
-        assert re.search(rf"mapstore {re.escape(name)}\b", readme), f"{name} is not documented in the README"
+        assert re.search(rf"mapstore {re.escape(name)}\b", readme), f"{name} is not documented in docs/cli.md"
 
 
 def test_reading_commands_do_not_import_the_models(tmp_path):

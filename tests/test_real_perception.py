@@ -91,7 +91,7 @@ def test_gtsrb_and_camvid_readers():
 
 
 def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, run_cli):
-    """The shipped real-data weights on 40 of the held-out frames (the README's figure is all 100)."""
+    """The shipped real-data weights on 40 of the held-out frames (docs/measurements.md has all 100)."""
     need_realdata()
     frames = datasets.read_gtsdb(GTSDB, 700, 739)
     det = detector_mod.load_detector("real")
@@ -122,7 +122,7 @@ def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, ru
 def test_the_shipped_real_segmenter_sees_real_street_frames(run_cli):
     """``--segmenter real`` (CamVid train alone) on CamVid val and on GTSDB frames no segmenter trained on:
     the issue's mean IoU, vehicles the occlusion rule can use, and a sign gate that accepts real signs
-    while it rejects the empty places the default takes for signs (the README has all 100 frames)."""
+    while it rejects the empty places the default takes for signs (docs/measurements.md has all 100 frames)."""
     need_realdata()
     res = run_cli("eval", "segmenter", "--weights", "real", "--camvid", CAMVID, "--gtsdb", GTSDB,
                   "--gtsdb-frames", "750-799", "--json")

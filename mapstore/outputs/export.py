@@ -18,14 +18,14 @@ import pandas as pd
 import pyogrio
 
 from mapstore.errors import BadInput, StoreExists
-from mapstore.outputs import mapillary
+from mapstore.outputs import mapillary, webmap
 from mapstore.outputs.diff import dumps, geojson_feature
 
 # GDAL's driver of each format mapstore writes; the short names are their usual file extensions
 DRIVERS = {"geojson": "GeoJSON", "gpkg": "GPKG", "fgb": "FlatGeobuf", "shp": "ESRI Shapefile", "csv": "CSV",
            "kml": "KML"}
 # formats of the map itself (the semantic layer) in another community's convention
-MAP_FORMATS = ("mapillary-json", "osc")
+MAP_FORMATS = ("mapillary-json", "osc", "html")
 FORMATS = tuple(DRIVERS) + MAP_FORMATS
 # a layer-creation option a driver needs for mapstore's layers
 _LAYER_OPTIONS = {"CSV": {"GEOMETRY": "AS_WKT"}, "ESRI Shapefile": {"ENCODING": "UTF-8"}}
@@ -57,6 +57,8 @@ def export(store, layer, out_path, fmt="geojson", at=None, overwrite=False):
         if fmt == "osc":
             raise BadInput("osc writes the map's changes since a version: mapstore export MAP --format osc "
                            "--since VERSION [--country DE] -o FILE.osc")
+        if fmt == "html":
+            return _web_map(store, Path(out_path), at, overwrite)
         return mapillary.export(store, out_path, at=at, overwrite=overwrite)
     if layer is None:
         raise BadInput(f"name the layer to export as {fmt} with --layer")
@@ -97,6 +99,18 @@ def export_diff(diffs, out_path, fmt="gpkg", overwrite=False):
         if not written:
             raise BadInput("nothing changed in that range of versions; there is no diff to write")
     return written
+
+
+def _web_map(store, out_path, at, overwrite):
+    """The offline Leaflet map of the current store (the demo's ``map.html``); returns its sign count."""
+    if at is not None:
+        raise BadInput("--format html draws the current map; leave out --at")
+    if not len(store.rows("geometric_cameras")):
+        raise BadInput("the store has no geometric layer yet: run mapstore reconstruct on a first drive")
+    _refuse_overwrite(out_path, overwrite)
+    with _staged(out_path) as tmp:
+        webmap.web_map(store, tmp)
+    return len(store.rows("semantic_signs"))
 
 
 def _frame(rows):
