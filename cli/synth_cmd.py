@@ -48,7 +48,8 @@ def synth(outdir, seed, length_m, days, width, height, fps, labels_every, route,
         try:
             days_list = [int(x) for x in change_days.split(",") if x.strip()]
         except ValueError:
-            raise click.BadParameter(f"{change_days!r}: give days as numbers, e.g. 3,6", param_hint="--change-days")
+            raise click.BadParameter(f"{change_days!r}: give days as numbers, e.g. 3,6",
+                                     param_hint="--change-days") from None
         with progress_bar(quiet) as cb:
             world = fleet(outdir, seed=seed, length_m=length_m, days=days, vehicles=vehicles,
                           drives_per_day=drives_per_day, change_days=days_list, occlusions=occlusions,

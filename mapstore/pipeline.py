@@ -8,9 +8,9 @@ stages themselves never see the truth.
 """
 
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from mapstore.errors import BadInput, StoreExists
 from mapstore.evaluation import geometric as eval_geometric

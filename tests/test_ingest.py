@@ -183,7 +183,7 @@ def _late_gappy_track(world, day, path):
         w = csv.writer(f)
         w.writerow(["time", "lat", "lon"])
         for k in np.flatnonzero(keep):
-            when = dt.datetime.fromtimestamp(t[k], dt.timezone.utc).isoformat().replace("+00:00", "Z")
+            when = dt.datetime.fromtimestamp(t[k], dt.UTC).isoformat().replace("+00:00", "Z")
             w.writerow([when, f"{tr.lat[k]:.8f}", f"{tr.lon[k]:.8f}"])
     return path
 

@@ -92,3 +92,23 @@ def test_before_after_picture_and_vendor_geojson(observed, tmp_path):
         assert "other-sign" in set(s.read("semantic_signs")["sign_class"])
         plot_before_after(s, png, before)
     assert short_name("other-sign") == "other-sign" and short_name("regulatory--stop--g1") == "stop"
+
+
+def test_export_html_writes_the_web_map_of_any_store(observed, tmp_path, run_cli):
+    path, _ = _promoted(observed, tmp_path)
+    out = tmp_path / "web" / "map.html"
+    r = run_cli("export", path, "--format", "html", "-o", out)
+    assert r.exit_code == 0, r.output
+    with Store.open(path) as s:
+        assert f"wrote {s.count('semantic_signs')} features of semantic_signs" in r.output
+    text = out.read_text()
+    assert "mapstore-legend" in text and "leaflet" in text.lower()
+    assert [p.name for p in out.parent.iterdir()] == ["map.html"]   # nothing staged is left beside it
+    r = run_cli("export", path, "--format", "html", "-o", out)
+    assert r.exit_code == 2 and "--overwrite" in r.output
+    r = run_cli("export", path, "--format", "html", "--at", "1", "-o", tmp_path / "old.html")
+    assert r.exit_code == 8 and "leave out --at" in r.output
+    empty = tmp_path / "empty.gpkg"
+    assert run_cli("init", empty).exit_code == 0
+    r = run_cli("export", empty, "--format", "html", "-o", tmp_path / "e.html")
+    assert r.exit_code == 8 and "no geometric layer" in r.output and not (tmp_path / "e.html").exists()

@@ -258,7 +258,7 @@ def test_gtsdb_boxes_label_the_sign_class_and_the_ring_around_it():
     frames = [f for f in datasets.read_gtsdb(GTSDB, 100, 130) if f[1]][:4]
     x, y = datasets.sign_box_labels(frames)
     sign = SEG_CLASSES.index("traffic-sign")
-    for (path, boxes), img, lab in zip(frames, x, y):
+    for (_, boxes), img, lab in zip(frames, x, y):
         assert img.shape[:2] == lab.shape == (800, 1360)
         assert set(np.unique(lab)) <= {sign, datasets.NOT_SIGN, 255}
         for (x0, y0, x1, y1), _ in boxes:

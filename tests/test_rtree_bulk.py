@@ -67,7 +67,7 @@ def test_a_large_first_write_gives_the_gdal_validator_a_clean_index(tmp_path):
     validator passes and GDAL's spatial filter finds what shapely finds."""
     rng = np.random.default_rng(3)
     s = Store.create(tmp_path / "m.gpkg")
-    for part in range(2):
+    for _ in range(2):
         n = 3000
         pts = shapely.points(13.0 + rng.random(n) * 0.1, 52.0 + rng.random(n) * 0.1, np.full(n, 40.0))
         with s.stage("fill", {}) as w:

@@ -63,7 +63,7 @@ def test_failed_stage_leaves_previous_version(store_path):
     with pytest.raises(ZeroDivisionError):
         with s.stage("boom") as w:
             w.add("semantic_signs", [sign(i) for i in range(100)])
-            1 / 0
+            raise ZeroDivisionError("a bug in the middle of a stage")
     assert s.head() == 1 and s.count("semantic_signs") == 1
     assert [v["command"] for v in s.versions()] == ["init", "ok"]
     s.close()

@@ -13,7 +13,7 @@ from mapstore.errors import BadInput
 from mapstore.io import gps as gps_io
 
 DATA = Path(__file__).parent / "data"
-UTC = dt.timezone.utc
+UTC = dt.UTC
 
 
 def test_garmin_gpx_11_with_extensions_and_empty_segment():

@@ -18,7 +18,7 @@ import numpy as np
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame, bearing_deg
 
-UTC = dt.timezone.utc
+UTC = dt.UTC
 
 
 MAX_GAP_S = 5.0  # frames in a longer gap between fixes (fix lost) get no position

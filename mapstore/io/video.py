@@ -53,13 +53,13 @@ def video_start_time(path, track_hint=None):
         if ct:
             t = dt.datetime.fromisoformat(ct.replace("Z", "+00:00"))
             if t.year > 1971:
-                return (t if t.tzinfo else t.replace(tzinfo=dt.timezone.utc)), "container creation time"
+                return (t if t.tzinfo else t.replace(tzinfo=dt.UTC)), "container creation time"
     except (av.error.FFmpegError, ValueError, OSError) as e:  # unreadable container: try the file name
         log.debug("no creation time from %s: %s", path, e)
     m = _NAME_TIME.search(Path(path).stem)
     if m:
         try:
-            return dt.datetime(*map(int, m.groups()), tzinfo=dt.timezone.utc), "time in the file name"
+            return dt.datetime(*map(int, m.groups()), tzinfo=dt.UTC), "time in the file name"
         except ValueError:
             pass
     return None, None

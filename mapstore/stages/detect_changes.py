@@ -305,7 +305,7 @@ def _write(w, store, drive, vehicle, day, obs, believed, ev, report):
                                  verdict=verdict, observation_id=None, distance=None))
     refined = _refine(w, store, drive, vehicle, day, obs, believed, confirmed, report)
     updates = []
-    for i, (fid, d) in confirmed.items():
+    for fid, _ in confirmed.values():
         row = temp_by_fid.loc[fid]
         if status_of[fid] == "confirmed":
             updates.append(dict(feature_id=int(fid), geometry=refined.get(fid, row.geometry), sign_class=row.sign_class,

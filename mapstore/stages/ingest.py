@@ -207,4 +207,4 @@ def _commit(store, params, existing, drive_row, rows, report, tmp, final):
 
 
 def _iso(t):
-    return t.astimezone(dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return t.astimezone(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")

@@ -98,7 +98,7 @@ def _relax(conn, table, replacements, migration):
     # the schema again: a later ALTER TABLE of this table in the same transaction splices its column in
     # at an offset of the parsed text, which must be the new text's (N is SQLite's own integer)
     (cookie,) = conn.execute("PRAGMA schema_version").fetchone()
-    conn.execute("PRAGMA schema_version = %d" % (int(cookie) + 1))
+    conn.execute(f"PRAGMA schema_version = {int(cookie) + 1:d}")
 
 
 def _frame_time_optional(conn):
@@ -135,7 +135,7 @@ _POST_STEPS = {"0007_layer_styles": _install_styles, "0008_frame_time_optional":
 
 def utc_now():
     """The current UTC time as ISO 8601 with a Z suffix (millisecond precision)."""
-    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
 
 
 def migrations():
@@ -486,7 +486,7 @@ class Store:
                 f"{spec!r} is neither a version number nor an ISO date (like 2026-12-01 or 2026-12-01T08:00:00Z)"
             ) from None
         if when.tzinfo is None:
-            when = when.replace(tzinfo=_dt.timezone.utc)
+            when = when.replace(tzinfo=_dt.UTC)
         best = 0
         for v in self.versions():
             created = _dt.datetime.fromisoformat(v["created_utc"].replace("Z", "+00:00"))

@@ -26,7 +26,7 @@ class DayConfig:
 
 
 def day_configs(rng, days, width):
-    base = dt.datetime(2026, 5, 4, 8, 0, 0, tzinfo=dt.timezone.utc)
+    base = dt.datetime(2026, 5, 4, 8, 0, 0, tzinfo=dt.UTC)
     out = []
     for d in range(1, days + 1):
         out.append(DayConfig(

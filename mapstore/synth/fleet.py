@@ -91,7 +91,7 @@ def fleet(outdir, seed=0, length_m=300.0, days=10, vehicles=3, drives_per_day=2,
         knocked = {"sign_id": int(pick.pop()), "day": day}
     occluded = {}
     later = [p for p in plan if p[0] >= 2]
-    for k in range(min(occlusions, len(pick), len(later))):
+    for _ in range(min(occlusions, len(pick), len(later))):
         d, v = later[int(rng.integers(0, len(later)))]
         occluded[drive_name(d, v)] = int(pick.pop())
     back_tex = scene.add_texture(solid_texture((140, 140, 140), 16, 16))
@@ -99,7 +99,7 @@ def fleet(outdir, seed=0, length_m=300.0, days=10, vehicles=3, drives_per_day=2,
     truck_tex = scene.add_texture(solid_texture((40, 60, 150), 16, 16))
     truth = outdir / "truth"
     truth.mkdir(parents=True, exist_ok=True)
-    base = dt.datetime(2026, 5, 4, 6, 0, 0, tzinfo=dt.timezone.utc)
+    base = dt.datetime(2026, 5, 4, 6, 0, 0, tzinfo=dt.UTC)
     drives, totals = [], []
     for d, v in plan:
         cam = cams[v - 1]
