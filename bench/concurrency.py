@@ -142,7 +142,8 @@ def main(argv=None):
     ap.add_argument("--lock-timeout", type=float, default=1.0, help="MAPSTORE_LOCK_TIMEOUT of the writers.")
     ap.add_argument("--work", type=Path, default=Path("out/concurrency"))
     ap.add_argument("--base", type=int, default=BASE,
-                    help="signs before the writers start (from 5,000 the readers' reads go through GDAL's Arrow reader)")
+                    help="signs before the writers start (from 5,000 the readers' reads go through GDAL's Arrow "
+                         "reader)")
     ap.add_argument("--writer", nargs=3, metavar=("STORE", "SECONDS", "SEED"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.writer:

@@ -57,12 +57,14 @@ def main():
         timed(f"detector ({det.card.get('model', '?')})", lambda: [det.detect(f, p[k]) for f, p in zip(imgs, probs)])
         per[name] = timed("segmenter + detector", lambda: [det.detect(f, seg.probabilities([f])[0][k]) for f in imgs])
     h, w = imgs[0].shape[:2]
-    print(f"perception benchmark: {len(imgs)} frames {w}x{h}, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"perception benchmark: {len(imgs)} frames {w}x{h}, torch {torch.__version__}, {torch.get_num_threads()} "
+          "threads")
     print(f"{'step':<72}{'ms/frame':>10}")
     for step, ms in rows:
         print(f"{step:<72}{ms:>10.1f}")
     ratio = per["real"] / per["baseline"]
-    print(f"real-data pair vs baseline pair: {ratio:.2f}x the time; vs the paper's 60 ms detector: {per['real'] / 60:.2f}x")
+    print(f"real-data pair vs baseline pair: {ratio:.2f}x the time; vs the paper's 60 ms detector: "
+          f"{per['real'] / 60:.2f}x")
     print(f"result: pair_ms={per['real']:.1f} baseline_pair_ms={per['baseline']:.1f} pair_vs_baseline={ratio:.3f}")
 
 

@@ -154,7 +154,8 @@ def main():
     print(f"{'frames/s':<26}" + "".join(f"{n / best[k][0]:>12.2f}" for k in names))
     print(f"{'ms a frame (wall)':<26}" + "".join(f"{1000 * best[k][0] / n:>12.1f}" for k in names))
     for part in ("read", "pose", "perceive", "localize"):
-        print(f"{'  ' + part + ' (busy ms a frame)':<26}" + "".join(f"{1000 * best[k][1][part] / n:>12.1f}" for k in names))
+        cells = "".join(f"{1000 * best[k][1][part] / n:>12.1f}" for k in names)
+        print(f"{'  ' + part + ' (busy ms a frame)':<26}" + cells)
     print(f"{'detections':<26}" + "".join(f"{best[k][3]:>12}" for k in names))
     if truth is not None:
         for label, q in (("camera error median (m)", 50), ("camera error p90 (m)", 90)):

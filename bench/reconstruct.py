@@ -1,6 +1,7 @@
 """Reconstruction on the sample world: seconds per frame of each step, and matching modes side by side.
 
-    python bench/reconstruct.py [--world sample_data/world] [--frames 120] [--modes sequential,spatial,custom,exhaustive]
+    python bench/reconstruct.py [--world sample_data/world] [--frames 120]
+        [--modes sequential,spatial,custom,exhaustive]
     python bench/reconstruct.py --lengths 300,1000,3000 [--mappers incremental,single,global] [--fps 5] [--seed 931]
 
 With --lengths: how reconstruction grows with the drive. Each length is a fresh street of
@@ -79,8 +80,10 @@ def lengths(args):
                 rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
                 x = rows[-1]
                 print(f"{length} m, {mapper}: {x['registered']}/{x['frames']} frames, {x['wall_s']:.0f} s", flush=True)
-    print(f"\nreconstruction against the drive's length (gentle street, seed {args.seed}, 640x360, {args.fps} frames/s)")
-    print(f"{'length':>7}{'mapper':>13}{'chunks':>7}{'frames':>8}{'regist.':>8}{'extract s/f':>12}{'match s/f':>10}{'map s/f':>9}"
+    print(f"\nreconstruction against the drive's length (gentle street, seed {args.seed}, 640x360, {args.fps} "
+          "frames/s)")
+    print(f"{'length':>7}{'mapper':>13}{'chunks':>7}{'frames':>8}{'regist.':>8}"
+          f"{'extract s/f':>12}{'match s/f':>10}{'map s/f':>9}"
           f"{'total s/f':>10}{'vs first':>9}{'peak MB':>9}{'cam err m':>10}")
     first = {}
     for x in rows:
@@ -90,7 +93,8 @@ def lengths(args):
         per = x["wall_s"] / x["frames"]
         first.setdefault(x["mapper"], per)
         err = x["error_median_m"]
-        print(f"{x['length']:>7}{x['mapper']:>13}{x.get('chunks', 1):>7}{x['frames']:>8}{x['registered']:>8}{x['extract_s'] / x['frames']:>12.3f}"
+        print(f"{x['length']:>7}{x['mapper']:>13}{x.get('chunks', 1):>7}{x['frames']:>8}{x['registered']:>8}"
+              f"{x['extract_s'] / x['frames']:>12.3f}"
               f"{x['match_s'] / x['frames']:>10.3f}{x['map_s'] / x['frames']:>9.3f}{per:>10.3f}"
               f"{per / first[x['mapper']]:>8.2f}x{x['peak_mb']:>9.0f}{err if err is not None else float('nan'):>10.2f}")
     growth = []   # the longest drive's time per frame over the shortest's, per mapper (failed: none)
@@ -148,7 +152,8 @@ def main():
               f"{r['mean_reprojection_error_px']:>10.2f}{r['georegistration']['residual_median_m']:>13.2f}"
               f"{r['truth'].get('position_error_median_m', float('nan')):>12.2f}")
     base = rows[0][1]["timings"]["match_s"]
-    print("matching time ratio to " + rows[0][0] + ": " + ", ".join(f"{m} {r['timings']['match_s'] / base:.2f}x" for m, r in rows))
+    ratios = ", ".join(f"{m} {r['timings']['match_s'] / base:.2f}x" for m, r in rows)
+    print("matching time ratio to " + rows[0][0] + ": " + ratios)
 
 
 if __name__ == "__main__":

@@ -107,7 +107,8 @@ def main():
     print(f"{'diff --since (s)':<28}{t_diff:>14.3f}")
     print(f"R-tree after the write: {rtree_ok} (SQLite's rtreecheck); GDAL's validator: {valid}")
     print("ratio = mapstore time / GDAL time (lower is better; the aims: writes within 1.5x, reads within 1.2x)")
-    print(f"result: features={n} write_vs_gdal={t_ours_w / t_gdal_w:.2f} read_vs_gdal={t_ours_r / min(t_gdal_r, t_gdal_ra):.2f} "
+    print(f"result: features={n} write_vs_gdal={t_ours_w / t_gdal_w:.2f} "
+          f"read_vs_gdal={t_ours_r / min(t_gdal_r, t_gdal_ra):.2f} "
           f"diff_s={t_diff:.3f}")
 
 

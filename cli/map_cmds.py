@@ -31,8 +31,10 @@ def echo_truth(t, what):
 @store_arg
 @click.option("--td", type=click.FloatRange(min=0, min_open=True), default=3.0, show_default=True,
               help="T_D: the largest cluster radius (m) of the points of one sign.")
-@click.option("--min-points", type=click.IntRange(min=1), default=3, show_default=True, help="Fewest sign points for a sign.")
-@click.option("--min-images", type=click.IntRange(min=1), default=2, show_default=True, help="Fewest images that saw a sign.")
+@click.option("--min-points", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Fewest sign points for a sign.")
+@click.option("--min-images", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Fewest images that saw a sign.")
 @click.option("--truth", type=click.Path(exists=True, path_type=Path), default=None,
               help="A synthetic world's folder or a GeoJSON of true signs: report found/true and the error.")
 @click.option("--png", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -114,11 +116,13 @@ def eval_localizer(store):
 @click.option("--max-distance", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Far end of U (m); default: from the localizer's error table.")
 @click.option("--group-radius", type=click.FloatRange(min=0, min_open=True), default=10.0, show_default=True,
-              help="Largest distance (m) at which two estimates of one sign are averaged (they must also agree within their expected errors).")
+              help="Largest distance (m) at which two estimates of one sign are averaged (they must also agree within "
+                   "their expected errors).")
 @click.option("--min-frames", type=click.IntRange(min=1), default=5, show_default=True,
               help="Fewest frames a sign must be detected in to be observed.")
 @click.option("--no-tracking", is_flag=True,
-              help="Between registrations use only the paper's method 2 (GPS + propagated orientation), not KLT tracking.")
+              help="Between registrations use only the paper's method 2 (GPS + propagated orientation), not KLT "
+                   "tracking.")
 @click.option("--focal-px", type=float, default=None, help="The drive's focal length, if known (else refined).")
 @engine_opt(["local", "dask"], "local", "dask: observe runs of frames as Dask tasks (a local cluster, or --scheduler).")
 @scheduler_opt

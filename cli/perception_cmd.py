@@ -159,7 +159,8 @@ def _eval_cmd(kind):
                 for c, v in r["per_class"].items():
                     rec = "-" if v["recall"] is None else f"{v['recall']:.2f}"
                     pre = "-" if v["precision"] is None else f"{v['precision']:.2f}"
-                    click.echo(f"  {c:<58} recall {rec:>5} precision {pre:>5} ({v['true']} true, {v['detected']} found)")
+                    click.echo(f"  {c:<58} recall {rec:>5} precision {pre:>5} ({v['true']} true, {v['detected']} "
+                               "found)")
         if real.get("plot"):
             click.echo(f"precision-recall plot: {real['plot']}")
 

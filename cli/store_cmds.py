@@ -33,7 +33,8 @@ def init(store):
 @store_arg
 @json_opt
 @click.option("--check", is_flag=True, help="Also check that every frame row names the image that holds its frame.")
-@click.option("--repair", is_flag=True, help="With --check: point misnamed frame rows at their own images (one version).")
+@click.option("--repair", is_flag=True,
+              help="With --check: point misnamed frame rows at their own images (one version).")
 def info(store, as_json, check, repair):
     """Show the store's layers, feature counts and current version.
 
@@ -98,8 +99,10 @@ def log(store, as_json):
 @click.option("--until", default=None, help="Compare against this version instead of the current one.")
 @click.option("--layer", default=None, help="Only this layer.")
 @click.option("--format", "fmt", type=click.Choice(["text", "json", "geojson", "gpkg"]), default="text",
-              show_default=True, help="gpkg: a GeoPackage with <layer>_inserted, _updated and _deleted layers (needs -o).")
-@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write to a file instead of stdout.")
+              show_default=True, help="gpkg: a GeoPackage with <layer>_inserted, _updated and _deleted layers (needs "
+                                      "-o).")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
+              help="Write to a file instead of stdout.")
 @click.option("--overwrite", is_flag=True, help="With --format gpkg: replace the output file if it exists.")
 def diff(store, since, until, layer, fmt, output, overwrite):
     """List what was added, removed and modified since a version or date."""
@@ -127,14 +130,15 @@ def diff(store, since, until, layer, fmt, output, overwrite):
 
 @click.command()
 @store_arg
-@click.option("--layer", default=None, help="The layer to export, e.g. semantic_signs (mapillary-json: the map's signs).")
+@click.option("--layer", default=None,
+              help="The layer to export, e.g. semantic_signs (mapillary-json: the map's signs).")
 @click.option("--format", "fmt", type=click.Choice(EXPORT_CHOICES, case_sensitive=False),
               default="geojson", show_default=True,
               help="geojson (RFC 7946, mapstore's own writer), or through GDAL: gpkg, fgb (FlatGeobuf), "
                    "shp (ESRI Shapefile), csv (WKT geometry), kml; GDAL's driver names work too. mapillary-json: "
                    "the map's signs as Mapillary-style map features with their supporting detections; osc: the "
-                   "map's changes since --since as an OpenStreetMap osmChange file; html: the map as an offline Leaflet "
-                   "page (map.html).")
+                   "map's changes since --since as an OpenStreetMap osmChange file; html: the map as an offline "
+                   "Leaflet page (map.html).")
 @click.option("--at", default=None, help="Export the layer as it was at this version or date.")
 @click.option("--since", default=None, help="With --format osc: the changes of the map since this version or date.")
 @click.option("--country", default=None, help="With --format osc: traffic_sign values of this country (DE); "

@@ -66,7 +66,8 @@ def main():
                                        min_vehicles=args.min_vehicles, min_days=args.min_days))
                 g = georegister.run(s, [r["drive"] for r in todo], with_map=True)
                 print(f"georegister {day}: moved the map by {g['correction_enu_m']} m, turned it "
-                      f"{g.get('correction_heading_deg', 0):+.3f} degrees (fit to {g['drives_used']} drives)", flush=True)
+                      f"{g.get('correction_heading_deg', 0):+.3f} degrees (fit to {g['drives_used']} drives)",
+                      flush=True)
         h = fleet_eval.history(s, args.world)
     print(fleet_eval.to_text(h))
     fleet_eval.plot(h, args.out / "fleet.png")

@@ -52,7 +52,8 @@ def main():
               f"the street moved beside the offset {med:.2f} m median, {most:.2f} m most")
     A, t, _ = fit_similarity(pairs)
     med, most = shape_displacement(A, t, pairs["day1"][0])
-    print(f"every drive ({len(pairs)}): scale {A[2, 2] - 1:+.4f}, heading {np.degrees(np.arctan2(A[1, 0], A[0, 0])):+.3f} "
+    print(f"every drive ({len(pairs)}): scale {A[2, 2] - 1:+.4f}, heading "
+          f"{np.degrees(np.arctan2(A[1, 0], A[0, 0])):+.3f} "
           f"deg; {med:.2f} m median, {most:.2f} m most")
 
 

@@ -208,14 +208,16 @@ def test_the_grid_join_at_high_latitude_and_on_a_tiny_map():
     lon, lat = 25.0, 78.2   # Svalbard
     rng = np.random.default_rng(4)
     slon, slat, _ = GEOD.fwd(np.full(300, lon), np.full(300, lat), rng.uniform(0, 360, 300), rng.uniform(0, 2000, 300))
-    olon, olat, _ = GEOD.fwd(np.full(3000, lon), np.full(3000, lat), rng.uniform(0, 360, 3000), rng.uniform(0, 2000, 3000))
+    olon, olat, _ = GEOD.fwd(np.full(3000, lon), np.full(3000, lat), rng.uniform(0, 360, 3000), rng.uniform(0, 2000,
+                                                                                                            3000))
     signs = gpd.GeoDataFrame({"feature_id": np.arange(300) + 1, "sign_class": ["s"] * 300},
                              geometry=gpd.points_from_xy(slon, slat), crs="EPSG:4326")
     obs = gpd.GeoDataFrame({"sign_class": ["s"] * 3000}, geometry=gpd.points_from_xy(olon, olat), crs="EPSG:4326")
     got = joins.candidate_pairs(None, obs, signs, 30.0, "grid")
     assert got == joins.candidate_pairs(None, obs, signs, 30.0, "geopandas") and len(got) > 30
     few = obs.iloc[:100]   # fewer observations than signs: the observations query
-    assert joins.candidate_pairs(None, few, signs, 30.0, "grid") == joins.candidate_pairs(None, few, signs, 30.0, "geopandas")
+    assert joins.candidate_pairs(None, few, signs, 30.0, "grid") == joins.candidate_pairs(None, few, signs, 30.0,
+                                                                                          "geopandas")
     one = joins.candidate_pairs(None, obs.iloc[:1], signs.iloc[:1], 1e7, "grid")
     assert len(one) == 1 and one[0][:2] == (0, 1)
     assert joins.candidate_pairs(None, obs.iloc[:0], signs, 30.0, "grid") == []
@@ -386,7 +388,8 @@ def test_the_rtree_join_asks_the_index_once_per_envelope(tmp_path):
     plan that scans the envelopes for every map sign made 20,000 signs take minutes)."""
     s = Store.create(tmp_path / "j.gpkg")
     with s.stage("build-map", {}) as w:
-        w.add("temporary_signs", [dict(geometry=_p(float(k), 0.0), sign_class="s", status="confirmed") for k in range(50)])
+        w.add("temporary_signs", [dict(geometry=_p(float(k), 0.0), sign_class="s",
+                                       status="confirmed") for k in range(50)])
     s.envelope_candidates("temporary_signs", [0.0], [1.0], [0.0], [1.0])   # makes the temporary table
     plan = [r[-1] for r in s._conn.execute("EXPLAIN QUERY PLAN " + s.envelope_sql(s.layer("temporary_signs")))]
     assert plan[0].startswith("SCAN e"), plan

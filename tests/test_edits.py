@@ -51,7 +51,8 @@ def _ogrinfo_sql(path, sql):
 
 def test_ogrinfo_update_becomes_a_version_that_diff_shows(signs_store, run_cli):
     # the issue's own command, on the layer's table: it meets every state of feature 8, changes the current one
-    r = _ogrinfo_sql(signs_store, "UPDATE semantic_signs SET sign_class = 'warning--curve-left--g1' WHERE feature_id = 8")
+    r = _ogrinfo_sql(signs_store,
+                     "UPDATE semantic_signs SET sign_class = 'warning--curve-left--g1' WHERE feature_id = 8")
     assert r.returncode == 0 and "ERROR" not in r.stderr, r.stderr
     out = run_cli("log", signs_store).output.splitlines()
     assert out[0].split()[:3] == ["3", out[0].split()[1], "edit"] and "semantic_signs: 1 modified" in out[0]

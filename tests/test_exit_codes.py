@@ -126,7 +126,8 @@ def test_a_store_another_process_writes_exits_6(cmd, tmp_path, run_cli, monkeypa
     holder = sqlite3.connect(p)
     holder.execute("BEGIN IMMEDIATE")   # another writer in the middle of its transaction
     try:
-        _assert_refused(_run(run_cli, cmd, p, tmp_path), documented_codes()["locked"], "is being written by another process")
+        _assert_refused(_run(run_cli, cmd, p, tmp_path), documented_codes()["locked"],
+                        "is being written by another process")
     finally:
         holder.rollback()
         holder.close()

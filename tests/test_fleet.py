@@ -69,7 +69,8 @@ def test_an_added_sign_never_has_the_type_of_one_taken_away_nearby(seed):
     added = [c for c in changes if c["change_type"] == "added"]
     assert added and gone
     # the generator's move radius is detect-changes' default (synth may not import the stages)
-    assert MOVE_RADIUS == detect_changes.MOVE_FACTOR * inspect.signature(detect_changes.run).parameters["radius"].default
+    radius = inspect.signature(detect_changes.run).parameters["radius"].default
+    assert MOVE_RADIUS == detect_changes.MOVE_FACTOR * radius
     for a in added:
         assert all(cls != a["sign_class"] or np.hypot(a["e"] - e, a["n"] - n) > MOVE_RADIUS for cls, e, n in gone)
 

@@ -51,9 +51,8 @@ def test_georegister_moves_cameras_points_and_model_together(with_day2, small_wo
     for before, after in ((cams0, cams1), (pts0, pts1)):
         x0 = before[["local_x", "local_y", "local_z"]].to_numpy()
         assert np.allclose(after[["local_x", "local_y", "local_z"]].to_numpy(), x0 @ M[:, :3].T + M[:, 3], atol=2e-3)
-    assert np.allclose((cams1[["local_x", "local_y", "local_z"]].to_numpy() - cams0[["local_x", "local_y",
-                                                                                      "local_z"]].to_numpy()).mean(0), t,
-                       atol=2e-3)
+    xyz = ["local_x", "local_y", "local_z"]
+    assert np.allclose((cams1[xyz].to_numpy() - cams0[xyz].to_numpy()).mean(0), t, atol=2e-3)
     # the cameras' heading turned with the model
     turn = (cams1["heading_deg"].to_numpy() - cams0["heading_deg"].to_numpy() + 180) % 360 - 180
     assert np.allclose(turn, report["correction_heading_deg"], atol=0.01)
@@ -185,7 +184,8 @@ def test_a_later_drive_whose_gps_turns_the_street_turns_the_model_by_its_share(w
 
     day2 = small_world / "day2"
     turns = {}
-    for name, gpx in (("plain", day2 / "track.gpx"), ("turned", _turned_gpx(day2 / "track.gpx", tmp_path / "t.gpx", 3.0))):
+    for name, gpx in (("plain", day2 / "track.gpx"), ("turned", _turned_gpx(day2 / "track.gpx", tmp_path / "t.gpx",
+                                                                            3.0))):
         with Store.open(copy_store(with_day2, tmp_path / name), write=True) as s:
             ingest.run(s, day2 / "video.mp4", name, "v3", gps=gpx)
             turns[name] = georegister.run(s, [name])["correction_heading_deg"]

@@ -303,7 +303,8 @@ def test_image_folders_with_exif_gps(tmp_path):
     for n in ("DSC00001.JPG", "DSC00497.JPG"):
         shutil.copy(REALDATA / "mapillary_tools_samples" / n, sony / n)
     r = ingest.run(store, sony, "sony", "action-cam")
-    assert r["frames"] == 2 and r["start_time"] == "2018-06-08T20:24:11.000Z" and r["start_time_from"] == "EXIF GPS time"
+    assert r["frames"] == 2 and r["start_time"] == "2018-06-08T20:24:11.000Z"
+    assert r["start_time_from"] == "EXIF GPS time"
     store.close()
 
 
@@ -325,7 +326,8 @@ def test_photos_without_capture_times_are_placed_by_their_own_gps(tmp_path, run_
         assert f["time"].isna().all() and store.read("drives")["start_time"].isna().all()
         # each frame at its image's own EXIF position, with the heading Mapillary's app recorded
         first = read_exif(sorted(lund.iterdir())[0])
-        assert f.geometry.iloc[0].x == pytest.approx(first["lon"]) and f.geometry.iloc[0].y == pytest.approx(first["lat"])
+        assert f.geometry.iloc[0].x == pytest.approx(first["lon"])
+        assert f.geometry.iloc[0].y == pytest.approx(first["lat"])
         assert f["heading_deg"].iloc[0] == pytest.approx(first["heading"]) and f["heading_deg"].notna().all()
         # the camera's own JPEG, EXIF and all (COLMAP reads its focal length)
         assert (store.root / f["image"].iloc[0]).read_bytes() == sorted(lund.iterdir())[0].read_bytes()
@@ -383,7 +385,8 @@ def small_disk(tmp_path):
     """A 16 MB tmpfs (a disk that fills up); needs root, as CI has."""
     disk = tmp_path / "disk"
     disk.mkdir()
-    ok = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(disk)], capture_output=True).returncode == 0
+    ok = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(disk)],
+                        capture_output=True).returncode == 0
     need(ok, "a tmpfs mount (root)")
     yield disk
     subprocess.run(["umount", "-l", str(disk)], capture_output=True)

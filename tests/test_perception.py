@@ -61,7 +61,8 @@ def test_segmenter_on_heldout_frames(heldout_world):
 
 
 def test_detector_on_heldout_frames(heldout_world):
-    r = eval_perception.eval_detector(detector_mod.Detector(), heldout_world, day=1, segmenter=segmenter_mod.Segmenter())
+    r = eval_perception.eval_detector(detector_mod.Detector(), heldout_world, day=1,
+                                      segmenter=segmenter_mod.Segmenter())
     assert r["mAP"] > 0.5, r
     found = sum(v["detected"] for v in r["per_class"].values())
     right = sum(round(v["recall"] * v["true"]) for v in r["per_class"].values() if v["recall"] is not None)
@@ -183,7 +184,8 @@ def test_coco_and_mtsd_annotations_become_training_crops(tmp_path):
 
 def test_training_with_real_crops_runs(heldout_world, tmp_path):
     imgs = _annotated_images(tmp_path, n=1)
-    crops = np.stack([detector_mod.crop_box(__import__("cv2").imread(str(imgs[0][0])), (b[1], b[2], b[1] + b[3], b[2] + b[4]))
+    crops = np.stack([detector_mod.crop_box(__import__("cv2").imread(str(imgs[0][0])), (b[1], b[2], b[1] + b[3],
+                                                                                        b[2] + b[4]))
                       for b in imgs[0][1][:2]])
     net, card = training_mod.train_detector([heldout_world], epochs=1, n_per_class=4, spot_steps=3,
                                             extra=(crops, [b[0] for b in imgs[0][1][:2]]))
@@ -199,10 +201,12 @@ def _onnx_detector(path, boxes, scores, labels, classes=None):
 
     nodes = [helper.make_node("Shape", ["image"], ["shape"])]  # uses its input, as any detector does
     outs = []
-    for name, arr in (("boxes", np.asarray(boxes, np.float32).reshape(-1, 4)), ("scores", np.asarray(scores, np.float32)),
+    for name, arr in (("boxes", np.asarray(boxes, np.float32).reshape(-1, 4)), ("scores", np.asarray(scores,
+                                                                                                     np.float32)),
                       ("labels", np.asarray(labels, np.int64))):
         nodes.append(helper.make_node("Constant", [], [name], value=numpy_helper.from_array(arr, name + "_v")))
-        outs.append(helper.make_tensor_value_info(name, TensorProto.INT64 if name == "labels" else TensorProto.FLOAT, None))
+        outs.append(helper.make_tensor_value_info(name, TensorProto.INT64 if name == "labels" else TensorProto.FLOAT,
+                                                  None))
     outs.append(helper.make_tensor_value_info("shape", TensorProto.INT64, None))
     graph = helper.make_graph(nodes, "user_detector",
                               [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, None, None])], outs)

@@ -71,7 +71,8 @@ def test_reading_commands_do_not_import_the_models(tmp_path):
     store = tmp_path / "m.gpkg"
     code = ("import sys; from mapstore.cli.main import cli\n"
             f"for args in (['init', {str(store)!r}], ['info', {str(store)!r}], ['log', {str(store)!r}]):\n"
-            "    try:\n        cli(args, standalone_mode=False)\n    except SystemExit as e:\n        assert not e.code, e\n"
+            "    try:\n        cli(args, standalone_mode=False)\n    except SystemExit as e:\n        assert not "
+            "e.code, e\n"
             "heavy = sorted(m for m in ('torch', 'sklearn', 'matplotlib') if m in sys.modules)\n"
             "print('HEAVY', heavy)\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)

@@ -54,7 +54,8 @@ def test_poses_of_the_later_drive(observed, small_world):
     # the second camera's focal length is found while registering (it differs from the first drive's)
     cams = json.loads((small_world / "world.json").read_text())["cameras"]
     f1, f2 = cams["day1"]["fx"], cams["day2"]["fx"]
-    assert abs(r["focal_px"] - f2) / f2 < 0.03 and abs(r["focal_px"] - f1) > abs(r["focal_px"] - f2), (r["focal_px"], f1, f2)
+    assert abs(r["focal_px"] - f2) / f2 < 0.03 and abs(r["focal_px"] - f1) > abs(r["focal_px"] - f2), (r["focal_px"],
+                                                                                                       f1, f2)
 
 
 def test_signs_observed_against_truth(observed):

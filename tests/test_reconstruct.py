@@ -114,7 +114,8 @@ def test_bad_inputs(small_world, tmp_path, run_cli):
     r = run_cli("reconstruct", p, "--drive", "nope", "-q")
     assert r.exit_code == 8 and "no drive nope in m.gpkg (drives: none); ingest it first" in r.output
     with Store.open(p, write=True) as s:
-        ingest.run(s, small_world / "day1" / "video.mp4", "short", "v1", gps=small_world / "day1" / "track.gpx", fps=0.25)
+        ingest.run(s, small_world / "day1" / "video.mp4", "short", "v1", gps=small_world / "day1" / "track.gpx",
+                   fps=0.25)
     r = run_cli("reconstruct", p, "--drive", "short", "-q")
     assert r.exit_code == 9 and "too few to reconstruct" in r.output
     r = run_cli("reconstruct", p, "--drive", "short", "--matching", "vocabtree", "-q")
@@ -134,7 +135,8 @@ def test_frames_that_do_not_overlap(tmp_path):
     for i in range(12):
         cv2.imwrite(str(folder / f"{i:03d}.jpg"), (rng.random((240, 320, 3)) * 255).astype(np.uint8))
     track = tmp_path / "t.csv"
-    track.write_text("time,lat,lon\n" + "".join(f"2024-05-01T08:00:{i:02d}Z,52.5,{13.4 + i * 1e-4}\n" for i in range(20)))
+    fixes = "".join(f"2024-05-01T08:00:{i:02d}Z,52.5,{13.4 + i * 1e-4}\n" for i in range(20))
+    track.write_text("time,lat,lon\n" + fixes)
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, folder, "noise", "v", gps=track, start_time="2024-05-01T08:00:00Z", fps=1)
     with pytest.raises(StageFailed, match="too little texture or overlap|do not overlap"):

@@ -114,7 +114,8 @@ def test_other_tools_geopackage_is_refused_untouched(tmp_path, run_cli):
 def test_missing_path(tmp_path, run_cli):
     r = run_cli("log", tmp_path / "nope.gpkg")
     assert r.exit_code == 3
-    assert r.output.strip() == f"Error: no store at {tmp_path / 'nope.gpkg'}; create one with: mapstore init {tmp_path / 'nope.gpkg'}"
+    nope = tmp_path / "nope.gpkg"
+    assert r.output.strip() == f"Error: no store at {nope}; create one with: mapstore init {nope}"
 
 
 def test_init_refuses_existing_file(store_path, run_cli):
@@ -134,7 +135,8 @@ def test_read_only_store_nonroot(store_path):  # pragma: no cover - CI runs as r
 def test_read_only_store(store_path, run_cli, tmp_path, monkeypatch):
     # Root ignores permission bits, so make the check see a read-only file as a user would.
     real_access = os.access
-    monkeypatch.setattr(os, "access", lambda p, mode: False if (mode & os.W_OK and Path(p) == store_path) else real_access(p, mode))
+    monkeypatch.setattr(os, "access", lambda p,
+                        mode: False if (mode & os.W_OK and Path(p) == store_path) else real_access(p, mode))
     before = file_digest(store_path)
     with pytest.raises(ReadOnlyStore, match="is read-only; make it writable"):
         Store.open(store_path, write=True)
@@ -162,7 +164,8 @@ def test_folder_swap_killed_at_any_step_is_undone_or_finished_on_open(tmp_path, 
     from mapstore.store import folders
 
     store = tmp_path / "m.gpkg"
-    final, tmp, trash = tmp_path / "m_frames" / "d1", tmp_path / "m_frames" / ".d1.new", tmp_path / "m_frames" / ".d1.old"
+    folder = tmp_path / "m_frames"
+    final, tmp, trash = folder / "d1", folder / ".d1.new", folder / ".d1.old"
     for folder, text in ((final, "old"), (tmp, "new")):
         folder.mkdir(parents=True)
         (folder / "000000.jpg").write_text(text)

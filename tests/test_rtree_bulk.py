@@ -41,7 +41,8 @@ def test_a_packed_tree_holds_the_same_boxes_and_finds_the_same_rows(tmp_path, n)
     for _ in range(30):
         x, y, s = rng.uniform(-180, 180), rng.uniform(-85, 85), rng.exponential(20)
         box = (x + s, x - s, y + s, y - s)
-        assert conn.execute(gpkg.ddl(query, t="bulk"), box).fetchall() == conn.execute(gpkg.ddl(query, t="rows"), box).fetchall()
+        assert conn.execute(gpkg.ddl(query, t="bulk"), box).fetchall() == conn.execute(gpkg.ddl(query, t="rows"),
+                                                                                       box).fetchall()
     depth = int.from_bytes(conn.execute("SELECT data FROM bulk_node WHERE nodeno = 1").fetchone()[0][:2], "big")
     assert depth == int(np.ceil(np.log(max(n, 2)) / np.log(51))) - 1 or n <= 51 and depth == 0
 

@@ -101,7 +101,8 @@ def test_wkb_columns_from_gdal_read_back_exactly():
 
     pts = [Point(1.5, -2.25, 3.0), Point(-179.9, 89.9, -10.0), Point(13.4, 52.5, 40.0)]
     cases = [
-        pa.chunked_array([pa.array(shapely.to_wkb(pts, flavor="iso")), pa.array(shapely.to_wkb(pts[:1], flavor="iso"))]),
+        pa.chunked_array([pa.array(shapely.to_wkb(pts, flavor="iso")), pa.array(shapely.to_wkb(pts[:1],
+                                                                                               flavor="iso"))]),
         pa.chunked_array([pa.array(shapely.to_wkb(pts, flavor="iso")).slice(1)]),   # an offset into the buffer
         pa.chunked_array([pa.array(shapely.to_wkb(pts, flavor="iso", byte_order=0))]),   # big-endian
         pa.chunked_array([pa.array([shapely.to_wkb(Point(1, 2)), None, shapely.to_wkb(Point(3, 4, 5), flavor="iso")])]),

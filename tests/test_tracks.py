@@ -121,7 +121,8 @@ def test_exif_gps_of_action_camera():
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 nmea_line = st.one_of(
     st.binary(max_size=90),
-    st.builds(lambda a, b: f"$GPRMC,{a},A,{b},N,01324.0,E,1.0,2.0,010524,,,A*00".encode(), st.text(max_size=12), st.text(max_size=12)),
+    st.builds(lambda a, b: f"$GPRMC,{a},A,{b},N,01324.0,E,1.0,2.0,010524,,,A*00".encode(), st.text(max_size=12),
+              st.text(max_size=12)),
     st.sampled_from([l.encode() for l in (DATA / "ublox_midnight.nmea").read_text().splitlines()]),
 )
 

@@ -115,7 +115,8 @@ def test_a_bad_manifest_is_refused_before_any_drive(text, msg, small_world, stor
 
 def test_update_refuses_a_store_without_a_map(store_path, small_world, run_cli):
     day2 = small_world / "day2"
-    r = run_cli("update", store_path, day2 / "video.mp4", "--gps", day2 / "track.nmea", "--drive", "d", "--vehicle", "v")
+    r = run_cli("update", store_path, day2 / "video.mp4", "--gps", day2 / "track.nmea", "--drive", "d", "--vehicle",
+                "v")
     assert r.exit_code == 8 and "has no geometric model yet" in r.output
     r = run_cli("update", store_path, "--manifest", store_path, "--drive", "d")
     assert r.exit_code == 2 and "not both" in r.output

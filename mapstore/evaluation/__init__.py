@@ -1,1 +1,4 @@
-"""Evaluation against a synthetic world's truth, after the stages and outside them; evaluation.truth is its one reader."""
+"""Evaluation against a synthetic world's truth, after the stages and outside them.
+
+``evaluation.truth`` is the one reader of a world's truth.
+"""

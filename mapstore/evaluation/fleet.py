@@ -95,7 +95,8 @@ def gps_floor(store, world, at=None, every=10):
         if not rows:
             continue
         gps = np.column_stack(f0.to_local([g.x for g, _ in rows], [g.y for g, _ in rows]))[:, :2]
-        true = np.column_stack(f0.to_local([float(r["lon"]) for _, r in rows], [float(r["lat"]) for _, r in rows]))[:, :2]
+        true = np.column_stack(f0.to_local([float(r["lon"]) for _, r in rows], [float(r["lat"]) for _, r in rows]))[:,
+                                                                                                                    :2]
         biases.append(np.median(gps - true, axis=0))
     if not biases:
         return {}

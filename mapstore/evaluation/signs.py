@@ -93,7 +93,8 @@ def evaluate(frame, frames, poses, obs, truth, drive):
                 continue
             R, C, method = p
             Ct = np.array(frame.to_local(float(t["lon"]), float(t["lat"]), float(t["height"]))).ravel()
-            Rt = pycolmap.Rotation3d(np.array([float(t["qx"]), float(t["qy"]), float(t["qz"]), float(t["qw"])])).matrix().T
+            Rt = pycolmap.Rotation3d(np.array([float(t["qx"]), float(t["qy"]), float(t["qz"]),
+                                               float(t["qw"])])).matrix().T
             ang = np.degrees(np.arccos(np.clip((np.trace(R @ Rt.T) - 1) / 2, -1, 1)))
             errs[method][0].append(float(np.linalg.norm(C - Ct)))
             errs[method][1].append(float(ang))

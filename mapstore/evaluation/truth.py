@@ -65,7 +65,8 @@ def truth_signs(truth, drives=("day1",)):
             if p.is_file():
                 break
     if not p.is_file():
-        raise BadInput(f"no truth signs in {truth}: give a GeoJSON of signs or a world folder with truth/signs_day1.geojson")
+        raise BadInput(f"no truth signs in {truth}: give a GeoJSON of signs or a world folder with "
+                       "truth/signs_day1.geojson")
     return read_signs(p)
 
 

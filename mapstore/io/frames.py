@@ -53,7 +53,8 @@ def read(store, drives, check_images=True):
     missing = [d for d in drives if d not in known]
     if missing:
         names = ", ".join(sorted(known)) or "none"
-        raise BadInput(f"no drive {repr(missing[0]) if single else ', '.join(missing)} in {store.path.name} (drives: {names}); "
+        raise BadInput(f"no drive {repr(missing[0]) if single else ', '.join(missing)} in {store.path.name} (drives: "
+                       f"{names}); "
                        f"ingest it first")
     frames = frames[frames["drive"].isin(drives)].sort_values(["drive", "frame_index"]).reset_index(drop=True)
     bad = _misnamed(frames)

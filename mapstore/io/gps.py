@@ -54,7 +54,8 @@ class Track:
         tr = cls(t[keep], arr[:, 0], arr[:, 1], arr[:, 2], source, arr[:, 3], arr[:, 4], list(warnings))
         bad = ~((np.abs(tr.lat) <= 90) & (np.abs(tr.lon) <= 180))
         if bad.any():
-            raise BadInput(f"{source}: {bad.sum()} fixes have impossible coordinates (latitude beyond 90 or longitude beyond 180)")
+            raise BadInput(f"{source}: {bad.sum()} fixes have impossible coordinates (latitude beyond 90 or longitude "
+                           "beyond 180)")
         return tr
 
     def shifted(self, seconds):
@@ -316,7 +317,8 @@ def _csv_rows(path, reader):
                 break
     missing = [k for k in ("time", "lat", "lon") if k not in cols]
     if missing:
-        raise BadInput(f"{path.name}: the CSV header needs columns time, lat, lon (found: {', '.join(header) or 'none'})")
+        raise BadInput(f"{path.name}: the CSV header needs columns time, lat, lon (found: "
+                       f"{', '.join(header) or 'none'})")
     fixes = []
     bad = 0
     for row in reader:
@@ -451,7 +453,8 @@ def read_gpmf(path):
             ret, stream = pg.GPMF_Init(payload, size)
             if ret != pg.GPMF_ERROR.GPMF_OK:
                 continue
-            if pg.GPMF_FindNext(stream, pg.Str2FourCC("GPSU"), pg.GPMF_RECURSE_LEVELS_AND_TOLERANT) == pg.GPMF_ERROR.GPMF_OK:
+            if pg.GPMF_FindNext(stream, pg.Str2FourCC("GPSU"),
+                                pg.GPMF_RECURSE_LEVELS_AND_TOLERANT) == pg.GPMF_ERROR.GPMF_OK:
                 raw = bytes(pg.GPMF_RawData(stream)[:16]).decode("ascii", "replace")
                 try:
                     gpsu = dt.datetime.strptime(raw[:16], "%y%m%d%H%M%S.%f").replace(tzinfo=UTC)

@@ -61,7 +61,8 @@ def plot_world(world_dir, png):
 
 
 def plot_geometric(store, png, truth_dir=None):
-    """Top view of the geometric layer: sparse points, reference cameras, the frames' GPS and (synthetic worlds) the true path."""
+    """Top view of the geometric layer: sparse points, reference cameras, the frames' GPS and (synthetic
+    worlds) the true path."""
     cams = store.read("geometric_cameras")
     pts = store.read("geometric_points")
     frames = store.read("frames")

@@ -150,8 +150,8 @@ def web_map(store, out, tiles="openstreetmap"):
     obs = store.read("realtime_observations")
     go = folium.FeatureGroup(name=f"observations ({len(obs)})", show=False)
     for r in obs.itertuples():
-        folium.CircleMarker([r.geometry.y, r.geometry.x], radius=3, color="#555555", weight=1,
-                            tooltip=html.escape(f"{r.drive}: {r.sign_class} ({r.method}, {r.n_frames} frames)")).add_to(go)
+        tip = html.escape(f"{r.drive}: {r.sign_class} ({r.method}, {r.n_frames} frames)")
+        folium.CircleMarker([r.geometry.y, r.geometry.x], radius=3, color="#555555", weight=1, tooltip=tip).add_to(go)
     go.add_to(m)
     folium.LayerControl(collapsed=False).add_to(m)
     page = m.get_root().render()

@@ -117,7 +117,8 @@ def crops_from_mtsd(root):
                 skipped += 1
                 continue
             b = o["bbox"]
-            crops += _crops_from(root / "images" / f"{p.stem}.jpg", [(b["xmin"], b["ymin"], b["xmax"], b["ymax"])], cache)
+            crops += _crops_from(root / "images" / f"{p.stem}.jpg", [(b["xmin"], b["ymin"], b["xmax"], b["ymax"])],
+                                 cache)
             names.append(o["label"])
     return np.array(crops).reshape(-1, CROP, CROP, 3), names, skipped
 

@@ -74,7 +74,8 @@ def propose(frame_bgr, sign_prob=None, scale=PROPOSAL_SCALE, min_px=6, max_px=26
     hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
     masks = _colour_masks(hsv)
     if sign_prob is not None:
-        m = cv2.resize((sign_prob > SIGN_PROB_PROPOSAL).astype(np.uint8), (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
+        m = cv2.resize((sign_prob > SIGN_PROB_PROPOSAL).astype(np.uint8), (small.shape[1], small.shape[0]),
+                       interpolation=cv2.INTER_NEAREST)
         masks.append(m)
     boxes = []
     H, W = frame_bgr.shape[:2]

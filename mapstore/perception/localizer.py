@@ -150,7 +150,8 @@ def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
     card = dict(model="LocNet", input_size=SEG_INPUT, output_size=OUT_SIZE, channels=["lateral", "height", "depth"],
                 init="shipped segmenter (encoder and first decoder stage frozen)", frozen=list(FROZEN),
                 training=dict(images=len(tr), held_out=len(te), epochs=epochs, batch=batch, seed=seed,
-                              labels="SfM keypoints in camera frame", loss="masked log-depth + relative lateral/height L1"),
+                              labels="SfM keypoints in camera frame", loss="masked log-depth + relative "
+                                                                           "lateral/height L1"),
                 evaluation=table)
     return net, card
 
@@ -228,7 +229,8 @@ def expected_error(card, distance):
     for row in card.get("evaluation", []):
         lo, hi = (float(v) for v in row["range"].split(" ")[0].split("-"))
         if lo <= distance < hi and "depth_rel" in row:
-            return float(math.hypot(row["depth_rel"], row.get("lateral_rel", 0.0), row.get("height_rel", 0.0)) * distance)
+            return float(math.hypot(row["depth_rel"], row.get("lateral_rel", 0.0), row.get("height_rel",
+                                                                                           0.0)) * distance)
     return float("inf")
 
 

@@ -88,7 +88,8 @@ class Segmenter:
             return None
         full = probs.argmax(0) == SEG_SIGN
         H, W = frame_bgr.shape[:2]
-        win = self.window_supports(frame_bgr, boxes, self.sign_gate["window_factor"], self.sign_gate["window_min_share"])
+        win = self.window_supports(frame_bgr, boxes, self.sign_gate["window_factor"],
+                                   self.sign_gate["window_min_share"])
         return [max(box_support(full, b, W, H), w) for b, w in zip(boxes, win)]
 
 

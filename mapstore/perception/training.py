@@ -244,7 +244,8 @@ def train_segmenter(worlds, out=None, epochs=12, batch=16, seed=0, progress=None
                   lambda out, t: seg_loss(out, t, weight, loss), progress)
     card = dict(model="SegNet", classes=SEG_CLASSES, input_size=SEG_INPUT, width=width,
                 output_size=(SEG_INPUT[0] // 2, SEG_INPUT[1] // 2),
-                training=dict(worlds=[str(w) for w in worlds], frames=len(x), real_frames=0 if real is None else len(real[0]),
+                training=dict(worlds=[str(w) for w in worlds], frames=len(x),
+                              real_frames=0 if real is None else len(real[0]),
                               real_share=real_share if real is not None else 0, focus=focus,
                               paste=paste if real is not None else 0,
                               box_frames=0 if boxes is None else len(boxes[0]),
@@ -424,7 +425,8 @@ def train_detector(worlds, out=None, epochs=10, batch=128, seed=0, n_per_class=1
     net.cls.load_state_dict(cls.state_dict())
     net.eval()
     card = dict(model="SpotNet spotter + SignNet classifier", classes=DET_CLASSES, crop=CROP, crop_pad=CROP_PAD,
-                threshold=SCORE_THRESHOLD, spotter=dict(width=SPOT_WIDTH, infer_width=SPOT_INFER_WIDTH, stride=SPOT_STRIDE,
+                threshold=SCORE_THRESHOLD, spotter=dict(width=SPOT_WIDTH, infer_width=SPOT_INFER_WIDTH,
+                                                        stride=SPOT_STRIDE,
                                                           steps=spot_steps),
                 training=dict(worlds=[str(w) for w in worlds], gtsdb_frames=len(gtsdb),
                               gtsdb_boxes=sum(len(b) for _, b in gtsdb), gtsrb=str(gtsrb) if gtsrb else None,

@@ -108,7 +108,8 @@ def label_points(store, obs, point_ids, progress=None):
         if image not in obs:
             continue
         if json.loads(classes) != SEG_CLASSES:
-            raise BadInput(f"the segmentation of {image} has other classes than this mapstore; run mapstore detect again")
+            raise BadInput(f"the segmentation of {image} has other classes than this mapstore; run mapstore detect "
+                           "again")
         seen += 1
         p = unpack_probs(blob)
         xy, pid, (width, height) = obs[image]

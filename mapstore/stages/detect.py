@@ -38,7 +38,8 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
             found = det.detect(img, p[SEG_SIGN])
             support = seg.box_supports(img, p, [d.box for d in found]) or [None] * len(found)
             for d, sup in zip(found, support):
-                det_rows.append(dict(drive=drive, frame_index=int(r.frame_index), image=r.image, sign_class=d.sign_class,
+                det_rows.append(dict(drive=drive, frame_index=int(r.frame_index), image=r.image,
+                                     sign_class=d.sign_class,
                                      score=d.score, box_x0=d.box[0], box_y0=d.box[1], box_x1=d.box[2],
                                      box_y1=d.box[3], model="default" if detector is None else str(detector),
                                      sign_support=sup))

@@ -246,12 +246,14 @@ def run(store, drive, radius=20.0, engine=DEFAULT_ENGINE, same_place=None, move_
     obs = store.read("realtime_observations", where="drive = ?", args=(drive,))
     runs = [v for v in store.versions() if v["command"] == "observe" and (v.get("params") or {}).get("drive") == drive]
     if not runs:
-        raise BadInput(f"drive {drive!r} has not been observed yet; run mapstore observe {store.path.name} --drive {drive}")
+        raise BadInput(f"drive {drive!r} has not been observed yet; run mapstore observe {store.path.name} --drive "
+                       f"{drive}")
     models = store.read("geometric_models")
     made_with = (runs[-1].get("params") or {}).get("model")
     if made_with is not None and len(models) and int(models["feature_id"].iloc[-1]) != made_with:
         raise BadInput(f"the observations of {drive!r} were made against another geometric model than the store's "
-                       f"current one (reconstructed since); run mapstore observe {store.path.name} --drive {drive} again")
+                       f"current one (reconstructed since); run mapstore observe {store.path.name} --drive {drive} "
+                       "again")
     temp = store.read("temporary_signs")
     if not len(temp):
         raise BadInput(f"the map of {store.path.name} is empty; run mapstore build-map first")

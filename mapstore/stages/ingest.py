@@ -148,7 +148,8 @@ def _place(frames, track, drive, rel_dir, tmp, warnings):
         h = pos["h"][k]
         rows.append(dict(
             drive=drive, frame_index=new_idx, time=_iso(t), image=str(rel_dir / kept_names[name]),
-            speed_mps=float(pos["speed"][k]), heading_deg=None if np.isnan(pos["heading"][k]) else float(pos["heading"][k]),
+            speed_mps=float(pos["speed"][k]),
+            heading_deg=None if np.isnan(pos["heading"][k]) else float(pos["heading"][k]),
             geometry=Point(float(pos["lon"][k]), float(pos["lat"][k]), 0.0 if np.isnan(h) else float(h)),
         ))
     return rows, dropped

@@ -55,7 +55,8 @@ def log_table(table):
 
 def _columns(conn, table):
     """(name, declared type) of a table's columns, from its schema."""
-    return [(gpkg.check_identifier(r[1]), r[2] or "") for r in conn.execute(gpkg.ddl("PRAGMA table_info({t})", t=table))]
+    return [(gpkg.check_identifier(r[1]), r[2] or "") for r in conn.execute(gpkg.ddl("PRAGMA table_info({t})",
+                                                                                     t=table))]
 
 
 def _layers(conn):
@@ -70,7 +71,8 @@ def _sql_type(declared):
 
 
 def installed(conn):
-    return conn.execute("SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = ?", (WRITING,)).fetchone()[0] > 0
+    return conn.execute("SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = ?", (WRITING,
+                                                                                                 )).fetchone()[0] > 0
 
 
 def install(conn):
@@ -103,6 +105,8 @@ def _install_layer(conn, t):
     old = ", ".join(f"OLD.{c}" for c in rest)
     log_cols = ", ".join(["fid", _OP, _WHEN] + rest)
     v = f"{t}_current"
+    kept = (f"mapstore: fid, feature_id, v_added and v_removed of {t} are kept by mapstore and cannot be edited; "
+            "edit the other columns, or delete the feature")
     # every name below is a column or table of the store's own schema, checked by check_identifier
     triggers = [
         # a statement like "UPDATE t ... WHERE feature_id = 1" meets every state of the feature: it changes
@@ -110,7 +114,7 @@ def _install_layer(conn, t):
         f"""CREATE TRIGGER mapstore_edit_{t}_guard_update BEFORE UPDATE ON {t} WHEN {marker}
 BEGIN
   SELECT RAISE(IGNORE) WHERE OLD.v_removed IS NOT NULL AND NEW.v_removed IS OLD.v_removed;
-  SELECT RAISE(ABORT, 'mapstore: fid, feature_id, v_added and v_removed of {t} are kept by mapstore and cannot be edited; edit the other columns, or delete the feature')
+  SELECT RAISE(ABORT, '{kept}')
    WHERE NEW.fid IS NOT OLD.fid OR NEW.feature_id IS NOT OLD.feature_id OR NEW.v_added IS NOT OLD.v_added
       OR NEW.v_removed IS NOT OLD.v_removed;
 END""",
@@ -118,7 +122,8 @@ END""",
 BEGIN
   INSERT OR IGNORE INTO {log} ({log_cols}) VALUES (OLD.fid, 'update', {_NOW}, {old});
 END""",
-        f"""CREATE TRIGGER mapstore_edit_{t}_guard_delete BEFORE DELETE ON {t} WHEN {marker} AND OLD.v_removed IS NOT NULL
+        f"""CREATE TRIGGER mapstore_edit_{t}_guard_delete BEFORE DELETE ON {t} WHEN {marker} AND OLD.v_removed \
+IS NOT NULL
 BEGIN
   SELECT RAISE(IGNORE);
 END""",
@@ -196,7 +201,8 @@ def seal(store, writer):
                     continue
                 cur = dict(zip(rest, cur))
                 feature = _fresh_feature_id(conn, t, cur["feature_id"], fid)
-                conn.execute(gpkg.ddl("UPDATE {t} SET feature_id = ?, v_added = ?, v_removed = NULL WHERE fid = ?", t=t),
+                conn.execute(gpkg.ddl("UPDATE {t} SET feature_id = ?, v_added = ?, v_removed = NULL WHERE fid = ?",
+                                      t=t),
                              (feature, writer.version, fid))
                 got["added"].append(feature)
                 continue
@@ -291,7 +297,8 @@ def edit(store, layer, feature_id, values=None, delete=False, move=None):
         raise BadInput(f"layer {lay.name} has no geometry to move")
     cur = store.read(lay.name, where="feature_id = ?", args=(int(feature_id),))
     if not len(cur):
-        raise BadInput(f"no current feature {feature_id} in {lay.name} (see mapstore diff or the {lay.current_view} layer)")
+        raise BadInput(f"no current feature {feature_id} in {lay.name} (see mapstore diff or the {lay.current_view} "
+                       "layer)")
     params = dict(client="mapstore edit", layer=lay.name, feature=int(feature_id), set=values, delete=delete,
                   move=list(move) if move is not None else None)
     with store.stage("edit", params) as w:

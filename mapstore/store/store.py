@@ -435,7 +435,8 @@ class Store:
         last = self.version(head)
         schema = [r[0] for r in self._conn.execute("SELECT name FROM mapstore_migrations ORDER BY name")]
         layers = [
-            dict(name=l.name, group=l.group, geometry=(l.geometry_type + ("Z" if l.has_z else "")) if l.geometry else None,
+            dict(name=l.name, group=l.group,
+                 geometry=(l.geometry_type + ("Z" if l.has_z else "")) if l.geometry else None,
                  count=self.count(l.name), view=l.current_view, description=l.description)
             for l in self.layers().values()
         ]
@@ -865,7 +866,8 @@ class Store:
         names = (lay.name, lay.current_view)
         if lay.geometry:
             t = f"rtree_{lay.name}_{lay.geometry}"
-            ext = self._conn.execute(gpkg.ddl("SELECT min(minx), min(miny), max(maxx), max(maxy) FROM {t}", t=t)).fetchone()
+            ext = self._conn.execute(gpkg.ddl("SELECT min(minx), min(miny), max(maxx), max(maxy) FROM {t}",
+                                              t=t)).fetchone()
             for n in names:
                 self._conn.execute(
                     "UPDATE gpkg_contents SET last_change = ?, min_x = ?, min_y = ?, max_x = ?, max_y = ?"
@@ -896,7 +898,8 @@ class Writer:
         self.swaps.append(folders.Swap(str(tmp), str(final), str(trash)))
 
     def _next_ids(self, lay, n):
-        start = self._conn.execute(gpkg.ddl("SELECT coalesce(max(feature_id), 0) FROM {t}", t=lay.name)).fetchone()[0] + 1
+        start = self._conn.execute(gpkg.ddl("SELECT coalesce(max(feature_id), 0) FROM {t}",
+                                            t=lay.name)).fetchone()[0] + 1
         return list(range(start, start + n))
 
     def add(self, layer, data, feature_ids=None):
@@ -927,7 +930,8 @@ class Writer:
         names = ["fid", "feature_id", "v_added"] + cols
         geoms = None
         if lay.geometry:
-            geoms = df["geometry"].to_numpy(dtype=object) if "geometry" in df.columns else np.full(n, None, dtype=object)
+            geoms = df["geometry"].to_numpy(dtype=object) if "geometry" in df.columns else np.full(n, None,
+                                                                                                   dtype=object)
             values.append(gpkg.encode(geoms, z=lay.has_z))
             names.append(lay.geometry)
         rows = zip(fids, feature_ids, [self.version] * n, *values)

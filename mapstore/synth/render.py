@@ -74,7 +74,8 @@ class Renderer:
         rays = self._pix @ (R.T @ self.Kinv).T
         rz = rays[:, 2].reshape(self.h, self.w)
         with np.errstate(divide="ignore", invalid="ignore"):
-            dist = np.where(rz < 0, C[2] / -rz * np.linalg.norm(rays[:, :2].reshape(self.h, self.w, 2), axis=-1), np.inf)
+            dist = np.where(rz < 0, C[2] / -rz * np.linalg.norm(rays[:, :2].reshape(self.h, self.w, 2), axis=-1),
+                            np.inf)
         mask = dist < self.max_dist * 1.5
         # pick a coarser ground level for the far field to avoid aliasing
         g = self.scene.ground

@@ -295,7 +295,8 @@ def make_changes(rng, signs, xy, s):
     for sid in replaced:
         c = by_id[sid]
         new = next(x for x in rng.permutation(SIGN_CLASSES) if x != c["sign_class"])
-        changes.append(dict(change_type="replaced", sign_class=new, old_class=c["sign_class"], e=c["e"], n=c["n"], z=c["z"]))
+        changes.append(dict(change_type="replaced", sign_class=new, old_class=c["sign_class"], e=c["e"], n=c["n"],
+                            z=c["z"]))
         c["sign_class"] = new
     t = tangent(xy)
     nrm = np.stack([t[:, 1], -t[:, 0]], -1)
@@ -328,7 +329,8 @@ def make_changes(rng, signs, xy, s):
                             from_e=c["e"], from_n=c["n"]))
         c.update(e=float(pos[0]), n=float(pos[1]), k=int(k), facing=(float(-t[k][0]), float(-t[k][1])))
     for _ in range(2):
-        spots = [(ch["e"], ch["n"]) for ch in changes] + [(ch["from_e"], ch["from_n"]) for ch in changes if "from_e" in ch]
+        spots = [(ch["e"], ch["n"]) for ch in changes] + [(ch["from_e"],
+                                                           ch["from_n"]) for ch in changes if "from_e" in ch]
         k, pos = free_spot(6, exclude_xy=spots, spread=CHANGE_RADIUS + 2)
         if k is None:
             continue

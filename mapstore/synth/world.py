@@ -66,7 +66,8 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     back_tex = scene.add_texture(solid_texture((140, 140, 140), 16, 16))
     pole_tex = scene.add_texture(solid_texture((150, 150, 150)))
     (outdir / "truth").mkdir(parents=True, exist_ok=True)
-    world = dict(seed=seed, length_m=length_m, route=route, seg_classes=SEG_CLASSES, labels_every=labels_every, route_length_m=float(s[-1]), days=days, fps=fps,
+    world = dict(seed=seed, length_m=length_m, route=route, seg_classes=SEG_CLASSES, labels_every=labels_every,
+                 route_length_m=float(s[-1]), days=days, fps=fps,
                  width=width, height=height, origin=frame.as_dict(),
                  quaternion_convention="camera-to-local-ENU; camera x right, y down, z forward",
                  gps=dict(rate_hz=1, noise_m=1.5, bias_m=1.5, vertical_noise_m=2.0),
@@ -100,7 +101,8 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
             extra += sign_quads(scene, c, tex_cache, back_tex)
             extra += pole_quads(np.array([c["e"], c["n"]]) - np.array(c["facing"]) * 0.08,
                                 c["z"] - c["size"] / 2 + 0.05, 0.04, pole_tex)
-        poses_rows, boxes, done = render_drive(outdir, cfg, times, C, Rs, K, (width, height), scene, extra, signs, frame, fps,
+        poses_rows, boxes, done = render_drive(outdir, cfg, times, C, Rs, K, (width, height), scene, extra, signs,
+                                               frame, fps,
                                               labels_every, seed, (done, total, progress), lens)
         write_day_truth(outdir / "truth", cfg.day, poses_rows, boxes, signs_geojson(signs, frame))
         track = gps_track(rng, times, C, frame, cfg.start)

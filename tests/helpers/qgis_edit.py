@@ -16,7 +16,8 @@ path, layer, move_id, retype_id, delete_id, new_class = sys.argv[1:7]
 app = QgsApplication([], False)
 app.initQgis()
 lyr = QgsVectorLayer(f"{path}|layername={layer}|subset=\"v_removed\" IS NULL", layer, "ogr")
-out = {"valid": lyr.isValid(), "can_edit": bool(lyr.dataProvider().capabilities() & lyr.dataProvider().ChangeAttributeValues)}
+out = {"valid": lyr.isValid(),
+       "can_edit": bool(lyr.dataProvider().capabilities() & lyr.dataProvider().ChangeAttributeValues)}
 by_id = {f["feature_id"]: f for f in lyr.getFeatures()}
 lyr.startEditing()
 f = by_id[int(move_id)]
