@@ -111,21 +111,18 @@ def test_a_wide_lens_on_a_street_without_a_corner_calibrates_itself(wide_gentle_
     f = rep["focal"]["day1"]
     # a barrel lens seen as a pinhole looks narrower: the auto camera model takes RADIAL and finds k1
     assert f["method"].startswith("field-of-view sweep") and f["camera_model"] == "RADIAL", f
-    # (one CI run in session 26 found k1 -0.072 with k2 +0.005 and the focal 0.6 % low: k1 and k2 trade)
+    # k1 and k2 trade against each other, so k1 is asked within a band, not at the truth
     assert rep["distortion_refined"] and -0.07 < f["params"][3] < -0.03, f["params"]
-    # the battery (bench/calibration.py) measures the 3 % of issue 15 on five worlds; one test run on this short
-    # world has more spread: +5.5 % once (both sweep windows high, 283 and 277 px for 268.5), in a CI run that
-    # shared the two cores with a demo (COLMAP's threads make runs differ). Another CI run's refinement took
-    # the sweep's 273 px to 193 px and kept it: reconstruct's FAR_DRIFT rule now retries and then holds it fixed
+    # the battery (bench/calibration.py) asks 3 % of its longer worlds; this short world spreads more from run
+    # to run (COLMAP's threads), and a refinement that runs away is caught by reconstruct's FAR_DRIFT rule
     assert abs(f["refined_focal_px"] - cam["fx"]) / cam["fx"] < 0.08, (f, cam["fx"])
     assert rep["frames_registered"] >= 0.85 * rep["frames_total"]
     assert rep["truth"]["position_error_median_m"] < 2.5
     assert rep["focal_check"]["kept"] in ("fixed", "refined")
     # levelled by the way the car moves: the camera's pitch on its mount found, not left in as a slope
     assert abs(rep["georegistration"]["mount_pitch_deg"]["day1"] - cam["mount_pitch_deg"]) < 1.0, rep["georegistration"]
-    # a given focal is held fixed: tests/test_reconstruct.py (a hint 5 % off is kept) and the battery (5 of 5
-    # worlds with the true focal given). Mapping this wide world with the focal fixed found no model on any
-    # seed in one CI run, so it is not asked here (the closing note of session 7 says so)
+    # a given focal is held fixed: tests/test_reconstruct.py and the battery test that; mapping this wide
+    # short world with the focal fixed is not reliable enough to ask here
 
 
 def test_shifted_windows_stay_on_the_drive():

@@ -191,7 +191,7 @@ def test_a_later_drive_whose_gps_turns_the_street_turns_the_model_by_its_share(w
             turns[name] = georegister.run(s, [name])["correction_heading_deg"]
     # beside what day 2's own GPS turns it, the turned drive turns it by half of 3 degrees (the heading is
     # clockwise from north, the turn counter-clockwise)
-    assert -2.2 < turns["turned"] - turns["plain"] < -0.9, turns   # one run: -1.82
+    assert -2.2 < turns["turned"] - turns["plain"] < -0.9, turns
 
 
 def test_the_similarity_weighs_each_drive_the_same_and_drops_bad_registrations():

@@ -334,10 +334,8 @@ def test_photos_without_capture_times_are_placed_by_their_own_gps(tmp_path, run_
     r = run_cli("reconstruct", s, "--drive", "lund", "-q", "--json")
     assert r.exit_code == 0, r.output
     rep = json.loads(r.stdout)
-    # the attempts and warnings say why a run fell short. COLMAP's threads make runs differ: most runs keep 28
-    # of 29; two CI runs kept 23 and 26 (in the second every frame registered and 3, a stretch of the model bent
-    # beyond five times the median frame's distance from the phone GPS, were left out), so the bound is three
-    # quarters of the frames
+    # the attempts and warnings say why a run fell short. COLMAP's threads make runs differ, and frames of a
+    # stretch bent beyond the phone GPS's rule are left out, so the bound is three quarters of the frames
     assert rep["frames_registered"] >= 22 and rep["matching"] == "exhaustive", (
         rep["frames_registered"], rep.get("mapping_attempts"), rep.get("warnings"))
     # phone GPS (EXIF GPSDOP 10): the residual is printed, and is of the GPS's order, not the street's

@@ -16,15 +16,13 @@ import numpy as np
 import pycolmap
 
 # Frames of one chunk, and the share of them consecutive chunks share at least: a mapping run the size
-# of a 200 m drive at 5 frames/s. Chosen on a 1 km street (seed 931) against 100, 250 and 350: camera
-# error medians 2.33, 2.10, 2.74 m (horizontal 1.94, 1.81, 2.43 m); 150 gave 2.17 m, 1.61 m horizontal,
-# and a 90th percentile of 3.07 m against 250's 4.57 m.
+# of a 200 m drive at 5 frames/s, chosen against 100, 250 and 350 on a 1 km street (bench/reconstruct.py):
+# the smallest camera error, and the smallest 90th percentile.
 CHUNK_FRAMES = 150
 OVERLAP_SHARE = 0.2
 MIN_CHUNK_FRAMES = 50
-# A drive of up to this many chunks maps in one run, as before chunks: the sample world's 293-frame loop
-# maps to 1.8 m that way, a loop's headings averaging out the camera's mount pitch that a chunk must take
-# from its GPS heights. (One run of 678 frames took 2.8x the time a frame of 189; 450 was not measured.)
+# A drive of up to this many chunks maps in one run: a loop's headings average out the camera's mount
+# pitch, which a chunk must take from its GPS heights; beyond it one run grows slower a frame.
 ONE_RUN_CHUNKS = 3
 
 

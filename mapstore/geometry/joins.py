@@ -189,8 +189,7 @@ def join_grid(obs, signs, radius, same_class=False):
     o_order, s_order = np.argsort(ko), np.argsort(ks)
     ko, ks = ko[o_order], ks[s_order]
     o_lon, o_lat, s_side = olon[o_order], olat[o_order], _Signs.of(slon[s_order], slat[s_order])
-    # The smaller side queries the larger: a million sorted queries into ten million keys take 0.05 s,
-    # ten million queries into a million keys ten times that
+    # The smaller side queries the larger: sorted queries are the cost, so fewer of them is far quicker
     if len(ks) < len(ko):
         s_pos, o_pos = _neighbours(ks, ko, nx)
     else:

@@ -63,8 +63,7 @@ def _to_uint8_scale(desc):
 
 
 # Registration finds the frame's SIFT features on the frame scaled to at most this width: at 1280x720 a
-# quarter of the pixels, 3.5x less time (SIFT was two thirds of a frame's pose), camera positions on the
-# sample world's day 2 as good (median 0.75 against 0.74 m from the truth; bench/realtime.py)
+# quarter of the pixels and several times less time, with camera positions as good (bench/realtime.py)
 REGISTER_WIDTH = 640
 
 

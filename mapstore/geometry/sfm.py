@@ -119,11 +119,9 @@ def sift_settings(photos, sizes, max_features=None, first_octave=None, max_image
     SMALL_FRAME_FEATURES on small video frames; ``first_octave`` unless None. A frame is small as SIFT sees
     it: scaled down to ``max_image_size`` on its long side where that is given.
 
-    Why: real photographs a few metres apart need the finer scale (the 29 Lund phone photos: no model at
-    octave 0, 27 registered at -1), and so do small frames. On 640x360 frames octave 0 gave 0.61 px of
-    reprojection error and a focal biased 1.4-4.1 % low on a 120-degree lens; octave -1 gave 0.40 px and
-    +1.4 % at 1200 features (4096: 0.35 px, +0.4 %, but three times the time). The README's calibration
-    rows have the battery's figures.
+    Why: real photographs a few metres apart need the finer scale, and so do small frames, whose focal
+    comes out biased low at octave 0 on a wide lens. 1200 features keep small frames' mapping quick; the
+    calibration battery (``bench/calibration.py``) measures what that costs.
     """
     small = not photos and any(w and h and _seen_long_side(w, h, max_image_size) < SMALL_FRAME_PX
                                for w, h in sizes)
@@ -226,12 +224,11 @@ def mapping_options(refine_distortion, names=None, photos=False, seed=0, refine_
     ``refine_focal``: False holds the focal where it was set (a given or already estimated one)."""
     opts = pycolmap.IncrementalPipelineOptions()
     if photos:
-        # the 29 Lund phone photos (a walk down a street): COLMAP's defaults gave 2 to 29 frames from run to
-        # run, its initial pair often a degenerate forward step (it allows 0.95) and the photos a few metres
-        # apart sharing fewer than its 30 inliers; with these, 29/29 in each of three runs
+        # photos metres apart along a street: COLMAP's default initial pair is often a degenerate forward
+        # step (it allows 0.95), and neighbours share fewer than its 30 inliers
         opts.mapper.init_max_forward_motion = 0.8
         opts.mapper.abs_pose_min_num_inliers = 15
-    # refining distortion from an uncalibrated forward-moving camera runs away (shared/notes/pycolmap.md)
+    # distortion refined from an uncalibrated forward-moving camera runs away
     opts.ba_refine_extra_params = refine_distortion
     opts.mapper.abs_pose_refine_extra_params = refine_distortion
     opts.ba_refine_focal_length = refine_focal
@@ -440,8 +437,7 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         tries = windows[:1] + _shifted(group["image"].tolist(), windows[0]) + windows[1:3]
         good = []
         # one mapping run is a draw (COLMAP's threads and its initial pair): when no window gives a model,
-        # the windows are swept once more with other seeds (a wide gentle-street world gave no model on one
-        # CI run and models on the runs before)
+        # the windows are swept once more with other seeds
         for names, seeds in [(n, 0) for n in tries] + [(n, SWEEP_RETRY_SEED) for n in tries]:
             trials = _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress,
                             seed0=seeds)
@@ -461,7 +457,7 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         found = [best] + [c for c in checks if c["registered"]]
         focals = [t["focal_px"] for t in found]
         # the window whose focal is nearest all the others (the median's element; between two, the sweep's
-        # own): the mean of two windows, 278 and 202 px, was 11 % off where the first was 3.5 %
+        # own): one window gone wrong pulls a mean far off, never the median's element
         middle = min(enumerate(found), key=lambda kt: (sum(abs(kt[1]["focal_px"] - f) for f in focals), kt[0]))[1]
         focal = float(middle["focal_px"])
         spread = float(max(abs(f - focal) for f in focals) / focal)

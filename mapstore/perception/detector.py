@@ -36,10 +36,9 @@ SIGN_PROB_PROPOSAL = 0.3  # segmenter sign probability that makes a region a can
 
 
 SPOT_THRESHOLD = 0.05  # spotter heat under which a peak is not worth classifying
-# The spotter learned frames at SPOT_WIDTH (640) wide but looks at them at up to this width (never upscaled):
-# far signs of 10-20 px stay 7-15 px instead of 5-10. Chosen between 640 and 960 (the only two tried) on a
-# synthetic validation world (seed 201, 1280x720: mAP@0.4 0.787 -> 0.825) and GTSDB's held-out frames
-# 700-799 (AP@0.5 0.841 -> 0.887, proposal recall 0.917 -> 0.917), which agreed.
+# The spotter learned frames at SPOT_WIDTH (640) wide but looks at them at up to this width (never upscaled),
+# so far signs stay a few pixels larger. Chosen over 640 on a synthetic validation world (seed 201) and
+# GTSDB's held-out frames 700-799, which agreed.
 SPOT_INFER_WIDTH = 960
 CROP_PAD = 0.1         # the classifier sees each spotted box with this much context on each side
 KNOWN_SHARE = 0.5      # a sign whose best class holds less of its sign probability is other-sign

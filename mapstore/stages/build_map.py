@@ -251,10 +251,8 @@ MIN_SIGN_SIZE_M = 0.3
 
 
 # A triangulated track must also land within T_D, look its size and be detected where it should be seen
-# (below), so its segmenter gate can be lower than observe's MIN_BOX_SUPPORT. Of the tracks passing every other
-# test on fifteen dev worlds' day 1 (seeds 502-516), the true signs' supports went down to 0.12 and 0.14 (yield
-# signs, which the synthetic segmenter sees poorly: 0.12-0.31 on four worlds), the one false sign far off any
-# sign had 0.03.
+# (below), so its segmenter gate can be lower than observe's MIN_BOX_SUPPORT: below the true signs the
+# synthetic segmenter sees poorly (yield signs) and above the false ones, on dev worlds 502-516.
 TRIANGULATED_MIN_SUPPORT = 0.08
 
 

@@ -62,8 +62,8 @@ MOVE_FACTOR = 5.0        # "found again within a few R": a removal and an additi
 MISREAD_M = 1.5          # one sign read as two types lands this close to itself
 
 
-# expected error of the position build-map gives a sign, before any drive refines it: the semantic layer's
-# median error on five fresh worlds never used for tuning (seeds 501-505: 0.43-0.92 m, README)
+# expected error of the position build-map gives a sign, before any drive refines it: about the semantic
+# layer's median error on fresh worlds never used for tuning
 MAP_ERROR_M = 0.8
 
 

@@ -246,8 +246,7 @@ def merge(obs, radius):
         def side_by_side(m):
             # one image that shows both as boxes that do not touch: two signs, however near their estimates.
             # One image is enough (one sign makes one box an image); in the others the two may line up, their
-            # boxes overlapping, as they pass out of view (two 30 limits 3.5 m apart did: merged or not by
-            # centimetres of pose, run to run)
+            # boxes overlapping, as they pass out of view
             boxes_m = defaultdict(list)
             for d in m["members"]:
                 if d["frame_index"] in boxes_o:
@@ -276,10 +275,9 @@ def merge(obs, radius):
 
 
 # The localizer card's error table is measured on the map drive's own held-out frames, at all of their SfM
-# points. A later drive's sign is a few pixels of another drive, seen from a pose of its own: on day 2 of
-# fifteen dev worlds (seeds 502-516) the localizer's 34 sign observations erred a median 1.87 times the table's
-# figure, the triangulated ones 1.11 times their expected error (`mapstore evaluate` prints both ratios). The
-# expected error weighs an observation against the other candidate, in the merge and in the fleet's mean.
+# points; a later drive's sign is a few pixels of another drive, seen from a pose of its own, and errs about
+# twice that (chosen on dev worlds 502-516; `mapstore evaluate` prints the ratio for a world). The expected
+# error weighs an observation against the other candidate, in the merge and in the fleet's mean.
 LOCALIZER_DRIVE_FACTOR = 1.9
 
 

@@ -191,19 +191,14 @@ def _georegister(rec, imgs, gps, tilt=False, travel=True):
                    **_residuals(imgs, gps))
 
 
-# Seeds of the mapper's RANSAC and initial-pair choice. One seed is not one model: COLMAP's threads
-# make runs differ, and one run in several of a short forward-moving clip (the GoPro) or a photo walk
-# (Lund) keeps a third of the frames or folds the track so the GPS cannot align it. A retry costs one
-# mapping run, far less than a user finding out downstream. Five, not three: a 100-degree barrel lens on a
-# gentle street (tests/test_calibration.py) kept 25, 86, 23 and 86 of 89 frames from four first tries, and
-# one CI run's best of three was 74.
+# Seeds of the mapper's RANSAC and initial-pair choice. COLMAP's threads make runs differ, and a short
+# forward-moving clip or a photo walk sometimes keeps a third of its frames or folds its track. A retry
+# costs one mapping run, far less than a user finding out downstream; wide lenses need more than three.
 MAPPING_SEEDS = (0, 1, 2, 3, 4)
 GOOD_SHARE = 0.9
-# a frame further from its GPS fix than this (gravity_aligned_sim3's inlier distance) and than five times the
-# median frame is off the model's fit: GPS noise puts a frame there almost never (a phone's EXIF GPS, 10 m
-# accuracy: when this was chosen the Lund photos' furthest 3 of 29 sat 8.9 m off, at 3.1 times their median;
-# two runs in session 29 had a stretch 15-30 m off, at 4-6 times, a different stretch in each: a bend of the
-# model, not the GPS's noise)
+# A frame further from its GPS fix than ALIGN_M (gravity_aligned_sim3's inlier distance) and than
+# ALIGN_MEDIANS times the median frame is off the model's fit: GPS noise, even a phone's, almost never puts
+# a frame there, while a bent stretch of the model does.
 ALIGN_M = 6.0
 ALIGN_MEDIANS = 5.0
 
@@ -388,9 +383,7 @@ def _focal_drift(rec, frames, by_name, focal):
 
 
 # A refinement that moves the focal this many times the estimate's uncertainty (8 % at the least) has left
-# the estimate's basin for the degenerate solutions of forward motion, not corrected it. On the 100-degree
-# gentle-street world of tests/test_calibration.py three runs moved a sweep's 271-279 px focal 0.8-4.1 %,
-# each nearer the truth (268.5 px); one CI run's moved it 29 %, to 193 px, and that model was kept.
+# the estimate's basin for the degenerate solutions of forward motion, not corrected it.
 FAR_DRIFT = 4.0
 
 
@@ -564,8 +557,7 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
             doubts = _calibration_warnings(rec, geo, frames, by_name, report["focal"])
             report["warnings"] += doubts
             # an estimated focal is a hypothesis: the model mapped with it fixed is the other one, and the GPS
-            # (which the images never saw) judges between them. One 50-degree world gave 1.4 m and 3.8 m
-            # camera errors from two runs of the refined mapping alone.
+            # (which the images never saw) judges between them; the refined mapping alone varies run to run.
             if doubts or not all(h.get("given") for h in report["focal"].values()):
                 far = bool(_far_drifts(rec, frames, by_name, report["focal"]))
                 rec, others, geo, attempts = _or_fixed(report, (rec, others, geo, attempts), bool(doubts), far,
