@@ -17,8 +17,8 @@ import tracemalloc
 
 import numpy as np
 
-from mapstore.geometry.sfm import load_model
 from mapstore.stages import build_map
+from mapstore.store.colmap import load_model
 from mapstore.store.store import Store
 
 

@@ -10,6 +10,7 @@ from mapstore.geometry import sfm
 from mapstore.geometry.chunks import CHUNK_FRAMES
 from mapstore.stages import georegister as geo_mod
 from mapstore.stages import reconstruct as reconstruct_mod
+from mapstore.store import colmap
 from mapstore.store.blobs import jsonable
 from mapstore.store.store import Store
 
@@ -91,7 +92,7 @@ def reconstruct(store, drives, matching, camera_model, focal_px, refine_focal, m
 def export_colmap(store, outdir, fmt):
     """Write the store's COLMAP model (local ENU frame) to OUTDIR as a COLMAP model."""
     with Store.open(store) as s:
-        n_img, n_pts = sfm.export_colmap(s, outdir, fmt)
+        n_img, n_pts = colmap.export_colmap(s, outdir, fmt)
     click.echo(f"wrote a COLMAP {fmt} model with {n_img} images and {n_pts} points to {outdir}")
 
 

@@ -12,7 +12,8 @@ from shapely.geometry import Point
 
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame
-from mapstore.geometry.sfm import _shifted, _sweep_windows, sift_settings, track_headings, travel_downs
+from mapstore.geometry.focal import _shifted, _sweep_windows, track_headings
+from mapstore.geometry.sfm import sift_settings, travel_downs
 from mapstore.stages import ingest
 from mapstore.store.store import Store
 from mapstore.synth.lens import Lens, distort, focal_for_fov

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from conftest import copy_store
 
-from mapstore.geometry.sfm import load_model
 from mapstore.stages import ingest
+from mapstore.store.colmap import load_model
 from mapstore.store.store import Store
 
 

@@ -97,7 +97,9 @@ def test_synth_imports_only_taxonomy_and_geo():
 
 
 def test_store_imports_nothing_above_it():
-    assert not _violations("mapstore.store", ["mapstore.store", "mapstore.errors", "mapstore.taxonomy"])
+    # the leaves only (geo: the COLMAP model's local frame, store.colmap)
+    assert not _violations("mapstore.store", ["mapstore.store", "mapstore.errors", "mapstore.taxonomy",
+                                              "mapstore.geo"])
 
 
 def test_leaves_import_no_other_part():

@@ -10,10 +10,11 @@ import pytest
 
 from mapstore.errors import GpsMisfit, StageFailed
 from mapstore.evaluation import geometric as eval_geometric
-from mapstore.geometry.sfm import load_model
+from mapstore.geometry import chunks, sfm
 from mapstore.stages import ingest
 from mapstore.stages import reconstruct as reconstruct_mod
 from mapstore.store import blobs
+from mapstore.store.colmap import load_model
 from mapstore.store.store import Store
 
 
@@ -204,7 +205,7 @@ def test_a_drive_mapped_in_chunks_is_one_consistent_model(small_world, tmp_path)
     assert r["truth"]["position_error_median_m"] < 3.0, r["truth"]
     assert r["focal"]["day1"]["refined_focal_px"] == pytest.approx(true_f, rel=1e-6)
 
-    from mapstore.geometry.sfm import load_model
+    from mapstore.store.colmap import load_model
 
     rec, _, _ = load_model(s)
     assert rec.num_reg_images() == r["frames_registered"] and rec.num_cameras() == 1
@@ -221,7 +222,7 @@ def test_a_split_drive_is_merged_with_each_part_on_its_gps(small_world, tmp_path
     """The two halves of a drive mapped as two models (as a drive the mapper splits): the second,
     geo-registered on its own GPS, joins the first, and the residual is over both."""
     from mapstore.geo import LocalFrame, lon_lat_h
-    from mapstore.geometry import sfm
+    from mapstore.geometry import focal
     from mapstore.io import frames as frames_mod
 
     s = Store.create(tmp_path / "m.gpkg")
@@ -233,34 +234,34 @@ def test_a_split_drive_is_merged_with_each_part_on_its_gps(small_world, tmp_path
     sfm.extract(db, s.root, frames["image"], "SIMPLE_RADIAL", 4096, None)
     sfm.match_pairs(db, "sequential", frames, enu, tmp_path)
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
-    sfm.set_focal(db, 1, true_f, prior=True)
+    focal.set_focal(db, 1, true_f, prior=True)
     names = list(frames["image"])
     half = len(names) // 2
-    first, second = (reconstruct_mod._models(db, s.root, tmp_path / tag, "incremental", False, half, None,
+    first, second = (sfm.mapping_models(db, s.root, tmp_path / tag, "incremental", False, half, None,
                                              refine_focal=False, names=part)[0]
                      for tag, part in (("a", names[:half]), ("b", names[half:])))
     by_name = {n: i for i, n in enumerate(names)}
     imgs = [im for im in first.images.values() if im.has_pose]
-    geo = reconstruct_mod._georegister(first, imgs, enu[[by_name[im.name] for im in imgs]])
+    geo = sfm.georegister_model(first, imgs, enu[[by_name[im.name] for im in imgs]])
     n1, n2 = first.num_reg_images(), second.num_reg_images()
     report = {}
-    left, geo2 = reconstruct_mod._merge_split(first, [(n2, second)], frames, enu, geo, report)
+    left, geo2 = chunks.merge_split(first, [(n2, second)], frames, enu, geo, report)
     assert left == [] and report["split_models_merged"] == [n2]
     assert first.num_reg_images() == n1 + n2 >= 0.9 * len(names)
     assert geo2[1]["residual_median_m"] < 3.0 and "merged" in geo2[1]["method"]
     # a part with a camera of its own (a focal refined apart) is left out, not merged into wrong poses
-    third = reconstruct_mod._models(db, s.root, tmp_path / "c", "incremental", False, half, None,
+    third = sfm.mapping_models(db, s.root, tmp_path / "c", "incremental", False, half, None,
                                     refine_focal=False, names=names[half:])[0]
     cam = third.cameras[1]
     cam.params = np.array(cam.params) * np.array([1.05, 1, 1, 1])
     third.cameras[1] = cam   # the mapping gives a copy: set it back
-    left, _ = reconstruct_mod._merge_split(first, [(third.num_reg_images(), third)], frames, enu, geo2, {})
+    left, _ = chunks.merge_split(first, [(third.num_reg_images(), third)], frames, enu, geo2, {})
     assert left == [third.num_reg_images()] and first.num_reg_images() == n1 + n2
     s.close()
 
 
 def test_a_bent_stretch_is_off_the_fit_and_a_phones_gps_noise_is_not():
-    _residuals = reconstruct_mod._residuals
+    _residuals = sfm.residuals
 
     class Image:
         def __init__(self, c):
@@ -307,13 +308,13 @@ def test_frames_off_their_gps_are_taken_out_of_the_model_with_the_points_they_sa
     by_name = {im.name: k for k, im in enumerate(imgs)}
     enu = np.array([im.projection_center() for im in imgs])
     # GPS where the model has its frames: nothing is off
-    assert reconstruct_mod._drop_off_gps(rec, enu.copy(), by_name) == (0, 0)
+    assert chunks.drop_off_gps(rec, enu.copy(), by_name) == (0, 0)
     # a stretch of 8 frames the GPS puts 20 m from where the model has them (as seed 519's were)
     enu[40:48, 0] += 20.0
     bad = {im.image_id for im in imgs[40:48]}
     touched = {pid for pid, p in rec.points3D.items() if any(e.image_id in bad for e in p.track.elements)}
     n_points, n_frames = rec.num_points3D(), rec.num_reg_images()
-    assert reconstruct_mod._drop_off_gps(rec, enu, by_name) == (8, len(touched)) and touched
+    assert chunks.drop_off_gps(rec, enu, by_name) == (8, len(touched)) and touched
     assert rec.num_reg_images() == n_frames - 8 and rec.num_points3D() == n_points - len(touched)
     assert not any(rec.images[i].has_pose for i in bad)
     assert not any(e.image_id in bad for p in rec.points3D.values() for e in p.track.elements)
@@ -325,7 +326,7 @@ def test_a_model_its_gps_cannot_align_is_the_tracks_fault_not_the_baseline(recon
     imgs = [im for im in rec.images.values() if im.has_pose]
     scattered = np.random.default_rng(0).uniform(-300, 300, (len(imgs), 3))   # a track of some other place
     with pytest.raises(GpsMisfit, match="GPS is too noisy") as e:
-        reconstruct_mod._georegister(rec, imgs, scattered)
+        sfm.georegister_model(rec, imgs, scattered)
     # a StageFailed, so the exit code is the stage's; reconstruct adds no key-frame hint to it
     assert isinstance(e.value, StageFailed) and "--min-baseline-m" not in str(e.value)
     raised = reconstruct_mod._mapping_failure(e.value, 14, 104, 1.0)

@@ -10,7 +10,8 @@ from shapely.geometry import Point
 
 from mapstore.errors import NoSuchLayer, NoSuchVersion, StoreTooNew
 from mapstore.store import gpkg
-from mapstore.store.store import Store, migrations
+from mapstore.store.migrations import migrations
+from mapstore.store.store import Store
 
 
 def test_init_is_a_geopackage_by_the_book(store_path):
@@ -128,7 +129,7 @@ def test_identifiers_are_checked(store_path):
 
 def _store_with_migrations(path, n):
     """A store as an older mapstore with only the first n migrations would have made it."""
-    import mapstore.store.store as st
+    import mapstore.store.migrations as st
 
     all_m = migrations()
     orig = st.migrations
@@ -227,15 +228,15 @@ def _both_reads(s, layer, monkeypatch):
     depends on the layer's size: here forced each way); also says whether GDAL was asked."""
     import pyogrio
 
-    import mapstore.store.store as store_module
+    import mapstore.store.arrow_read as store_module
 
     asked = []
     real = pyogrio.read_arrow
     monkeypatch.setattr(pyogrio, "read_arrow", lambda *a, **k: asked.append(a) or real(*a, **k))
-    monkeypatch.setattr(store_module, "_ARROW_READ_ROWS", 10**12)
+    monkeypatch.setattr(store_module, "ARROW_READ_ROWS", 10**12)
     by_sqlite = s.read(layer)
     assert not asked
-    monkeypatch.setattr(store_module, "_ARROW_READ_ROWS", 0)
+    monkeypatch.setattr(store_module, "ARROW_READ_ROWS", 0)
     return by_sqlite, s.read(layer), bool(asked)
 
 

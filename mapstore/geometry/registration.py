@@ -14,8 +14,8 @@ import numpy as np
 import pycolmap
 
 from mapstore.errors import BadInput
-from mapstore.geometry.sfm import load_model
 from mapstore.store.blobs import npy_load
+from mapstore.store.colmap import load_model
 
 # prior orientation uncertainty of each pose method (degrees), for the triangulation's expected error
 POSE_ANGLE_SIGMA_DEG = {"registered": 1.5, "tracked": 1.5, "propagated": 2.5}

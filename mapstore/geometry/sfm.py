@@ -2,21 +2,16 @@
 the gravity-constrained geo-registration, and the COLMAP model kept in the store.
 """
 
-import json
 import logging
 import math
-import shutil
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pycolmap
-from shapely.geometry import Point
 
 from mapstore.errors import BadInput, GpsMisfit, StageFailed
-from mapstore.geo import LocalFrame, lon_lat_h
-from mapstore.store.blobs import npy_bytes
+from mapstore.geo import LocalFrame
 
 log = logging.getLogger(__name__)
 
@@ -261,217 +256,6 @@ def sanity_check(rec, cams, min_images=3):
     return rec.num_reg_images() >= 3
 
 
-# The heading a window's turn is measured on: the track's direction over this many metres either side
-# of a frame. A fix's own course (or the step to the next fix) wanders by tens of degrees with a 3 m GPS
-# and made a straight stretch look like the sharpest turn.
-HEADING_SPAN_M = 10.0
-
-
-def track_headings(group):
-    """Heading (radians, unwrapped) of each frame of one drive: the direction of its GPS track between
-    HEADING_SPAN_M before and after it; None without positions."""
-    lon, lat, _ = lon_lat_h(group.geometry)
-    if len(lon) < 3 or not np.all(np.isfinite(lon)):
-        return None
-    frame = LocalFrame(float(np.mean(lon)), float(np.mean(lat)), 0.0)
-    e, n, _ = frame.to_local(lon, lat, np.zeros_like(lon))
-    # arc length along chords of every m-th frame: frame-to-frame steps of a noisy track sum to far more
-    # than the street (each adds its noise)
-    m = max(1, len(e) // 20)
-    idx = np.unique(np.r_[np.arange(0, len(e), m), len(e) - 1])
-    steps = np.hypot(np.diff(e[idx]), np.diff(n[idx]))
-    arc = np.interp(np.arange(len(e)), idx, np.concatenate([[0.0], np.cumsum(steps)]))
-    if arc[-1] < 2 * HEADING_SPAN_M:
-        return None
-    ahead = np.clip(arc + HEADING_SPAN_M, 0, arc[-1])
-    behind = np.clip(arc - HEADING_SPAN_M, 0, arc[-1])
-    de = np.interp(ahead, arc, e) - np.interp(behind, arc, e)
-    dn = np.interp(ahead, arc, n) - np.interp(behind, arc, n)
-    return np.unwrap(np.arctan2(de, dn))
-
-
-SWEEP_RETRY_SEED = 100   # the seeds of the second round of the sweep
-
-
-def _sweep_windows(group, n_windows=3):
-    """Windows of SWEEP_FRAMES consecutive frames that turn the most (by the GPS track), sharpest first.
-
-    Pure forward motion along a straight street gives COLMAP no initial pair
-    and leaves the focal length weakly determined; a turn fixes both. The
-    next windows (not overlapping the first) are tried when a turn is too
-    tight to start a model (nearly pure rotation).
-    """
-    names = group["image"].tolist()
-    if len(names) <= SWEEP_FRAMES:
-        return [names]
-    hd = track_headings(group)
-    if hd is None:
-        return [names[:SWEEP_FRAMES]]
-    # the net turn across each window: a sum of frame-to-frame turns would add up the track's noise
-    window = np.abs(hd[SWEEP_FRAMES - 1:] - hd[:len(hd) - SWEEP_FRAMES + 1])
-    out, taken = [], np.zeros(len(window), bool)
-    for start in np.argsort(-window, kind="stable"):
-        if taken[start]:
-            continue
-        out.append(names[start:start + SWEEP_FRAMES])
-        taken[max(0, start - SWEEP_FRAMES + 1):start + SWEEP_FRAMES] = True
-        if len(out) == n_windows:
-            break
-    return out
-
-
-def set_focal(db, camera_id, focal, params=None, prior=False):
-    """Set a camera's focal in the database (or, with ``params``, all its parameters); ``prior``: mark it
-    known. COLMAP estimates an unknown focal afresh from its initial image pair whatever the bundle
-    adjustment options say (a given 184.8 px came back as 152.9 px): a focal the mapping starts from is a
-    prior, a sweep's candidate is not."""
-    d = pycolmap.Database.open(str(db))
-    try:
-        cam = d.read_camera(camera_id)
-        p = np.array(cam.params, float)
-        for i in cam.focal_length_idxs():
-            p[i] = focal
-        cam.params = p if params is None else np.array(params, float)
-        cam.has_prior_focal_length = prior
-        d.update_camera(cam)
-    finally:
-        d.close()
-
-
-def _trial(db, root, workdir, tag, cam_id, cam, cams, names, focal, refine_distortion, seed=0):
-    """Map ``names`` once from the start focal ``focal`` (refined by COLMAP) with the mapper's ``seed``;
-    a trial row."""
-    trial_db = Path(workdir) / f"trial_{tag}.db"
-    shutil.copy(db, trial_db)
-    set_focal(trial_db, cam_id, focal)
-    out = Path(workdir) / f"trial_{tag}"
-    shutil.rmtree(out, ignore_errors=True)
-    out.mkdir()
-    opts = mapping_options(refine_distortion, names, seed=seed)
-    opts.multiple_models = False
-    # a window of a straight street: every pair moves forward more than COLMAP's 0.95 and sees its
-    # points under less than its 16 degrees; with these the window still starts a model
-    opts.mapper.init_max_forward_motion = TRIAL_MAX_FORWARD
-    opts.mapper.init_min_tri_angle = TRIAL_MIN_TRI_ANGLE
-    # a trial field of view that gives no model is an expected outcome, not an error to print
-    level = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = max(level, 3)
-    try:
-        recs = pycolmap.incremental_mapping(trial_db, root, out, options=opts)
-    finally:
-        pycolmap.logging.minloglevel = level
-        trial_db.unlink()
-    rec, _ = best_model(recs)
-    if rec is not None and sanity_check(rec, cams, min_images=len(names) // 2):
-        c = rec.cameras[cam_id] if cam_id in rec.cameras else next(iter(rec.cameras.values()))
-        return dict(start_px=focal, registered=rec.num_reg_images(),
-                    error_px=rec.compute_mean_reprojection_error(), focal_px=c.mean_focal_length(),
-                    params=[float(v) for v in c.params])
-    return dict(start_px=focal, registered=0, error_px=None, focal_px=None)
-
-
-def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress, seed0=0):
-    """Map ``names`` once for each candidate field of view (seeds from ``seed0``); one trial row each."""
-    trials = []
-    for k, fov in enumerate(CANDIDATE_FOV_DEG):
-        f = (cam.width / 2) / math.tan(math.radians(fov) / 2)
-        # each candidate its own seed: COLMAP re-estimates an unknown focal from its initial pair, so the
-        # candidates differ less by their start than by the draw of that pair (one 80-degree world gave
-        # no model from any candidate on one seed, and one from each on another)
-        trials.append(dict(fov_deg=fov, **_trial(db, root, workdir, f"{drive}_{fov}", cam_id, cam, cams, names, f,
-                                                  refine_distortion, seed=seed0 + k)))
-        if progress:
-            progress("focal", k + 1, len(CANDIDATE_FOV_DEG))
-    return trials
-
-
-def _shifted(all_names, names):
-    """The window ``names`` shifted a third of its length either way along the drive (the turn seen from
-    other frames: most other windows of a short or gentle drive are straight and give no model)."""
-    i = all_names.index(names[0])
-    step = max(1, len(names) // 3)
-    out = []
-    for j in (i - step, i + step):
-        j = min(max(0, j), len(all_names) - len(names))
-        if j != i and all_names[j:j + len(names)] not in out:
-            out.append(all_names[j:j + len(names)])
-    return out
-
-
-# Windows the focal is estimated on: the sweep's, the same turn shifted either way, then CHECK_WINDOWS more
-# spread along the drive, each mapped once from the sweep's focal. Their spread is the estimate's uncertainty
-# (a single window of a gentle bend can be 2 % off, and nothing said so); the final mapping must not move the
-# focal further.
-CHECK_WINDOWS = 2
-TRIAL_MAX_FORWARD = 0.995
-TRIAL_MIN_TRI_ANGLE = 6.0
-MIN_UNCERTAINTY = 0.02
-
-
-def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, progress, drives=None):
-    """Initial focal of every camera (of ``drives``, all by default): hint, EXIF, or the best of a
-    field-of-view sweep checked on more windows of the drive. Returns {drive: how} (``uncertainty``: a
-    share of the focal). With ``refine_distortion`` the windows estimate the distortion too."""
-    d = pycolmap.Database.open(str(db))
-    try:
-        cams = {c.camera_id: c for c in d.read_all_cameras()}
-        by_name = {im.name: im.camera_id for im in d.read_all_images()}
-    finally:
-        d.close()
-    how = {}
-    for drive, group in frames.groupby("drive", sort=False):
-        if drives is not None and drive not in drives:
-            continue
-        cam_id = by_name[group["image"].iloc[0]]
-        cam = cams[cam_id]
-        ids = dict(camera_id=int(cam_id), width=int(cam.width))
-        if focal_px:
-            set_focal(db, cam_id, focal_px, prior=True)
-            how[drive] = dict(method="hint (--focal-px)", focal_px=float(focal_px), given=True, **ids)
-            continue
-        if cam.has_prior_focal_length:
-            how[drive] = dict(method="EXIF focal length", focal_px=float(cam.mean_focal_length()), given=True, **ids)
-            continue
-        windows = _sweep_windows(group, n_windows=3 + CHECK_WINDOWS)
-        # the sharpest turn, seen from frames a little before and after, then the next turns
-        tries = windows[:1] + _shifted(group["image"].tolist(), windows[0]) + windows[1:3]
-        good = []
-        # one mapping run is a draw (COLMAP's threads and its initial pair): when no window gives a model,
-        # the windows are swept once more with other seeds
-        for names, seeds in [(n, 0) for n in tries] + [(n, SWEEP_RETRY_SEED) for n in tries]:
-            trials = _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress,
-                            seed0=seeds)
-            good = [t for t in trials if t["registered"]]
-            if good:
-                break
-        if not good:
-            raise StageFailed(
-                f"drive {drive}: no field of view from {CANDIDATE_FOV_DEG[0]} to {CANDIDATE_FOV_DEG[-1]} degrees gave "
-                f"a model of the frames around its {min(len(windows), 3)} sharpest turns (too little texture or "
-                f"overlap); pass --focal-px if known"
-            )
-        best = max(good, key=lambda t: (t["registered"], -t["error_px"]))
-        others = _shifted(group["image"].tolist(), names) + [w for w in windows[1:] if w != names][:CHECK_WINDOWS]
-        checks = [_trial(db, root, workdir, f"{drive}_check{k}", cam_id, cam, cams, w, best["focal_px"],
-                         refine_distortion) for k, w in enumerate(others)]
-        found = [best] + [c for c in checks if c["registered"]]
-        focals = [t["focal_px"] for t in found]
-        # the window whose focal is nearest all the others (the median's element; between two, the sweep's
-        # own): one window gone wrong pulls a mean far off, never the median's element
-        middle = min(enumerate(found), key=lambda kt: (sum(abs(kt[1]["focal_px"] - f) for f in focals), kt[0]))[1]
-        focal = float(middle["focal_px"])
-        spread = float(max(abs(f - focal) for f in focals) / focal)
-        # it gives the distortion terms too, estimated with its focal
-        set_focal(db, cam_id, focal, middle["params"] if refine_distortion else None, prior=True)
-        which = "sharpest turn" if names not in windows[1:3] else \
-            f"turn number {windows.index(names) + 1} by sharpness (sharper ones gave no model)"
-        how[drive] = dict(method=f"field-of-view sweep on {len(names)} frames around the drive's {which}, "
-                                 f"the middle of {len(focals)} windows",
-                          focal_px=focal, window_focals_px=focals, uncertainty=max(spread, MIN_UNCERTAINTY),
-                          trials=trials, checks=checks, given=False, params=middle["params"], **ids)
-    return how
-
-
 def _rot_between(a, b):
     """The rotation taking unit vector a onto unit vector b."""
     a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
@@ -588,108 +372,92 @@ def gravity_aligned_sim3(centres, downs, enu, threshold_m=6.0, tilt=False):
     return np.column_stack([A, t]), inl
 
 
-def reference_features(db, rec, frames, by_name):
-    """Each registered image's triangulated keypoints with descriptors and 3D point ids."""
-    d = pycolmap.Database.open(str(db))
-    rows = []
-    try:
-        db_images = {im.name: im.image_id for im in d.read_all_images()}
-        for im in rec.images.values():
-            if not im.has_pose or im.name not in db_images:
-                continue
-            desc = d.read_descriptors(db_images[im.name])
-            desc = np.asarray(desc.data if hasattr(desc, "data") else desc)
-            pts = im.points2D
-            idx = [k for k, p in enumerate(pts) if p.has_point3D()]
-            if not idx:
-                continue
-            kp = np.array([pts[k].xy for k in idx], np.float32)
-            pid = np.array([pts[k].point3D_id for k in idx], np.int64)
-            cam = im.camera
-            rows.append(dict(image=im.name, drive=frames["drive"].iloc[by_name[im.name]],
-                             camera_params=json.dumps(dict(model=cam.model_name, width=cam.width, height=cam.height,
-                                                           params=[float(v) for v in cam.params])),
-                             keypoints=npy_bytes(kp), descriptors=npy_bytes(desc[idx].astype(np.uint8)),
-                             point3d_ids=npy_bytes(pid)))
-    finally:
-        d.close()
-    return rows
+# Seeds of the mapper's RANSAC and initial-pair choice. COLMAP's threads make runs differ, and a short
+# forward-moving clip or a photo walk sometimes keeps a third of its frames or folds its track. A retry
+# costs one mapping run, far less than a user finding out downstream; wide lenses need more than three.
+MAPPING_SEEDS = (0, 1, 2, 3, 4)
+GOOD_SHARE = 0.9
+# A frame further from its GPS fix than ALIGN_M (gravity_aligned_sim3's inlier distance) and than
+# ALIGN_MEDIANS times the median frame is off the model's fit: GPS noise, even a phone's, almost never puts
+# a frame there, while a bent stretch of the model does.
+ALIGN_M = 6.0
+ALIGN_MEDIANS = 5.0
 
 
-def orientation_columns(im):
-    """The geometric_cameras columns of an image's orientation: its cam_from_world quaternion and the
-    compass heading of its viewing direction (degrees from north, the model's y)."""
-    R = im.cam_from_world().rotation
-    q = R.quat  # x, y, z, w
-    view = R.matrix().T @ np.array([0.0, 0.0, 1.0])
-    return dict(qw=float(q[3]), qx=float(q[0]), qy=float(q[1]), qz=float(q[2]),
-                heading_deg=float(math.degrees(math.atan2(view[0], view[1])) % 360))
+def mapping_models(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0,
+                   refine_focal=True, names=None):
+    """Mapping with bundle adjustment (of ``names`` only, when given): the sane models, largest first.
+    Raises StageFailed when no model could be built."""
+    out.mkdir()
+    registered = [0]
 
+    def tick():
+        registered[0] += 1
+        if progress:
+            progress("map", min(registered[0], n_frames), n_frames)
 
-def layer_rows(rec, imgs, frames, by_name, frame):
-    cams = []
-    C = np.array([im.projection_center() for im in imgs])
-    lon, lat, h = frame.to_wgs84(C[:, 0], C[:, 1], C[:, 2])
-    for k, im in enumerate(imgs):
-        row = frames.iloc[by_name[im.name]]
-        cam = im.camera
-        cams.append(dict(
-            drive=row["drive"], image=im.name, frame_time=row["time"], **orientation_columns(im),
-            camera_model=cam.model_name, width=int(cam.width), height=int(cam.height),
-            focal_px=float(cam.mean_focal_length()), params=json.dumps([float(v) for v in cam.params]),
-            local_x=float(C[k, 0]), local_y=float(C[k, 1]), local_z=float(C[k, 2]),
-            n_points=int(im.num_points3D), geometry=Point(float(lon[k]), float(lat[k]), float(h[k]))))
-    pts = list(rec.points3D.items())
-    if pts:
-        X = np.array([p.xyz for _, p in pts])
-        plon, plat, ph = frame.to_wgs84(X[:, 0], X[:, 1], X[:, 2])
-    points = []
-    for k, (pid, p) in enumerate(pts):
-        points.append(dict(
-            feature_id=int(pid), color_r=int(p.color[0]), color_g=int(p.color[1]), color_b=int(p.color[2]),
-            error=float(p.error), track_length=int(p.track.length()), local_x=float(X[k, 0]), local_y=float(X[k, 1]),
-            local_z=float(X[k, 2]), geometry=Point(float(plon[k]), float(plat[k]), float(ph[k]))))
-    return cams, points
-
-
-# COLMAP's binary model files and the geometric_models columns that hold them
-MODEL_FILES = (("cameras", "cameras_bin"), ("images", "images_bin"), ("points3D", "points3d_bin"),
-               ("frames", "frames_bin"), ("rigs", "rigs_bin"))
-
-
-def model_columns(rec):
-    """The reconstruction as geometric_models columns: each COLMAP binary file's bytes (None if absent)."""
-    with tempfile.TemporaryDirectory() as tmp:
-        rec.write_binary(tmp)
-        return {col: (Path(tmp) / f"{name}.bin").read_bytes() if (Path(tmp) / f"{name}.bin").exists() else None
-                for name, col in MODEL_FILES}
-
-
-def load_model(store):
-    """The stored COLMAP model (local ENU frame), its :class:`LocalFrame` and its row."""
-    rows = store.read("geometric_models")
-    if not len(rows):
-        raise BadInput(f"{store.path.name} has no geometric model yet; run mapstore reconstruct first")
-    r = rows.iloc[-1]
-    with tempfile.TemporaryDirectory() as tmp:
-        for name, col in MODEL_FILES:
-            if r[col] is not None:
-                (Path(tmp) / f"{name}.bin").write_bytes(r[col])
-        rec = pycolmap.Reconstruction(tmp)
-    return rec, LocalFrame(float(r["origin_lon"]), float(r["origin_lat"]), float(r["origin_h"])), r
-
-
-def export_colmap(store, outdir, fmt="text"):
-    """Write the stored COLMAP model (in the local ENU frame) as a COLMAP text or binary model."""
-    rec, _, r = load_model(store)
-    outdir = Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
-    if fmt == "text":
-        rec.write_text(str(outdir))
-    elif fmt == "binary":
-        rec.write_binary(str(outdir))
+    if mapper == "global":
+        recs = pycolmap.global_mapping(db, root, out)
     else:
-        raise BadInput("--format must be text or binary")
-    (outdir / "local_frame.json").write_text(json.dumps(dict(origin_lon=r["origin_lon"], origin_lat=r["origin_lat"],
-                                                            origin_h=r["origin_h"], frame="east-north-up, metres")))
-    return rec.num_reg_images(), rec.num_points3D()
+        opts = mapping_options(refine_distortion, names, photos=photos, seed=seed, refine_focal=refine_focal)
+        opts.multiple_models = True
+        recs = pycolmap.incremental_mapping(db, root, out, options=opts, next_image_callback=tick)
+    recs = sorted((r for r in recs.values() if sanity_check(r, None)), key=lambda r: r.num_reg_images(), reverse=True)
+    if not recs:
+        raise StageFailed(
+            "no model could be built: the frames do not overlap or have too little texture "
+            "(try --matching exhaustive, or --focal-px if the camera's focal length is known)"
+        )
+    return recs
+
+
+def map_largest(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0,
+                refine_focal=True):
+    """The largest sane model of :func:`mapping_models`, and the others of a split drive as (frames the kept
+    model lacks, model), most first."""
+    recs = mapping_models(db, root, out, mapper, refine_distortion, n_frames, progress, photos=photos, seed=seed,
+                          refine_focal=refine_focal)
+    rec = recs[0]
+    # other models count only for the frames the kept model lacks
+    kept = {im.name for im in rec.images.values() if im.has_pose}
+    others = [(len({im.name for im in r.images.values() if im.has_pose} - kept), r) for r in recs[1:]]
+    return rec, sorted((o for o in others if o[0]), key=lambda o: o[0], reverse=True)
+
+
+def residuals(imgs, gps):
+    """Residual figures of registered images ``imgs`` against their GPS positions ``gps`` (local ENU)."""
+    aligned = np.array([im.projection_center() for im in imgs])
+    res = np.linalg.norm(aligned - gps, axis=1)
+    res_h = np.linalg.norm(aligned[:, :2] - gps[:, :2], axis=1)
+    return dict(residual_median_m=float(np.median(res)), residual_p90_m=float(np.percentile(res, 90)),
+                horizontal_median_m=float(np.median(res_h)), aligned=int((~off_fit(res_h)).sum()))
+
+
+def off_fit(res_h):
+    """Which horizontal residuals (m) put a frame off the model's fit to its GPS (ALIGN_M, ALIGN_MEDIANS)."""
+    return res_h >= max(ALIGN_M, ALIGN_MEDIANS * np.median(res_h))
+
+
+def georegister_model(rec, imgs, gps, tilt=False, travel=True):
+    """Move ``rec`` into the local ENU frame of the GPS (``gps``: the registered images' positions there)
+    by the gravity-constrained similarity (``tilt``: tilted by the GPS heights too; ``travel``: levelled by
+    the vehicle's down, :func:`travel_downs`, not the cameras' own: false for photos, which are not taken
+    looking the way their taker walks); returns the 4x4 transform and the residual figures."""
+    centres = np.array([im.projection_center() for im in imgs])
+    rotations = np.array([im.cam_from_world().rotation.matrix() for im in imgs])
+    if len(imgs) < 3:
+        raise StageFailed("fewer than 3 registered frames: too few to geo-register the model")
+    downs, pitches = travel_downs([im.name for im in imgs], rotations, centres) if travel else (rotations[:, 1, :], {})
+    T, inl = gravity_aligned_sim3(centres, downs, gps, tilt=tilt)
+    if inl.mean() < 0.5:
+        raise GpsMisfit(
+            f"the GPS is too noisy to align the model: only {inl.sum()} of {len(inl)} frames agree "
+            f"within 6 m; check the track or its --gps-offset"
+        )
+    rec.transform(pycolmap.Sim3d(T))
+    return T, dict(method="gravity-constrained 2D similarity (RANSAC) + height offset",
+                   levelled_by="the direction of travel (each drive's mount pitch)" if pitches else
+                   "the cameras' down axes",
+                   mount_pitch_deg={Path(k).name: round(v, 2) for k, v in pitches.items()},
+                   inliers=int(inl.sum()), scale=float(np.cbrt(abs(np.linalg.det(T[:, :3])))),
+                   **residuals(imgs, gps))

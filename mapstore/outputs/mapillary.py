@@ -20,8 +20,8 @@ import numpy as np
 
 from mapstore.errors import BadInput, StoreExists
 from mapstore.geo import distance_m, lon_lat_h
-from mapstore.geometry.sfm import load_model
 from mapstore.outputs.diff import dumps
+from mapstore.store.colmap import load_model
 
 SUPPORT_RADIUS_M = 5.0   # a later drive's detection this close to a sign, of its class, is a sighting of it
 BOX_MARGIN = 0.25        # a projection this share of the box's size outside it still falls on the sign

@@ -17,9 +17,9 @@ import numpy as np
 import torch
 
 from mapstore.errors import BadInput
-from mapstore.geometry.sfm import load_model
 from mapstore.perception.nets import MODELS_DIR, SEG_INPUT, SegNet, load_weights, to_tensor
 from mapstore.perception.training import fit_net
+from mapstore.store.colmap import load_model
 
 OUT_SIZE = (SEG_INPUT[0] // 2, SEG_INPUT[1] // 2)   # (w, h) of the output map
 

@@ -21,11 +21,11 @@ from shapely.geometry import Point
 from sklearn.cluster import KMeans
 
 from mapstore.errors import BadInput
-from mapstore.geometry.sfm import load_model
 from mapstore.geometry.triangulation import triangulate, triangulation_error
 from mapstore.perception.segmenter import box_support
 from mapstore.perception.tracking import TRACK_MAX_GAP, shape_fits, track_detections
 from mapstore.store.blobs import unpack_probs
+from mapstore.store.colmap import load_model
 from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_COLORS
 
 

@@ -30,8 +30,8 @@ from shapely.geometry import Point
 from mapstore.errors import BadInput
 from mapstore.geo import lon_lat_h
 from mapstore.geometry.registration import PoseEstimator, Reference, quiet_colmap
-from mapstore.geometry.sfm import model_columns, orientation_columns
 from mapstore.io import frames as frames_mod
+from mapstore.store.colmap import model_columns, orientation_columns
 
 MIN_REGISTERED = 5   # frames a drive needs registered for its offset to count
 

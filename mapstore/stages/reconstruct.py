@@ -12,60 +12,39 @@ import pycolmap
 
 from mapstore.errors import BadInput, GpsMisfit, StageFailed
 from mapstore.geo import LocalFrame, lon_lat_h
-from mapstore.geometry.chunks import CHUNK_FRAMES, MIN_CHUNK_FRAMES, chunk_ranges, merge
+from mapstore.geometry.chunks import (
+    CHUNK_FRAMES,
+    MIN_CHUNK_FRAMES,
+    chunk_ranges,
+    drop_off_gps,
+    map_chunks,
+    merge_split,
+)
+from mapstore.geometry.focal import MIN_UNCERTAINTY, estimate_focals
 from mapstore.geometry.sfm import (
+    ALIGN_M,
+    ALIGN_MEDIANS,
     CAMERA_MODELS,
     DISTORTED_MODELS,
     EXHAUSTIVE_PHOTOS,
+    GOOD_SHARE,
+    MAPPING_SEEDS,
     MIN_FRAMES,
-    MIN_UNCERTAINTY,
     WIDE_FOV_DEG,
     check_matching,
-    estimate_focals,
     extract,
-    gravity_aligned_sim3,
+    georegister_model,
     keyframes,
-    layer_rows,
-    mapping_options,
+    map_largest,
     match_pairs,
-    model_columns,
-    reference_features,
-    sanity_check,
     sift_settings,
-    travel_downs,
     widen_cameras,
 )
 from mapstore.io import frames as frames_mod
 from mapstore.store.blobs import jsonable
+from mapstore.store.colmap import layer_rows, model_columns, reference_features
 
 log = logging.getLogger(__name__)
-
-
-def _models(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0, refine_focal=True,
-            names=None):
-    """Mapping with bundle adjustment (of ``names`` only, when given): the sane models, largest first.
-    Raises StageFailed when no model could be built."""
-    out.mkdir()
-    registered = [0]
-
-    def tick():
-        registered[0] += 1
-        if progress:
-            progress("map", min(registered[0], n_frames), n_frames)
-
-    if mapper == "global":
-        recs = pycolmap.global_mapping(db, root, out)
-    else:
-        opts = mapping_options(refine_distortion, names, photos=photos, seed=seed, refine_focal=refine_focal)
-        opts.multiple_models = True
-        recs = pycolmap.incremental_mapping(db, root, out, options=opts, next_image_callback=tick)
-    recs = sorted((r for r in recs.values() if sanity_check(r, None)), key=lambda r: r.num_reg_images(), reverse=True)
-    if not recs:
-        raise StageFailed(
-            "no model could be built: the frames do not overlap or have too little texture "
-            "(try --matching exhaustive, or --focal-px if the camera's focal length is known)"
-        )
-    return recs
 
 
 def _mapping_failure(e, n_key, n_all, min_baseline_m):
@@ -87,122 +66,6 @@ def _baseline_hint(n_key, n_all, min_baseline_m):
 KEY_HINT_FRAMES = 40
 
 
-def _map(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0, refine_focal=True):
-    """The largest sane model of :func:`_models`, and the others of a split drive as (frames the kept
-    model lacks, model), most first."""
-    recs = _models(db, root, out, mapper, refine_distortion, n_frames, progress, photos=photos, seed=seed,
-                   refine_focal=refine_focal)
-    rec = recs[0]
-    # other models count only for the frames the kept model lacks
-    kept = {im.name for im in rec.images.values() if im.has_pose}
-    others = [(len({im.name for im in r.images.values() if im.has_pose} - kept), r) for r in recs[1:]]
-    return rec, sorted((o for o in others if o[0]), key=lambda o: o[0], reverse=True)
-
-
-def _merge_split(rec, others, frames, enu, geo, report, travel=True):
-    """The other models of a split drive (``others`` from :func:`_map`), each geo-registered on its own GPS
-    and merged into ``rec`` when it has MIN_PART_FRAMES frames and the kept model's camera (a focal
-    refined apart is another camera: its poses would not fit). Returns the frame counts of the models
-    left out and ``geo`` with its residuals over the merged model."""
-    by_name = {n: i for i, n in enumerate(frames["image"])}
-    left, merged = [], []
-    for n, part in others:
-        imgs = [im for im in part.images.values() if im.has_pose and im.name in by_name]
-        apart = [c for c in part.cameras if rec.exists_camera(c) and not np.allclose(
-            part.cameras[c].params, rec.cameras[c].params, rtol=1e-9, atol=0)]
-        if len(imgs) < MIN_PART_FRAMES or apart:
-            left.append(n)
-            continue
-        try:
-            _georegister(part, imgs, enu[[by_name[im.name] for im in imgs]], travel=travel)
-        except StageFailed:
-            left.append(n)
-            continue
-        merged.append(merge(rec, part))
-    if merged:
-        imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
-        geo = (geo[0], dict(geo[1], method=geo[1]["method"] + f"; {len(merged)} more model(s) of a split drive the "
-                                                              "same way on their own GPS, merged",
-                            **_residuals(imgs, enu[[by_name[im.name] for im in imgs]])))
-        report["split_models_merged"] = merged
-    return left, geo
-
-
-def _residuals(imgs, gps):
-    """Residual figures of registered images ``imgs`` against their GPS positions ``gps`` (local ENU)."""
-    aligned = np.array([im.projection_center() for im in imgs])
-    res = np.linalg.norm(aligned - gps, axis=1)
-    res_h = np.linalg.norm(aligned[:, :2] - gps[:, :2], axis=1)
-    return dict(residual_median_m=float(np.median(res)), residual_p90_m=float(np.percentile(res, 90)),
-                horizontal_median_m=float(np.median(res_h)), aligned=int((~_off_fit(res_h)).sum()))
-
-
-def _off_fit(res_h):
-    """Which horizontal residuals (m) put a frame off the model's fit to its GPS (ALIGN_M, ALIGN_MEDIANS)."""
-    return res_h >= max(ALIGN_M, ALIGN_MEDIANS * np.median(res_h))
-
-
-def _drop_off_gps(rec, enu, by_name):
-    """Take the frames that sit off the fit to their GPS out of the model, with every 3D point they saw.
-
-    A stretch the mapper placed wrong carries into every layer: on a fresh world (seed 519) 13 frames sat
-    6-30 m from their fixes, within the share a model may have off, and the sign points they triangulated
-    made a false 40 limit 13 m from any sign. Returns (frames, points) taken out."""
-    imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
-    if len(imgs) < 3:
-        return 0, 0
-    centres = np.array([im.projection_center() for im in imgs])
-    gps = enu[[by_name[im.name] for im in imgs]]
-    off = _off_fit(np.linalg.norm(centres[:, :2] - gps[:, :2], axis=1))
-    bad = {im.image_id for im, o in zip(imgs, off) if o}
-    if not bad:
-        return 0, 0
-    seen = [pid for pid, p in rec.points3D.items() if any(e.image_id in bad for e in p.track.elements)]
-    for pid in seen:
-        rec.delete_point3D(pid)
-    for im in imgs:
-        if im.image_id in bad:
-            rec.deregister_frame(im.frame_id)
-    return len(bad), len(seen)
-
-
-def _georegister(rec, imgs, gps, tilt=False, travel=True):
-    """Move ``rec`` into the local ENU frame of the GPS (``gps``: the registered images' positions there)
-    by the gravity-constrained similarity (``tilt``: tilted by the GPS heights too; ``travel``: levelled by
-    the vehicle's down, :func:`travel_downs`, not the cameras' own: false for photos, which are not taken
-    looking the way their taker walks); returns the 4x4 transform and the residual figures."""
-    centres = np.array([im.projection_center() for im in imgs])
-    rotations = np.array([im.cam_from_world().rotation.matrix() for im in imgs])
-    if len(imgs) < 3:
-        raise StageFailed("fewer than 3 registered frames: too few to geo-register the model")
-    downs, pitches = travel_downs([im.name for im in imgs], rotations, centres) if travel else (rotations[:, 1, :], {})
-    T, inl = gravity_aligned_sim3(centres, downs, gps, tilt=tilt)
-    if inl.mean() < 0.5:
-        raise GpsMisfit(
-            f"the GPS is too noisy to align the model: only {inl.sum()} of {len(inl)} frames agree "
-            f"within 6 m; check the track or its --gps-offset"
-        )
-    rec.transform(pycolmap.Sim3d(T))
-    return T, dict(method="gravity-constrained 2D similarity (RANSAC) + height offset",
-                   levelled_by="the direction of travel (each drive's mount pitch)" if pitches else
-                   "the cameras' down axes",
-                   mount_pitch_deg={Path(k).name: round(v, 2) for k, v in pitches.items()},
-                   inliers=int(inl.sum()), scale=float(np.cbrt(abs(np.linalg.det(T[:, :3])))),
-                   **_residuals(imgs, gps))
-
-
-# Seeds of the mapper's RANSAC and initial-pair choice. COLMAP's threads make runs differ, and a short
-# forward-moving clip or a photo walk sometimes keeps a third of its frames or folds its track. A retry
-# costs one mapping run, far less than a user finding out downstream; wide lenses need more than three.
-MAPPING_SEEDS = (0, 1, 2, 3, 4)
-GOOD_SHARE = 0.9
-# A frame further from its GPS fix than ALIGN_M (gravity_aligned_sim3's inlier distance) and than
-# ALIGN_MEDIANS times the median frame is off the model's fit: GPS noise, even a phone's, almost never puts
-# a frame there, while a bent stretch of the model does.
-ALIGN_M = 6.0
-ALIGN_MEDIANS = 5.0
-
-
 def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu, progress, photos,
                       refine_focal=True, focal=None):
     """Map and geo-register, retrying with the next seed until a model holds GOOD_SHARE of the frames
@@ -215,7 +78,7 @@ def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu,
     tried, attempts, error = [], [], None
     for seed in MAPPING_SEEDS if mapper == "incremental" else (0,):
         try:
-            rec, others = _map(db, root, workdir / f"sparse{tag}{seed}", mapper, refine_distortion, n, progress,
+            rec, others = map_largest(db, root, workdir / f"sparse{tag}{seed}", mapper, refine_distortion, n, progress,
                                photos=photos, seed=seed, refine_focal=refine_focal)
         except StageFailed as e:
             attempts.append(dict(seed=seed, registered=0, outcome=f"seed {seed}: no model"))
@@ -223,7 +86,7 @@ def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu,
             continue
         imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
         try:
-            geo = _georegister(rec, imgs, enu[[by_name[im.name] for im in imgs]], travel=not photos)
+            geo = georegister_model(rec, imgs, enu[[by_name[im.name] for im in imgs]], travel=not photos)
         except StageFailed as e:
             attempts.append(dict(seed=seed, registered=rec.num_reg_images(),
                                  outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames, not aligned to the GPS"))
@@ -264,105 +127,6 @@ def _middle_of_equals(tried):
     focals = np.array([[t[4][0].cameras[c].mean_focal_length() for c in ids] for t in tied])
     off = np.abs(focals / np.median(focals, axis=0) - 1).sum(axis=1)
     return tied[int(np.argmin(off))][4]
-
-
-# The smallest part of a split chunk that is geo-registered and merged: 20 frames are about 30 m of
-# street, enough for the GPS to fix its scale; smaller parts are left out (and counted).
-MIN_PART_FRAMES = 20
-
-
-def _seam_targets(rec, fr, enu):
-    """GPS positions of chunk frames ``fr``, those already in ``rec`` taking its positions; and which."""
-    targets = enu.copy()
-    seam = np.zeros(len(fr), bool)
-    for i, name in enumerate(fr["image"]):
-        im = rec.find_image_with_name(name) if rec is not None else None
-        if im is not None and im.has_pose:
-            targets[i] = im.projection_center()
-            seam[i] = True
-    return targets, seam
-
-
-def _map_chunks(db, root, workdir, frames, enu, ranges, progress, report):
-    """Map frames ``ranges`` (overlapping chunks of one drive) one by one and merge them into one model.
-
-    Every chunk keeps the drive's focal as estimated (or given) fixed: one camera for the merged model,
-    and no chunk's forward motion can pull it (a 150-frame chunk's refinement took a focal 0.4 % off
-    the truth to 9 % off). Every sane part of a chunk from MIN_PART_FRAMES frames (a chunk the mapper
-    splits, as one did at its first 57 frames) is geo-registered on its GPS, tilted by its heights too
-    (a chunk drives one way: its camera's mount pitch is a slope), its frames already in the model taking
-    the model's positions: seams follow the model, drift ends at a chunk. (Those frames once counted five
-    times, and a chunk's fit then followed its 30 m seam and swung 6 m off the GPS at its far end.) A
-    chunk is mapped again with the next seed while its parts hold under GOOD_SHARE of its frames; a part
-    the GPS cannot align is left out, with a warning. Returns what
-    :func:`_map_and_register` does, the georegistration figures over the merged model;
-    ``report["chunks"]`` gets one row a chunk."""
-    rec, first_geo, chunks, left = None, None, [], []
-    for k, (a, b) in enumerate(ranges):
-        fr = frames.iloc[a:b].reset_index(drop=True)
-        by_name = {n: i for i, n in enumerate(fr["image"])}
-        best = None
-        for seed in MAPPING_SEEDS:
-            try:
-                parts = _models(db, root, workdir / f"chunk{k}_{seed}", "incremental", False, len(fr), progress,
-                                seed=seed, refine_focal=False, names=list(fr["image"]))
-            except StageFailed as e:
-                best = best or (0, seed, [], [str(e)])
-                continue
-            placed, failed = [], []
-            for part in parts:
-                imgs = [im for im in part.images.values() if im.has_pose and im.name in by_name]
-                if len(imgs) < MIN_PART_FRAMES:
-                    failed.append(f"a part of {len(imgs)} frames (under {MIN_PART_FRAMES})")
-                    continue
-                # each part's seam: the model so far (this chunk's earlier parts are not in it yet, and a
-                # part shares no frame with its chunk's others)
-                targets, seam = _seam_targets(rec, fr, enu[a:b])
-                rows = [by_name[im.name] for im in imgs]
-                try:
-                    T, g = _georegister(part, imgs, targets[rows], tilt=True)
-                except StageFailed as e:
-                    failed.append(f"a part of {len(imgs)} frames: {e}")
-                    continue
-                placed.append((part, T, g, int(seam[rows].sum())))
-            covered = len({im.name for p in placed for im in p[0].images.values() if im.has_pose})
-            if best is None or covered > best[0]:
-                best = (covered, seed, placed, failed)
-            if covered >= GOOD_SHARE * len(fr):
-                break
-        covered, seed, placed, failed = best
-        row = dict(frames=[a, b - 1], seed=seed, parts=len(placed), registered=covered, added=0, shared=0,
-                   left_out=failed)
-        for part, T, g, shared in placed:
-            if rec is None:
-                rec, first_geo = part, (T, g)
-                row["added"] += part.num_reg_images()
-            else:
-                row["added"] += merge(rec, part)
-            row["shared"] += shared
-            row.setdefault("residual_median_m", g["residual_median_m"])
-        if failed:
-            left.append(f"chunk {k + 1} (key frames {a} to {b - 1}): " + "; ".join(failed))
-        chunks.append(row)
-    if rec is None:
-        raise StageFailed("no chunk of the drive gave a model the GPS could align: " + "; ".join(left))
-    if left:
-        report["warnings"].append("parts of chunks were left out: " + " | ".join(left))
-    by_name = {n: i for i, n in enumerate(frames["image"])}
-    imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
-    gps = enu[[by_name[im.name] for im in imgs]]
-    res = np.linalg.norm(np.array([im.projection_center() for im in imgs]) - gps, axis=1)
-    report["chunks"] = chunks
-    report["focal_fixed"] = True
-    geo = (first_geo[0], dict(
-        method=f"{len(ranges)} chunks of {ranges[0][1] - ranges[0][0]} key frames, each part a gravity-constrained "
-               "2D similarity (RANSAC) + height offset on its GPS and the frames it shares, merged",
-        inliers=int((res < ALIGN_M).sum()), scale=first_geo[1]["scale"], **_residuals(imgs, gps)))
-    retried = [f"chunk {k + 1}: seed {c['seed']} kept, {c['registered']}/{c['frames'][1] - c['frames'][0] + 1} frames"
-               for k, c in enumerate(chunks) if c["seed"]]
-    if retried:
-        report["warnings"].append("chunks were mapped again with other seeds: " + "; ".join(retried))
-    return rec, [], geo, []
 
 
 # A consumer GPS (phone, dashcam) is good to a few metres; a model whose cameras sit further from their
@@ -458,9 +222,9 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     an estimated one is mapped both refined and fixed, and the fixed model kept only when it fits the GPS
     clearly better (:func:`_or_fixed`); a refinement that moved the focal beyond the estimate's
     uncertainty, or a model far from the GPS, is warned about. One drive of more than 3 ``chunk_frames``
-    key frames is mapped in overlapping chunks, each geo-registered, and merged (:func:`_map_chunks`;
-    0: never). ``max_features`` and ``first_octave``: SIFT's, None for :func:`sift_settings`' choice.
-    Evaluation against a world's truth is
+    key frames is mapped in overlapping chunks, each geo-registered, and merged
+    (:func:`mapstore.geometry.chunks.map_chunks`; 0: never). ``max_features`` and ``first_octave``: SIFT's,
+    None for :func:`sift_settings`' choice. Evaluation against a world's truth is
     :func:`mapstore.evaluation.geometric.cameras`, after the stage.
     """
     # COLMAP logs every image it touches; keep its log for -vv (debug) runs
@@ -543,7 +307,7 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
             if mapper == "incremental" and len(drives) == 1 and not photos else [(0, len(frames))]
         try:
             if len(ranges) > 1:
-                rec, others, geo, attempts = _map_chunks(db, store.root, Path(workdir), frames, enu, ranges,
+                rec, others, geo, attempts = map_chunks(db, store.root, Path(workdir), frames, enu, ranges,
                                                          progress, report)
             else:
                 estimated = {d: h for d, h in report["focal"].items() if not h.get("given")}
@@ -565,7 +329,7 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
                                                            db, store.root, Path(workdir), mapper, distortion, frames,
                                                            enu, progress, photos, refine_focal=False))
         kept = rec.num_reg_images()
-        others, geo = _merge_split(rec, others, frames, enu, geo, report, travel=not photos)
+        others, geo = merge_split(rec, others, frames, enu, geo, report, travel=not photos)
         timings["map_s"] = time.perf_counter() - t0
         if len(attempts) > 1:
             report["warnings"].append("mapping was retried with other seeds: " +
@@ -597,7 +361,7 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
                 "(for instance 100) to map the drive in pieces")
         for drive, (_, refined, _) in _focal_drift(rec, frames, by_name, report["focal"]).items():
             report["focal"][drive]["refined_focal_px"] = refined
-        n_off, n_points = _drop_off_gps(rec, enu, by_name)
+        n_off, n_points = drop_off_gps(rec, enu, by_name)
         if n_off:
             report["off_gps_dropped"] = dict(frames=n_off, points=n_points)
             report["warnings"].append(

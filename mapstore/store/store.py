@@ -11,61 +11,32 @@ selects ``v_added <= v AND (v_removed IS NULL OR v_removed > v)``.
 """
 
 import datetime as _dt
-import importlib.resources
 import json
 import os
 import sqlite3
-import threading
-import weakref
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import shapely
 
 from mapstore.errors import (
     BadInput,
     NoSuchLayer,
     NoSuchVersion,
     NotAGeoPackage,
-    NotAMapstore,
     ReadOnlyStore,
     StoreExists,
     StoreLocked,
     StoreNotFound,
-    StoreTooNew,
     disk_full,
     is_disk_full,
 )
-from mapstore.store import edits, folders, gpkg, rtree_bulk
+from mapstore.store import arrow_read, edits, folders, gpkg, migrations, versions
 from mapstore.store.blobs import json_default
-from mapstore.store.styles import install
-
-VERSION_COLUMNS = ("fid", "feature_id", "v_added", "v_removed")
-
-
-_BULK_ROWS = 2000  # from this many rows a write fills the R-tree directly
-# From this many rows a read of a layer's current state goes through GDAL's columnar (Arrow) reader:
-# sqlite3 makes one Python object per cell, which alone costs about GDAL's whole read. Below it, opening
-# the file a second time costs more than it saves.
-_ARROW_READ_ROWS = 5_000
-# GDAL (pyogrio's wheel) carries its own copy of SQLite. POSIX file locks belong to the process, so when
-# that copy closes the file it drops the locks this process's sqlite3 holds on it (sqlite.org, "How To
-# Corrupt An SQLite Database File", 2.2). So GDAL reads a store only while no Store of this process is in
-# a transaction on it, and none can begin one meanwhile: both are decided under the file's lock here.
-_FILE_LOCKS = {}
-_FILE_LOCKS_GUARD = threading.Lock()
-_OPEN_STORES = weakref.WeakSet()
-
-
-def _file_lock(path):
-    """This process's lock of one store file (by its real path), held by GDAL reads and transaction starts."""
-    key = os.path.realpath(path)
-    with _FILE_LOCKS_GUARD:
-        return _FILE_LOCKS.setdefault(key, threading.Lock())
-
+from mapstore.store.migrations import utc_now
+from mapstore.store.writer import VERSION_COLUMNS, Writer, _dtype
 
 _LOCK_TIMEOUT_ENV = "MAPSTORE_LOCK_TIMEOUT"
 
@@ -73,94 +44,6 @@ _LOCK_TIMEOUT_ENV = "MAPSTORE_LOCK_TIMEOUT"
 # SQLite tells a trigger nothing of the program that wrote, so an edit version says only that it came from
 # another client (QGIS, GDAL, fiona, the sqlite3 shell, ...)
 _EDIT_PARAMS = dict(client="another program", recorded_by="triggers")
-
-
-def _install_styles(conn):
-    install(conn)
-
-
-def _relax(conn, table, replacements, migration):
-    """Drop NOT NULL constraints of ``table`` by SQLite's documented procedure for removing a constraint
-    (lang_altertable.html, "making other kinds of table schema changes"): its CREATE statement is rewritten
-    in sqlite_schema, then the schema cookie is bumped. Existing rows satisfy the looser rule."""
-    (sql,) = conn.execute("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = ?", (table,)).fetchone()
-    new = sql
-    for old, loose in replacements:
-        if old not in new:
-            raise ValueError(f"migration {migration}: {table} is not declared as this migration expects")
-        new = new.replace(old, loose, 1)
-    conn.execute("PRAGMA writable_schema = ON")
-    try:
-        conn.execute("UPDATE sqlite_master SET sql = ? WHERE type = 'table' AND name = ?", (new, table))
-    finally:
-        conn.execute("PRAGMA writable_schema = OFF")
-    # the procedure's last step bumps the schema cookie, so that every connection, this one too, parses
-    # the schema again: a later ALTER TABLE of this table in the same transaction splices its column in
-    # at an offset of the parsed text, which must be the new text's (N is SQLite's own integer)
-    (cookie,) = conn.execute("PRAGMA schema_version").fetchone()
-    conn.execute(f"PRAGMA schema_version = {int(cookie) + 1:d}")
-
-
-def _frame_time_optional(conn):
-    """Migration 0008: drop frames.time's NOT NULL."""
-    _relax(conn, "frames", [("time TEXT NOT NULL,", "time TEXT,")], "0008")
-
-
-def _ids_optional(conn):
-    """Migration 0009: a client adding a feature to a layer's table (QGIS, GDAL) leaves feature_id and
-    v_added empty: the table's insert trigger gives it a feature id and the edit's version its v_added
-    (mapstore.store.edits), which NOT NULL constraints, checked before any AFTER trigger runs, would refuse."""
-    for (t,) in conn.execute("SELECT table_name FROM mapstore_layers").fetchall():
-        _relax(conn, t, [("feature_id INTEGER NOT NULL,", "feature_id INTEGER,"),
-                         ("v_added INTEGER NOT NULL REFERENCES", "v_added INTEGER REFERENCES")], "0009")
-
-
-def _current_index(conn, t):
-    """The current rows of a layer (``v_removed IS NULL``), in feature order: every read of the current
-    state asks for them, and without it SQLite scans every state the layer ever had."""
-    conn.execute(gpkg.ddl("CREATE INDEX IF NOT EXISTS idx_{t}_current ON {t}(feature_id) WHERE v_removed IS NULL",
-                          t=gpkg.check_identifier(t)))
-
-
-def _current_indexes(conn):
-    """Migration 0010: the current-state index (:func:`_current_index`) on the layers made before it."""
-    for (t,) in conn.execute("SELECT table_name FROM mapstore_layers").fetchall():
-        _current_index(conn, t)
-
-
-# what a migration needs that is easier to do in Python than to write in SQL
-_POST_STEPS = {"0007_layer_styles": _install_styles, "0008_frame_time_optional": _frame_time_optional,
-               "0009_edit_tracking": _ids_optional, "0010_sign_aggregation": _current_indexes}
-
-
-def utc_now():
-    """The current UTC time as ISO 8601 with a Z suffix (millisecond precision)."""
-    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
-
-
-def migrations():
-    """The schema migrations this mapstore knows, as (name, sql) in order."""
-    files = importlib.resources.files("mapstore.schema")
-    out = []
-    for entry in sorted(files.iterdir(), key=lambda e: e.name):
-        if entry.name.endswith(".sql") and entry.name[:4].isdigit():
-            out.append((entry.name[:-4], entry.read_text(encoding="utf-8")))
-    return out
-
-
-def _statements(sql):
-    """Split a SQL script into statements (executescript would commit on its own)."""
-    buf = []
-    for line in sql.splitlines(keepends=True):
-        buf.append(line)
-        text = "".join(buf)
-        if sqlite3.complete_statement(text):
-            if text.strip():
-                yield text
-            buf = []
-    rest = "".join(buf)
-    if rest.strip() and not all(l.strip().startswith("--") or not l.strip() for l in buf):
-        raise ValueError("incomplete SQL statement at end of migration")
 
 
 @dataclass
@@ -181,19 +64,6 @@ class Layer:
         return self.name + "_current"
 
 
-@dataclass
-class LayerDiff:
-    """What changed in one layer between two versions (rows as dicts)."""
-
-    layer: str
-    added: list = field(default_factory=list)
-    removed: list = field(default_factory=list)
-    modified: list = field(default_factory=list)  # (old, new) pairs
-
-    def __len__(self):
-        return len(self.added) + len(self.removed) + len(self.modified)
-
-
 class Store:
     """A mapstore GeoPackage. Use :meth:`create` or :meth:`open`, and close it (or use ``with``)."""
 
@@ -204,7 +74,7 @@ class Store:
         self._in_stage = False
         self._layers = None
         self._streams = 0   # stream() generators reading (each holds a read lock)
-        _OPEN_STORES.add(self)
+        arrow_read.OPEN_STORES.add(self)
 
     # --- opening ----------------------------------------------------------------
     @staticmethod
@@ -232,13 +102,12 @@ class Store:
             # PRAGMA takes no bound parameters: gpkg.GPKG_APPLICATION_ID ("GPKG") and GPKG_USER_VERSION
             conn.execute("PRAGMA application_id = 1196444487")
             conn.execute("PRAGMA user_version = 10300")
-            store = cls(tmp, conn, True)
             conn.execute("BEGIN IMMEDIATE")
             conn.execute(
                 "CREATE TABLE mapstore_migrations (name TEXT PRIMARY KEY NOT NULL, applied_utc TEXT NOT NULL)"
             )
-            for name, sql in migrations():
-                store._apply_migration(name, sql)
+            for name, sql in migrations.migrations():
+                migrations.apply(conn, name, sql)
             conn.execute(
                 "INSERT INTO versions (id, created_utc, command, params, parent, report)"
                 " VALUES (0, ?, 'init', '{}', NULL, '{}')",
@@ -283,7 +152,7 @@ class Store:
         conn = gpkg.connect(path, readonly=not can_write, timeout=cls.lock_timeout())
         store = cls(path, conn, can_write)
         try:
-            store._check_schema()
+            migrations.upgrade(store)
             if can_write:
                 store.recover_folders()
             store.seal_edits()
@@ -291,100 +160,6 @@ class Store:
             conn.close()
             raise
         return store
-
-    def _check_schema(self):
-        try:
-            has = self._conn.execute(
-                "SELECT count(*) FROM sqlite_master WHERE type='table' AND name='mapstore_migrations'"
-            ).fetchone()[0]
-        except sqlite3.DatabaseError as e:
-            raise NotAGeoPackage(f"{self.path} is not a readable GeoPackage ({e})") from None
-        if not has:
-            raise NotAMapstore(
-                f"{self.path} is a GeoPackage made by another tool (no mapstore tables); "
-                f"create a store with: mapstore init NEW.gpkg"
-            )
-        applied = [r[0] for r in self._conn.execute("SELECT name FROM mapstore_migrations ORDER BY name")]
-        known = migrations()
-        known_names = [n for n, _ in known]
-        unknown = [n for n in applied if n not in known_names]
-        if unknown:
-            raise StoreTooNew(
-                f"{self.path} was written by a newer mapstore (schema {unknown[-1]}); "
-                f"upgrade mapstore to read it"
-            )
-        pending = [(n, s) for n, s in known if n not in applied]
-        if pending and self.writable and edits.pending(self._conn):
-            self.seal_edits()   # with the triggers of the schema the edits were made under
-        if pending:
-            if not self.writable:
-                raise ReadOnlyStore(
-                    f"{self.path} needs a schema upgrade ({pending[-1][0]}) but is read-only; "
-                    f"make it writable and run the command again"
-                )
-            self._begin()
-            try:
-                for name, sql in pending:
-                    self._apply_migration(name, sql)
-                self._conn.execute("COMMIT")
-            except BaseException:
-                self._conn.execute("ROLLBACK")
-                raise
-            self._layers = None
-
-    def _apply_migration(self, name, sql):
-        """Run one schema file and derive the standard parts of every new layer.
-
-        Called inside the caller's transaction: a migration and its record
-        commit together or not at all.
-        """
-        conn = self._conn
-        exists = conn.execute(
-            "SELECT count(*) FROM sqlite_master WHERE type='table' AND name='mapstore_layers'"
-        ).fetchone()[0]
-        before = {r[0] for r in conn.execute("SELECT table_name FROM mapstore_layers")} if exists else set()
-        tracked = edits.installed(conn)
-        if tracked:   # a migration's own writes are mapstore's, not an editor's
-            conn.execute("INSERT INTO mapstore_writing (command) VALUES ('migrate')")
-        for stmt in _statements(sql):
-            conn.execute(stmt)
-        if tracked:
-            conn.execute("DELETE FROM mapstore_writing")
-        for (table,) in conn.execute("SELECT table_name FROM mapstore_layers").fetchall():
-            if table in before:
-                continue
-            t = gpkg.check_identifier(table)
-            conn.execute(gpkg.ddl("CREATE INDEX idx_{t}_v_added ON {t}(v_added)", t=t))
-            # partial: current rows (most of them) cost nothing here; diffs ask for v_removed > v
-            conn.execute(gpkg.ddl("CREATE INDEX idx_{t}_v_removed ON {t}(v_removed) WHERE v_removed IS NOT NULL", t=t))
-            conn.execute(gpkg.ddl("CREATE INDEX idx_{t}_feature_id ON {t}(feature_id)", t=t))
-            _current_index(conn, t)
-            conn.execute(gpkg.ddl("CREATE VIEW {t}_current AS SELECT * FROM {t} WHERE v_removed IS NULL", t=t))
-            row = conn.execute(
-                "SELECT data_type, srs_id FROM gpkg_contents WHERE table_name = ?", (t,)
-            ).fetchone()
-            if row is None:
-                raise ValueError(f"migration {name}: {t} is not registered in gpkg_contents")
-            conn.execute(
-                "INSERT INTO gpkg_contents (table_name, data_type, identifier, description, srs_id)"
-                " VALUES (?, ?, ?, ?, ?)",
-                (f"{t}_current", row[0], f"{t}_current", f"{t}: current state", row[1]),
-            )
-            geom = conn.execute(
-                "SELECT column_name, geometry_type_name, srs_id, z, m FROM gpkg_geometry_columns"
-                " WHERE table_name = ?",
-                (t,),
-            ).fetchone()
-            if geom:
-                conn.execute(
-                    "INSERT INTO gpkg_geometry_columns VALUES (?, ?, ?, ?, ?, ?)", (f"{t}_current",) + geom
-                )
-                gpkg.create_rtree(conn, t, geom[0])
-        if name in _POST_STEPS:
-            _POST_STEPS[name](conn)
-        if edits.installed(conn):
-            edits.install(conn)   # the edit triggers follow every layer's columns as the schema grows
-        conn.execute("INSERT INTO mapstore_migrations VALUES (?, ?)", (name, utc_now()))
 
     def close(self):
         if self._conn is not None:
@@ -544,8 +319,8 @@ class Store:
         lay = self.layer(layer)
         if at is not None:
             self._check_version(at)
-        if at is None and not where and self._arrow_readable(lay):
-            df = self._read_arrow(lay)
+        if at is None and not where and arrow_read.readable(self, lay):
+            df = arrow_read.read(self, lay)
             if df is not None:
                 return df
         cond, cargs = self._alive(at)
@@ -553,54 +328,6 @@ class Store:
             cond = f"({cond}) AND ({where})"
         cols, rows = self._select(lay, cond, tuple(cargs) + tuple(args))
         return self._frame(lay, cols, rows)
-
-    def _arrow_readable(self, lay):
-        """Whether a current-state read of ``lay`` should go through GDAL's Arrow reader: a feature layer
-        of many rows, committed (GDAL's connection cannot see a stage's uncommitted writes), on disk."""
-        if lay.geometry is None or self._conn.in_transaction or self._streams or not self.path.is_file():
-            return False
-        last = self._conn.execute(gpkg.ddl("SELECT max(fid) FROM {t}", t=lay.name)).fetchone()[0]
-        return (last or 0) >= _ARROW_READ_ROWS
-
-    def _read_arrow(self, lay):
-        """The current state of a feature layer read by GDAL (pyogrio, Arrow) through the layer's
-        ``<layer>_current`` view, the one QGIS opens; the same frame as the sqlite3 path of :meth:`read`.
-        None when another process's commit keeps the file locked longer than GDAL waits, or while the file
-        is in WAL mode (a QGIS edit session): the caller then reads through its own connection, which
-        waits up to the store's lock timeout. In WAL mode GDAL's own copy of SQLite closing the file would
-        drop every WAL lock this process holds on it (POSIX locks belong to the process)."""
-        import geopandas as gpd
-        import pyogrio
-
-        cols = ["feature_id"] + lay.columns
-        with _file_lock(self.path):
-            if self._locked_here() or gpkg.in_wal_mode(self.path):
-                return None
-            try:
-                meta, table = pyogrio.read_arrow(self.path, layer=lay.current_view, columns=cols)
-            except pyogrio.errors.DataSourceError as e:
-                if "locked" in str(e) or "busy" in str(e):
-                    return None
-                raise
-        n = table.num_rows
-        if n == 0:   # the sqlite3 path types an empty frame from the schema
-            return None
-        # column by column, as sqlite3 gives them (a column of nothing but NULLs is None, not NaN), into
-        # one frame made at once: no copies by pyarrow's to_pandas, no consolidation of pandas' blocks
-        data = {c: np.full(n, None, dtype=object) if table.column(c).null_count == n else table.column(c).to_pandas()
-                for c in cols}
-        data["geometry"] = gpd.array.GeometryArray(
-            gpkg.from_wkb_column(table.column(meta["geometry_name"] or "wkb_geometry")), crs="EPSG:4326")
-        df = gpd.GeoDataFrame(pd.DataFrame(data, copy=False), geometry="geometry", copy=False)
-        if not df["feature_id"].is_monotonic_increasing:
-            df = df.sort_values("feature_id", kind="stable", ignore_index=True)
-        return df
-
-    def _locked_here(self):
-        """Whether a Store of this process holds a lock on this file (a transaction or a stream)."""
-        here = os.path.realpath(self.path)
-        return any(s._conn is not None and (s._conn.in_transaction or s._streams)
-                   and os.path.realpath(s.path) == here for s in list(_OPEN_STORES))
 
     def query(self, sql, args=()):
         """Rows of a read-only SELECT over the layers' ``<layer>_current`` views (current state): an aggregate
@@ -616,7 +343,7 @@ class Store:
             self._check_version(at)
         cond, args = self._alive(at)
         cols, rows = self._select(lay, cond, args)
-        return [self._row_dict(lay, cols, r) for r in rows]
+        return [versions.row_dict(lay, cols, r) for r in rows]
 
     def stream(self, layer, columns, where=None, args=(), batch=64):
         """Yield tuples of ``columns`` of a layer's current features, a few rows at a time.
@@ -678,51 +405,14 @@ class Store:
             raise NoSuchVersion(f"no version {at} in {self.path.name}; versions are 0 to {self.head()}")
 
     def diff(self, since, until=None, layers=None):
-        """Changes between version ``since`` and ``until`` (current by default), per layer.
-
-        A feature is *added* if it is alive at ``until`` and not at ``since``,
-        *removed* in the opposite case, and *modified* if it is alive at both
-        with different values. Only rows written after ``since`` are read, so
-        the cost follows the number of changes, not the layer's size.
-        """
-        self._check_version(since)
-        if until is not None:
-            self._check_version(until)
-        until_v = self.head() if until is None else until
-        out = {}
-        for name in layers or list(self.layers()):
-            lay = self.layer(name)
-            d = LayerDiff(lay.name)
-            if since < until_v:
-                # rows alive at `until` written after `since`; rows alive at `since` gone by `until`
-                new_where = "v_added > ? AND v_added <= ? AND (v_removed IS NULL OR v_removed > ?)"
-                old_where = "v_added <= ? AND v_removed > ? AND v_removed <= ?"
-                cols, new_rows = self._select(lay, new_where, (since, until_v, until_v))
-                _, old_rows = self._select(lay, old_where, (since, since, until_v))
-                new = {r[0]: self._row_dict(lay, cols, r) for r in new_rows}
-                old = {r[0]: self._row_dict(lay, cols, r) for r in old_rows}
-                for fid in sorted(new.keys() | old.keys()):
-                    if fid in new and fid in old:
-                        if new[fid] != old[fid]:
-                            d.modified.append((old[fid], new[fid]))
-                    elif fid in new:
-                        d.added.append(new[fid])
-                    else:
-                        d.removed.append(old[fid])
-            out[lay.name] = d
-        return out
-
-    def _row_dict(self, lay, cols, row):
-        d = dict(zip(cols, row[: len(cols)]))
-        if lay.geometry:
-            blob = row[len(cols)]
-            d["geometry"] = None if blob is None else gpkg.decode([blob])[0]
-        return d
+        """Changes between version ``since`` and ``until`` (current by default): {layer: LayerDiff}
+        (:func:`mapstore.store.versions.diff`)."""
+        return versions.diff(self, since, until, layers)
 
     # --- writing --------------------------------------------------------------------
     def _begin(self):
         try:
-            with _file_lock(self.path):   # never while GDAL has this file open (_read_arrow)
+            with arrow_read.file_lock(self.path):   # never while GDAL has this file open (arrow_read.read)
                 self._conn.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError as e:
             if "locked" in str(e) or "busy" in str(e):
@@ -878,196 +568,3 @@ class Store:
             for n in names:
                 self._conn.execute("UPDATE gpkg_contents SET last_change = ? WHERE table_name = ?", (now, n))
 
-
-class Writer:
-    """Writes of one stage run. Every row written carries this version."""
-
-    def __init__(self, store, version, created=None):
-        self.store = store
-        self.version = version
-        self.created = created
-        self.report = {}
-        self.touched = set()
-        self.swaps = []
-        self._conn = store._conn
-
-    def replace_folder(self, tmp, final, trash):
-        """At this version's commit, the folder ``tmp`` (filled by the stage) becomes ``final`` beside the
-        store; what was there moves to ``trash`` and is deleted once the version is committed. A kill in
-        between is finished or undone by the next open (:mod:`mapstore.store.folders`)."""
-        self.swaps.append(folders.Swap(str(tmp), str(final), str(trash)))
-
-    def _next_ids(self, lay, n):
-        start = self._conn.execute(gpkg.ddl("SELECT coalesce(max(feature_id), 0) FROM {t}",
-                                            t=lay.name)).fetchone()[0] + 1
-        return list(range(start, start + n))
-
-    def add(self, layer, data, feature_ids=None):
-        """Add features (a DataFrame, GeoDataFrame or list of dicts) and return their feature ids.
-
-        Column names must be attributes of the layer; the geometry goes in
-        ``geometry`` (shapely). ``feature_ids`` keeps the identity of features
-        that are being rewritten; new ones get the next free ids.
-        """
-        lay = self.store.layer(layer)
-        df = _as_frame(data)
-        n = len(df)
-        if n == 0:
-            return []
-        unknown = [c for c in df.columns if c not in lay.columns and c not in ("geometry", "feature_id")]
-        if unknown:
-            raise BadInput(f"layer {lay.name} has no column(s) {', '.join(map(str, unknown))}")
-        if feature_ids is None and "feature_id" in df.columns:
-            feature_ids = df["feature_id"].tolist()
-        if feature_ids is None:
-            feature_ids = self._next_ids(lay, n)
-        elif len(feature_ids) != n:
-            raise ValueError("feature_ids must have one id a row")
-        cols = [c for c in lay.columns if c in df.columns]
-        values = [_column_values(df[c]) for c in cols]
-        start = self._conn.execute(gpkg.ddl("SELECT coalesce(max(fid), 0) FROM {t}", t=lay.name)).fetchone()[0] + 1
-        fids = range(start, start + n)
-        names = ["fid", "feature_id", "v_added"] + cols
-        geoms = None
-        if lay.geometry:
-            geoms = df["geometry"].to_numpy(dtype=object) if "geometry" in df.columns else np.full(n, None,
-                                                                                                   dtype=object)
-            values.append(gpkg.encode(geoms, z=lay.has_z))
-            names.append(lay.geometry)
-        rows = zip(fids, feature_ids, [self.version] * n, *values)
-        placeholders = ", ".join("?" * len(names))
-        insert = f"INSERT INTO {lay.name} ({', '.join(names)}) VALUES ({placeholders})"
-        if lay.geometry and n >= _BULK_ROWS:
-            self._bulk_insert(lay, insert, rows, fids, geoms)
-        else:
-            self._conn.executemany(insert, rows)
-        self.touched.add(lay.name)
-        return [int(f) for f in feature_ids]
-
-    def _bulk_insert(self, lay, insert, rows, fids, geoms):
-        """Insert many rows, filling the R-tree directly instead of through its trigger.
-
-        The spec's insert trigger calls back into Python four times a row; for
-        large writes we drop it, insert the index rows from the envelopes we
-        already have (packed at once into an empty tree), and recreate it, all
-        inside this stage's transaction, so the index holds exactly what the
-        trigger would have written.
-        """
-        # the R-tree's insert trigger, and the edit log's two, which do nothing while a stage writes (their
-        # WHEN asks mapstore_writing, once per row: a third of the insert's time)
-        names = (f"rtree_{lay.name}_{lay.geometry}_insert", f"mapstore_edit_{lay.name}_guard_insert",
-                 f"mapstore_edit_{lay.name}_insert")
-        saved = self._conn.execute(
-            f"SELECT name, sql FROM sqlite_master WHERE type = 'trigger' AND name IN ({', '.join('?' * len(names))})",
-            names).fetchall()
-        for name, _ in saved:
-            self._conn.execute(gpkg.ddl("DROP TRIGGER {n}", n=name))
-        # into an empty table, the indexes are built after the rows (one sort each, not a B-tree insert a row)
-        indexes = []
-        if not self._conn.execute(gpkg.ddl("SELECT EXISTS (SELECT 1 FROM {t})", t=lay.name)).fetchone()[0]:
-            indexes = self._conn.execute("SELECT name, sql FROM sqlite_master WHERE type = 'index' AND tbl_name = ? "
-                                         "AND sql IS NOT NULL", (lay.name,)).fetchall()
-            for name, _ in indexes:
-                self._conn.execute(gpkg.ddl("DROP INDEX {n}", n=name))
-        self._conn.executemany(insert, rows)
-        for _, sql in indexes:
-            self._conn.execute(sql)
-        present = np.array([g is not None for g in geoms], dtype=bool)
-        if present.any():
-            b = shapely.bounds(np.asarray(geoms, dtype=object)[present])
-            keep = ~np.isnan(b[:, 0])  # empty geometries are not indexed
-            ids = np.asarray(fids)[present][keep]
-            b = b[keep]
-            rtree = gpkg.ddl("rtree_{t}_{g}", t=lay.name, g=lay.geometry)
-            if rtree_bulk.is_empty(self._conn, rtree):   # a layer's first large write: pack the tree at once
-                rtree_bulk.bulk_load(self._conn, rtree, ids, b[:, 0], b[:, 2], b[:, 1], b[:, 3])
-            else:
-                self._conn.executemany(
-                    gpkg.ddl("INSERT INTO {r} VALUES (?, ?, ?, ?, ?)", r=rtree),
-                    zip(ids.tolist(), b[:, 0].tolist(), b[:, 2].tolist(), b[:, 1].tolist(), b[:, 3].tolist()),
-                )
-        for _, sql in saved:
-            self._conn.execute(sql)
-
-    def remove(self, layer, feature_ids):
-        """Mark current features as removed in this version. Returns how many were removed."""
-        lay = self.store.layer(layer)
-        ids = [(self.version, int(f)) for f in feature_ids]
-        before = self._conn.total_changes
-        self._conn.executemany(
-            f"UPDATE {lay.name} SET v_removed = ? WHERE feature_id = ? AND v_removed IS NULL", ids
-        )
-        self.touched.add(lay.name)
-        return self._conn.total_changes - before
-
-    def remove_where(self, layer, where, args=()):
-        """Remove the current features matching a condition written by mapstore code."""
-        lay = self.store.layer(layer)
-        cur = self._conn.execute(
-            f"UPDATE {lay.name} SET v_removed = ? WHERE v_removed IS NULL AND ({where})", (self.version, *args)
-        )
-        self.touched.add(lay.name)
-        return cur.rowcount
-
-    def update(self, layer, data):
-        """Rewrite features that keep their ``feature_id`` (a new state of each)."""
-        df = _as_frame(data)
-        if "feature_id" not in df.columns:
-            raise ValueError("update needs a feature_id column")
-        self.remove(layer, df["feature_id"].tolist())
-        return self.add(layer, df)
-
-    def replace_all(self, layer, data):
-        """Remove every current feature of a layer and add ``data`` as new features."""
-        lay = self.store.layer(layer)
-        self.remove_where(lay.name, "1")
-        return self.add(lay.name, data)
-
-
-def _as_frame(data):
-    if isinstance(data, pd.DataFrame):
-        return data
-    return pd.DataFrame.from_records(list(data))
-
-
-def _column_values(series):
-    """Plain Python values for sqlite3 (numpy scalars and NaN become int/float/None)."""
-    kind = series.dtype.kind
-    if kind in "iub":
-        return series.to_numpy().tolist()
-    if kind == "f":
-        return [None if v != v else v for v in series.to_numpy().tolist()]
-    arr = series.to_numpy(dtype=object)
-    if pd.api.types.infer_dtype(arr, skipna=True) == "string":   # text: one C pass instead of a loop
-        na = pd.isna(arr)
-        if na.any():
-            arr = arr.copy()
-            arr[na] = None
-        return arr.tolist()
-    out = []
-    for v in arr:
-        if v is None or (isinstance(v, float) and np.isnan(v)):
-            out.append(None)
-        elif isinstance(v, np.integer):
-            out.append(int(v))
-        elif isinstance(v, np.floating):
-            out.append(None if np.isnan(v) else float(v))
-        elif isinstance(v, np.bool_):
-            out.append(int(v))
-        elif isinstance(v, (pd.Timestamp, _dt.datetime)):
-            out.append(v.isoformat())
-        elif isinstance(v, (dict, list)):
-            out.append(json.dumps(v, sort_keys=True))
-        elif v is pd.NaT:
-            out.append(None)
-        else:
-            out.append(v)
-    return out
-
-
-def _dtype(sqltype):
-    if "INT" in sqltype:
-        return "Int64"
-    if "REAL" in sqltype or "DOUBLE" in sqltype or "FLOAT" in sqltype:
-        return "float64"
-    return "object"
