@@ -65,10 +65,11 @@ def _train_cmd(kind):
             real_share, box_share, focus, paste, quiet):
         rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
-            card, out = training_mod.train(kind, work, out=output, epochs=epochs, worlds=worlds, progress=cb, seed=seed,
-                                           coco=coco, mtsd=mtsd, gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb,
-                                           camvid=camvid, spot_steps=spot_steps, loss=loss, real_share=real_share,
-                                           focus=focus, box_share=box_share, paste=paste)
+            options = training_mod.TrainOptions(
+                out=output, epochs=epochs, worlds=tuple(worlds), seed=seed, coco=tuple(coco), mtsd=tuple(mtsd),
+                gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb, camvid=camvid, spot_steps=spot_steps, loss=loss,
+                real_share=real_share, focus=focus, box_share=box_share, paste=paste)
+            card, out = training_mod.train(kind, work, options, progress=cb)
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
         t = card["training"]
         click.echo(f"trained the {kind} on {t.get('frames', t.get('samples'))} samples in {t['seconds']:.0f} s "

@@ -187,8 +187,8 @@ def test_training_with_real_crops_runs(heldout_world, tmp_path):
     crops = np.stack([detector_mod.crop_box(__import__("cv2").imread(str(imgs[0][0])), (b[1], b[2], b[1] + b[3],
                                                                                         b[2] + b[4]))
                       for b in imgs[0][1][:2]])
-    net, card = training_mod.train_detector([heldout_world], epochs=1, n_per_class=4, spot_steps=3,
-                                            extra=(crops, [b[0] for b in imgs[0][1][:2]]))
+    recipe = training_mod.DetectorRecipe(epochs=1, n_per_class=4, spot_steps=3)
+    net, card = training_mod.train_detector([heldout_world], recipe, extra=(crops, [b[0] for b in imgs[0][1][:2]]))
     assert card["training"]["real_samples"] == 2
     out = net.cls(nets.to_tensor(crops))
     assert out.shape == (2, len(detector_mod.DET_CLASSES)) and torch.isfinite(out).all()
@@ -242,7 +242,7 @@ def test_user_onnx_detector_plugs_in(tmp_path, heldout_world):
 def test_segmenter_training_runs(heldout_world):
     torch.manual_seed(0)
     untrained = eval_perception.eval_segmenter(nets.SegNet(), [heldout_world])["mean_iou"]
-    net, card = training_mod.train_segmenter([heldout_world], epochs=1, batch=8)
+    net, card = training_mod.train_segmenter([heldout_world], training_mod.SegmenterRecipe(epochs=1, batch=8))
     assert card["training"]["frames"] > 20 and not net.training
     r = eval_perception.eval_segmenter(net, [heldout_world])
     # one epoch already learns the street: measured 0.065 against 0.013 for the same net untrained

@@ -12,7 +12,7 @@ from conftest import REALDATA, need_realdata
 
 from mapstore.errors import BadInput
 from mapstore.evaluation import perception as eval_perception
-from mapstore.perception import datasets, training
+from mapstore.perception import datasets, training, training_data
 from mapstore.perception import detector as detector_mod
 from mapstore.store.store import Store
 from mapstore.synth.world import synth
@@ -192,8 +192,8 @@ def test_detector_training_on_real_and_synthetic_data_tiny(tmp_path):
     world = tmp_path / "w"
     synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
     frames = datasets.read_gtsdb(GTSDB, 100, 107)
-    net, card = training.train_detector([world], out=tmp_path / "det", epochs=1, n_per_class=4, gtsdb=frames,
-                                        gtsrb=None, spot_steps=3)
+    recipe = training.DetectorRecipe(epochs=1, n_per_class=4, spot_steps=3)
+    net, card = training.train_detector([world], recipe, out=tmp_path / "det", gtsdb=frames, gtsrb=None)
     assert card["training"]["gtsdb_frames"] == 8 and card["spotter"]["steps"] == 3
     det = detector_mod.Detector(tmp_path / "det")
     assert det.two_stage and det.classes == DET_CLASSES
@@ -208,14 +208,15 @@ def test_segmenter_trains_on_camvid_crops_and_is_scored_at_label_resolution(tmp_
     world = tmp_path / "w"
     synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
     boxes = datasets.sign_box_labels([f for f in datasets.read_gtsdb(GTSDB, 100, 110) if f[1]][:4])
-    net, card = training.train_segmenter([world], epochs=1, batch=8, real=(frames[:16], labels[:16]), loss="ce+dice",
-                                         real_share=0.5, boxes=boxes, box_share=0.25, focus=0.5)
+    recipe = training.SegmenterRecipe(epochs=1, batch=8, loss="ce+dice", real_share=0.5, box_share=0.25, focus=0.5)
+    net, card = training.train_segmenter([world], recipe, real=(frames[:16], labels[:16]), boxes=boxes)
     assert card["training"]["real_frames"] == 16 and card["training"]["real_share"] == 0.5
     assert card["training"]["box_frames"] == 4 and card["training"]["focus"] == 0.5
     assert card["training"]["synthetic_share"] == 0.25
     assert card["training"]["loss"].endswith("+ soft Dice")
     with pytest.raises(BadInput, match="cannot be 0.9 real crops and 0.25 box-labelled"):
-        training.train_segmenter([world], real=(frames[:2], labels[:2]), real_share=0.9, boxes=boxes)
+        training.train_segmenter([world], training.SegmenterRecipe(real_share=0.9), real=(frames[:2], labels[:2]),
+                                 boxes=boxes)
     from mapstore.perception import nets
     from mapstore.perception.segmenter import Segmenter
 
@@ -267,7 +268,8 @@ def test_gtsdb_boxes_label_the_sign_class_and_the_ring_around_it():
             assert lab[cy, min(1359, int(x1 + 0.8 * (x1 - x0)))] in (datasets.NOT_SIGN, sign, 255)
         assert (lab == sign).sum() < 0.01 * lab.size and (lab == datasets.NOT_SIGN).any()
         assert lab[0, 0] == 255 or any(b[1] < 2 * (b[3] - b[1]) for b, _ in boxes)
-    crops_x, crops_y = training._real_seg_crops(np.random.default_rng(0), x, y, 12, 1.0, training.rare_pixels(y))
+    rare = training_data.rare_pixels(y)
+    crops_x, crops_y = training_data.real_seg_crops(np.random.default_rng(0), x, y, 12, 1.0, rare)
     assert crops_x.shape == (12, 180, 320, 3) and all((c == sign).any() for c in crops_y)
 
 
@@ -279,10 +281,10 @@ def test_poles_and_signs_pasted_into_other_frames_keep_their_row_and_pixels():
     src_l[10:50, 40:42], src_i[10:50, 40:42] = pole, 200          # a pole with a sign on top
     src_l[5:12, 37:45], src_i[5:12, 37:45] = sign, 90
     src_l[52:55, 5:7] = pole                                       # 3 px tall: too small to paste
-    objects = training.cutouts([src_l])
+    objects = training_data.cutouts([src_l])
     assert len(objects) == 1 and objects[0][1:3] == (37, 5) and objects[0][3].shape == (45, 8)
     dst_i, dst_l = np.full((60, 80, 3), 30, np.uint8), np.full((60, 80), road, np.int64)
-    img, lab = training.paste_objects(np.random.default_rng(3), dst_i, dst_l, [src_i], [src_l], objects, 2)
+    img, lab = training_data.paste_objects(np.random.default_rng(3), dst_i, dst_l, [src_i], [src_l], objects, 2)
     assert (dst_l == road).all() and (dst_i == 30).all()           # the frame itself is not changed
     rows = np.where((lab == pole).any(1))[0]
     assert rows.min() == 12 and rows.max() == 49 and (lab == sign).any()

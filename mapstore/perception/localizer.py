@@ -18,7 +18,7 @@ import torch
 
 from mapstore.errors import BadInput
 from mapstore.perception.nets import MODELS_DIR, SEG_INPUT, SegNet, load_weights, to_tensor
-from mapstore.perception.training import fit_net
+from mapstore.perception.training import Schedule, fit_net
 from mapstore.store.colmap import load_model
 
 OUT_SIZE = (SEG_INPUT[0] // 2, SEG_INPUT[1] // 2)   # (w, h) of the output map
@@ -144,7 +144,7 @@ def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
             return self.net(x)
 
     params_net = _Frozen(net)
-    fit_net(params_net, x[tr], ym[tr], epochs, batch, 2e-3, rng, batch_fn, _loss, progress)
+    fit_net(params_net, x[tr], ym[tr], Schedule(epochs, batch, 2e-3), rng, batch_fn, _loss, progress)
     net.eval()
     table = evaluate(net, x[te], y[te], m[te])
     card = dict(model="LocNet", input_size=SEG_INPUT, output_size=OUT_SIZE, channels=["lateral", "height", "depth"],
