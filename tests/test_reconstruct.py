@@ -237,8 +237,8 @@ def test_a_split_drive_is_merged_with_each_part_on_its_gps(small_world, tmp_path
     focal.set_focal(db, 1, true_f, prior=True)
     names = list(frames["image"])
     half = len(names) // 2
-    first, second = (sfm.mapping_models(db, s.root, tmp_path / tag, "incremental", False, half, None,
-                                             refine_focal=False, names=part)[0]
+    job = sfm.MappingJob(db, s.root, refine_focal=False)
+    first, second = (sfm.mapping_models(job, tmp_path / tag, half, names=part)[0]
                      for tag, part in (("a", names[:half]), ("b", names[half:])))
     by_name = {n: i for i, n in enumerate(names)}
     imgs = [im for im in first.images.values() if im.has_pose]
@@ -250,8 +250,7 @@ def test_a_split_drive_is_merged_with_each_part_on_its_gps(small_world, tmp_path
     assert first.num_reg_images() == n1 + n2 >= 0.9 * len(names)
     assert geo2[1]["residual_median_m"] < 3.0 and "merged" in geo2[1]["method"]
     # a part with a camera of its own (a focal refined apart) is left out, not merged into wrong poses
-    third = sfm.mapping_models(db, s.root, tmp_path / "c", "incremental", False, half, None,
-                                    refine_focal=False, names=names[half:])[0]
+    third = sfm.mapping_models(job, tmp_path / "c", half, names=names[half:])[0]
     cam = third.cameras[1]
     cam.params = np.array(cam.params) * np.array([1.05, 1, 1, 1])
     third.cameras[1] = cam   # the mapping gives a copy: set it back

@@ -11,6 +11,7 @@ All chunks come from one database, so an image, camera or rig id means the same 
 """
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pycolmap
@@ -116,7 +117,7 @@ def seam_targets(rec, fr, enu):
     return targets, seam
 
 
-def map_chunks(db, root, workdir, frames, enu, ranges, progress, report):
+def map_chunks(job, workdir, frames, enu, ranges, report):
     """Map frames ``ranges`` (overlapping chunks of one drive) one by one and merge them into one model.
 
     Every chunk keeps the drive's focal as estimated (or given) fixed: one camera for the merged model,
@@ -129,14 +130,15 @@ def map_chunks(db, root, workdir, frames, enu, ranges, progress, report):
     figures over the merged model;
     ``report["chunks"]`` gets one row a chunk."""
     rec, first_geo, chunks, left = None, None, [], []
+    chunk_job = replace(job, mapper="incremental", refine_distortion=False, refine_focal=False)
     for k, (a, b) in enumerate(ranges):
         fr = frames.iloc[a:b].reset_index(drop=True)
         by_name = {n: i for i, n in enumerate(fr["image"])}
         best = None
         for seed in MAPPING_SEEDS:
             try:
-                parts = mapping_models(db, root, workdir / f"chunk{k}_{seed}", "incremental", False, len(fr), progress,
-                                seed=seed, refine_focal=False, names=list(fr["image"]))
+                parts = mapping_models(chunk_job, workdir / f"chunk{k}_{seed}", len(fr), seed=seed,
+                                       names=list(fr["image"]))
             except StageFailed as e:
                 best = best or (0, seed, [], [str(e)])
                 continue

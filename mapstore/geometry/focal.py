@@ -7,6 +7,7 @@ windows of the drive: the estimate is the window nearest the others, their sprea
 
 import math
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -99,16 +100,32 @@ def set_focal(db, camera_id, focal, params=None, prior=False):
         d.close()
 
 
-def _trial(db, root, workdir, tag, cam_id, cam, cams, names, focal, refine_distortion, seed=0):
+@dataclass(frozen=True)
+class _Camera:
+    """One drive's camera as the trials map it: COLMAP's database and image root, a work folder, the
+    camera's id and its database row, every camera (for the sanity check), and whether the distortion
+    is estimated too."""
+
+    db: Path
+    root: Path
+    workdir: Path
+    cam_id: int
+    cam: object
+    cams: dict
+    refine_distortion: bool
+
+
+def _trial(c, tag, names, focal, seed=0):
     """Map ``names`` once from the start focal ``focal`` (refined by COLMAP) with the mapper's ``seed``;
     a trial row."""
+    db, root, workdir, cam_id, cams = c.db, c.root, c.workdir, c.cam_id, c.cams
     trial_db = Path(workdir) / f"trial_{tag}.db"
     shutil.copy(db, trial_db)
     set_focal(trial_db, cam_id, focal)
     out = Path(workdir) / f"trial_{tag}"
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
-    opts = mapping_options(refine_distortion, names, seed=seed)
+    opts = mapping_options(c.refine_distortion, names, seed=seed)
     opts.multiple_models = False
     # a window of a straight street: every pair moves forward more than COLMAP's 0.95 and sees its
     # points under less than its 16 degrees; with these the window still starts a model
@@ -124,23 +141,21 @@ def _trial(db, root, workdir, tag, cam_id, cam, cams, names, focal, refine_disto
         trial_db.unlink()
     rec, _ = best_model(recs)
     if rec is not None and sanity_check(rec, cams, min_images=len(names) // 2):
-        c = rec.cameras[cam_id] if cam_id in rec.cameras else next(iter(rec.cameras.values()))
+        found = rec.cameras[cam_id] if cam_id in rec.cameras else next(iter(rec.cameras.values()))
         return dict(start_px=focal, registered=rec.num_reg_images(),
-                    error_px=rec.compute_mean_reprojection_error(), focal_px=c.mean_focal_length(),
-                    params=[float(v) for v in c.params])
+                    error_px=rec.compute_mean_reprojection_error(), focal_px=found.mean_focal_length(),
+                    params=[float(v) for v in found.params])
     return dict(start_px=focal, registered=0, error_px=None, focal_px=None)
 
 
-def _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress, seed0=0):
+def _sweep(c, drive, names, progress, seed0=0):
     """Map ``names`` once for each candidate field of view (seeds from ``seed0``); one trial row each."""
     trials = []
     for k, fov in enumerate(CANDIDATE_FOV_DEG):
-        f = (cam.width / 2) / math.tan(math.radians(fov) / 2)
+        f = (c.cam.width / 2) / math.tan(math.radians(fov) / 2)
         # each candidate its own seed: COLMAP re-estimates an unknown focal from its initial pair, so the
-        # candidates differ less by their start than by the draw of that pair (one 80-degree world gave
-        # no model from any candidate on one seed, and one from each on another)
-        trials.append(dict(fov_deg=fov, **_trial(db, root, workdir, f"{drive}_{fov}", cam_id, cam, cams, names, f,
-                                                  refine_distortion, seed=seed0 + k)))
+        # candidates differ less by their start than by the draw of that pair
+        trials.append(dict(fov_deg=fov, **_trial(c, f"{drive}_{fov}", names, f, seed=seed0 + k)))
         if progress:
             progress("focal", k + 1, len(CANDIDATE_FOV_DEG))
     return trials
@@ -193,6 +208,7 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         if cam.has_prior_focal_length:
             how[drive] = dict(method="EXIF focal length", focal_px=float(cam.mean_focal_length()), given=True, **ids)
             continue
+        c = _Camera(db, root, workdir, cam_id, cam, cams, refine_distortion)
         windows = _sweep_windows(group, n_windows=3 + CHECK_WINDOWS)
         # the sharpest turn, seen from frames a little before and after, then the next turns
         tries = windows[:1] + _shifted(group["image"].tolist(), windows[0]) + windows[1:3]
@@ -200,8 +216,7 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         # one mapping run is a draw (COLMAP's threads and its initial pair): when no window gives a model,
         # the windows are swept once more with other seeds
         for names, seeds in [(n, 0) for n in tries] + [(n, SWEEP_RETRY_SEED) for n in tries]:
-            trials = _sweep(db, root, workdir, drive, cam_id, cam, cams, names, refine_distortion, progress,
-                            seed0=seeds)
+            trials = _sweep(c, drive, names, progress, seed0=seeds)
             good = [t for t in trials if t["registered"]]
             if good:
                 break
@@ -213,8 +228,7 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
             )
         best = max(good, key=lambda t: (t["registered"], -t["error_px"]))
         others = _shifted(group["image"].tolist(), names) + [w for w in windows[1:] if w != names][:CHECK_WINDOWS]
-        checks = [_trial(db, root, workdir, f"{drive}_check{k}", cam_id, cam, cams, w, best["focal_px"],
-                         refine_distortion) for k, w in enumerate(others)]
+        checks = [_trial(c, f"{drive}_check{k}", w, best["focal_px"]) for k, w in enumerate(others)]
         found = [best] + [c for c in checks if c["registered"]]
         focals = [t["focal_px"] for t in found]
         # the window whose focal is nearest all the others (the median's element; between two, the sweep's

@@ -4,6 +4,8 @@ the gravity-constrained geo-registration, and the COLMAP model kept in the store
 
 import logging
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -384,10 +386,25 @@ ALIGN_M = 6.0
 ALIGN_MEDIANS = 5.0
 
 
-def mapping_models(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0,
-                   refine_focal=True, names=None):
-    """Mapping with bundle adjustment (of ``names`` only, when given): the sane models, largest first.
-    Raises StageFailed when no model could be built."""
+@dataclass(frozen=True)
+class MappingJob:
+    """What every mapping run of one reconstruction shares: COLMAP's database and image root, the mapper
+    (incremental or global), whether distortion and the focal are refined, whether the images are photos
+    metres apart (:func:`mapping_options`), and the progress callback."""
+
+    db: Path
+    root: Path
+    mapper: str = "incremental"
+    refine_distortion: bool = False
+    photos: bool = False
+    refine_focal: bool = True
+    progress: Callable | None = None
+
+
+def mapping_models(job, out, n_frames, seed=0, names=None):
+    """Mapping with bundle adjustment (of ``names`` only, when given) into folder ``out``: the sane models,
+    largest first. Raises StageFailed when no model could be built."""
+    db, root, mapper, progress = job.db, job.root, job.mapper, job.progress
     out.mkdir()
     registered = [0]
 
@@ -399,7 +416,8 @@ def mapping_models(db, root, out, mapper, refine_distortion, n_frames, progress,
     if mapper == "global":
         recs = pycolmap.global_mapping(db, root, out)
     else:
-        opts = mapping_options(refine_distortion, names, photos=photos, seed=seed, refine_focal=refine_focal)
+        opts = mapping_options(job.refine_distortion, names, photos=job.photos, seed=seed,
+                               refine_focal=job.refine_focal)
         opts.multiple_models = True
         recs = pycolmap.incremental_mapping(db, root, out, options=opts, next_image_callback=tick)
     recs = sorted((r for r in recs.values() if sanity_check(r, None)), key=lambda r: r.num_reg_images(), reverse=True)
@@ -411,12 +429,10 @@ def mapping_models(db, root, out, mapper, refine_distortion, n_frames, progress,
     return recs
 
 
-def map_largest(db, root, out, mapper, refine_distortion, n_frames, progress, photos=False, seed=0,
-                refine_focal=True):
+def map_largest(job, out, n_frames, seed=0):
     """The largest sane model of :func:`mapping_models`, and the others of a split drive as (frames the kept
     model lacks, model), most first."""
-    recs = mapping_models(db, root, out, mapper, refine_distortion, n_frames, progress, photos=photos, seed=seed,
-                          refine_focal=refine_focal)
+    recs = mapping_models(job, out, n_frames, seed=seed)
     rec = recs[0]
     # other models count only for the frames the kept model lacks
     kept = {im.name for im in rec.images.values() if im.has_pose}

@@ -5,6 +5,7 @@ import json
 import logging
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ from mapstore.geometry.sfm import (
     MAPPING_SEEDS,
     MIN_FRAMES,
     WIDE_FOV_DEG,
+    MappingJob,
     check_matching,
     extract,
     georegister_model,
@@ -66,27 +68,25 @@ def _baseline_hint(n_key, n_all, min_baseline_m):
 KEY_HINT_FRAMES = 40
 
 
-def _map_and_register(db, root, workdir, mapper, refine_distortion, frames, enu, progress, photos,
-                      refine_focal=True, focal=None):
+def _map_and_register(job, workdir, frames, enu, focal=None):
     """Map and geo-register, retrying with the next seed until a model holds GOOD_SHARE of the frames
     where their GPS fixes put them (ALIGN_M) and, with ``focal`` (the report's estimates), keeps every focal
     within FAR_DRIFT of its estimate; the best attempt wins (focals held, most such frames, then frames
     registered). Returns (rec, others, (T, georegistration report), attempts)."""
-    tag = "" if refine_focal else "fixed"
+    tag = "" if job.refine_focal else "fixed"
     by_name = {n: i for i, n in enumerate(frames["image"])}
     n = len(frames)
     tried, attempts, error = [], [], None
-    for seed in MAPPING_SEEDS if mapper == "incremental" else (0,):
+    for seed in MAPPING_SEEDS if job.mapper == "incremental" else (0,):
         try:
-            rec, others = map_largest(db, root, workdir / f"sparse{tag}{seed}", mapper, refine_distortion, n, progress,
-                               photos=photos, seed=seed, refine_focal=refine_focal)
+            rec, others = map_largest(job, workdir / f"sparse{tag}{seed}", n, seed=seed)
         except StageFailed as e:
             attempts.append(dict(seed=seed, registered=0, outcome=f"seed {seed}: no model"))
             error = error or e
             continue
         imgs = [im for im in rec.images.values() if im.has_pose and im.name in by_name]
         try:
-            geo = georegister_model(rec, imgs, enu[[by_name[im.name] for im in imgs]], travel=not photos)
+            geo = georegister_model(rec, imgs, enu[[by_name[im.name] for im in imgs]], travel=not job.photos)
         except StageFailed as e:
             attempts.append(dict(seed=seed, registered=rec.num_reg_images(),
                                  outcome=f"seed {seed}: {rec.num_reg_images()}/{n} frames, not aligned to the GPS"))
@@ -306,13 +306,12 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
         ranges = chunk_ranges(len(frames), chunk_frames) \
             if mapper == "incremental" and len(drives) == 1 and not photos else [(0, len(frames))]
         try:
+            job = MappingJob(db, store.root, mapper, distortion, photos, refine, progress)
             if len(ranges) > 1:
-                rec, others, geo, attempts = map_chunks(db, store.root, Path(workdir), frames, enu, ranges,
-                                                         progress, report)
+                rec, others, geo, attempts = map_chunks(job, Path(workdir), frames, enu, ranges, report)
             else:
                 estimated = {d: h for d, h in report["focal"].items() if not h.get("given")}
-                rec, others, geo, attempts = _map_and_register(db, store.root, Path(workdir), mapper, distortion,
-                                                               frames, enu, progress, photos, refine_focal=refine,
+                rec, others, geo, attempts = _map_and_register(job, Path(workdir), frames, enu,
                                                                focal=estimated if refine else None)
                 report["focal_fixed"] = not refine
         except StageFailed as e:
@@ -326,8 +325,8 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
                 far = bool(_far_drifts(rec, frames, by_name, report["focal"]))
                 rec, others, geo, attempts = _or_fixed(report, (rec, others, geo, attempts), bool(doubts), far,
                                                        lambda: _map_and_register(
-                                                           db, store.root, Path(workdir), mapper, distortion, frames,
-                                                           enu, progress, photos, refine_focal=False))
+                                                           replace(job, refine_focal=False), Path(workdir), frames,
+                                                           enu))
         kept = rec.num_reg_images()
         others, geo = merge_split(rec, others, frames, enu, geo, report, travel=not photos)
         timings["map_s"] = time.perf_counter() - t0
