@@ -136,10 +136,11 @@ def observe(store, drive, register_every, min_distance, max_distance, group_radi
     """Camera poses, 3D sign positions and tracked sign observations of a drive: the real-time layer."""
     products = {}
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        r = observe_stage.run(s, drive, every=register_every, u_min=min_distance, u_max=max_distance,
-                              group_radius=group_radius, progress=cb, focal_px=focal_px, min_frames=min_frames,
-                              tracking=not no_tracking, engine=engine, scheduler=scheduler, run_frames=run_frames,
-                              products=products)
+        options = observe_stage.ObserveOptions(
+            every=register_every, u_min=min_distance, u_max=max_distance, group_radius=group_radius,
+            focal_px=focal_px, tracking=not no_tracking, min_frames=min_frames, engine=engine, scheduler=scheduler,
+            run_frames=run_frames)
+        r = observe_stage.run(s, drive, options, progress=cb, products=products)
         v = s.head()
     c = r["pose_counts"]
     click.echo(f"{r['frames_posed']}/{r['frames']} frames posed: {c.get('method1', 0)} registered "

@@ -66,13 +66,13 @@ def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset
     """A later drive through ingest, detect, observe, detect-changes and promote (a version each)."""
     from mapstore.stages import update as update_mod
 
+    options = update_mod.UpdateOptions(detector=detector, segmenter=segmenter, radius=radius,
+                                       min_vehicles=min_vehicles, min_days=min_days)
     if manifest is not None:
         if source or drive or vehicle or gps:
             raise click.UsageError("give either --manifest or SOURCE with --drive and --vehicle, not both")
         with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-            done = update_mod.run_manifest(s, manifest, detector=detector, segmenter=segmenter, radius=radius,
-                                           engine=engine, scheduler=scheduler, min_vehicles=min_vehicles,
-                                           min_days=min_days, progress=cb,
+            done = update_mod.run_manifest(s, manifest, options, engine=engine, scheduler=scheduler, progress=cb,
                                            on_drive=lambda r, rep: _say(r["drive"], rep, s.head()),
                                            then_georegister=georeg, on_georegister=_said_georegister)
             v = s.head()
@@ -86,9 +86,9 @@ def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset
     if engine != "local":
         raise click.UsageError("--engine dask runs a --manifest's drives in parallel; one drive runs here")
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        r = update_mod.run(s, source, drive, vehicle, gps=gps, fps=fps, gps_offset=gps_offset, start_time=start_time,
-                           day=date, detector=detector, segmenter=segmenter, radius=radius, min_vehicles=min_vehicles,
-                           min_days=min_days, progress=cb)
+        d = update_mod.Drive(source, drive, vehicle, gps=gps, fps=fps, gps_offset=gps_offset, start_time=start_time,
+                             day=date)
+        r = update_mod.run(s, d, options, progress=cb)
         _say(drive, r, s.head())
 
 

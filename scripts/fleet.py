@@ -55,15 +55,15 @@ def main():
                   f"{pr.get('promoted', '-')}; {times[-1]:.0f} s", flush=True)
 
         if not args.georegister_daily:
-            update.run_manifest(s, args.world / "fleet.csv", engine=args.engine, min_vehicles=args.min_vehicles,
-                                min_days=args.min_days, on_drive=said)
+            options = update.UpdateOptions(min_vehicles=args.min_vehicles, min_days=args.min_days)
+            update.run_manifest(s, args.world / "fleet.csv", options, engine=args.engine, on_drive=said)
         else:   # each day's drives, then georegister --with-map with them (the map moves with the model)
             rows = update.read_manifest(args.world / "fleet.csv")
             for day in sorted({r["date"] for r in rows}):
                 todo = [r for r in rows if r["date"] == day]
                 for r in todo:
-                    said(r, update.run(s, r["source"], r["drive"], r["vehicle"], gps=r["gps"], day=r["date"],
-                                       min_vehicles=args.min_vehicles, min_days=args.min_days))
+                    options = update.UpdateOptions(min_vehicles=args.min_vehicles, min_days=args.min_days)
+                    said(r, update.run(s, update.Drive.of_row(r), options))
                 g = georegister.run(s, [r["drive"] for r in todo], with_map=True)
                 print(f"georegister {day}: moved the map by {g['correction_enu_m']} m, turned it "
                       f"{g.get('correction_heading_deg', 0):+.3f} degrees (fit to {g['drives_used']} drives)",

@@ -78,7 +78,7 @@ def test_paper_method_two_alone(observed, tmp_path):
     """Without KLT tracking, frames between registrations get the paper's GPS + propagated orientation."""
     path = copy_store(observed[0], tmp_path / "m2")
     with Store.open(path, write=True) as s:
-        r = observe_stage.run(s, "day2", tracking=False, every=10)
+        r = observe_stage.run(s, "day2", observe_stage.ObserveOptions(tracking=False, every=10))
     assert r["pose_counts"].get("tracked", 0) == 0
     assert r["pose_counts"]["method2"] > r["pose_counts"]["method1"]
 
@@ -89,7 +89,7 @@ def test_observe_on_dask_matches_the_local_run(observed, small_world, tmp_path):
     path = copy_store(path, tmp_path / "dask")
     with Store.open(path, write=True) as s:
         products = {}
-        r = observe_stage.run(s, "day2", engine="dask", run_frames=60, products=products)
+        r = observe_stage.run(s, "day2", observe_stage.ObserveOptions(engine="dask", run_frames=60), products=products)
         r["truth"] = eval_signs.observed(products, small_world, "day2")
         assert s.versions()[-1]["params"]["engine"] == "dask"
         obs = s.read("realtime_observations")

@@ -54,7 +54,7 @@ def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(tr
     day2 = small_world / "day2"
     with Store.open(path, write=True) as s:
         head = s.head()
-        update.run(s, day2 / "video.mp4", "a", "v2", gps=day2 / "track.nmea", steps=("ingest",))
+        update.run(s, update.Drive(day2 / "video.mp4", "a", "v2", gps=day2 / "track.nmea"), steps=("ingest",))
     manifest = tmp_path / "night.csv"
     manifest.write_text("source,gps,drive,vehicle,date\n"
                         f"{day2 / 'video.mp4'},{day2 / 'track.nmea'},a,v2,2026-03-02\n"

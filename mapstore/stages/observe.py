@@ -19,6 +19,7 @@ each sign keeps the method with the smaller expected error.
 
 import time
 from collections import Counter, defaultdict
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -41,7 +42,29 @@ from mapstore.store.store import Store
 from mapstore.taxonomy import SEG_SIGN
 
 
-def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, tracking, ctx=None, progress=None):
+@dataclass(frozen=True)
+class ObserveOptions:
+    """How ``observe`` runs (``mapstore observe``'s options).
+
+    ``every``: register every N-th frame (KLT tracking or the paper's method 2 between, ``tracking``);
+    ``u_min``, ``u_max``: the distances (m) at which the localizer's positions are used (None: the far end
+    of its error table); ``group_radius``: metres within which a class's tracks are one sign; ``focal_px``:
+    the later drive's focal (None: found by the first registrations); ``min_frames``: frames a sign needs;
+    ``engine`` "dask": runs of ``run_frames`` frames as Dask tasks (a local cluster, or ``scheduler``)."""
+
+    every: int = 10
+    u_min: float = 2.0
+    u_max: float | None = None
+    group_radius: float = 10.0
+    focal_px: float | None = None
+    tracking: bool = True
+    min_frames: int = 5
+    engine: str = "local"
+    scheduler: str | None = None
+    run_frames: int = 100
+
+
+def _observe_frames(store, drive, lo, hi, opts, ctx=None, progress=None):
     """Poses and 3D sign detections of the drive's frames ``lo``..``hi - 1`` (positions in time order).
 
     A run of frames has its own pose estimator, which starts by registering, so runs are independent:
@@ -62,7 +85,7 @@ def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, trackin
     if first is None:
         raise BadInput(f"cannot read {frames['image'].iloc[lo]}; ingest the drive again with --replace")
     height, width = first.shape[:2]
-    poser = PoseEstimator(ref, width, height, every=every, focal_px=focal_px, tracking=tracking)
+    poser = PoseEstimator(ref, width, height, every=opts.every, focal_px=opts.focal_px, tracking=opts.tracking)
     timings = defaultdict(float)
     per_frame, poses = [], {}
     n = len(frames)
@@ -101,27 +124,28 @@ def _observe_frames(store, drive, lo, hi, every, u_min, u_max, focal_px, trackin
             P = R.T @ b + C       # P = R^T B + C
             per_frame.append(dict(frame_index=fi, time=r["time"], sign_class=cls, score=float(score),
                                   box=(x0, y0, x1, y1), B=b, P=P, distance=dist, R=R, C=C, pose_method=method,
-                                  in_range=u_min <= dist <= u_max, support=support))
+                                  in_range=opts.u_min <= dist <= opts.u_max, support=support))
         if progress and (k - lo) % 10 == 0:
             progress("observe", k - lo + 1, n)
     return dict(per_frame=per_frame, poses=poses, counts=dict(poser.counts), timings=dict(timings),
                 focal=float(poser.camera.mean_focal_length()), width=width, height=height)
 
 
-def _observe_run(path, drive, lo, hi, kw):
+def _observe_run(path, drive, lo, hi, opts):
     """One Dask task: a run of frames, read from the store at ``path`` (on a disk the workers share)."""
 
     quiet_colmap()
     with Store.open(path) as s:
-        return _observe_frames(s, drive, lo, hi, **kw)
+        return _observe_frames(s, drive, lo, hi, opts)
 
 
-def _observe_on_dask(store, drive, n, kw, run_frames, scheduler, progress):
+def _observe_on_dask(store, drive, n, opts, progress):
     from distributed import as_completed
 
 
-    with dask_client(scheduler) as client:
-        futures = [client.submit(_observe_run, str(store.path), drive, lo, min(lo + run_frames, n), kw, pure=False)
+    run_frames = opts.run_frames
+    with dask_client(opts.scheduler) as client:
+        futures = [client.submit(_observe_run, str(store.path), drive, lo, min(lo + run_frames, n), opts, pure=False)
                    for lo in range(0, n, run_frames)]
         for done, _ in enumerate(as_completed(futures), 1):
             if progress:
@@ -129,14 +153,16 @@ def _observe_on_dask(store, drive, n, kw, run_frames, scheduler, progress):
         return client.gather(futures)   # in frame order
 
 
-def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, progress=None,
-        focal_px=None, tracking=True, min_frames=5, engine="local", scheduler=None, run_frames=100, products=None):
+def run(store, drive, options=ObserveOptions(), progress=None, products=None):
     """Observe ``drive``: poses, detections, 3D positions, tracked signs; one new version. Returns the report.
 
-    ``engine`` "dask" cuts the drive into runs of ``run_frames`` frames, observed as Dask tasks (a local
-    cluster, or ``scheduler``); grouping and the write stay here, in one version. ``products``, a dict,
+    With ``options.engine`` "dask" the drive's runs of frames are observed as Dask tasks; grouping and the
+    write stay here, in one version (:class:`ObserveOptions`). ``products``, a dict,
     receives the per-frame poses and the signs (``frame``, ``frames``, ``poses``, ``obs``) that the store
     keeps only in part: :func:`mapstore.evaluation.signs.observed` measures them against a world's truth."""
+    o = options
+    every, u_min, u_max, group_radius, min_frames = o.every, o.u_min, o.u_max, o.group_radius, o.min_frames
+    engine, run_frames = o.engine, o.run_frames
     if u_max is not None and not 0 <= u_min < u_max:
         raise BadInput("the distance range needs 0 <= --min-distance < --max-distance")
     if every < 1:
@@ -153,16 +179,16 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, progre
     net, card = loc.load(store)
     if u_max is None:
         u_max = loc.distance_limit(card)
+        o = replace(o, u_max=u_max)
     frame = ref.frame
     if not store.count("frame_segmentations", where="drive = ?", args=(drive,)):
         raise BadInput(f"drive {drive!r} has no detections yet; run mapstore detect {store.path.name} --drive {drive}")
     vehicle = next((r["vehicle"] for r in store.rows("drives") if r["drive"] == drive), None)
     n = len(frames)
-    kw = dict(every=every, u_min=u_min, u_max=u_max, focal_px=focal_px, tracking=tracking)
     if engine == "dask":
-        parts = _observe_on_dask(store, drive, n, kw, run_frames, scheduler, progress)
+        parts = _observe_on_dask(store, drive, n, o, progress)
     else:
-        parts = [_observe_frames(store, drive, 0, n, ctx=(frames, ref, for_inference(net)), progress=progress, **kw)]
+        parts = [_observe_frames(store, drive, 0, n, o, ctx=(frames, ref, for_inference(net)), progress=progress)]
     if progress:
         progress("observe", n, n)
     per_frame = [d for p in parts for d in p["per_frame"]]
@@ -187,7 +213,7 @@ def run(store, drive, every=10, u_min=2.0, u_max=None, group_radius=10.0, progre
         products.update(frame=frame, frames=frames, poses=poses, obs=obs)
     model_id = int(store.read("geometric_models")["feature_id"].iloc[-1])
     params = dict(drive=drive, every=every, u_min=u_min, u_max=u_max, group_radius=group_radius,
-                  min_frames=min_frames, tracking=tracking, model=model_id, engine=engine,
+                  min_frames=min_frames, tracking=o.tracking, model=model_id, engine=engine,
                   run_frames=run_frames if engine == "dask" else None)
     _write(store, params, vehicle, frame, obs, per_frame, report)
     return report

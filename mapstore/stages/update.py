@@ -11,6 +11,7 @@ done are read from the store's versions and skipped, so no drive is counted twic
 import csv
 import logging
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 from mapstore.cluster import dask_client
@@ -57,15 +58,49 @@ def done_steps(store, drive):
     return done
 
 
-def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start_time=None, day=None,
-        detector=None, radius=20.0, engine=DEFAULT_ENGINE, min_vehicles=2, min_days=2, progress=None, steps=STEPS,
-        segmenter=None):
-    """One drive through the five steps (one version each). Returns {step: its report}.
+@dataclass(frozen=True)
+class Drive:
+    """One later drive: its video or image folder, name and vehicle, its GPS track and how to read its clock
+    (as ``ingest``), and ``day``, the day it counts for in ``--min-days`` (None: the date of its frames)."""
 
-    A drive already in the store from this same ``source`` continues where it stopped: the steps it has done
-    are skipped (reported as ``{"skipped": True}``); one from another source is refused. ``day``: see
-    :func:`mapstore.stages.detect_changes.run`; ``steps``: the steps to run here, in order (a batch on Dask
-    runs the perception steps in workers and the map's steps in order)."""
+    source: Path
+    drive: str
+    vehicle: str
+    gps: Path | None = None
+    fps: float = 10.0
+    gps_offset: float = 0.0
+    start_time: str | None = None
+    day: str | None = None
+
+    @classmethod
+    def of_row(cls, r):
+        """The drive of a manifest row (:func:`read_manifest`)."""
+        return cls(r["source"], r["drive"], r["vehicle"], gps=r["gps"], fps=r["fps"], gps_offset=r["gps_offset"],
+                   start_time=r["start_time"], day=r["date"])
+
+
+@dataclass(frozen=True)
+class UpdateOptions:
+    """How a drive updates the map: the detect step's ``detector`` and ``segmenter`` (None: the defaults),
+    detect-changes' ``radius`` R and join ``engine``, and promote's ``min_vehicles`` and ``min_days``."""
+
+    detector: str | None = None
+    segmenter: str | None = None
+    radius: float = 20.0
+    engine: str = DEFAULT_ENGINE
+    min_vehicles: int = 2
+    min_days: int = 2
+
+
+def run(store, d, options=UpdateOptions(), progress=None, steps=STEPS):
+    """One drive ``d`` (:class:`Drive`) through the five steps (one version each). Returns {step: its report}.
+
+    A drive already in the store from this same source continues where it stopped: the steps it has done
+    are skipped (reported as ``{"skipped": True}``); one from another source is refused. ``steps``: the
+    steps to run here, in order (a batch on Dask runs the perception steps in workers and the map's steps
+    in order)."""
+    o = options
+    source, drive = d.source, d.drive
     ready(store)
     done = done_steps(store, drive)
     if done:
@@ -79,12 +114,12 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
         raise BadInput(f"drive {drive!r} is already in {store.path.name}; give the new drive its own --drive name")
     out = {}
     todo = {
-        "ingest": lambda: ingest.run(store, source, drive, vehicle, gps=gps, fps=fps, gps_offset=gps_offset,
-                                     start_time=start_time, progress=progress),
-        "detect": lambda: detect.run(store, drive, detector=detector, segmenter=segmenter, progress=progress),
+        "ingest": lambda: ingest.run(store, source, drive, d.vehicle, gps=d.gps, fps=d.fps, gps_offset=d.gps_offset,
+                                     start_time=d.start_time, progress=progress),
+        "detect": lambda: detect.run(store, drive, detector=o.detector, segmenter=o.segmenter, progress=progress),
         "observe": lambda: observe.run(store, drive, progress=progress),
-        "detect-changes": lambda: detect_changes.run(store, drive, radius=radius, engine=engine, day=day),
-        "promote": lambda: promote.run(store, min_vehicles=min_vehicles, min_days=min_days, after_drive=drive),
+        "detect-changes": lambda: detect_changes.run(store, drive, radius=o.radius, engine=o.engine, day=d.day),
+        "promote": lambda: promote.run(store, min_vehicles=o.min_vehicles, min_days=o.min_days, after_drive=drive),
     }
     for step in steps:
         if step in done:
@@ -155,10 +190,10 @@ PERCEPTION = STEPS[:3]    # a drive's own steps: they read the model, never the 
 MAP_STEPS = STEPS[3:]     # the belief's steps: in the manifest's order, each drive after the ones before it
 
 
-def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", scheduler=None, min_vehicles=2,
-                 min_days=2, progress=None, on_drive=None, segmenter=None, then_georegister=False, on_georegister=None):
-    """Every drive of ``manifest`` (see :func:`run`), resuming what a stopped batch left. Returns
-    [(row, reports)]; ``on_drive(row, reports)`` is called after each drive.
+def run_manifest(store, manifest, options=UpdateOptions(), engine="local", scheduler=None, progress=None,
+                 on_drive=None, then_georegister=False, on_georegister=None):
+    """Every drive of ``manifest`` (see :func:`run`, with ``options``), resuming what a stopped batch left.
+    Returns [(row, reports)]; ``on_drive(row, reports)`` is called after each drive.
 
     ``then_georegister``: once every drive is in, the geo-registration is fitted to the batch's GPS too
     (``mapstore georegister --with-map`` with its drives, one more version; see :func:`georegister_batch`),
@@ -172,8 +207,6 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
         raise BadInput(f"unknown --engine {engine!r}; use local or dask")
     rows = read_manifest(manifest)
     ready(store)
-    kw = dict(detector=detector, segmenter=segmenter, radius=radius, engine=DEFAULT_ENGINE, min_vehicles=min_vehicles,
-              min_days=min_days)
     out = []
 
     def finish(r, reports):
@@ -183,17 +216,17 @@ def run_manifest(store, manifest, detector=None, radius=20.0, engine="local", sc
 
     if engine == "local":
         for r in rows:
-            finish(r, _drive(store, r, progress=progress, **kw))
+            finish(r, _drive(store, r, options, progress=progress))
     else:
         with dask_client(scheduler) as client:
-            futures = [client.submit(_perceive, str(store.path), r, detector, segmenter, key=f"perceive-{r['drive']}",
+            futures = [client.submit(_perceive, str(store.path), r, options, key=f"perceive-{r['drive']}",
                                      pure=False) for r in rows]
             for r, f in zip(rows, futures):
                 try:
                     first = f.result()
                 except MapstoreError as e:   # a worker's refusal, raised here: name the drive it belongs to
                     raise type(e)(_where(r, e)) from None
-                reports = dict(first, **_drive(store, r, steps=MAP_STEPS, **kw))
+                reports = dict(first, **_drive(store, r, options, steps=MAP_STEPS))
                 finish(r, reports)
     if then_georegister:
         g = georegister_batch(store, [r["drive"] for r in rows], progress=progress)
@@ -219,18 +252,14 @@ def _where(r, e):
             f"manifest again to go on)")
 
 
-def _drive(store, r, steps=STEPS, progress=None, **kw):
+def _drive(store, r, options, steps=STEPS, progress=None):
     try:
-        return run(store, r["source"], r["drive"], r["vehicle"], gps=r["gps"], fps=r["fps"],
-                   gps_offset=r["gps_offset"], start_time=r["start_time"], day=r["date"], progress=progress,
-                   steps=steps, **kw)
+        return run(store, Drive.of_row(r), options, progress=progress, steps=steps)
     except MapstoreError as e:
         raise type(e)(_where(r, e)) from None
 
 
-def _perceive(store_path, r, detector, segmenter=None):
+def _perceive(store_path, r, options):
     """A Dask task: one drive's ingest, detect and observe, on the worker's own connection to the store."""
     with Store.open(store_path, write=True) as s:
-        return run(s, r["source"], r["drive"], r["vehicle"], gps=r["gps"], fps=r["fps"], gps_offset=r["gps_offset"],
-                   start_time=r["start_time"], day=r["date"], detector=detector, segmenter=segmenter,
-                   steps=PERCEPTION)
+        return run(s, Drive.of_row(r), options, steps=PERCEPTION)
