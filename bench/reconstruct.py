@@ -53,8 +53,10 @@ def one_length(length, mapper, fps, seed, work):
         ingest.run(s, world / "day1" / "video.mp4", "day1", "v1", gps=world / "day1" / "track.gpx")
         t0 = time.perf_counter()
         # "single": the incremental mapper in one run however long the drive (the baseline of chunking)
-        r = reconstruct.run(s, ["day1"], mapper="incremental" if mapper == "single" else mapper,
-                            chunk_frames=0 if mapper == "single" else CHUNK_FRAMES)
+        single = mapper == "single"
+        options = reconstruct.ReconstructOptions(mapper="incremental" if single else mapper,
+                                                 chunk_frames=0 if single else CHUNK_FRAMES)
+        r = reconstruct.run(s, ["day1"], options)
         wall = time.perf_counter() - t0
         truth = eval_geometric.cameras(s, world)
     t = r["timings"]
@@ -135,7 +137,7 @@ def main():
             ingest.run(s, args.world / "day1" / "video.mp4", "day1", "v1", gps=args.world / "day1" / "track.gpx")
             with s.stage("trim") as w:  # keep the first N frames
                 w.remove_where("frames", "frame_index >= ?", (args.frames,))
-            r = reconstruct.run(s, ["day1"], matching=mode, focal_px=focal)
+            r = reconstruct.run(s, ["day1"], reconstruct.ReconstructOptions(matching=mode, focal_px=focal))
             r["truth"] = eval_geometric.cameras(s, args.world)
             if focal is None:
                 focal = r["focal"]["day1"]["refined_focal_px"]

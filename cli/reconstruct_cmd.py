@@ -56,10 +56,11 @@ def reconstruct(store, drives, matching, camera_model, focal_px, refine_focal, m
                 refine_distortion, mapper, chunk_frames, min_baseline_m, truth, quiet, as_json):
     """Reconstruct drives with COLMAP, geo-register to WGS84, write the geometric layer."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-        r = reconstruct_mod.run(s, list(drives), matching=matching, camera_model=camera_model, focal_px=focal_px,
-                        max_features=max_features, refine_distortion=refine_distortion, mapper=mapper,
-                        progress=cb, min_baseline_m=min_baseline_m, refine_focal=refine_focal,
-                        chunk_frames=chunk_frames, first_octave=first_octave)
+        options = reconstruct_mod.ReconstructOptions(
+            matching=matching, camera_model=camera_model, focal_px=focal_px, refine_focal=refine_focal,
+            max_features=max_features, first_octave=first_octave, refine_distortion=refine_distortion, mapper=mapper,
+            min_baseline_m=min_baseline_m, chunk_frames=chunk_frames)
+        r = reconstruct_mod.run(s, list(drives), options, progress=cb)
         v = s.head()
         t = eval_geometric.cameras(s, truth) if truth else {}
     for w in r["warnings"]:

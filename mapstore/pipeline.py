@@ -150,7 +150,8 @@ def _ingested(r):
 STAGES = [
     Stage("ingest_day1", _ingest("day1"), _ingested, when=lambda w: w.has("day1")),
     Stage("ingest_day2", _ingest("day2"), _ingested, when=_day2),
-    Stage("reconstruct", lambda w: reconstruct.run(w.store, ["day1"], progress=w.progress, first_octave=w.first_octave),
+    Stage("reconstruct", lambda w: reconstruct.run(
+        w.store, ["day1"], reconstruct.ReconstructOptions(first_octave=w.first_octave), progress=w.progress),
           lambda r: f"reconstruct day1: {r['frames_registered']}/{r['frames_total']} reference frames, "
           f"{r['points']} points, {r['mean_reprojection_error_px']:.2f} px, focal {_focal(r)}, "
           f"geo-registration median {r['georegistration']['residual_median_m']:.2f} m", then=_after_reconstruct),

@@ -286,7 +286,7 @@ def test_gopro_video_with_embedded_gps(tmp_path):
     # --focal-px is now held fixed, and the 450 px this test once gave is far from the ~759 px the clip fits)
     from mapstore.stages import reconstruct
 
-    rep = reconstruct.run(store, ["gopro"], min_baseline_m=0.3)
+    rep = reconstruct.run(store, ["gopro"], reconstruct.ReconstructOptions(min_baseline_m=0.3))
     assert rep["frames_registered"] >= 0.8 * rep["frames_total"] >= 20, rep
     assert store.count("geometric_cameras") == rep["frames_registered"]
     store.close()

@@ -13,6 +13,7 @@ from mapstore.evaluation import geometric as eval_geometric
 from mapstore.geometry import chunks, sfm
 from mapstore.stages import ingest
 from mapstore.stages import reconstruct as reconstruct_mod
+from mapstore.stages.reconstruct import ReconstructOptions as Options
 from mapstore.store import blobs
 from mapstore.store.colmap import load_model
 from mapstore.store.store import Store
@@ -97,7 +98,7 @@ def test_spatial_matching_with_a_focal_hint(small_world, tmp_path):
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.nmea", fps=5)
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
     # a given focal is the camera's: held where it was given, even 5 % off the truth (issue 15)
-    r = reconstruct_mod.run(s, ["day1"], matching="spatial", focal_px=true_f * 1.05, first_octave=0)
+    r = reconstruct_mod.run(s, ["day1"], Options(matching="spatial", focal_px=true_f * 1.05, first_octave=0))
     assert r["focal"]["day1"]["method"] == "hint (--focal-px)"
     assert r["frames_registered"] >= 0.9 * r["frames_total"]
     assert r["focal_fixed"] and r["focal"]["day1"]["refined_focal_px"] == pytest.approx(true_f * 1.05, rel=1e-6)
@@ -152,7 +153,7 @@ def test_two_drives_with_different_cameras_into_one_model(small_world, tmp_path)
         ingest.run(s, small_world / f"day{day}" / "video.mp4", f"day{day}", f"v{day}",
                    gps=small_world / f"day{day}" / "track.gpx", fps=5)
     world = json.loads((small_world / "world.json").read_text())
-    r = reconstruct_mod.run(s, ["day1", "day2"], matching="custom", first_octave=0)
+    r = reconstruct_mod.run(s, ["day1", "day2"], Options(matching="custom", first_octave=0))
     r["truth"] = eval_geometric.cameras(s, small_world)
     assert r["frames_registered"] >= 0.9 * r["frames_total"]
     for day in (1, 2):
@@ -168,7 +169,7 @@ def test_global_mapper(small_world, tmp_path):
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx", fps=5)
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
-    r = reconstruct_mod.run(s, ["day1"], mapper="global", focal_px=true_f, first_octave=0)
+    r = reconstruct_mod.run(s, ["day1"], Options(mapper="global", focal_px=true_f, first_octave=0))
     r["truth"] = eval_geometric.cameras(s, small_world)
     assert r["mapper"] == "global" and r["frames_registered"] >= 0.9 * r["frames_total"]
     assert r["mean_reprojection_error_px"] < 1.0 and r["truth"]["position_error_median_m"] < 3.0
@@ -194,7 +195,7 @@ def test_a_drive_mapped_in_chunks_is_one_consistent_model(small_world, tmp_path)
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx")
     true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
-    r = reconstruct_mod.run(s, ["day1"], focal_px=true_f, chunk_frames=50, first_octave=0)
+    r = reconstruct_mod.run(s, ["day1"], Options(focal_px=true_f, chunk_frames=50, first_octave=0))
     r["truth"] = eval_geometric.cameras(s, small_world)
     assert len(r["chunks"]) >= 2 and not any("failed" in c for c in r["chunks"]), r["chunks"]
     assert all(c["shared"] >= 8 for c in r["chunks"][1:]), r["chunks"]

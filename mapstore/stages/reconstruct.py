@@ -5,7 +5,7 @@ import json
 import logging
 import tempfile
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -211,9 +211,28 @@ def _or_fixed(report, refined, doubted, far, map_fixed):
     return fixed if better else refined
 
 
-def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_features=None,
-        max_image_size=None, refine_distortion=False, mapper="incremental", progress=None,
-        min_baseline_m=1.0, refine_focal=False, chunk_frames=CHUNK_FRAMES, first_octave=None):
+@dataclass(frozen=True)
+class ReconstructOptions:
+    """How ``reconstruct`` maps (``mapstore reconstruct``'s options): the image pairs matched
+    (``matching``), COLMAP's camera model, a known focal (``focal_px``, refined only with
+    ``refine_focal``), SIFT's budget (``max_features``, ``max_image_size``, ``first_octave``; None:
+    :func:`sift_settings`' choice), whether distortion is refined, the mapper, the key frames' spacing
+    (``min_baseline_m``) and the chunks of a long drive (``chunk_frames``, 0: never)."""
+
+    matching: str = "auto"
+    camera_model: str = "auto"
+    focal_px: float | None = None
+    refine_focal: bool = False
+    max_features: int | None = None
+    max_image_size: int | None = None
+    first_octave: int | None = None
+    refine_distortion: bool = False
+    mapper: str = "incremental"
+    min_baseline_m: float = 1.0
+    chunk_frames: int = CHUNK_FRAMES
+
+
+def run(store, drives, options=ReconstructOptions(), progress=None):
     """Reconstruct ``drives`` into one model and write it as one new version of the geometric layer.
 
     Returns the report: frames registered / total, mean reprojection error,
@@ -227,6 +246,11 @@ def run(store, drives, matching="auto", camera_model="auto", focal_px=None, max_
     None for :func:`sift_settings`' choice. Evaluation against a world's truth is
     :func:`mapstore.evaluation.geometric.cameras`, after the stage.
     """
+    o = options
+    matching, camera_model, focal_px, refine_focal = o.matching, o.camera_model, o.focal_px, o.refine_focal
+    max_features, max_image_size, first_octave = o.max_features, o.max_image_size, o.first_octave
+    refine_distortion, mapper, min_baseline_m, chunk_frames = (o.refine_distortion, o.mapper, o.min_baseline_m,
+                                                               o.chunk_frames)
     # COLMAP logs every image it touches; keep its log for -vv (debug) runs
     pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.DEBUG) else 2
     drives = list(dict.fromkeys(drives))
