@@ -43,7 +43,7 @@ def synth(outdir, seed, length_m, days, width, height, fps, labels_every, route,
           drives_per_day, change_days, occlusions, no_knockdown, overwrite, quiet):
     """Write a synthetic world to OUTDIR: day videos, GPX/NMEA tracks and the truth."""
     if vehicles:
-        from mapstore.synth.fleet import fleet
+        from mapstore.synth.fleet import FleetPlan, Video, fleet
 
         try:
             days_list = [int(x) for x in change_days.split(",") if x.strip()]
@@ -51,10 +51,11 @@ def synth(outdir, seed, length_m, days, width, height, fps, labels_every, route,
             raise click.BadParameter(f"{change_days!r}: give days as numbers, e.g. 3,6",
                                      param_hint="--change-days") from None
         with progress_bar(quiet) as cb:
-            world = fleet(outdir, seed=seed, length_m=length_m, days=days, vehicles=vehicles,
-                          drives_per_day=drives_per_day, change_days=days_list, occlusions=occlusions,
-                          knockdown=not no_knockdown, width=width, height=height, fps=fps, route=route,
-                          labels_every=labels_every, progress=cb, overwrite=overwrite)
+            plan = FleetPlan(days=days, vehicles=vehicles, drives_per_day=drives_per_day,
+                             change_days=tuple(days_list), occlusions=occlusions, knockdown=not no_knockdown)
+            world = fleet(outdir, seed=seed, length_m=length_m, plan=plan,
+                          video=Video(width=width, height=height, fps=fps, labels_every=labels_every), route=route,
+                          progress=cb, overwrite=overwrite)
         click.echo(f"wrote {outdir}: route {world['route_length_m']:.0f} m, {len(world['drives'])} drives of "
                    f"{vehicles} vehicles over {days} days, {world['changes']} changes on days "
                    f"{', '.join(map(str, world['change_days']))}; later drives in {outdir / 'fleet.csv'}")

@@ -21,6 +21,7 @@ import csv
 import datetime as dt
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,7 @@ from mapstore.synth.scene import (
     vertical_quad,
 )
 from mapstore.synth.textures import solid_texture
-from mapstore.synth.world import render_drive, street
+from mapstore.synth.world import Camera, Street, render_drive, street
 from mapstore.synth.writers import changes_geojson, signs_geojson, write_gpx, write_nmea
 from mapstore.taxonomy import SEG_CLASSES
 
@@ -49,10 +50,36 @@ def drive_name(day, vehicle):
     return f"d{day:02d}-v{vehicle}"
 
 
-def fleet(outdir, seed=0, length_m=300.0, days=10, vehicles=3, drives_per_day=2, change_days=(3, 6),
-          occlusions=1, knockdown=True, width=640, height=360, fps=10, route="loop", labels_every=0,
-          progress=None, overwrite=False):
+@dataclass(frozen=True)
+class FleetPlan:
+    """Who drives when: ``days`` (day 1 builds the map), ``vehicles``, ``drives_per_day`` after day 1, the
+    days the street changes (``change_days``), the drives that pass a truck parked in front of a sign
+    (``occlusions``), and whether a sign is knocked down for a day (``knockdown``)."""
+
+    days: int = 10
+    vehicles: int = 3
+    drives_per_day: int = 2
+    change_days: tuple = (3, 6)
+    occlusions: int = 1
+    knockdown: bool = True
+
+
+@dataclass(frozen=True)
+class Video:
+    """Every drive's video: frame size, frames a second, and every ``labels_every``-th class map (0: none)."""
+
+    width: int = 640
+    height: int = 360
+    fps: float = 10
+    labels_every: int = 0
+
+
+def fleet(outdir, seed=0, length_m=300.0, plan=FleetPlan(), video=Video(), route="loop", progress=None,
+          overwrite=False):
     """Write a fleet world (layout in the module docstring). Returns ``truth/fleet.json``'s dict."""
+    days, vehicles, drives_per_day, change_days = plan.days, plan.vehicles, plan.drives_per_day, plan.change_days
+    occlusions, knockdown = plan.occlusions, plan.knockdown
+    width, height, fps, labels_every = video.width, video.height, video.fps, video.labels_every
     outdir = Path(outdir)
     if outdir.exists() and any(outdir.iterdir()) and not overwrite:
         raise BadInput(f"{outdir} exists and is not empty; choose another folder or pass --overwrite")
@@ -127,10 +154,10 @@ def fleet(outdir, seed=0, length_m=300.0, days=10, vehicles=3, drives_per_day=2,
         K = np.array([[cfg.focal, 0, width / 2], [0, cfg.focal, height / 2], [0, 0, 1.0]])
         where = outdir / ("day1" if name == "day1" else f"drives/{name}")
         where.mkdir(parents=True, exist_ok=True)
-        poses_rows, boxes, done = render_drive(outdir, cfg, times, C, Rs, K, (width, height), scene, extra, standing,
-                                              frame, fps, labels_every, seed, (done, total, progress),
-                                              drive=None if name == "day1" else name,
-                                              noise_seed=seed * 1000 + d * 10 + v)
+        poses_rows, boxes, done = render_drive(outdir, Camera(cfg, times, C, Rs, K, (width, height)),
+                                               Street(scene, extra, standing, frame), fps, labels_every, seed,
+                                               (done, total, progress), drive=None if name == "day1" else name,
+                                               noise_seed=seed * 1000 + d * 10 + v)
         _poses_and_boxes(truth, name, poses_rows, boxes)
         track = gps_track(rng, times, C, frame, cfg.start)
         write_gpx(track, where / "track.gpx")

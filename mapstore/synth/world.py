@@ -4,6 +4,7 @@
 import datetime as dt
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -101,9 +102,9 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
             extra += sign_quads(scene, c, tex_cache, back_tex)
             extra += pole_quads(np.array([c["e"], c["n"]]) - np.array(c["facing"]) * 0.08,
                                 c["z"] - c["size"] / 2 + 0.05, 0.04, pole_tex)
-        poses_rows, boxes, done = render_drive(outdir, cfg, times, C, Rs, K, (width, height), scene, extra, signs,
-                                               frame, fps,
-                                              labels_every, seed, (done, total, progress), lens)
+        poses_rows, boxes, done = render_drive(outdir, Camera(cfg, times, C, Rs, K, (width, height), lens),
+                                               Street(scene, extra, signs, frame), fps, labels_every, seed,
+                                               (done, total, progress))
         write_day_truth(outdir / "truth", cfg.day, poses_rows, boxes, signs_geojson(signs, frame))
         track = gps_track(rng, times, C, frame, cfg.start)
         write_gpx(track, day_dir / "track.gpx")
@@ -132,14 +133,41 @@ def street(rng, seed, length_m, route):
     return frame, xy, s, scene, signs
 
 
-def render_drive(outdir, cfg, times, C, Rs, K, size, scene, extra, signs, frame, fps, labels_every, seed, counter,
-                lens=None, drive=None, noise_seed=None):
-    """Render one day's drive into its video (and every ``labels_every``-th class map); returns the true poses'
-    rows, the signs' true boxes and the frames rendered so far (``counter``: done, total, progress).
-    ``lens``: a distorted camera, drawn on its pinhole canvas and remapped. ``drive``: a fleet drive's name
-    (its video in ``drives/NAME/``, its labels in ``truth/labels_NAME/``), else ``dayN``."""
+@dataclass(frozen=True)
+class Camera:
+    """One drive's camera: its day's configuration (:class:`DayConfig`), the frames' times and true poses
+    (centres ``C``, rotations ``Rs``), the intrinsics ``K`` and image ``size``, and a distorted ``lens``
+    (drawn on its pinhole canvas and remapped; None: a pinhole)."""
+
+    cfg: object
+    times: np.ndarray
+    C: np.ndarray
+    Rs: np.ndarray
+    K: np.ndarray
+    size: tuple
+    lens: object = None
+
+
+@dataclass(frozen=True)
+class Street:
+    """What a drive sees: the scene, the quads drawn on top of it (signs, poles, a truck), the signs
+    standing, and the world's local frame."""
+
+    scene: object
+    extra: list
+    signs: list
+    frame: object
+
+
+def render_drive(outdir, cam, street, fps, labels_every, seed, counter, drive=None, noise_seed=None):
+    """Render one drive (``cam`` through ``street``) into its video (and every ``labels_every``-th class
+    map); returns the true poses' rows, the signs' true boxes and the frames rendered so far (``counter``:
+    done, total, progress). ``drive``: a fleet drive's name (its video in ``drives/NAME/``, its labels in
+    ``truth/labels_NAME/``), else ``dayN``."""
     import av
 
+    cfg, times, C, Rs, K, size, lens = cam.cfg, cam.times, cam.C, cam.Rs, cam.K, cam.size, cam.lens
+    scene, extra, signs, frame = street.scene, street.extra, street.signs, street.frame
     done, total, progress = counter
     width, height = size
     renderer = Renderer(scene, K, width, height) if lens is None else Renderer(scene, lens.canvas_K, *lens.canvas_size)
