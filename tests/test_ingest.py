@@ -153,19 +153,46 @@ def test_cli_bad_inputs_say_what_to_do(tiny_world, tmp_path, run_cli):
     assert not (tmp_path / "m_frames").exists() or not any((tmp_path / "m_frames").iterdir())
 
 
+def _faststart(src, dst):
+    """``src`` remuxed with its index (moov) before the frames, as cameras that stream write it."""
+    import av
+
+    with av.open(str(src)) as i, av.open(str(dst), "w", options={"movflags": "faststart"}) as o:
+        out = o.add_stream_from_template(i.streams.video[0])
+        for p in i.demux(i.streams.video[0]):
+            if p.dts is not None:
+                p.stream = out
+                o.mux(p)
+
+
 def test_truncated_video_ingests_what_it_has(tiny_world, tmp_path):
-    data = (tiny_world / "day1" / "video.mp4").read_bytes()
+    """A clip cut short (a card pulled mid-write) whose index comes first: the frames before the cut."""
+    whole = tmp_path / "whole.mp4"
+    _faststart(tiny_world / "day1" / "video.mp4", whole)
+    data = whole.read_bytes()
     cut = tmp_path / "cut.mp4"
     cut.write_bytes(data[: len(data) // 2])
-    store = Store.create(tmp_path / "m.gpkg")
-    try:
-        r = ingest.run(store, cut, "cut", "v", gps=tiny_world / "day1" / "track.gpx", start_time="2026-05-04T08:00:00Z")
-    except BadInput as e:  # a container cut before its index cannot be opened at all
-        assert "cut.mp4" in str(e)
-        assert store.head() == 0
-    else:
-        assert r["frames"] > 0
-    store.close()
+    gps = tiny_world / "day1" / "track.gpx"
+    start = video_mod.video_start_time(tiny_world / "day1" / "video.mp4")[0].isoformat()
+    with Store.create(tmp_path / "full.gpkg") as s:
+        full = ingest.run(s, whole, "whole", "v", gps=gps, start_time=start)["frames"]
+    with Store.create(tmp_path / "m.gpkg") as store:
+        r = ingest.run(store, cut, "cut", "v", gps=gps, start_time=start)
+        assert 0.25 * full < r["frames"] < 0.75 * full, (r["frames"], full)
+        assert store.head() == 1 and store.count("frames") == r["frames"]
+
+
+def test_truncated_video_without_its_index_is_refused(tiny_world, tmp_path):
+    """A clip cut short whose index was to come at its end cannot be opened at all: said, nothing written."""
+    data = (tiny_world / "day1" / "video.mp4").read_bytes()
+    assert data.find(b"moov") > len(data) // 2, "the synthetic video's index is no longer at its end"
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(data[: len(data) // 2])
+    with Store.create(tmp_path / "m.gpkg") as store:
+        with pytest.raises(BadInput, match="cut.mp4"):
+            ingest.run(store, cut, "cut", "v", gps=tiny_world / "day1" / "track.gpx",
+                       start_time="2026-05-04T08:00:00Z")
+        assert store.head() == 0 and store.count("frames") == 0
 
 
 def _late_gappy_track(world, day, path):

@@ -124,7 +124,21 @@ def test_detect_stage_writes_one_version(heldout_world, tmp_path):
     assert s.head() == 2 and s.count("frame_segmentations") == r["frames"]
     assert s.count("frame_detections") == r["detections"] > 0
     dets = s.read("frame_detections")
-    assert set(dets["sign_class"]) <= set(SIGN_CLASSES) and (dets["score"] >= 0.4).all()
+    assert set(dets["sign_class"]) <= set(SIGN_CLASSES)
+    # the stored boxes are the world's signs, mostly of their own class (truth by the frames' times)
+    truth = {}
+    for b in json.loads((heldout_world / "truth" / "boxes_day1.json").read_text()):
+        truth.setdefault(b["time"], []).append(b)
+    time_of = dict(zip(s.read("frames")["frame_index"], s.read("frames")["time"]))
+    on_sign = same_class = 0
+    for d in dets.itertuples():
+        box = (d.box_x0, d.box_y0, d.box_x1, d.box_y1)
+        best = max(truth.get(time_of[d.frame_index], []), key=lambda b: detector_mod.box_iou(box, b["box"]),
+                   default=None)
+        if best is not None and detector_mod.box_iou(box, best["box"]) >= 0.3:
+            on_sign += 1
+            same_class += best["sign_class"] == d.sign_class
+    assert on_sign >= 0.8 * len(dets) and same_class >= 0.7 * on_sign, (len(dets), on_sign, same_class)
     seg = s.read("frame_segmentations")
     assert blobs.unpack_probs(seg["probs"].iloc[0]).shape == (len(SEG_CLASSES), 90, 160)
     s.close()

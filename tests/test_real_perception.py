@@ -187,28 +187,49 @@ def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
 
 
 def test_detector_training_on_real_and_synthetic_data_tiny(tmp_path):
-    """The training path runs on a few real frames and a tiny world, and its weights load (CI-sized)."""
+    """The box classifier trained on a few real frames and a tiny world (CI-sized), behind the shipped
+    spotter: its weights load, and its best detection of a real frame is a labelled sign."""
     need_realdata()
     world = tmp_path / "w"
     synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
     frames = datasets.read_gtsdb(GTSDB, 100, 107)
-    recipe = training.DetectorRecipe(epochs=1, n_per_class=4, spot_steps=3)
-    net, card = training.train_detector([world], recipe, out=tmp_path / "det", gtsdb=frames, gtsrb=None)
-    assert card["training"]["gtsdb_frames"] == 8 and card["spotter"]["steps"] == 3
+    shipped = detector_mod.Detector("real")
+    recipe = training.DetectorRecipe(epochs=1, n_per_class=4)
+    net, card = training.train_detector([world], recipe, out=tmp_path / "det", gtsdb=frames, gtsrb=None,
+                                        spotter=shipped.net.spot)
+    assert card["training"]["gtsdb_frames"] == 8 and card["training"]["real_samples"] > 0
     det = detector_mod.Detector(tmp_path / "det")
     assert det.two_stage and det.classes == DET_CLASSES
-    out = det.detect(cv2.imread(str(frames[0][0])))
-    assert all(d.sign_class in MAP_CLASSES for d in out)
+    assert all(torch.equal(a, b) for a, b in zip(det.net.spot.state_dict().values(),
+                                                  shipped.net.spot.state_dict().values()))   # the spotter kept
+    hits = 0
+    for path, boxes in frames:
+        out = det.detect(cv2.imread(str(path)))
+        assert all(d.sign_class in MAP_CLASSES for d in out)
+        if out and boxes:
+            top = max(out, key=lambda d: d.score)
+            hits += max(detector_mod.box_iou(top.box, b) for b, _ in boxes) >= 0.5
+    assert hits >= len(frames) // 2, hits
+
+
+def _untrained_segmenter(path, card):
+    from mapstore.perception import nets
+    from mapstore.perception.segmenter import Segmenter
+
+    torch.manual_seed(0)
+    nets.save_model(nets.SegNet(width=card["width"]), path, card)
+    return Segmenter(path)
 
 
 def test_segmenter_trains_on_camvid_crops_and_is_scored_at_label_resolution(tmp_path):
-    """The real-data training path (CamVid crops in every batch) and the CamVid evaluation, CI-sized."""
+    """The real-data training path (CamVid crops in every batch) and the CamVid evaluation, CI-sized: ten
+    steps already learn CamVid's road and sky, which an untrained net gets none of."""
     need_realdata()
     frames, labels = datasets.read_camvid(CAMVID, "train")
     world = tmp_path / "w"
     synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
     boxes = datasets.sign_box_labels([f for f in datasets.read_gtsdb(GTSDB, 100, 110) if f[1]][:4])
-    recipe = training.SegmenterRecipe(epochs=1, batch=8, loss="ce+dice", real_share=0.5, box_share=0.25, focus=0.5)
+    recipe = training.SegmenterRecipe(epochs=10, batch=8, loss="ce+dice", real_share=0.5, box_share=0.25, focus=0.5)
     net, card = training.train_segmenter([world], recipe, real=(frames[:16], labels[:16]), boxes=boxes)
     assert card["training"]["real_frames"] == 16 and card["training"]["real_share"] == 0.5
     assert card["training"]["box_frames"] == 4 and card["training"]["focus"] == 0.5
@@ -225,6 +246,9 @@ def test_segmenter_trains_on_camvid_crops_and_is_scored_at_label_resolution(tmp_
     r = eval_perception.eval_segmenter_frames(Segmenter(tmp_path / "seg"), vx[:3], vy[:3])
     assert r["frames"] == 3 and set(r["iou"]) == set(SEG_CLASSES)
     assert all(v is None or 0 <= v <= 1 for v in r["iou"].values())
+    assert r["iou"]["road"] > 0.2 and r["iou"]["sky"] > 0.2, r["iou"]
+    untrained = eval_perception.eval_segmenter_frames(_untrained_segmenter(tmp_path / "seg0", card), vx[:3], vy[:3])
+    assert r["mean_iou"] > untrained["mean_iou"] + 0.05, (r["mean_iou"], untrained["mean_iou"])
     # a 4:3 CamVid frame is not squeezed into 16:9: the output keeps its aspect
     prob = Segmenter(tmp_path / "seg").probabilities([vx[0]], keep_aspect=True)
     assert prob.shape[2:] == (120, 160)

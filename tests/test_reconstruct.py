@@ -70,8 +70,14 @@ def test_picture_of_the_geometric_layer(reconstructed, small_world, tmp_path):
     path, _ = reconstructed
     with Store.open(path) as s:
         plot_geometric(s, tmp_path / "g.png", truth_dir=small_world)
-    img = np.asarray(Image.open(tmp_path / "g.png").convert("RGB"))
-    assert img.shape[0] > 500 and (img.sum(axis=2) < 600).mean() > 0.005  # points and tracks drawn
+    img = np.asarray(Image.open(tmp_path / "g.png").convert("RGB")).astype(int)
+    assert img.shape[0] > 500
+    # the reconstructed cameras' line and the frames' GPS dots, in their colours, drawn along the street
+    # (the legend alone is a few dozen pixels of each), which the axes frame
+    for colour, least in (((31, 87, 180), 800), ((255, 127, 14), 500)):
+        ys, xs = np.nonzero(np.abs(img - np.array(colour)).sum(axis=2) < 40)
+        assert len(xs) > least, (colour, len(xs))
+        assert np.ptp(xs) > 0.2 * img.shape[1] and np.ptp(ys) > 0.3 * img.shape[0], colour
 
 
 def test_export_colmap_model(reconstructed, tmp_path, run_cli):

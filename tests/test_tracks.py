@@ -118,7 +118,9 @@ def test_exif_gps_of_action_camera():
     assert e["lat"] == pytest.approx(45.5169, abs=1e-4) and e["lon"] == pytest.approx(-122.5728, abs=1e-4)
 
 
-FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# derandomized: the same 150 examples every run, so a failure is a bug, not a draw
+FUZZ = settings(max_examples=150, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.function_scoped_fixture])
 nmea_line = st.one_of(
     st.binary(max_size=90),
     st.builds(lambda a, b: f"$GPRMC,{a},A,{b},N,01324.0,E,1.0,2.0,010524,,,A*00".encode(), st.text(max_size=12),
@@ -127,15 +129,28 @@ nmea_line = st.one_of(
 )
 
 
+def _assert_a_track(track):
+    """What every reader promises of a track it returns, however odd the file was."""
+    n = len(track)
+    assert n >= 1 and all(len(a) == n for a in (track.lat, track.lon, track.h))
+    assert np.all(np.diff(track.t) > 0), "fixes sorted by time, without duplicates"
+    assert np.all(np.isfinite(track.t)) and np.all(np.isfinite(track.lat)) and np.all(np.isfinite(track.lon))
+    assert np.all(np.abs(track.lat) <= 90) and np.all(np.abs(track.lon) <= 180)
+    for extra in (track.speed, track.heading):
+        assert extra is None or len(extra) == n
+
+
 @FUZZ
 @given(st.lists(nmea_line, max_size=20))
 def test_fuzz_nmea(tmp_path, lines):
     p = tmp_path / "f.nmea"
     p.write_bytes(b"\n".join(lines))
     try:
-        gps_io.read_nmea(p)
-    except BadInput:
-        pass
+        track = gps_io.read_nmea(p)
+    except BadInput as e:   # refused with a message that names the file, never a crash
+        assert p.name in str(e)
+    else:
+        _assert_a_track(track)
 
 
 @FUZZ
@@ -144,9 +159,11 @@ def test_fuzz_gpx(tmp_path, body, prefix):
     p = tmp_path / "f.gpx"
     p.write_text(prefix + body, encoding="utf-8", errors="replace")
     try:
-        gps_io.read_gpx(p)
-    except BadInput:
-        pass
+        track = gps_io.read_gpx(p)
+    except BadInput as e:   # refused with a message that names the file, never a crash
+        assert p.name in str(e)
+    else:
+        _assert_a_track(track)
 
 
 @FUZZ
@@ -155,6 +172,8 @@ def test_fuzz_csv(tmp_path, rows):
     p = tmp_path / "f.csv"
     p.write_text("time,lat,lon,alt\n" + "\n".join(",".join(r) for r in rows), encoding="utf-8", errors="replace")
     try:
-        gps_io.read_csv(p)
-    except BadInput:
-        pass
+        track = gps_io.read_csv(p)
+    except BadInput as e:   # refused with a message that names the file, never a crash
+        assert p.name in str(e)
+    else:
+        _assert_a_track(track)
