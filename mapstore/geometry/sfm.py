@@ -298,9 +298,8 @@ def travel_downs(names, rotations, centres):
     axis by its drive's mount pitch, the median angle between its optical axis and the direction of travel.
 
     A dashcam is pitched on its mount (0-3 degrees down is common) and the mean of the cameras' own down
-    axes then levels the model with that pitch: along a drive in one direction it is a slope, 3 degrees
-    of it 7 m of height over 140 m (a 120-degree battery world: its cameras 2.07 m off, the heights
-    ramping -3.2 to +3.6 m; levelled by the travel, 1.12 m). A car moves along its road, so the
+    axes then levels the model with that pitch: along a drive in one direction it is a slope (3 degrees
+    are 7 m of height over 140 m). A car moves along its road, so the
     direction of travel is square to the vehicle's down. Drives are the images' folders; a drive with too
     few cameras that move looking the way they go keeps its cameras' downs.
     ``rotations``: cam_from_world 3x3 matrices. Returns (downs, {drive folder: mount pitch, degrees up})."""

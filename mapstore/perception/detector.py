@@ -156,9 +156,8 @@ class Detector:
 
     def __init__(self, weights=None, threshold=SCORE_THRESHOLD, fast=False, bf16=None):
         path = weights_path(weights)
-        # The box classifier (most of a frame's detection time: ~90 crops a frame) in bfloat16 where the CPU
-        # runs it natively, 2.2x quicker. On the sample world's 419 frames of both days it gives the same
-        # boxes and classes in 418 (scores within 0.014), and one more box at 0.40, the threshold.
+        # The box classifier (most of a frame's detection time) in bfloat16 where the CPU runs it natively,
+        # about twice as quick for the same boxes and classes (bench/perception.py).
         # None: wherever native; False: always float32.
         self.bf16 = bf16_native() if bf16 is None else bool(bf16)
         card = read_card(path)

@@ -45,9 +45,8 @@ TRACK_MAX_GAP = 4
 MIN_BOX_SUPPORT = 0.15
 
 
-# a track's boxes may be at most this much wider than its class's face (detector boxes are loose: the colour
-# proposals' median on true signs of ten synthetic worlds reached 1.43, the real detector's boxes on GTSDB's
-# held-out frames 1.11 box by box); a red shop banner read as a stop sign was 2.1-2.4
+# a track's boxes may be at most this much wider than its class's face: detector boxes are loose, but a red
+# shop banner read as a stop sign is far wider (the real signs of GTSDB are tested against it)
 SHAPE_SLACK = 1.5
 
 # association cost: a box size's change and a class change weigh as much as this many box sizes of motion
@@ -80,10 +79,9 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
     size and of class (SIZE_COST, CLASS_COST), so that a sign passing a
     smaller one of another type keeps its own track. As many pairs in reach
     are made as can be, at the least total cost.
-    The frame's pairs are chosen together, not cheapest first: two 30 limits 3.5 m apart, their boxes 34 px
-    apart at the end of a turn, swapped tracks when the near sign's track, still moving at the turn's
-    speed, took the far sign's box as its cheapest (0.65 against 0.99) and left the near box to the far
-    sign's track (2.15): 2.80 in all against 2.06 the right way round.
+    The frame's pairs are chosen together, not cheapest first: two signs of one type side by side at the
+    end of a turn swap tracks when the near sign's track, still moving at the turn's speed, takes the far
+    sign's box as its cheapest pair.
     Association needs no class agreement unless ``by_class``: a far sign read
     as no-parking in one frame and no-stopping in the next is one sign, and
     its track takes the class with the highest summed score.

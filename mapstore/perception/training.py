@@ -110,8 +110,7 @@ def _check_loss(kind):
 def seg_loss(out, t, weight, kind="ce"):
     """The segmenter's loss: class-weighted cross-entropy (``ce``); ``ce+dice``: plus one minus the soft
     Dice score of each class present in the batch, which weighs a class by its own pixels rather than by
-    its share of the image (CamVid val, 40 epochs: mean IoU 0.609 against 0.583, sign and pole no better;
-    the hardest quarter of the pixels alone, OHEM, gave 0.332: road was never hard, so never learned).
+    its share of the image (docs/notes/segmenter-pole.md has what each loss gave).
 
     Pixels labelled NOT_SIGN (box-labelled frames: any class but sign) add -log(1 - p(sign)), counted
     as one pixel each beside the cross-entropy's."""

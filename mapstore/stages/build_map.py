@@ -193,8 +193,8 @@ def _box_owners(signs, votes, min_images):
     """The signs that hold the most points of their class in boxes of at least ``min_images`` images.
 
     One box frames one sign. A box-linked group that K-means splits is one sign and a few points scattered
-    off it along the rays (seen in two frames, 4-15 m off: seed 516's day 1 gave two false turn-right signs
-    of 3 and 4 points this way); in every box those few share with the sign, the sign has more points."""
+    off it along the rays (seen in two frames, metres off); in every box those few share with the sign, the
+    sign has more points."""
     of = {}
     for k, sg in enumerate(signs):
         for i in sg["members"]:

@@ -2,9 +2,8 @@
 
 ``reconstruct`` aligns the model to the GPS of the drive it was built from. Consumer GPS carries a slow
 bias (metres, drifting over minutes), so the whole map inherits that drive's bias: its place is off by
-about one offset and, since the bias also drifts along the drive, its heading and scale a little too (a
-300 m drive whose bias swung a metre gave its model +0.9 % scale and 0.37 degrees of heading: 0.42 m
-median, 0.87 m at the ends, beside the offset). Other drives of the same street carry other,
+about one offset and, since the bias also drifts along the drive, its heading and scale a little too.
+Other drives of the same street carry other,
 independent biases. This stage registers a sample of each later drive's frames into the model (pose
 method 1 of the real-time layer, against the nearest reference images), pairs each registered camera
 centre with the drive's GPS at that frame, and moves the model by the similarity (heading about the

@@ -376,7 +376,7 @@ class Store:
     def envelope_sql(lay):
         """The envelope join's SQL. CROSS JOIN fixes SQLite's join order: each envelope asks the R-tree, then
         the row by its id. Left to itself the planner may walk the layer's current-rows index first and scan
-        every envelope for each row (measured: 190x slower at 20,000 signs)."""
+        every envelope for each row, far slower."""
         return gpkg.ddl("SELECT e.i, t.feature_id FROM mapstore_envelopes e CROSS JOIN rtree_{t}_{g} r "
                         "CROSS JOIN {t} t ON t.fid = r.id "
                         "WHERE r.minx <= e.maxx AND r.maxx >= e.minx AND r.miny <= e.maxy AND r.maxy >= e.miny "
