@@ -6,12 +6,13 @@ Ctrl-C leaves the store at its previous version and exits 130.
 """
 
 import logging
+import os
 import sys
 
 import click
 
 from mapstore import __version__
-from mapstore.errors import EXIT_INTERRUPTED, MapstoreError, disk_full, is_disk_full
+from mapstore.errors import EXIT_INTERRUPTED, MapstoreError, damaged, disk_full, is_damaged, is_disk_full
 
 # Each command's module, imported only when that command runs: the perception and mapping modules
 # pull in torch, scikit-learn and matplotlib (seconds), which ``mapstore info`` or ``diff`` never need.
@@ -58,6 +59,15 @@ class MapstoreGroup(click.Group):
     def list_commands(self, ctx):
         return sorted(set(super().list_commands(ctx)) | set(LAZY_COMMANDS))
 
+    def resolve_command(self, ctx, args):
+        self.command_args = list(args)   # what the store's path is among, for the messages below
+        return super().resolve_command(ctx, args)
+
+    def store_path(self):
+        """The store the command was given: its first argument that names a file (``MAP.gpkg``)."""
+        return next((a for a in getattr(self, "command_args", [])[1:] if not a.startswith("-")
+                     and (a.endswith(".gpkg") or os.path.isfile(a))), None)
+
     def get_command(self, ctx, name):
         if name in LAZY_COMMANDS and name not in self.commands:
             self.add_command(_load(name), name)
@@ -72,7 +82,13 @@ class MapstoreGroup(click.Group):
         except OSError as e:
             if not is_disk_full(e):
                 raise
-            err = disk_full(e.filename or ctx.params.get("store") or ".")
+            err = disk_full(e.filename or self.store_path() or ".")
+            click.echo(f"Error: {err}", err=True)
+            sys.exit(err.exit_code)
+        except Exception as e:   # SQLite (or GDAL) meeting a damaged file wherever a command reads it
+            if not is_damaged(e):
+                raise
+            err = damaged(self.store_path() or "the store", e)
             click.echo(f"Error: {err}", err=True)
             sys.exit(err.exit_code)
         except KeyboardInterrupt:

@@ -5,14 +5,14 @@ import sys
 
 import click
 
-from mapstore.errors import EXIT_BAD_INPUT
+from mapstore.errors import EXIT_BAD_INPUT, StoreDamaged, damaged, is_damaged
 from mapstore.io import frames as frames_mod
 from mapstore.outputs import diff as diff_mod
 from mapstore.outputs.export import DRIVERS, export_diff
 from mapstore.outputs.export import FORMATS as EXPORT_FORMATS
 from mapstore.outputs.export import export as export_layer
 from mapstore.outputs.osm import export_osc
-from mapstore.store import edits
+from mapstore.store import edits, integrity
 from mapstore.store.store import Store
 
 from .options import json_opt, store_arg
@@ -32,17 +32,30 @@ def init(store):
 @click.command()
 @store_arg
 @json_opt
-@click.option("--check", is_flag=True, help="Also check that every frame row names the image that holds its frame.")
+@click.option("--check", is_flag=True,
+              help="Also check the file (SQLite's quick check, the R-trees, the versions' invariants) and that "
+                   "every frame row names the image that holds its frame.")
+@click.option("--full", is_flag=True, help="With --check: SQLite's full integrity check instead of the quick one.")
 @click.option("--repair", is_flag=True,
               help="With --check: point misnamed frame rows at their own images (one version).")
-def info(store, as_json, check, repair):
+def info(store, as_json, check, full, repair):
     """Show the store's layers, feature counts and current version.
 
-    With --check, exits 8 when a problem is found that was not repaired.
+    With --check, exits 10 when the file is damaged, 8 when a frame problem is found that was not repaired.
     """
-    if repair and not check:
-        raise click.UsageError("--repair goes with --check")
-    with Store.open(store, write=repair) as s:
+    if (repair or full) and not check:
+        raise click.UsageError("--repair and --full go with --check")
+    try:
+        s = Store.open(store, write=repair)
+    except Exception as e:
+        if check and (isinstance(e, StoreDamaged) or is_damaged(e)):
+            _say_damage(integrity.check(store, full=full))
+        raise
+    with s:
+        found = integrity.check(store, full=full) if check else None
+        if found and _say_damage(found):
+            first = (found["sqlite"] + found["rtree"] + found["versions"])[0]
+            raise damaged(store, first.split(": ", 1)[-1])
         checked = frames_mod.check(s, repair=repair) if check else None
         summary = s.summary()
     if checked is not None:
@@ -54,6 +67,7 @@ def info(store, as_json, check, repair):
     if checked is not None:
         for line in checked["problems"]:
             click.echo(f"check: {line}", err=True)
+        click.echo(f"check: the file is sound ({', '.join(found['checked'])})")
         if not checked["problems"]:
             click.echo(f"check: {checked['frames']} frames of {checked['drives']} drives, each names the image "
                        f"that holds it; every image is there")
@@ -61,6 +75,14 @@ def info(store, as_json, check, repair):
             click.echo(f"version {checked['version']}")
         if checked["unresolved"]:
             sys.exit(EXIT_BAD_INPUT)
+
+
+def _say_damage(found):
+    """Print each finding of :func:`mapstore.store.integrity.check` (stderr); whether there was any."""
+    lines = found["sqlite"] + found["rtree"] + found["versions"]
+    for line in lines:
+        click.echo(f"check: {line}", err=True)
+    return bool(lines)
 
 
 def _print_summary(summary):

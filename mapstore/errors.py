@@ -18,6 +18,7 @@ EXIT_LOCKED = 6
 EXIT_READ_ONLY = 7
 EXIT_BAD_INPUT = 8
 EXIT_STAGE_FAILED = 9
+EXIT_DAMAGED = 10
 EXIT_INTERRUPTED = 130
 
 
@@ -102,6 +103,30 @@ class GpsMisfit(StageFailed):
 
 class DiskFull(StageFailed):
     """The disk filled up while a stage wrote: nothing of the stage was kept."""
+
+
+class StoreDamaged(MapstoreError, RuntimeError):
+    """SQLite finds the store's file malformed, truncated or unreadable: nothing is written to it."""
+
+    exit_code = EXIT_DAMAGED
+
+
+# SQLite's result codes of a file that is not what its own structure says (sqlite3's ``sqlite_errorname``)
+_DAMAGE_CODES = ("SQLITE_CORRUPT", "SQLITE_NOTADB")
+_DAMAGE_WORDS = ("database disk image is malformed", "file is not a database")
+
+
+def is_damaged(e):
+    """Whether an exception is SQLite (or GDAL's copy of it) finding a damaged file."""
+    code = str(getattr(e, "sqlite_errorname", "") or "")
+    return any(code.startswith(c) for c in _DAMAGE_CODES) or any(w in str(e) for w in _DAMAGE_WORDS)
+
+
+def damaged(path, e):
+    """StoreDamaged naming the store, what SQLite said, and what to do."""
+    what = str(e).strip().rstrip(".") or type(e).__name__
+    return StoreDamaged(f"{path} is damaged (SQLite: {what}); nothing was written to it. Restore it from a copy, "
+                        f"and see what is wrong with: mapstore info {path} --check")
 
 
 def disk_full(path):

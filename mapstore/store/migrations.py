@@ -8,7 +8,7 @@ import datetime as _dt
 import importlib.resources
 import sqlite3
 
-from mapstore.errors import NotAGeoPackage, NotAMapstore, ReadOnlyStore, StoreTooNew
+from mapstore.errors import NotAGeoPackage, NotAMapstore, ReadOnlyStore, StoreTooNew, damaged, is_damaged
 from mapstore.store import edits, gpkg
 from mapstore.store.styles import install
 
@@ -163,6 +163,8 @@ def upgrade(store):
             "SELECT count(*) FROM sqlite_master WHERE type='table' AND name='mapstore_migrations'"
         ).fetchone()[0]
     except sqlite3.DatabaseError as e:
+        if is_damaged(e):
+            raise damaged(store.path, e) from None
         raise NotAGeoPackage(f"{store.path} is not a readable GeoPackage ({e})") from None
     if not has:
         raise NotAMapstore(

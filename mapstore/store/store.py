@@ -30,6 +30,7 @@ from mapstore.errors import (
     StoreExists,
     StoreLocked,
     StoreNotFound,
+    damaged,
     disk_full,
     is_disk_full,
 )
@@ -74,6 +75,7 @@ class Store:
         self._in_stage = False
         self._layers = None
         self._streams = 0   # stream() generators reading (each holds a read lock)
+        self._sound = False   # SQLite's quick check passed (before this Store's first write)
         arrow_read.OPEN_STORES.add(self)
 
     # --- opening ----------------------------------------------------------------
@@ -414,6 +416,7 @@ class Store:
         try:
             with arrow_read.file_lock(self.path):   # never while GDAL has this file open (arrow_read.read)
                 self._conn.execute("BEGIN IMMEDIATE")
+            self._assert_sound()
         except sqlite3.OperationalError as e:
             if "locked" in str(e) or "busy" in str(e):
                 raise StoreLocked(
@@ -423,6 +426,21 @@ class Store:
             if "readonly" in str(e):
                 raise ReadOnlyStore(f"{self.path} is read-only; make it writable and run the command again") from None
             raise
+
+    def _assert_sound(self):
+        """Before the first write of this Store: SQLite's quick check, under the write lock, so that nothing
+        is ever written to a damaged file (a write can spread the damage, or hide it)."""
+        if self._sound:
+            return
+        try:
+            rows = self._conn.execute("PRAGMA quick_check(5)").fetchall()
+            found = "; ".join(r[0] for r in rows if r[0] != "ok")
+        except sqlite3.DatabaseError as e:
+            found = str(e)
+        if found:
+            self._conn.execute("ROLLBACK")
+            raise damaged(self.path, found)
+        self._sound = True
 
     @contextmanager
     def stage(self, command, params=None):
