@@ -5,6 +5,7 @@ overwritten (a bad sector, a stray write), and a row edited by hand past the edi
 """
 
 import hashlib
+import json
 import sqlite3
 
 import numpy as np
@@ -13,6 +14,7 @@ import shapely
 from conftest import sign
 
 from mapstore import errors
+from mapstore.stages import ingest
 from mapstore.store import gpkg, integrity
 from mapstore.store.store import Store
 
@@ -130,3 +132,61 @@ def test_the_damage_test_is_not_blind(big_store, tmp_path):
     assert not any(integrity.check(copy)[k] for k in ("sqlite", "rtree", "versions"))
     copy.write_bytes(big_store.read_bytes()[:-4096 * 50])
     assert integrity.check(copy)["sqlite"]
+
+
+@pytest.fixture
+def ingested(small_world, tmp_path):
+    """A store with one drive of a few frames, as a stranger might hand it over."""
+    path = tmp_path / "s" / "m.gpkg"
+    path.parent.mkdir()
+    with Store.create(path) as s:
+        ingest.run(s, small_world / "day1" / "video.mp4", "d1", "v1", gps=small_world / "day1" / "track.gpx", fps=1)
+    return path
+
+
+def _set_image(path, value):
+    con = sqlite3.connect(path)
+    gpkg.register_functions(con)
+    con.execute("UPDATE frames SET image = ? WHERE frame_index = 2", (value,))
+    con.commit()
+    con.close()
+
+
+@pytest.mark.parametrize("name", ["../../outside/000002.jpg", "/etc/000002.jpg", "m_frames/d1/../../000002.jpg"])
+def test_a_row_naming_a_file_outside_the_store_is_refused(ingested, run_cli, name):
+    _set_image(ingested, name)
+    for args in (["info", ingested, "--check"], ["detect", ingested, "--drive", "d1"],
+                 ["reconstruct", ingested, "--drive", "d1"]):
+        r = run_cli(*args)
+        assert r.exit_code == errors.EXIT_BAD_INPUT, (args, r.output)
+        assert f"names the file {name}, outside its own folder m_frames/" in r.output and "Traceback" not in r.output
+
+
+def test_a_link_out_of_the_frames_folder_is_refused(ingested, tmp_path, run_cli):
+    outside = tmp_path / "secret.jpg"
+    outside.write_bytes((ingested.parent / "m_frames" / "d1" / "000002.jpg").read_bytes())
+    image = ingested.parent / "m_frames" / "d1" / "000002.jpg"
+    image.unlink()
+    image.symlink_to(outside)
+    r = run_cli("detect", ingested, "--drive", "d1")
+    assert r.exit_code == errors.EXIT_BAD_INPUT and "m_frames/d1/000002.jpg, outside its own folder" in r.output
+
+
+def test_a_strangers_journal_or_marker_moves_and_removes_nothing(ingested, tmp_path, run_cli):
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "keep.txt").write_text("mine")
+    marker = ingested.with_name(f".{ingested.name}.filling-999999-1.json")   # a dead process's marker
+    marker.write_text(json.dumps(dict(pid=999999, folder=str(victim))))
+    r = run_cli("info", ingested)
+    assert r.exit_code == errors.EXIT_BAD_INPUT and f"names {victim}, outside the store's folder" in r.output
+    assert (victim / "keep.txt").read_text() == "mine" and marker.exists()
+    marker.unlink()
+    journal = ingested.with_name(f".{ingested.name}.folders-journal.json")
+    journal.write_text(json.dumps(dict(version=99, created="x", swaps=[dict(
+        tmp=str(tmp_path / "nowhere"), final=str(victim), trash=str(tmp_path / "gone"), had_final=True)])))
+    r = run_cli("info", ingested)
+    assert r.exit_code == errors.EXIT_BAD_INPUT and "outside the store's folder" in r.output
+    assert (victim / "keep.txt").read_text() == "mine" and not (tmp_path / "gone").exists()
+    journal.unlink()
+    assert run_cli("info", ingested, "--check").exit_code == 0   # the store itself is sound

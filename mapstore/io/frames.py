@@ -15,6 +15,7 @@ correctly, so such a store is repaired by pointing each row at
 from pathlib import Path, PurePosixPath
 
 from mapstore.errors import BadInput
+from mapstore.store.folders import own_file
 
 # layers computed from a drive's images: a repair of its frames leaves them built on the wrong pictures
 _DERIVED = ("geometric_cameras", "frame_detections", "frame_segmentations", "realtime_detections")
@@ -57,6 +58,8 @@ def read(store, drives, check_images=True):
                        f"{names}); "
                        f"ingest it first")
     frames = frames[frames["drive"].isin(drives)].sort_values(["drive", "frame_index"]).reset_index(drop=True)
+    for image in frames["image"]:
+        own_file(store.path, image)
     bad = _misnamed(frames)
     if bad:
         raise BadInput(
@@ -83,6 +86,8 @@ def check(store, repair=False):
     if not len(frames):
         return dict(problems=problems, repaired=repaired, unresolved=0, version=None, frames=0, drives=0)
     for drive, rows in frames.sort_values(["drive", "frame_index"]).groupby("drive", sort=True):
+        for image in rows["image"]:
+            own_file(store.path, image)
         bad = _misnamed(rows)
         absent = [p for p in rows["image"] if not (store.root / p).exists()]
         if bad:

@@ -23,6 +23,7 @@ from branca.element import Element, MacroElement
 from jinja2 import Template
 
 from mapstore.outputs.mapillary import later_support, reference_support
+from mapstore.store.folders import own_file
 from mapstore.taxonomy import CHANGE_MARKERS, SIGN_COLOURS_HEX
 
 OSM_TILES = "https://tile.openstreetmap.org/{z}/{x}/{y}.png"
@@ -54,7 +55,7 @@ def _table(title, rows):
 def _thumbnail(store, det):
     """A sign's detection box, cut from its frame, as an inline JPEG (None when the frame is not there)."""
     path = det["image"].get("path")
-    img = cv2.imread(str(store.root / path)) if path else None
+    img = cv2.imread(str(own_file(store.path, path))) if path else None
     if img is None:
         return None
     x0, y0, x1, y1 = det["bbox"]

@@ -20,6 +20,7 @@ from mapstore.errors import BadInput
 from mapstore.perception.nets import MODELS_DIR, SEG_INPUT, SegNet, load_weights, to_tensor
 from mapstore.perception.training import Schedule, fit_net
 from mapstore.store.colmap import load_model
+from mapstore.store.folders import own_file
 
 OUT_SIZE = (SEG_INPUT[0] // 2, SEG_INPUT[1] // 2)   # (w, h) of the output map
 
@@ -62,7 +63,7 @@ def training_set(store, rec=None):
     w, h = OUT_SIZE
     xs, ys, ms, names = [], [], [], []
     for im in images:
-        img = cv2.imread(str(store.root / im.name))
+        img = cv2.imread(str(own_file(store.path, im.name)))
         if img is None:
             continue
         R, t = im.cam_from_world().rotation.matrix(), im.cam_from_world().translation

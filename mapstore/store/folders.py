@@ -13,7 +13,44 @@ import shutil
 import threading
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
-from pathlib import Path
+from pathlib import Path, PurePath
+
+from mapstore.errors import BadInput
+
+
+def frames_root(store_path):
+    """The folder beside the store that holds every file its rows may name: ``<store>_frames``."""
+    p = Path(store_path)
+    return p.with_name(f"{p.stem}_frames")
+
+
+def inside(store_path, path):
+    """Whether ``path`` (absolute, or relative to the store's folder) lies inside the store's frames folder
+    once every link is followed: a stranger's store is data, and its rows may name no other file."""
+    root = frames_root(store_path).resolve()
+    p = Path(path) if Path(path).is_absolute() else Path(store_path).parent / path
+    try:
+        return p.resolve().is_relative_to(root) and p.resolve() != root
+    except (OSError, RuntimeError):   # a link loop
+        return False
+
+
+def own_file(store_path, rel):
+    """The absolute path of a file a row names (``rel``, relative to the store's folder), refused (BadInput)
+    when it is absolute, climbs with ``..`` or leads out of the store's frames folder by a link."""
+    parts = PurePath(str(rel).replace("\\", "/")).parts
+    if PurePath(str(rel)).is_absolute() or ".." in parts or not inside(store_path, rel):
+        raise BadInput(f"{Path(store_path).name} names the file {rel}, outside its own folder "
+                       f"{frames_root(store_path).name}/: a store's rows may name only its own files. The store "
+                       f"was edited or comes from elsewhere; do not trust its frames (ingest them again)")
+    return Path(store_path).parent / rel
+
+
+def _refuse_outside(store_path, what, paths):
+    bad = [str(p) for p in paths if p and not inside(store_path, p)]
+    if bad:
+        raise BadInput(f"{what} names {bad[0]}, outside the store's folder {frames_root(store_path)}: it is not "
+                       f"this store's; nothing was moved or removed. Remove {what} and run the command again")
 
 
 @dataclass
@@ -113,6 +150,7 @@ def _clear_abandoned(store_path):
                 continue
         if pid != os.getpid() and not _alive(pid):
             if folder is not None:
+                _refuse_outside(store_path, marker, [folder])
                 shutil.rmtree(folder, ignore_errors=True)
             marker.unlink(missing_ok=True)
 
@@ -138,6 +176,7 @@ def recover(store_path, committed):
             data = None   # written by os.replace, so never half a journal; unreadable means not ours
             j.unlink()
         if data is not None:
+            _refuse_outside(store_path, j, [p for s in swaps for p in (s.tmp, s.final, s.trash)])
             done = "finished" if committed(data["version"], data["created"]) else "undone"
             (finish if done == "finished" else undo)(store_path, swaps)
     _clear_abandoned(store_path)
