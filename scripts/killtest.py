@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 from mapstore.store import gpkg
+from mapstore.store import integrity as store_integrity
 from mapstore.store.store import Store
 
 VALIDATE_GPKG = Path("/usr/lib/python3/dist-packages/osgeo_utils/samples/validate_gpkg.py")
@@ -41,7 +42,8 @@ EXE = str(Path(sys.executable).parent / "mapstore")
 CHAIN = [
     ("ingest", ["ingest", "{map}", "{world}/day1/video.mp4", "--gps", "{world}/day1/track.gpx", "--drive", "day1",
                 "--vehicle", "v1", "-q"]),
-    ("reconstruct", ["reconstruct", "{map}", "--drive", "day1"]),
+    # chunks of 50 key frames: the kills reach chunk merging and each chunk's geo-registration too
+    ("reconstruct", ["reconstruct", "{map}", "--drive", "day1", "--chunk-frames", "50"]),
     ("ingest-day2", ["ingest", "{map}", "{world}/day2/video.mp4", "--gps", "{world}/day2/track.nmea", "--drive",
                      "day2", "--vehicle", "v2", "-q"]),
     ("georegister", ["georegister", "{map}", "--drive", "day2"]),
@@ -115,6 +117,8 @@ def integrity(path):
         con.close()
     problems = [] if ok else ["integrity_check failed"]
     problems += [] if fk else ["foreign_key_check failed"]
+    found = store_integrity.check(path, full=True)   # what mapstore info --check --full finds
+    problems += found["sqlite"] + found["rtree"] + found["versions"]
     if VALIDATE_GPKG.exists():
         r = subprocess.run(["/usr/bin/python3", str(VALIDATE_GPKG), str(path)], capture_output=True, text=True)
         if r.returncode != 0:
@@ -165,7 +169,17 @@ def kill_once(args, path, world, when, in_tx, window):
     return not finished, p.returncode
 
 
+# stages whose full runs differ in their rows from run to run (COLMAP's threads): after a kill, the next
+# version must hold rows in the same tables as a full run, not the same number of them
+NONDETERMINISTIC = {"reconstruct"}
+
+
+def _tables(counts):
+    return {t for t, n in counts.items() if n}
+
+
 def run_stage(name, args, snap, work, world, kills, rng):
+    same = (lambda a, b: a == b) if name not in NONDETERMINISTIC else (lambda a, b: _tables(a) == _tables(b))
     total, window, ref = reference(args, snap, work / f"{name}-ref", world)
     before = state(gpkg_in(snap))
     steps = ref[1][len(before[1]):]       # the versions a run to the end writes (one, or update's five)
@@ -191,7 +205,7 @@ def run_stage(name, args, snap, work, world, kills, rng):
                                 + ", ".join(t for t in counts if counts[t] != before[0].get(t)))
         elif versions == ref[1]:
             in_tx_hits += 1
-            if counts != ref[0]:
+            if not same(counts, ref[0]):
                 problems.append("at the next version but rows differ from a full run: "
                                 + ", ".join(t for t in counts if counts[t] != ref[0].get(t)))
         elif not any(versions == before[1] + steps[:k] for k in range(1, len(steps))):
@@ -210,7 +224,7 @@ def run_stage(name, args, snap, work, world, kills, rng):
     counts, versions = state(path)
     if p.returncode != 0:
         failures.append(f"the run after the kills failed: {err.decode()[-500:]}")
-    elif versions != ref[1] or counts != ref[0]:
+    elif versions != ref[1] or not same(counts, ref[0]):
         failures.append("the run after the kills wrote other rows than a full run")
     failures += [f"after the last run: {x}" for x in integrity(path) + frame_problems(path)]
     return dict(stage=name, seconds=total, kills=tried, survived=survived, committed_before_kill=in_tx_hits,

@@ -136,16 +136,23 @@ def test_a_store_another_process_writes_exits_6(cmd, tmp_path, run_cli, monkeypa
         assert s.head() == 1 and s.count("semantic_signs") == 1
 
 
-def test_ctrl_c_mid_stage_exits_130_and_keeps_the_previous_version(tmp_path):
+@pytest.mark.parametrize("point", ["filling", "stage"])
+def test_ctrl_c_mid_stage_exits_130_and_keeps_the_previous_version(tmp_path, tmp_path_factory, point):
+    """Ctrl-C while ingest decodes frames into its folder (``filling``) and inside its write transaction
+    (``stage``). The stage waits at that step (folders.pause_point) until the signal comes, so the
+    signal cannot land before or after the step however busy the cores are."""
     p = tmp_path / "map.gpkg"
     Store.create(p).close()
     before = file_digest(p)
+    flag = tmp_path_factory.mktemp("pause") / "paused"
+    env = dict(os.environ, MAPSTORE_PAUSE_AT=f"{point}:{flag}")
     proc = subprocess.Popen([mapstore_exe(), "ingest", str(p), *WRITERS["ingest"]],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while not list(tmp_path.glob(".map.gpkg.filling-*.json")):   # ingest is decoding frames
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.time() + 300   # only a bound on a broken run: the wait ends when the stage says it waits
+    while not flag.exists() or not flag.read_text():
         assert proc.poll() is None and time.time() < deadline, proc.communicate()
         time.sleep(0.02)
+    assert int(flag.read_text()) == proc.pid
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == documented_codes()["interrupted"], err

@@ -10,12 +10,29 @@ folders are put back as they were, so the images always match the rows of the st
 import json
 import os
 import shutil
+import signal
 import threading
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path, PurePath
 
 from mapstore.errors import BadInput
+
+
+PAUSE_ENV = "MAPSTORE_PAUSE_AT"
+
+
+def pause_point(name):
+    """For tests: with ``MAPSTORE_PAUSE_AT=NAME:FLAG`` in the environment, the process writes its pid to
+    the file FLAG at the step NAME and waits there for a signal, so that a test interrupts a stage at a
+    known step instead of racing it. Without the variable it does nothing."""
+    want = os.environ.get(PAUSE_ENV, "")
+    point, _, flag = want.partition(":")
+    if point != name or not flag:
+        return
+    Path(flag).write_text(str(os.getpid()))
+    while True:
+        signal.pause()   # SIGINT's handler raises KeyboardInterrupt here, as in any step of the stage
 
 
 def frames_root(store_path):
@@ -122,6 +139,7 @@ def filling(store_path, folder):
         # written inside the try: a Ctrl-C that lands while the marker is being written (the file exists,
         # its text not yet) or just after must still remove it
         marker.write_text(json.dumps(dict(pid=os.getpid(), folder=str(folder))))
+        pause_point("filling")
         yield folder
     finally:
         marker.unlink(missing_ok=True)

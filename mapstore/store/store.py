@@ -459,6 +459,7 @@ class Store:
         self._in_stage = True
         writer = None
         try:
+            folders.pause_point("stage")   # tests: a Ctrl-C or kill inside the transaction, at a known step
             tracked = edits.installed(self._conn)
             if tracked:
                 self._conn.execute("INSERT INTO mapstore_writing (command) VALUES (?)", (command,))
