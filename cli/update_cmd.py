@@ -12,11 +12,18 @@ from .progress import progress_bar
 
 def _say(drive, reports, version):
     parts = []
+    first = "reconstruct" in reports
     for step, r in reports.items():
         if r.get("skipped"):
             parts.append(f"{step} done before")
         elif step == "ingest":
             parts.append(f"{r['frames']} frames")
+        elif step == "reconstruct":
+            parts.append(f"{r['frames_registered']}/{r['frames_total']} frames reconstructed")
+        elif step == "build-map":
+            parts.append(f"{r['signs']} signs in the map")
+        elif step == "train-localizer":
+            parts.append("localizer trained")
         elif step == "observe":
             parts.append(f"{r['signs']} signs observed")
         elif step == "detect-changes":
@@ -25,7 +32,8 @@ def _say(drive, reports, version):
         elif step == "promote":
             p = ", ".join(f"{n} {k}" for k, n in sorted(r["promoted"].items())) or "nothing"
             parts.append(f"promoted {p}, {r['waiting']} waiting")
-    click.echo(f"update {drive}: " + "; ".join(parts) + f"; version {version}")
+    path = "first drive, the map built from it" if first else "later drive"
+    click.echo(f"update {drive} ({path}): " + "; ".join(parts) + f"; version {version}")
     for r in reports.values():
         for w in r.get("warnings", []):
             click.echo(f"warning: {w}", err=True)
@@ -60,14 +68,24 @@ def _say(drive, reports, version):
               help="Distinct vehicles that must support a change before promote makes it permanent.")
 @click.option("--min-days", type=click.IntRange(min=1), default=2, show_default=True,
               help="Distinct days that must support a change before promote makes it permanent.")
+@click.option("--focal-px", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="A first drive only: the camera's focal length in pixels (as reconstruct --focal-px).")
+@click.option("--min-baseline-m", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
+              help="A first drive only: metres between key frames (as reconstruct --min-baseline-m).")
 @quiet_opt
 def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset, manifest, engine, scheduler,
-           georeg, detector, segmenter, radius, min_vehicles, min_days, quiet):
-    """A later drive through ingest, detect, observe, detect-changes and promote (a version each)."""
+           georeg, detector, segmenter, radius, min_vehicles, min_days, focal_px, min_baseline_m, quiet):
+    """A drive through the map update, a version each step.
+
+    On a store with no map the drive builds it: ingest, reconstruct, detect, build-map, train localizer.
+    Every later drive: ingest, detect, observe, detect-changes, promote. Run the same command again to
+    finish a drive or a --manifest that stopped.
+    """
     from mapstore.stages import update as update_mod
 
     options = update_mod.UpdateOptions(detector=detector, segmenter=segmenter, radius=radius,
-                                       min_vehicles=min_vehicles, min_days=min_days)
+                                       min_vehicles=min_vehicles, min_days=min_days, focal_px=focal_px,
+                                       min_baseline_m=min_baseline_m)
     if manifest is not None:
         if source or drive or vehicle or gps:
             raise click.UsageError("give either --manifest or SOURCE with --drive and --vehicle, not both")

@@ -27,7 +27,7 @@ def test_update_runs_a_drive_through_the_five_stages_once(trained, small_world, 
             "--min-vehicles", "1", "--min-days", "1", "-q"]
     r = run_cli(*args)
     assert r.exit_code == 0, r.output
-    assert "update u2: " in r.output and "confirmed" in r.output and "promoted" in r.output
+    assert "update u2 (later drive): " in r.output and "confirmed" in r.output and "promoted" in r.output
     assert _versions_since(path, head) == [(c, "u2") for c in update.STEPS]
     with Store.open(path) as s:
         c = eval_report.evaluate(s, small_world)["changes"]
@@ -42,6 +42,36 @@ def test_update_runs_a_drive_through_the_five_stages_once(trained, small_world, 
     r = run_cli("update", path, small_world / "day1" / "video.mp4", "--gps", small_world / "day1" / "track.gpx",
                 "--drive", "u2", "--vehicle", "v2")
     assert r.exit_code == 8 and f"drive 'u2' is already in {path.name}, from" in r.output, r.output
+
+
+def test_a_first_drive_builds_the_map_through_update_and_resumes_where_it_stopped(mapped, small_world, tmp_path,
+                                                                                 run_cli):
+    """A store with no map takes its first drive through ingest, reconstruct, detect, build-map and train
+    localizer. Here the drive stopped after build-map (the demo's store at that step): the same command
+    goes on with the localizer alone, and once more writes nothing."""
+    path = copy_store(mapped[0], tmp_path / "f")
+    with Store.open(path) as s:
+        head = s.head()
+        assert not update.has_map(s) and update.first_done_steps(s, "day1") == list(update.FIRST_STEPS[:4])
+    day1 = small_world / "day1"
+    args = ["update", path, day1 / "video.mp4", "--gps", day1 / "track.gpx", "--drive", "day1", "--vehicle", "v1",
+            "-q"]
+    r = run_cli(*args)
+    assert r.exit_code == 0, r.output
+    assert ("update day1 (first drive, the map built from it): ingest done before; reconstruct done before; "
+            "detect done before; build-map done before; localizer trained") in r.output, r.output
+    with Store.open(path) as s:
+        assert [v["command"] for v in s.versions() if v["id"] > head] == ["train-localizer"]
+        assert update.has_map(s)
+        after = s.head()
+    r = run_cli(*args)
+    assert r.exit_code == 0 and "train-localizer done before" in r.output, r.output
+    with Store.open(path) as s:
+        assert s.head() == after
+    # another video under the first drive's name is refused, as for a later drive
+    r = run_cli("update", path, small_world / "day2" / "video.mp4", "--gps", small_world / "day2" / "track.nmea",
+                "--drive", "day1", "--vehicle", "v1")
+    assert r.exit_code == 8 and "drive 'day1' is already in" in r.output, r.output
 
 
 def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(trained, small_world, tmp_path,
@@ -61,7 +91,7 @@ def test_a_stopped_two_vehicle_batch_resumes_on_dask_and_promotes_on_two_days(tr
                         f"{day2 / 'video.mp4'},{day2 / 'track.nmea'},b,v3,2026-03-03\n")
     r = run_cli("update", path, "--manifest", manifest, "--engine", "dask", "--georegister", "-q")
     assert r.exit_code == 0, r.output
-    assert "update a: ingest done before;" in r.output and "2 drives of night.csv updated" in r.output
+    assert "update a (later drive): ingest done before;" in r.output and "2 drives of night.csv updated" in r.output
     assert "georegister: the map moved" in r.output and "(fit to 4 drives' GPS)" in r.output, r.output
     with Store.open(path) as s:
         last = s.versions()[-1]
@@ -113,11 +143,13 @@ def test_a_bad_manifest_is_refused_before_any_drive(text, msg, small_world, stor
     assert file_digest(store_path) == before
 
 
-def test_update_refuses_a_store_without_a_map(store_path, small_world, run_cli):
-    day2 = small_world / "day2"
-    r = run_cli("update", store_path, day2 / "video.mp4", "--gps", day2 / "track.nmea", "--drive", "d", "--vehicle",
-                "v")
-    assert r.exit_code == 8 and "has no geometric model yet" in r.output
+def test_update_on_a_store_without_a_map_takes_the_first_drives_way(store_path, tmp_path, run_cli):
+    with Store.open(store_path) as s:
+        assert update.is_first(s, "d") and not update.has_map(s)
+    r = run_cli("update", store_path, tmp_path / "missing.mp4", "--drive", "d", "--vehicle", "v")
+    assert r.exit_code == 8 and "missing.mp4 does not exist" in r.output, r.output   # ingest's own refusal
+    with Store.open(store_path) as s:
+        assert s.head() == 0
     r = run_cli("update", store_path, "--manifest", store_path, "--drive", "d")
     assert r.exit_code == 2 and "not both" in r.output
     r = run_cli("update", store_path)

@@ -1,7 +1,9 @@
-"""``mapstore update``: one later drive through the map update (steps B and C), or a night's batch of them.
+"""``mapstore update``: a drive through the map update (steps B and C), or a night's batch of them.
 
-A drive goes through ``ingest``, ``detect``, ``observe``, ``detect-changes`` and ``promote``; each is
-still its own version, so ``log`` and ``diff --since`` read as if the stages had been run one by one.
+On a store with no map yet, the first drive builds it (step A): ``ingest``, ``reconstruct``, ``detect``,
+``build-map`` and ``train localizer``, a version each. Every later drive goes through ``ingest``,
+``detect``, ``observe``, ``detect-changes`` and ``promote``; each is still its own version, so ``log``
+and ``diff --since`` read as if the stages had been run one by one.
 A batch (a manifest CSV, one row a drive) runs the drives one after another in the manifest's order:
 each drive's changes are judged against the belief the drives before it left. A batch that stopped
 (a kill, a bad video in row 7) is run again with the same manifest: the stages a drive has already
@@ -9,6 +11,7 @@ done are read from the store's versions and skipped, so no drive is counted twic
 """
 
 import csv
+import json
 import logging
 import re
 from dataclasses import dataclass
@@ -17,12 +20,25 @@ from pathlib import Path
 from mapstore.cluster import dask_client
 from mapstore.errors import BadInput, MapstoreError
 from mapstore.geometry.joins import DEFAULT_ENGINE
-from mapstore.stages import detect, detect_changes, georegister, ingest, observe, promote
+from mapstore.stages import (
+    build_map,
+    detect,
+    detect_changes,
+    georegister,
+    ingest,
+    observe,
+    promote,
+    reconstruct,
+    train_localizer,
+)
 from mapstore.store.store import Store
 
 log = logging.getLogger(__name__)
 
 STEPS = ("ingest", "detect", "observe", "detect-changes", "promote")
+# a first drive builds the map; georegister needs a later drive to average with, so it waits for one
+# (``update --manifest --georegister``)
+FIRST_STEPS = ("ingest", "reconstruct", "detect", "build-map", "train-localizer")
 
 MANIFEST_COLUMNS = ("source", "gps", "drive", "vehicle")          # required
 MANIFEST_OPTIONAL = ("start_time", "date", "fps", "gps_offset")
@@ -38,6 +54,77 @@ def ready(store):
         raise BadInput(f"the map of {name} is empty; run mapstore build-map first")
     if not store.count("store_models", where="name = 'localizer'"):
         raise BadInput(f"{name} has no trained localizer; run mapstore train localizer {name}")
+
+
+def has_map(store):
+    """Whether the store has a geometric model, a map and a trained localizer (what :func:`ready` asks)."""
+    return (len(store.read("geometric_models")) > 0 and store.count("temporary_signs") > 0
+            and store.count("store_models", where="name = 'localizer'") > 0)
+
+
+def map_drives(store):
+    """The drives the store's geometric model was reconstructed from."""
+    models = store.read("geometric_models")
+    return set(json.loads(models["drives"].iloc[-1])) if len(models) else set()
+
+
+def first_done_steps(store, drive):
+    """The steps of a first drive already in the store, in order, each newer than the step before it."""
+    last = {}
+    for v in store.versions():
+        p, c = v.get("params") or {}, v["command"]
+        if c in ("ingest", "detect") and p.get("drive") == drive:
+            last[c] = v["id"]
+        elif c == "reconstruct" and drive in (p.get("drives") or []):
+            last[c] = v["id"]
+        elif c in ("build-map", "train-localizer"):
+            last[c] = v["id"]
+    done, prev = [], 0
+    for step in FIRST_STEPS:
+        if step not in last or last[step] < prev:
+            break
+        done.append(step)
+        prev = last[step]
+    return done
+
+
+def first_drive(store, d, options, progress=None):
+    """The first drive ``d`` of a store with no map: the map built from it, a version each step.
+    Returns {step: its report}; the steps done before (a stopped run) are skipped."""
+    o = options
+    done = first_done_steps(store, d.drive)
+    _same_source(store, d, bool(done))
+    todo = {
+        "ingest": lambda: ingest.run(store, d.source, d.drive, d.vehicle, gps=d.gps, fps=d.fps,
+                                     gps_offset=d.gps_offset, start_time=d.start_time, progress=progress),
+        "reconstruct": lambda: reconstruct.run(store, [d.drive], reconstruct.ReconstructOptions(
+            focal_px=o.focal_px, min_baseline_m=o.min_baseline_m), progress=progress),
+        "detect": lambda: detect.run(store, d.drive, detector=o.detector, segmenter=o.segmenter, progress=progress),
+        "build-map": lambda: build_map.run(store, progress=progress),
+        "train-localizer": lambda: train_localizer.run(store, progress=progress),
+    }
+    out = {}
+    for step in FIRST_STEPS:
+        if step in done:
+            out[step] = {"skipped": True}
+            continue
+        log.info("update %s (first drive): %s", d.drive, step)
+        out[step] = todo[step]()
+    return out
+
+
+def _same_source(store, d, known):
+    """Refuse a drive whose name the store already has from another source (or at all, if ``known`` is
+    false: nothing of it was done by update)."""
+    if known:
+        first = next(v for v in store.versions() if v["command"] == "ingest"
+                     and (v.get("params") or {}).get("drive") == d.drive)
+        was = first["params"].get("source")
+        if was and Path(was).resolve() != Path(d.source).resolve():
+            raise BadInput(f"drive {d.drive!r} is already in {store.path.name}, from {was}; give the new drive "
+                           f"its own --drive name")
+    elif store.read("drives", where="drive = ?", args=(d.drive,)).shape[0]:
+        raise BadInput(f"drive {d.drive!r} is already in {store.path.name}; give the new drive its own --drive name")
 
 
 def done_steps(store, drive):
@@ -90,32 +177,33 @@ class UpdateOptions:
     engine: str = DEFAULT_ENGINE
     min_vehicles: int = 2
     min_days: int = 2
+    focal_px: float | None = None      # a first drive's camera, as reconstruct --focal-px
+    min_baseline_m: float = 1.0        # a first drive's key frames, as reconstruct --min-baseline-m
+
+
+def is_first(store, drive):
+    """Whether ``drive`` goes the first drive's way: the store has no map yet, or the map is built from it."""
+    return not has_map(store) or drive in map_drives(store)
 
 
 def run(store, d, options=UpdateOptions(), progress=None, steps=STEPS):
     """One drive ``d`` (:class:`Drive`) through the five steps (one version each). Returns {step: its report}.
 
-    A drive already in the store from this same source continues where it stopped: the steps it has done
-    are skipped (reported as ``{"skipped": True}``); one from another source is refused. ``steps``: the
-    steps to run here, in order (a batch on Dask runs the perception steps in workers and the map's steps
-    in order)."""
+    On a store with no map the drive builds it instead (:func:`first_drive`). A drive already in the store
+    from this same source continues where it stopped: the steps it has done are skipped (reported as
+    ``{"skipped": True}``); one from another source is refused. ``steps``: the steps to run here, in order
+    (a batch on Dask runs the perception steps in workers and the map's steps in order)."""
     o = options
-    source, drive = d.source, d.drive
+    drive = d.drive
+    if steps == STEPS and is_first(store, drive):
+        return first_drive(store, d, options, progress=progress)
     ready(store)
     done = done_steps(store, drive)
-    if done:
-        first = next(v for v in store.versions() if v["command"] == "ingest"
-                     and (v.get("params") or {}).get("drive") == drive)
-        was = first["params"].get("source")
-        if was and Path(was).resolve() != Path(source).resolve():
-            raise BadInput(f"drive {drive!r} is already in {store.path.name}, from {was}; give the new drive "
-                           f"its own --drive name")
-    elif store.read("drives", where="drive = ?", args=(drive,)).shape[0]:
-        raise BadInput(f"drive {drive!r} is already in {store.path.name}; give the new drive its own --drive name")
+    _same_source(store, d, bool(done))
     out = {}
     todo = {
-        "ingest": lambda: ingest.run(store, source, drive, d.vehicle, gps=d.gps, fps=d.fps, gps_offset=d.gps_offset,
-                                     start_time=d.start_time, progress=progress),
+        "ingest": lambda: ingest.run(store, d.source, drive, d.vehicle, gps=d.gps, fps=d.fps,
+                                     gps_offset=d.gps_offset, start_time=d.start_time, progress=progress),
         "detect": lambda: detect.run(store, drive, detector=o.detector, segmenter=o.segmenter, progress=progress),
         "observe": lambda: observe.run(store, drive, progress=progress),
         "detect-changes": lambda: detect_changes.run(store, drive, radius=o.radius, engine=o.engine, day=d.day),
@@ -206,7 +294,6 @@ def run_manifest(store, manifest, options=UpdateOptions(), engine="local", sched
     if engine not in ("local", "dask"):
         raise BadInput(f"unknown --engine {engine!r}; use local or dask")
     rows = read_manifest(manifest)
-    ready(store)
     out = []
 
     def finish(r, reports):
@@ -214,14 +301,24 @@ def run_manifest(store, manifest, options=UpdateOptions(), engine="local", sched
         if on_drive:
             on_drive(r, reports)
 
+    everything = rows
+    if is_first(store, rows[0]["drive"]):   # the first row builds the map the others are compared with
+        finish(rows[0], _drive(store, rows[0], options, progress=progress))
+        rows = rows[1:]
+    if rows:
+        ready(store)
     if engine == "local":
         for r in rows:
             finish(r, _drive(store, r, options, progress=progress))
     else:
         with dask_client(scheduler) as client:
-            futures = [client.submit(_perceive, str(store.path), r, options, key=f"perceive-{r['drive']}",
-                                     pure=False) for r in rows]
-            for r, f in zip(rows, futures):
+            futures = {r["drive"]: client.submit(_perceive, str(store.path), r, options, key=f"perceive-{r['drive']}",
+                                                 pure=False) for r in rows if not is_first(store, r["drive"])}
+            for r in rows:
+                f = futures.get(r["drive"])
+                if f is None:   # the map's own drive again: every step is done
+                    finish(r, _drive(store, r, options, progress=progress))
+                    continue
                 try:
                     first = f.result()
                 except MapstoreError as e:   # a worker's refusal, raised here: name the drive it belongs to
@@ -229,7 +326,8 @@ def run_manifest(store, manifest, options=UpdateOptions(), engine="local", sched
                 reports = dict(first, **_drive(store, r, options, steps=MAP_STEPS))
                 finish(r, reports)
     if then_georegister:
-        g = georegister_batch(store, [r["drive"] for r in rows], progress=progress)
+        later = [r["drive"] for r in everything if r["drive"] not in map_drives(store)]
+        g = georegister_batch(store, later, progress=progress) if later else None
         if on_georegister:
             on_georegister(g)
     return out

@@ -18,7 +18,6 @@ from pathlib import Path, PurePath
 
 from mapstore.errors import BadInput
 
-
 PAUSE_ENV = "MAPSTORE_PAUSE_AT"
 
 
