@@ -23,13 +23,20 @@ from .progress import progress_bar
 @click.option("--start-time", default=None, help="UTC start of the video (ISO 8601) when the file has none.")
 @click.option("--camera", default=None, help="Camera id (several cameras of one vehicle).")
 @click.option("--replace", is_flag=True, help="Replace a drive of the same name.")
+@click.option("--side", type=click.Choice(["front", "rear"]), default="front", show_default=True,
+              help="A folder of clips: the camera whose clips make the drive (by their names: BlackVue's _NF/_NR, "
+                   "_F/_R).")
 @quiet_opt
-def ingest(store, source, gps, drive, vehicle, fps, gps_offset, start_time, camera, replace, quiet):
-    """Ingest SOURCE (a video file or a folder of images) as drive NAME."""
+def ingest(store, source, gps, drive, vehicle, fps, gps_offset, start_time, camera, replace, side, quiet):
+    """Ingest SOURCE (a video, a folder of a dashcam's consecutive clips, or a folder of images) as drive NAME."""
     with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
         r = ingest_mod.run(s, source, drive, vehicle, gps=gps, fps=fps, gps_offset=gps_offset, start_time=start_time,
-                           replace=replace, camera=camera, progress=cb)
+                           replace=replace, camera=camera, progress=cb, side=side)
         v = s.head()
+    if r.get("clips"):
+        gaps = ", ".join(f"{g:.0f} s" for g in r["gaps_s"]) or "none"
+        click.echo(f"{len(r['clips'])} clips of the {r['side']} camera in time order ({r['other_camera_clips']} of "
+                   f"other cameras left out); gaps between clips: {gaps}")
     for w in r["warnings"]:
         click.echo(f"Warning: {w}", err=True)
     when = (f"start {r['start_time']} from the {r['start_time_from']}" if r["start_time"] else

@@ -476,3 +476,58 @@ def test_empty_or_unreadable_video_says_so_with_exit_8(tiny_world, tmp_path, con
     assert r.returncode == 8 and says in r.stderr and "start time" not in r.stderr, r.stderr
     with Store.open(s) as st:
         assert st.head() == 0
+
+
+def _clips(world, folder, gap_frames):
+    """The day-1 video cut into consecutive clips named as a BlackVue names them (its start in the name),
+    ``gap_frames`` left out before the last clip (the car parked), and a rear camera's clip beside them."""
+    start = video_mod.video_start_time(world / "day1" / "video.mp4")[0]
+    cap = cv2.VideoCapture(str(world / "day1" / "video.mp4"))
+    frames = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        frames.append(img)
+    cap.release()
+    third = len(frames) // 30 * 10           # whole seconds at 10 frames/s: the names say seconds
+    bounds = [0, third, 2 * third, len(frames)]
+    parts = [(bounds[k] + (gap_frames if k == len(bounds) - 2 else 0), bounds[k + 1]) for k in range(len(bounds) - 1)]
+    folder.mkdir()
+    for (a, b), side in [(p, "NF") for p in parts] + [(parts[0], "NR")]:
+        name = folder / f"{(start + dt.timedelta(seconds=a / 10)):%Y%m%d_%H%M%S}_{side}.mp4"
+        h, w = frames[0].shape[:2]
+        out = cv2.VideoWriter(str(name), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (w, h))
+        for img in frames[a:b]:
+            out.write(img)
+        out.release()
+    return len(frames), third
+
+
+def test_a_folder_of_dashcam_clips_is_one_drive_in_time_order(tiny_world, tmp_path, run_cli):
+    folder = tmp_path / "Record"
+    total, third = _clips(tiny_world, folder, gap_frames=30)
+    gps = tiny_world / "day1" / "track.gpx"
+    whole = tmp_path / "whole.gpkg"
+    with Store.create(whole) as s:
+        full = ingest.run(s, tiny_world / "day1" / "video.mp4", "whole", "v", gps=gps)
+    assert full["frames"] == total - full["dropped"]
+    store = tmp_path / "m.gpkg"
+    assert run_cli("init", store).exit_code == 0
+    r = run_cli("ingest", store, folder, "--gps", gps, "--drive", "d", "--vehicle", "v")
+    assert r.exit_code == 0, r.output
+    assert "3 clips of the front camera in time order (1 of other cameras left out); gaps between clips: 3 s" \
+        in r.output, r.output
+    with Store.open(store) as s:
+        rep = s.versions()[-1]["report"]
+        fr = s.read("frames").sort_values("frame_index")
+    assert [c["frames"] for c in rep["clips"]] == [third, third, total - 2 * third - 30]
+    assert rep["gaps_s"] == [pytest.approx(3.0, abs=0.11)] and rep["source_kind"] == "clips"
+    # one drive: frames numbered on across the clips, in time order, each with its own image, and no frame
+    # made up for the 3 s the car stood
+    assert list(fr["frame_index"]) == list(range(len(fr))) and abs(len(fr) - (full["frames"] - 30)) <= 2
+    steps = np.diff(pd.to_datetime(fr["time"]).to_numpy()).astype("timedelta64[ms]").astype(np.int64)
+    assert (steps > 0).all() and (steps > 2900).sum() == 1
+    assert all((store.parent / p).exists() for p in fr["image"])
+    r = run_cli("ingest", store, folder, "--gps", gps, "--drive", "rear", "--vehicle", "v", "--side", "rear")
+    assert r.exit_code == 0 and "1 clips of the rear camera" in r.output, r.output

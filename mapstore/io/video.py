@@ -169,3 +169,107 @@ def exif_track(folder, exifs, frames):
     if not fixes:
         raise BadInput(f"{folder}: the images carry no EXIF GPS; pass --gps with a track")
     return gps_io.Track.from_fixes(fixes, f"exif:{Path(folder).name}")
+
+
+# a clip's camera in the names dashcams give it: BlackVue's N/E/P/M (normal, event, parking, manual) then
+# F/R (front, rear), or a bare _F/_R as Viofo and others write
+_CLIP_SIDE = re.compile(r"[-_](?:[NEPMI])?([FR])$", re.I)
+SIDES = ("front", "rear")
+# clips of one drive follow each other within this many seconds; a longer pause (a parked car) is a gap
+CLIP_GAP_S = 2.0
+
+
+def clip_side(path):
+    """``front`` or ``rear`` from a clip's file name (front when the name says neither)."""
+    m = _CLIP_SIDE.search(Path(path).stem)
+    return "rear" if m and m.group(1).upper() == "R" else "front"
+
+
+def list_clips(folder, side="front"):
+    """A dashcam's folder of clips of one drive: (the clips of camera ``side``, how many of other cameras).
+
+    A folder with images and no video is not a folder of clips: None."""
+    if side not in SIDES:
+        raise BadInput(f"unknown camera side {side!r}; use front or rear")
+    videos = sorted(p for p in Path(folder).iterdir() if p.is_file() and p.suffix.lower() in VIDEO_EXTS)
+    if not videos:
+        return None
+    images = [p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS]
+    if images:
+        raise BadInput(f"{folder} holds both videos and images; give a folder of one drive's clips, or of its images")
+    mine = [p for p in videos if clip_side(p) == side]
+    if not mine:
+        raise BadInput(f"{folder}: none of its {len(videos)} clips is of the {side} camera (by their names)")
+    return mine, len(videos) - len(mine)
+
+
+def clip_track(clip, given=None):
+    """A clip's GPS: its own embedded track (GoPro GPMF), else a track file of the same name beside it
+    (GPX, NMEA, CSV, a BlackVue .gps), else ``given`` (the drive's --gps)."""
+    embedded = gps_io.read_gpmf(clip)
+    if embedded is not None:
+        return embedded, embedded
+    for ext in (".gpx", ".nmea", ".csv", ".gps"):
+        for side_file in (clip.with_suffix(ext), clip.with_suffix(ext.upper())):
+            if side_file.exists():
+                return gps_io.read_track(side_file), None
+    return given, None
+
+
+def decode_clips(clips, fps, tmp, progress, track=None):
+    """Every clip's frames in start-time order, one drive: (frames, size, rates, warnings, the merged track,
+    the clips' report). Frames follow each other across clip boundaries; a pause between clips longer than
+    CLIP_GAP_S is recorded in the report, and no frame is made up for it."""
+    starts = []
+    for clip in clips:
+        check_video(clip)
+        own, embedded = clip_track(clip, track)
+        start, how = video_start_time(clip, embedded)
+        if start is None:
+            raise BadInput(f"{clip.name}: no start time (no embedded GPS time, no creation time, no time in its "
+                           f"name); a drive of clips is put in order by their start times")
+        if own is None:
+            raise BadInput(f"{clip.name} carries no GPS of its own and has no track file of its name beside it; "
+                           f"pass --gps with the drive's track")
+        starts.append((start, clip, own, how))
+    starts.sort(key=lambda s: s[0])
+    frames, size, rates, warnings, report, tracks = [], None, set(), [], [], {}
+    prev_end = None
+    for start, clip, own, how in starts:
+        part = tmp / f".clip-{len(report)}"
+        part.mkdir()
+        got, size_k, src_fps, used, warn = decode_video(clip, fps, start, part, progress)
+        if size is not None and size_k != size:
+            raise BadInput(f"{clip.name} is {size_k[0]}x{size_k[1]}, the clips before it {size[0]}x{size[1]}: "
+                           f"one drive is one camera")
+        size = size_k
+        rates.add(used)
+        for name, t in got:   # renumbered after the clips before it
+            new = frame_image_name(len(frames))
+            (part / name).rename(tmp / new)
+            frames.append((new, t))
+        part.rmdir()
+        end = got[-1][1] if got else start
+        gap = (start - prev_end).total_seconds() if prev_end is not None else 0.0
+        row = dict(clip=clip.name, start=start.isoformat(), start_from=how, frames=len(got),
+                   gps=own.source if own is not None else None)
+        if gap > CLIP_GAP_S:
+            row["gap_before_s"] = round(gap, 2)
+        report.append(row)
+        warnings += [f"{clip.name}: {w}" for w in warn]
+        tracks[own.source] = own
+        prev_end = end
+    return frames, size, (src_fps, max(rates)), warnings, _merged(list(tracks.values())), report
+
+
+def _merged(tracks):
+    """One track of the clips' tracks (the same file named by every clip counts once)."""
+    if len(tracks) == 1:
+        return tracks[0]
+    fixes = []
+    for tr in tracks:
+        for k in range(len(tr)):
+            fixes.append((dt.datetime.fromtimestamp(tr.t[k], dt.UTC), tr.lat[k], tr.lon[k], tr.h[k],
+                          None if tr.speed is None else tr.speed[k], None if tr.heading is None else tr.heading[k]))
+    return gps_io.Track.from_fixes(fixes, "clips: " + ", ".join(tr.source for tr in tracks),
+                                   warnings=[w for tr in tracks for w in tr.warnings])

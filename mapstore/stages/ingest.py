@@ -20,6 +20,7 @@ from shapely.geometry import Point
 from mapstore.errors import BadInput, StoreExists
 from mapstore.geo import bearing_deg
 from mapstore.io import gps as gps_io
+from mapstore.io import video as video_mod
 from mapstore.io.frames import frame_image_name, frames_dir
 from mapstore.io.video import VIDEO_EXTS, check_video, decode_video, exif_track, read_images, video_start_time
 from mapstore.store import folders
@@ -28,7 +29,7 @@ _DRIVE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
 def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start_time=None, replace=False,
-        camera=None, progress=None):
+        camera=None, progress=None, side="front"):
     """Ingest one drive into the store as one version. Returns the stage report (a dict).
 
     ``source`` is a video file or a folder of images; ``gps`` a GPX, NMEA or
@@ -63,7 +64,7 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
     tmp.mkdir(parents=True)
     try:
         with folders.filling(store.path, tmp):
-            src = _decode(source, is_video, track, start_time, fps, tmp, progress)
+            src = _decode(source, is_video, track, start_time, fps, tmp, progress, side)
             frames, size, warnings = src["frames"], src["size"], src["warnings"]
             if src["track"] is None:   # images without capture times: each where its own EXIF puts it
                 rows, dropped = _place_by_exif(frames, src["exifs"], drive, rel_dir, tmp, warnings)
@@ -80,6 +81,9 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
                 start_time_from=src["how"], gps_source=gps_source, gps_fixes=gps_fixes, width=size[0],
                 height=size[1], warnings=warnings, frames_dir=str(rel_dir),
             )
+            if src["kind"] == "clips":
+                report.update(clips=src["clips"], side=side, other_camera_clips=src["other_clips"],
+                              gaps_s=[c["gap_before_s"] for c in src["clips"] if "gap_before_s" in c])
             params = dict(source=str(source), drive=drive, vehicle=vehicle, gps=str(gps) if gps else None, fps=fps,
                           gps_offset=gps_offset, start_time=_iso(start_time) if start_time else None, replace=replace)
             drive_row = dict(drive=drive, vehicle=vehicle, camera=camera or "camera0", source=str(source),
@@ -94,9 +98,19 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
         raise
 
 
-def _decode(source, is_video, track, start_time, fps, tmp, progress):
+def _decode(source, is_video, track, start_time, fps, tmp, progress, side="front"):
     """Decode the source's frames into ``tmp``: frames (decoded name, UTC time), size, rates, the track
-    (``track``, else the video's GPMF or the images' EXIF GPS) and how the start time was found."""
+    (``track``, else the video's GPMF or the images' EXIF GPS) and how the start time was found. A folder
+    of videos is one drive of a dashcam's consecutive clips (of the camera ``side``)."""
+    clips = None if is_video else video_mod.list_clips(source, side)
+    if clips is not None:
+        if start_time is not None:
+            raise BadInput(f"{source}: clips are put in order by their own start times; leave out --start-time")
+        mine, others = clips
+        frames, size, (src_fps, used), warnings, track, report = video_mod.decode_clips(mine, fps, tmp, progress,
+                                                                                       track=track)
+        return dict(frames=frames, size=size, source_fps=src_fps, fps=used, how="each clip's own start time",
+                    kind="clips", warnings=warnings, track=track, clips=report, other_clips=others)
     if not is_video:
         frames, size, exifs, how = read_images(source, tmp, start_time, fps, progress)
         timed = all(t is not None for _, t in frames)
