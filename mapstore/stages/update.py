@@ -182,17 +182,19 @@ class UpdateOptions:
 
 
 def is_first(store, drive):
-    """Whether ``drive`` goes the first drive's way: the store has no map yet, or the map is built from it."""
-    return not has_map(store) or drive in map_drives(store)
+    """Whether ``drive`` goes the first drive's way: the store has no geometric model yet, or its model is
+    built from this drive (a first drive that stopped goes on; a later drive is never reconstructed anew)."""
+    return not len(store.read("geometric_models")) or drive in map_drives(store)
 
 
 def run(store, d, options=UpdateOptions(), progress=None, steps=STEPS):
     """One drive ``d`` (:class:`Drive`) through the five steps (one version each). Returns {step: its report}.
 
-    On a store with no map the drive builds it instead (:func:`first_drive`). A drive already in the store
-    from this same source continues where it stopped: the steps it has done are skipped (reported as
-    ``{"skipped": True}``); one from another source is refused. ``steps``: the steps to run here, in order
-    (a batch on Dask runs the perception steps in workers and the map's steps in order)."""
+    On a store with no geometric model the drive builds the map instead (:func:`first_drive`). A drive
+    already in the store from this same source continues where it stopped: the steps it has done are
+    skipped (reported as ``{"skipped": True}``); one from another source is refused. ``steps``: the steps
+    to run here, in order (a batch on Dask runs the perception steps in workers and the map's steps in
+    order)."""
     o = options
     drive = d.drive
     if steps == STEPS and is_first(store, drive):
