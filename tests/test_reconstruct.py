@@ -147,7 +147,9 @@ def test_frames_that_do_not_overlap(tmp_path):
     track.write_text("time,lat,lon\n" + fixes)
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, folder, "noise", "v", gps=track, start_time="2024-05-01T08:00:00Z", fps=1)
-    with pytest.raises(StageFailed, match="too little texture or overlap|do not overlap"):
+    # matching shows it: the frames, not the focal search, are to blame
+    with pytest.raises(StageFailed, match=r"the focal search found no focal length for drive noise: .* only \d+ "
+                                          r"of the 12 frames match a neighbour .* do not overlap"):
         reconstruct_mod.run(s, ["noise"])
     assert s.head() == 1
     s.close()
@@ -349,3 +351,42 @@ def test_a_short_clip_that_does_not_map_is_told_of_the_baseline():
     # every frame a key frame, or a drive long enough: nothing to suggest
     assert reconstruct_mod._baseline_hint(12, 12, 1.0) == ""
     assert reconstruct_mod._baseline_hint(300, 3000, 1.0) == ""
+
+
+def _matches_db(path, frames, pairs):
+    """COLMAP's database as far as matched_frames reads it: its images, and verified pairs of frames with
+    their inlier counts (COLMAP's pair id: image_id1 * 2147483647 + image_id2)."""
+    con = sqlite3.connect(path)
+    con.execute("CREATE TABLE images (image_id INTEGER PRIMARY KEY, name TEXT)")
+    con.execute("CREATE TABLE two_view_geometries (pair_id INTEGER PRIMARY KEY, rows INTEGER)")
+    con.executemany("INSERT INTO images VALUES (?, ?)", [(i, f"{i:06d}.jpg") for i in range(1, frames + 1)])
+    con.executemany("INSERT INTO two_view_geometries VALUES (?, ?)",
+                    [(a * 2147483647 + b, n) for a, b, n in pairs])
+    con.commit()
+    con.close()
+    return path
+
+
+def test_a_mapping_that_fails_on_matched_frames_names_the_focal_not_the_frames(tmp_path):
+    """Frames that match their neighbours and still give no model: the message names the focal the
+    mapping had, how it was found, and --focal-px; it never blames overlap or texture."""
+    chain = _matches_db(tmp_path / "chain.db", 10, [(i, i + 1, 200) for i in range(1, 10)])
+    assert sfm.matched_frames(chain) == (10, 10)
+    e = sfm.no_model(chain)
+    assert e.frames_match and "though 10 of the 10 frames match their neighbours" in str(e)
+    estimated = {"day1": dict(method="field-of-view sweep on 40 frames around the drive's sharpest turn",
+                              focal_px=1108.5, width=1280, given=False)}
+    msg = str(reconstruct_mod._mapping_failure(e, 257, 257, 1.0, estimated))
+    assert "the focal length is the likely cause" in msg and "which the focal search estimated" in msg
+    assert "1108 px (a 60-degree field of view)" in msg and "--focal-px" in msg
+    assert "overlap or have too little texture" not in msg and "do not overlap" not in msg
+    given = {"day1": dict(method="hint (--focal-px)", focal_px=900.0, width=1280, given=True)}
+    assert "mapped with 900 px (a 71-degree field of view) from its hint (--focal-px): check it" in str(
+        reconstruct_mod._mapping_failure(e, 257, 257, 1.0, given))
+    # frames that match too little (a few pairs, or too few inliers): the frames are to blame after all
+    sparse = _matches_db(tmp_path / "sparse.db", 10, [(1, 2, 200), (3, 4, 9), (5, 6, 14)])
+    assert sfm.matched_frames(sparse) == (2, 10)
+    e = sfm.no_model(sparse)
+    assert not e.frames_match and "only 2 of the 10 frames match a neighbour" in str(e)
+    assert "do not overlap or have too little texture" in str(reconstruct_mod._mapping_failure(e, 257, 257, 1.0,
+                                                                                               estimated))

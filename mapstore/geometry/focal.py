@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from mapstore.errors import StageFailed
 from mapstore.geo import LocalFrame, lon_lat_h
 from mapstore.geometry.sfm import (
     CANDIDATE_FOV_DEG,
     SWEEP_FRAMES,
+    NoModel,
     best_model,
     mapping_options,
+    no_model,
     sanity_check,
 )
 
@@ -221,11 +222,15 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
             if good:
                 break
         if not good:
-            raise StageFailed(
-                f"drive {drive}: no field of view from {CANDIDATE_FOV_DEG[0]} to {CANDIDATE_FOV_DEG[-1]} degrees gave "
-                f"a model of the frames around its {min(len(windows), 3)} sharpest turns (too little texture or "
-                f"overlap); pass --focal-px if known"
-            )
+            fovs = ", ".join(f"{f:g}" for f in CANDIDATE_FOV_DEG)
+            found = no_model(db, f"the focal search found no focal length for drive {drive}: no field of view "
+                                 f"({fovs} degrees) gave a model of the {len(tries[0])} frames around any of its "
+                                 f"{min(len(windows), 3)} sharpest turns, with two seeds each")
+            if found.frames_match:
+                found = NoModel(f"{found}; pass the camera's focal length in pixels with --focal-px (the lens's "
+                                f"horizontal field of view F gives width / 2 / tan(F / 2))", found.matched,
+                                found.frames)
+            raise found
         best = max(good, key=lambda t: (t["registered"], -t["error_px"]))
         others = _shifted(group["image"].tolist(), names) + [w for w in windows[1:] if w != names][:CHECK_WINDOWS]
         checks = [_trial(c, f"{drive}_check{k}", w, best["focal_px"]) for k, w in enumerate(others)]

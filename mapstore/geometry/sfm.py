@@ -4,6 +4,7 @@ the gravity-constrained geo-registration, and the COLMAP model kept in the store
 
 import logging
 import math
+import sqlite3
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -400,6 +401,51 @@ class MappingJob:
     progress: Callable | None = None
 
 
+# two frames "match" when COLMAP verified this many inlier matches between them (its own default minimum)
+MIN_PAIR_INLIERS = 15
+# matching shows overlap when this share of the frames is in a verified pair with a neighbour
+MATCHED_SHARE = 0.8
+
+
+def matched_frames(db):
+    """(frames in at least one verified pair, frames) of COLMAP's database: what matching found, read from
+    its ``two_view_geometries`` table (COLMAP encodes a pair as image_id1 * 2147483647 + image_id2)."""
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        (n,) = con.execute("SELECT count(*) FROM images").fetchone()
+        pairs = con.execute("SELECT pair_id FROM two_view_geometries WHERE rows >= ?", (MIN_PAIR_INLIERS,))
+        seen = set()
+        for (pid,) in pairs:
+            seen.update((pid // 2147483647, pid % 2147483647))
+    finally:
+        con.close()
+    return len(seen), n
+
+
+class NoModel(StageFailed):
+    """No model could be built; ``matched``, ``frames``: what matching showed (:func:`matched_frames`)."""
+
+    def __init__(self, message, matched, frames):
+        super().__init__(message)
+        self.matched, self.frames = matched, frames
+
+    @property
+    def frames_match(self):
+        return self.frames > 0 and self.matched >= MATCHED_SHARE * self.frames
+
+
+def no_model(db, what="no model could be built"):
+    """NoModel for a mapping that built nothing, saying what matching showed: frames that do not match
+    their neighbours are the frames' fault (overlap, texture); frames that do are not."""
+    matched, n = matched_frames(db)
+    if n and matched >= MATCHED_SHARE * n:
+        return NoModel(f"{what}, though {matched} of the {n} frames match their neighbours (the frames "
+                       f"overlap)", matched, n)
+    return NoModel(f"{what}: only {matched} of the {n} frames match a neighbour ({MIN_PAIR_INLIERS} verified "
+                   f"matches or more); the frames do not overlap or have too little texture (try --matching "
+                   f"exhaustive)", matched, n)
+
+
 def mapping_models(job, out, n_frames, seed=0, names=None):
     """Mapping with bundle adjustment (of ``names`` only, when given) into folder ``out``: the sane models,
     largest first. Raises StageFailed when no model could be built."""
@@ -421,10 +467,7 @@ def mapping_models(job, out, n_frames, seed=0, names=None):
         recs = pycolmap.incremental_mapping(db, root, out, options=opts, next_image_callback=tick)
     recs = sorted((r for r in recs.values() if sanity_check(r, None)), key=lambda r: r.num_reg_images(), reverse=True)
     if not recs:
-        raise StageFailed(
-            "no model could be built: the frames do not overlap or have too little texture "
-            "(try --matching exhaustive, or --focal-px if the camera's focal length is known)"
-        )
+        raise no_model(db)
     return recs
 
 

@@ -3,6 +3,7 @@
 
 import json
 import logging
+import math
 import tempfile
 import time
 from dataclasses import dataclass, replace
@@ -33,6 +34,7 @@ from mapstore.geometry.sfm import (
     MIN_FRAMES,
     WIDE_FOV_DEG,
     MappingJob,
+    NoModel,
     check_matching,
     extract,
     georegister_model,
@@ -49,10 +51,29 @@ from mapstore.store.colmap import layer_rows, model_columns, reference_features
 log = logging.getLogger(__name__)
 
 
-def _mapping_failure(e, n_key, n_all, min_baseline_m):
+def _mapping_failure(e, n_key, n_all, min_baseline_m, focal=None):
     """The error to raise for a failed mapping ``e``: with :func:`_baseline_hint` added, unless a model was
-    built and its GPS could not align it (GpsMisfit: more key frames are not what it needs)."""
-    return e if isinstance(e, GpsMisfit) else StageFailed(str(e) + _baseline_hint(n_key, n_all, min_baseline_m))
+    built and its GPS could not align it (GpsMisfit: more key frames are not what it needs). When the
+    frames match and still no model came, the focal length (``focal``: the report's) is named instead."""
+    if isinstance(e, GpsMisfit):
+        return e
+    if isinstance(e, NoModel) and e.frames_match and focal:
+        return StageFailed(f"{e}; the focal length is the likely cause: {_focal_said(focal)}")
+    return StageFailed(str(e) + _baseline_hint(n_key, n_all, min_baseline_m))
+
+
+def _focal_said(focal):
+    """What the mapping was given as each camera's focal, and what to do about it."""
+    parts = []
+    for drive, h in focal.items():
+        fov = math.degrees(2 * math.atan(h["width"] / 2 / h["focal_px"])) if h.get("width") else None
+        at = f"{h['focal_px']:.0f} px" + (f" (a {fov:.0f}-degree field of view)" if fov else "")
+        if h.get("given"):
+            parts.append(f"drive {drive} was mapped with {at} from its {h['method']}: check it")
+        else:
+            parts.append(f"drive {drive} was mapped with {at}, which the focal search estimated ({h['method']}); "
+                         f"pass the camera's focal length with --focal-px")
+    return "; ".join(parts)
 
 
 def _baseline_hint(n_key, n_all, min_baseline_m):
@@ -339,7 +360,7 @@ def run(store, drives, options=ReconstructOptions(), progress=None):
                                                                focal=estimated if refine else None)
                 report["focal_fixed"] = not refine
         except StageFailed as e:
-            raise _mapping_failure(e, len(frames), len(all_frames), min_baseline_m) from None
+            raise _mapping_failure(e, len(frames), len(all_frames), min_baseline_m, report["focal"]) from None
         if refine and mapper == "incremental" and len(ranges) == 1:
             doubts = _calibration_warnings(rec, geo, frames, by_name, report["focal"])
             report["warnings"] += doubts
