@@ -8,7 +8,7 @@ import click
 from mapstore.errors import EXIT_BAD_INPUT, StoreDamaged, damaged, is_damaged
 from mapstore.io import frames as frames_mod
 from mapstore.outputs import diff as diff_mod
-from mapstore.outputs.export import DRIVERS, export_diff
+from mapstore.outputs.export import DRIVERS, export_diff, format_of, write_text
 from mapstore.outputs.export import FORMATS as EXPORT_FORMATS
 from mapstore.outputs.export import export as export_layer
 from mapstore.outputs.osm import export_osc
@@ -125,7 +125,7 @@ def log(store, as_json):
                                       "-o).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None,
               help="Write to a file instead of stdout.")
-@click.option("--overwrite", is_flag=True, help="With --format gpkg: replace the output file if it exists.")
+@click.option("--overwrite", is_flag=True, help="Replace the output file if it exists.")
 def diff(store, since, until, layer, fmt, output, overwrite):
     """List what was added, removed and modified since a version or date."""
     if fmt == "gpkg" and not output:
@@ -144,8 +144,7 @@ def diff(store, since, until, layer, fmt, output, overwrite):
     else:
         text = diff_mod.dumps(diff_mod.to_geojson(since_id, until_id, diffs))
     if output:
-        with open(output, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
+        write_text(output, text + "\n", overwrite=overwrite)
     else:
         sys.stdout.write(text + "\n")
 
@@ -154,9 +153,9 @@ def diff(store, since, until, layer, fmt, output, overwrite):
 @store_arg
 @click.option("--layer", default=None,
               help="The layer to export, e.g. semantic_signs (mapillary-json: the map's signs).")
-@click.option("--format", "fmt", type=click.Choice(EXPORT_CHOICES, case_sensitive=False),
-              default="geojson", show_default=True,
-              help="geojson (RFC 7946, mapstore's own writer), or through GDAL: gpkg, fgb (FlatGeobuf), "
+@click.option("--format", "fmt", type=click.Choice(EXPORT_CHOICES, case_sensitive=False), default=None,
+              help="Default: the output file's suffix (.geojson, .gpkg, .fgb, .shp, .csv, .kml, .osc, .html). "
+                   "geojson (RFC 7946, mapstore's own writer), or through GDAL: gpkg, fgb (FlatGeobuf), "
                    "shp (ESRI Shapefile), csv (WKT geometry), kml; GDAL's driver names work too. mapillary-json: "
                    "the map's signs as Mapillary-style map features with their supporting detections; osc: the "
                    "map's changes since --since as an OpenStreetMap osmChange file; html: the map as an offline "
@@ -169,6 +168,7 @@ def diff(store, since, until, layer, fmt, output, overwrite):
 @click.option("--overwrite", is_flag=True, help="Replace the output file if it exists.")
 def export(store, layer, fmt, at, since, country, output, overwrite):
     """Write a layer as RFC 7946 GeoJSON (lon, lat, stable feature ids) or any of GDAL's formats listed."""
+    fmt = fmt or format_of(output)
     if fmt.lower() == "osc":
         if since is None:
             raise click.UsageError("--format osc writes the map's changes: give --since VERSION|DATE")

@@ -151,6 +151,19 @@ def test_mapstore_edit_set_move_delete(signs_store):
         assert 6 not in cur.index
         assert [v["command"] for v in s.versions()[3:]] == ["edit"] * 3
         assert s.edited_features("semantic_signs") == {4: 3, 5: 4}
+    # a retype takes the new class's colour; a class the taxonomy lacks is refused with the nearest names
+    r = run_subprocess("edit", signs_store, "--layer", "semantic_signs", "--feature", 4, "--set",
+                       "sign_class=regulatory--roundabout--g1")
+    assert r.returncode == 0, r.stderr
+    with Store.open(signs_store) as s:
+        assert s.read("semantic_signs").set_index("feature_id").loc[4, "color"] == "blue"
+        head = s.head()
+    r = run_subprocess("edit", signs_store, "--layer", "semantic_signs", "--feature", 4, "--set",
+                       "sign_class=stop-sign")
+    assert r.returncode == 8 and "'stop-sign' is not a sign class" in r.stderr
+    assert "did you mean regulatory--stop--g1" in r.stderr, r.stderr
+    with Store.open(signs_store) as s:
+        assert s.head() == head
     for args, msg in [(("--feature", 6, "--delete"), "no current feature 6"),
                       (("--feature", 7, "--set", "v_added=1"), "kept by mapstore"),
                       (("--feature", 7, "--set", "confidence=high"), "holds numbers"),
@@ -159,7 +172,7 @@ def test_mapstore_edit_set_move_delete(signs_store):
         r = run_subprocess("edit", signs_store, "--layer", "semantic_signs", *args)
         assert r.returncode == 8 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
     with Store.open(signs_store) as s:
-        assert s.head() == 5
+        assert s.head() == 6   # the three edits, the retype; the refusals wrote nothing
 
 
 def test_stages_do_not_overwrite_hand_edits(observed, tmp_path, run_cli):

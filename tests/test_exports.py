@@ -207,3 +207,22 @@ def test_osmchange_of_the_maps_changes_reads_in_osmium(signs_store, tmp_path, ru
     assert r.exit_code == 2 and "give --since" in r.output
     r = run_cli("export", s.path, "--format", "osc", "--since", "1", "--country", "XX", "-o", tmp_path / "y.osc")
     assert r.exit_code == 8 and "no traffic_sign table for --country 'XX'" in r.output
+
+
+def test_the_output_files_suffix_chooses_the_format(signs_store, tmp_path, run_cli):
+    out = tmp_path / "s.gpkg"
+    r = run_cli("export", signs_store.path, "--layer", "semantic_signs", "-o", out)
+    assert r.exit_code == 0, r.output
+    assert out.read_bytes()[:16] == b"SQLite format 3\x00" and len(_features(out)) == 3   # a GeoPackage, not JSON
+    r = run_cli("export", signs_store.path, "--layer", "semantic_signs", "-o", tmp_path / "s.txt")
+    assert r.exit_code == 8 and "s.txt: no format follows from its suffix; give --format" in r.output
+    assert not (tmp_path / "s.txt").exists()
+
+
+def test_diff_to_a_file_refuses_to_overwrite_it(signs_store, tmp_path, run_cli):
+    out = tmp_path / "d.json"
+    out.write_text("mine")
+    r = run_cli("diff", signs_store.path, "--since", "0", "--format", "json", "-o", out)
+    assert r.exit_code == 2 and "exists; pass --overwrite" in r.output and out.read_text() == "mine"
+    r = run_cli("diff", signs_store.path, "--since", "0", "--format", "json", "-o", out, "--overwrite")
+    assert r.exit_code == 0 and json.loads(out.read_text())["since"] == 0

@@ -49,8 +49,10 @@ def test_corrupt_or_foreign_weights_are_clear_errors(tmp_path):
     save_file({"x": torch.zeros(3)}, str(tmp_path / "foreign.safetensors"))
     with pytest.raises(BadInput, match="does not hold weights of a SegNet"):
         segmenter_mod.Segmenter(tmp_path / "foreign")
-    with pytest.raises(BadInput, match="no model weights"):
+    with pytest.raises(BadInput, match="no detector named .*missing.*: give one of the shipped ones \\('real'"):
         detector_mod.Detector(tmp_path / "missing")
+    with pytest.raises(BadInput, match="no segmenter named 'rael': give one of the shipped ones \\('real'"):
+        segmenter_mod.Segmenter("rael")
 
 
 def test_segmenter_on_heldout_frames(heldout_world):

@@ -142,6 +142,28 @@ def _refuse_overwrite(out_path, overwrite):
         raise StoreExists(f"{out_path} exists; pass --overwrite to replace it")
 
 
+# the format a file's name asks for, when --format is not given
+SUFFIX_FORMATS = {".geojson": "geojson", ".json": "geojson", ".gpkg": "gpkg", ".fgb": "fgb", ".shp": "shp",
+                  ".csv": "csv", ".kml": "kml", ".osc": "osc", ".html": "html", ".htm": "html"}
+
+
+def format_of(out_path):
+    """The format the name ``out_path`` asks for (its suffix), or BadInput naming the choices."""
+    suffix = Path(out_path).suffix.lower()
+    if suffix not in SUFFIX_FORMATS:
+        raise BadInput(f"{Path(out_path).name}: no format follows from its suffix; give --format (one of: "
+                       f"{', '.join(FORMATS)}) or name the file .geojson, .gpkg, .fgb, .shp, .csv, .kml, .osc or "
+                       f".html")
+    return SUFFIX_FORMATS[suffix]
+
+
+def write_text(out_path, text, overwrite=False):
+    """``text`` into ``out_path`` at once (never half a file), refusing an existing file unless ``overwrite``."""
+    out_path = Path(out_path)
+    _refuse_overwrite(out_path, overwrite)
+    _atomic_text(out_path, text)
+
+
 def _atomic_text(out_path, text):
     tmp = out_path.with_name(f".{out_path.name}.tmp-{os.getpid()}")
     try:

@@ -148,7 +148,12 @@ def named_weights(weights, default, named):
         return MODELS_DIR / default
     if str(weights) in named:
         return MODELS_DIR / named[str(weights)]
-    return Path(weights)
+    path = Path(weights)
+    if not (weights_file(path, ".safetensors").exists() or path.suffix == ".onnx"):
+        choices = ", ".join(repr(n) for n in named)
+        raise BadInput(f"no {default} named {str(weights)!r}: give one of the shipped ones ({choices}; or leave "
+                       f"the option out for the default) or the path of weights (.safetensors) or a model (.onnx)")
+    return path
 
 
 def load_weights(model, path):

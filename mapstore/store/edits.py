@@ -33,12 +33,14 @@ the table triggers call no GeoPackage SQL function: a client without them
 (the sqlite3 shell) can still edit attributes.
 """
 
+import difflib
 import re
 
 from shapely.geometry import Point
 
 from mapstore.errors import BadInput
 from mapstore.store import gpkg
+from mapstore.taxonomy import MAP_CLASSES, OTHER_SIGN, SIGN_COLORS, short_name
 
 WRITING = "mapstore_writing"   # a row while mapstore itself writes (never committed)
 
@@ -295,6 +297,10 @@ def edit(store, layer, feature_id, values=None, delete=False, move=None):
         raise BadInput(f"layer {lay.name} has no column(s) {', '.join(bad)}; its columns are: {', '.join(lay.columns)}")
     if move is not None and not lay.geometry:
         raise BadInput(f"layer {lay.name} has no geometry to move")
+    if "sign_class" in values:
+        _check_class(values["sign_class"])
+        if "color" in lay.columns and "color" not in values:   # a retyped sign takes its new class's colour
+            values["color"] = SIGN_COLORS.get(values["sign_class"], "white")
     cur = store.read(lay.name, where="feature_id = ?", args=(int(feature_id),))
     if not len(cur):
         raise BadInput(f"no current feature {feature_id} in {lay.name} (see mapstore diff or the {lay.current_view} "
@@ -320,6 +326,20 @@ def edit(store, layer, feature_id, values=None, delete=False, move=None):
         w.report = dict(layers=changed, features=1, client="mapstore edit",
                         belief_followed=follow_edits(store, w, changed))
     return w.report
+
+
+def _check_class(name):
+    """BadInput unless ``name`` is a class of the map's taxonomy, with the names nearest it."""
+    if name in MAP_CLASSES:
+        return
+    words = [w for w in re.split(r"[-_ ]+", str(name).lower()) if w and w not in ("sign", "g1", "g2")]
+    # the classes whose name part holds every word given, the likeliest first
+    near = sorted((c for c in MAP_CLASSES if words and all(w in short_name(c) for w in words)),
+                  key=lambda c: -difflib.SequenceMatcher(None, str(name), c).ratio())
+    near += [c for c in difflib.get_close_matches(str(name), MAP_CLASSES, n=3, cutoff=0.5) if c not in near]
+    hint = f"; did you mean {', '.join(near[:3])}?" if near else "; see the sign classes in docs/formats.md"
+    raise BadInput(f"{name!r} is not a sign class of the map (Mapillary's category--name--gN, or {OTHER_SIGN})"
+                   f"{hint}")
 
 
 def _typed(lay, column, text):
