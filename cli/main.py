@@ -38,6 +38,23 @@ LAZY_COMMANDS = {
 }
 
 
+ORDER = ["init", "update", "ingest", "reconstruct", "georegister", "detect", "build-map", "train", "observe",
+         "detect-changes", "promote", "info", "log", "diff", "export", "edit", "export-colmap", "eval", "evaluate",
+         "synth", "demo", "run"]
+
+EXAMPLES = """\b
+Examples:
+  mapstore init street.gpkg
+  mapstore update street.gpkg drive1.mp4 --gps drive1.gpx --drive d1 --vehicle car1 \\
+      --detector real --segmenter real    # the first drive builds the map
+  mapstore update street.gpkg drive2.mp4 --gps drive2.nmea --drive d2 --vehicle car2
+  mapstore info street.gpkg --check
+  mapstore diff street.gpkg --since 2026-01-01
+  mapstore export street.gpkg --layer semantic_signs -o signs.geojson
+  mapstore demo out/demo                  # the whole pipeline on the sample world
+"""
+
+
 def _load(name):
     import importlib
 
@@ -57,7 +74,9 @@ class MapstoreGroup(click.Group):
     command's module only when it is asked for."""
 
     def list_commands(self, ctx):
-        return sorted(set(super().list_commands(ctx)) | set(LAZY_COMMANDS))
+        # the pipeline's order, then the store's tools, then the rest: how a user meets them
+        names = set(super().list_commands(ctx)) | set(LAZY_COMMANDS)
+        return [n for n in ORDER if n in names] + sorted(names - set(ORDER))
 
     def resolve_command(self, ctx, args):
         self.command_args = list(args)   # what the store's path is among, for the messages below
@@ -96,7 +115,7 @@ class MapstoreGroup(click.Group):
             sys.exit(EXIT_INTERRUPTED)
 
 
-@click.group(cls=MapstoreGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=MapstoreGroup, context_settings={"help_option_names": ["-h", "--help"]}, epilog=EXAMPLES)
 @click.version_option(__version__, prog_name="mapstore")
 @click.option("-v", "--verbose", count=True, help="More log output (repeat for debug).")
 @click.option("-q", "--quiet", is_flag=True, help="Only errors.")

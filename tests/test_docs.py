@@ -82,3 +82,13 @@ def test_version_is_one_number_everywhere(tmp_path):
     assert re.search(rf"^## \[{re.escape(version)}\] - \d{{4}}-\d\d-\d\d$", (REPO / "CHANGELOG.md").read_text(), re.M)
     r = subprocess.run([sys.executable, "-m", "mapstore.cli.main", "--version"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.strip() == f"mapstore, version {version}", r.stdout + r.stderr
+
+
+def test_help_lists_the_commands_in_the_pipelines_order_with_examples(run_cli):
+    r = run_cli("--help")
+    assert r.exit_code == 0
+    listed = [l.split()[0] for l in r.output.split("Commands:")[1].split("Examples:")[0].splitlines() if l.strip()]
+    pipeline = ["init", "update", "ingest", "reconstruct", "georegister", "detect", "build-map", "train", "observe",
+                "detect-changes", "promote"]
+    assert listed[:len(pipeline)] == pipeline, listed
+    assert "mapstore update street.gpkg drive1.mp4" in r.output and "mapstore demo out/demo" in r.output
