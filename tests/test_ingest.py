@@ -507,6 +507,7 @@ def _clips(world, folder, gap_frames):
 def test_a_folder_of_dashcam_clips_is_one_drive_in_time_order(tiny_world, tmp_path, run_cli):
     folder = tmp_path / "Record"
     total, third = _clips(tiny_world, folder, gap_frames=30)
+    (folder / "20260504_999999_NF.mp4").write_bytes(b"a clip cut off at its first byte")   # damaged: skipped
     gps = tiny_world / "day1" / "track.gpx"
     whole = tmp_path / "whole.gpkg"
     with Store.create(whole) as s:
@@ -517,6 +518,8 @@ def test_a_folder_of_dashcam_clips_is_one_drive_in_time_order(tiny_world, tmp_pa
     r = run_cli("ingest", store, folder, "--gps", gps, "--drive", "d", "--vehicle", "v")
     assert r.exit_code == 0, r.output
     assert "3 clips of the front camera in time order (1 of other cameras left out); gaps between clips: 3 s" \
+        in r.output, r.output
+    assert "Warning: 20260504_999999_NF.mp4 skipped: 20260504_999999_NF.mp4: OpenCV cannot open this video" \
         in r.output, r.output
     with Store.open(store) as s:
         rep = s.versions()[-1]["report"]

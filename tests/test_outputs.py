@@ -51,6 +51,7 @@ def test_html_map_opens_in_headless_chromium(observed, tmp_path):
     # a popup bound to every sign and change, signs with their best detection's thumbnail
     assert 'class="leaflet-tile' in dom and "OpenStreetMap</a> contributors" in dom
     assert "mapstore-legend" in dom and all(t in dom for t in ("added", "removed", "replaced", "moved"))
+    assert "background tiles: online only" in dom and "OpenStreetMap (online only)" in dom
     assert text.count(", {maxWidth: 320});") == n_signs + n_changes
     assert text.count("data:image/jpeg;base64,") >= 0.8 * n_signs
     # a screenshot: the layers are drawn (sign and change colours on the blank canvas)

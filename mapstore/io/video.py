@@ -128,7 +128,8 @@ def read_images(folder, tmp, start_time, fps, progress):
     """
     files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS)
     if not files:
-        raise BadInput(f"{folder}: no images (jpg, png, tif) in this folder")
+        raise BadInput(f"{folder}: no video clips ({', '.join(sorted(VIDEO_EXTS))}) and no images (jpg, png, tif) "
+                       f"in this folder; give a video, a folder of one drive's clips, or a folder of images")
     exifs = [gps_io.read_exif(p) for p in files]
     times = [e["time"] for e in exifs]
     if start_time is not None:
@@ -220,10 +221,14 @@ def decode_clips(clips, fps, tmp, progress, track=None):
     """Every clip's frames in start-time order, one drive: (frames, size, rates, warnings, the merged track,
     the clips' report). Frames follow each other across clip boundaries; a pause between clips longer than
     CLIP_GAP_S is recorded in the report, and no frame is made up for it."""
-    starts = []
+    starts, skipped = [], []
     for clip in clips:
-        check_video(clip)
-        own, embedded = clip_track(clip, track)
+        try:
+            check_video(clip)
+            own, embedded = clip_track(clip, track)
+        except BadInput as e:   # one damaged clip (a card pulled mid-write): named, and the drive goes on
+            skipped.append(f"{clip.name} skipped: {e}")
+            continue
         start, how = video_start_time(clip, embedded)
         if start is None:
             raise BadInput(f"{clip.name}: no start time (no embedded GPS time, no creation time, no time in its "
@@ -232,8 +237,10 @@ def decode_clips(clips, fps, tmp, progress, track=None):
             raise BadInput(f"{clip.name} carries no GPS of its own and has no track file of its name beside it; "
                            f"pass --gps with the drive's track")
         starts.append((start, clip, own, how))
+    if not starts:
+        raise BadInput(f"no clip of {clips[0].parent} could be read: " + "; ".join(skipped))
     starts.sort(key=lambda s: s[0])
-    frames, size, rates, warnings, report, tracks = [], None, set(), [], [], {}
+    frames, size, rates, warnings, report, tracks = [], None, set(), list(skipped), [], {}
     prev_end = None
     for start, clip, own, how in starts:
         part = tmp / f".clip-{len(report)}"

@@ -77,9 +77,12 @@ def _legend():
                     for n, c in SIGN_COLOURS_HEX.items())
     changes = "".join(f"<div><span style='display:inline-block;width:10px;height:10px;border-radius:5px;"
                       f"border:3px solid {c}'></span> {html.escape(t)}</div>" for t, (_, c) in CHANGE_MARKERS.items())
+    # offline the tiles stay grey: the legend says why, so the page does not look broken
     return Element("<div class='mapstore-legend' style='position:absolute;bottom:28px;right:10px;z-index:1000;"
                    "background:rgba(255,255,255,0.9);padding:6px 8px;border-radius:4px;font:12px sans-serif'>"
-                   f"<b>signs</b>{signs}<b>changes</b>{changes}</div>")
+                   f"<b>signs</b>{signs}<b>changes</b>{changes}"
+                   "<div style='color:#555;margin-top:4px'>the blue line: the reference drive;<br>"
+                   "background tiles: online only</div></div>")
 
 
 def web_map(store, out, tiles="openstreetmap"):
@@ -92,7 +95,7 @@ def web_map(store, out, tiles="openstreetmap"):
     m = folium.Map(location=centre, zoom_start=19, max_zoom=22, tiles=None, control_scale=True)
     if tiles:
         folium.TileLayer(OSM_TILES if tiles == "openstreetmap" else tiles, attr=OSM_ATTRIBUTION,
-                         name="OpenStreetMap", max_zoom=22, max_native_zoom=19).add_to(m)
+                         name="OpenStreetMap (online only)", max_zoom=22, max_native_zoom=19).add_to(m)
     m.get_root().html.add_child(_legend())
     # only Leaflet: no jQuery, Bootstrap or marker plug-ins from CDNs (inlined after rendering)
     m.default_js = [("leaflet", "mapstore-inline://leaflet.js")]
