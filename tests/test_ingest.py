@@ -532,5 +532,13 @@ def test_a_folder_of_dashcam_clips_is_one_drive_in_time_order(tiny_world, tmp_pa
     steps = np.diff(pd.to_datetime(fr["time"]).to_numpy()).astype("timedelta64[ms]").astype(np.int64)
     assert (steps > 0).all() and (steps > 2900).sum() == 1
     assert all((store.parent / p).exists() for p in fr["image"])
+    # the frames and positions of the uncut video, within a frame: every clip frame is one of its frames
+    with Store.open(whole) as s:
+        uncut = s.read("frames")
+    at = np.array([pd.Timestamp(t).timestamp() for t in uncut["time"]])
+    for r_ in fr.itertuples():
+        k = int(np.argmin(np.abs(at - pd.Timestamp(r_.time).timestamp())))
+        assert abs(at[k] - pd.Timestamp(r_.time).timestamp()) <= 0.1   # one frame at 10 frames/s
+        assert distance_m(r_.geometry.x, r_.geometry.y, uncut.geometry.iloc[k].x, uncut.geometry.iloc[k].y) < 1.0
     r = run_cli("ingest", store, folder, "--gps", gps, "--drive", "rear", "--vehicle", "v", "--side", "rear")
     assert r.exit_code == 0 and "1 clips of the rear camera" in r.output, r.output
