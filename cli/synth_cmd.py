@@ -37,14 +37,19 @@ from .progress import progress_bar
 @click.option("--occlusions", type=click.IntRange(min=0), default=1, show_default=True,
               help="A fleet's drives with a parked truck in front of an unchanged sign.")
 @click.option("--no-knockdown", is_flag=True, help="A fleet without the sign that is missing for one day.")
+@click.option("--real-faces", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="A GTSRB-layout folder: its photographs become the faces of the classes it has (the others "
+                   "stay drawn).")
 @click.option("--overwrite", is_flag=True, help="Write into a non-empty folder.")
 @quiet_opt
 def synth(outdir, seed, length_m, days, width, height, fps, labels_every, route, fov_deg, k1, k2, vehicles,
-          drives_per_day, change_days, occlusions, no_knockdown, overwrite, quiet):
+          drives_per_day, change_days, occlusions, no_knockdown, real_faces, overwrite, quiet):
     """Write a synthetic world to OUTDIR: day videos, GPX/NMEA tracks and the truth."""
     if vehicles:
         from mapstore.synth.fleet import FleetPlan, Video, fleet
 
+        if real_faces:
+            raise click.UsageError("--real-faces makes a two-day world; leave out --vehicles")
         try:
             days_list = [int(x) for x in change_days.split(",") if x.strip()]
         except ValueError:
@@ -63,6 +68,7 @@ def synth(outdir, seed, length_m, days, width, height, fps, labels_every, route,
     with progress_bar(quiet) as cb:
         world = synth_world(outdir, seed=seed, length_m=length_m, days=days, width=width, height=height,
                             fps=fps, progress=cb, overwrite=overwrite, labels_every=labels_every,
-                            route=route, fov_deg=fov_deg, k1=k1, k2=k2)
+                            route=route, fov_deg=fov_deg, k1=k1, k2=k2, real_faces=real_faces)
     frames = ", ".join(f"{k}: {v['frames']} frames" for k, v in world["cameras"].items())
-    click.echo(f"wrote {outdir}: route {world['route_length_m']:.0f} m, {frames}")
+    faces = f"; photographed faces: {', '.join(world['real_faces']['classes'])}" if world.get("real_faces") else ""
+    click.echo(f"wrote {outdir}: route {world['route_length_m']:.0f} m, {frames}{faces}")

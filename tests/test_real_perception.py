@@ -29,6 +29,7 @@ from mapstore.taxonomy import (
 
 GTSDB = REALDATA / "gtsdb_train"
 CAMVID = REALDATA / "camvid"
+GTSRB_CROPS = REALDATA / "gtsrb_subset"
 
 
 def test_one_taxonomy_names_the_german_classes_in_mapillary_terms():
@@ -410,3 +411,35 @@ def test_the_gate_is_calibrated_on_a_synthetic_worlds_true_boxes(small_world, ru
     assert res.exit_code != 0 and "the world it was chosen on" in res.output, res.output
     res = run_cli("eval", "segmenter", "--calibrate-gate", "nowhere")
     assert res.exit_code == 2 and "or a synthetic world's folder" in res.output, res.output
+
+
+def test_synthetic_worlds_with_photographed_sign_faces(tmp_path, run_cli):
+    """``synth --real-faces``: the classes GTSRB has carry its photographs, masked by the sign's shape; the
+    world is otherwise the same world (its truth unchanged), and the other classes stay drawn."""
+    from mapstore.synth.faces import face_texture, read_faces
+    from mapstore.synth.signs import draw_sign
+
+    need_realdata()
+    faces = read_faces(GTSRB_CROPS)
+    assert set(faces) == {"regulatory--maximum-speed-limit-30--g1", "regulatory--yield--g1", "regulatory--stop--g1",
+                          "warning--roadworks--g1", "regulatory--keep-right--g1", "regulatory--keep-left--g1",
+                          "regulatory--roundabout--g1"}
+    stop, drawn = face_texture("regulatory--stop--g1", faces), draw_sign("regulatory--stop--g1", 128)
+    assert stop.shape == drawn.shape == (128, 128, 4) and np.array_equal(stop[..., 3], drawn[..., 3])
+    inside = drawn[..., 3] > 0
+    photo = cv2.resize(faces["regulatory--stop--g1"], (128, 128), interpolation=cv2.INTER_CUBIC)
+    assert np.array_equal(stop[..., :3][inside], photo[inside])
+    assert np.abs(stop[..., :3][inside].astype(int) - drawn[..., :3][inside]).mean() > 20   # not the drawing
+    assert np.array_equal(face_texture("regulatory--no-parking--g1", faces), draw_sign("regulatory--no-parking--g1"))
+    plain, real = tmp_path / "plain", tmp_path / "real"
+    synth(plain, seed=77, length_m=150, days=1, width=320, height=180, fps=5, labels_every=0)   # a keep-right sign
+    r = run_cli("synth", real, "--seed", "77", "--length-m", "150", "--days", "1", "--width", "320", "--height", "180",
+                "--fps", "5", "--labels-every", "0", "--real-faces", GTSRB_CROPS, "-q")
+    assert r.exit_code == 0 and "photographed faces: regulatory--keep-left--g1" in r.output, r.output
+    assert json.loads((real / "world.json").read_text())["real_faces"]["classes"] == sorted(faces)
+    for truth in ("signs_day1.geojson", "boxes_day1.json", "poses_day1.csv"):
+        assert (plain / "truth" / truth).read_bytes() == (real / "truth" / truth).read_bytes(), truth
+    classes = {f["properties"]["sign_class"] for f in json.loads((real / "truth" / "signs_day1.geojson").read_text())
+               ["features"]}
+    assert classes & set(faces) and classes - set(faces)   # photographed and drawn faces, side by side
+    assert (plain / "day1" / "video.mp4").read_bytes() != (real / "day1" / "video.mp4").read_bytes()

@@ -9,7 +9,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point
 
-from mapstore.synth.signs import draw_sign
+from mapstore.synth.faces import face_texture
 from mapstore.synth.textures import facade_texture, fence_texture, solid_texture, tree_texture, value_noise
 from mapstore.taxonomy import SEG_CLASSES, SIGN_CLASSES
 
@@ -222,8 +222,9 @@ def pole_quads(c, height, radius, tex):
     return out
 
 
-def sign_quads(scene, sign, tex_cache, back_tex):
-    """The plate (front and back) and the pole of one sign, facing the traffic that passes it."""
+def sign_quads(scene, sign, tex_cache, back_tex, faces=None):
+    """The plate (front and back) and the pole of one sign, facing the traffic that passes it; its face
+    photographed where ``faces`` (:func:`mapstore.synth.faces.read_faces`) has its class, else drawn."""
     e, n, z = sign["e"], sign["n"], sign["z"]
     fx, fy = sign["facing"]  # unit vector the sign's face looks along (towards oncoming cars)
     size = sign["size"]
@@ -232,7 +233,7 @@ def sign_quads(scene, sign, tex_cache, back_tex):
     a, b = c - vr * size / 2 + np.array([fx, fy]) * 0.03, c + vr * size / 2 + np.array([fx, fy]) * 0.03
     cls = sign["sign_class"]
     if cls not in tex_cache:
-        tex_cache[cls] = scene.add_texture(draw_sign(cls, 128))
+        tex_cache[cls] = scene.add_texture(face_texture(cls, faces, 128))
     front = vertical_quad(a, b, z - size / 2, z + size / 2, tex_cache[cls], "sign")
     front.sign_id = sign["id"]
     back = vertical_quad(b - np.array([fx, fy]) * 0.05, a - np.array([fx, fy]) * 0.05, z - size / 2, z + size / 2,

@@ -13,6 +13,7 @@ import numpy as np
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame
 from mapstore.synth.drive import day_configs, drive_poses, gps_track, quat_from_matrix
+from mapstore.synth.faces import read_faces
 from mapstore.synth.lens import Lens, focal_for_fov
 from mapstore.synth.render import Renderer, sign_box
 from mapstore.synth.scene import (
@@ -33,7 +34,7 @@ from mapstore.taxonomy import SEG_CLASSES
 
 
 def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10, progress=None,
-          overwrite=False, labels_every=5, route="loop", fov_deg=None, k1=0.0, k2=0.0):
+          overwrite=False, labels_every=5, route="loop", fov_deg=None, k1=0.0, k2=0.0, real_faces=None):
     """Write a synthetic world to ``outdir`` (layout in the module docstring). Returns world.json's dict.
 
     ``progress(step, done, total)`` is called as frames are rendered. Every
@@ -41,7 +42,8 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     PNG) goes to ``truth/labels_dayN/`` (0: none). ``route``: ``loop`` (a block with four corners) or
     ``gentle`` (bends of at most 30 degrees over 20 m, no corner). ``fov_deg``: every day's camera sees
     this horizontal field as a pinhole (otherwise each day draws its own, 66-78 degrees); ``k1``, ``k2``:
-    radial distortion on top (COLMAP's RADIAL model, negative for a barrel lens).
+    radial distortion on top (COLMAP's RADIAL model, negative for a barrel lens). ``real_faces``: a
+    GTSRB-layout folder whose photographs become the faces of the classes it has (:mod:`.faces`).
     """
     outdir = Path(outdir)
     if outdir.exists() and any(outdir.iterdir()) and not overwrite:
@@ -55,6 +57,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     if route not in ROUTES:
         raise BadInput(f"unknown --route {route!r}; use one of: {', '.join(ROUTES)}")
     focal = focal_for_fov(width, fov_deg) if fov_deg else None
+    faces = read_faces(real_faces) if real_faces else None   # read before any frame is rendered
     rng = np.random.default_rng(seed)
     frame, xy, s, scene, first = street(rng, seed, length_m, route)
     signs_by_day = {1: first}
@@ -71,6 +74,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
                  route_length_m=float(s[-1]), days=days, fps=fps,
                  width=width, height=height, origin=frame.as_dict(),
                  quaternion_convention="camera-to-local-ENU; camera x right, y down, z forward",
+                 real_faces=dict(folder=str(real_faces), classes=sorted(faces)) if faces else None,
                  gps=dict(rate_hz=1, noise_m=1.5, bias_m=1.5, vertical_noise_m=2.0),
                  change_radius_m=CHANGE_RADIUS, cameras={})
     total = 0
@@ -99,7 +103,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
         tex_cache = {}
         extra = []
         for c in signs:
-            extra += sign_quads(scene, c, tex_cache, back_tex)
+            extra += sign_quads(scene, c, tex_cache, back_tex, faces)
             extra += pole_quads(np.array([c["e"], c["n"]]) - np.array(c["facing"]) * 0.08,
                                 c["z"] - c["size"] / 2 + 0.05, 0.04, pole_tex)
         poses_rows, boxes, done = render_drive(outdir, Camera(cfg, times, C, Rs, K, (width, height), lens),
