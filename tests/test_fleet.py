@@ -11,15 +11,16 @@ from shapely.geometry import Point
 from mapstore.evaluation import truth as truth_mod
 from mapstore.stages import detect_changes, update
 from mapstore.store.store import Store
-from mapstore.synth.fleet import fleet
+from mapstore.synth.fleet import FleetPlan, Video, fleet
 from mapstore.synth.scene import MOVE_RADIUS, make_changes
 from mapstore.synth.world import street
 
 
 def test_fleet_world_layout_and_truth(tmp_path):
     w = tmp_path / "f"
-    out = fleet(w, seed=3, length_m=120, days=5, vehicles=3, drives_per_day=2, change_days=(3,), occlusions=1,
-                knockdown=True, width=320, height=180, fps=5)
+    out = fleet(w, seed=3, length_m=120, plan=FleetPlan(days=5, vehicles=3, drives_per_day=2, change_days=(3,),
+                                                        occlusions=1, knockdown=True),
+                video=Video(width=320, height=180, fps=5))
     names = [d["drive"] for d in out["drives"]]
     assert names[0] == "day1" and len(names) == 1 + 4 * 2 and len(set(names)) == len(names)
     assert (w / "day1" / "video.mp4").exists() and (w / "day1" / "track.gpx").exists()
