@@ -79,8 +79,13 @@ def first_done_steps(store, drive):
             last[c] = v["id"]
         elif c in ("build-map", "train-localizer"):
             last[c] = v["id"]
+    return _in_order(last, FIRST_STEPS)
+
+
+def _in_order(last, steps):
+    """The first of ``steps`` that ``last`` ({step: its newest version}) has, each newer than the one before."""
     done, prev = [], 0
-    for step in FIRST_STEPS:
+    for step in steps:
         if step not in last or last[step] < prev:
             break
         done.append(step)
@@ -136,13 +141,7 @@ def done_steps(store, drive):
             last[v["command"]] = v["id"]
         elif v["command"] == "promote" and p.get("after_drive") == drive:
             last["promote"] = v["id"]
-    done, prev = [], 0
-    for step in STEPS:
-        if step not in last or last[step] < prev:
-            break
-        done.append(step)
-        prev = last[step]
-    return done
+    return _in_order(last, STEPS)
 
 
 @dataclass(frozen=True)
