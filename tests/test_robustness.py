@@ -126,7 +126,7 @@ def test_init_refuses_existing_file(store_path, run_cli):
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root ignores file permissions")
-def test_read_only_store_nonroot(store_path):  # pragma: no cover - CI runs as root
+def test_read_only_store_nonroot(store_path):  # pragma: no cover - skipped as root, whom file modes do not stop
     os.chmod(store_path, 0o444)
     with pytest.raises(ReadOnlyStore):
         Store.open(store_path, write=True)

@@ -100,8 +100,7 @@ def first_drive(store, d, options, progress=None):
     done = first_done_steps(store, d.drive)
     _same_source(store, d, bool(done))
     todo = {
-        "ingest": lambda: ingest.run(store, d.source, d.drive, d.vehicle, gps=d.gps, fps=d.fps,
-                                     gps_offset=d.gps_offset, start_time=d.start_time, progress=progress),
+        "ingest": lambda: _ingest(store, d, progress),
         "reconstruct": lambda: reconstruct.run(store, [d.drive], reconstruct.ReconstructOptions(
             focal_px=o.focal_px, min_baseline_m=o.min_baseline_m), progress=progress),
         "detect": lambda: detect.run(store, d.drive, detector=o.detector, segmenter=o.segmenter, progress=progress),
@@ -116,6 +115,12 @@ def first_drive(store, d, options, progress=None):
         log.info("update %s (first drive): %s", d.drive, step)
         out[step] = todo[step]()
     return out
+
+
+def _ingest(store, d, progress):
+    """The ingest step of drive ``d``, first or later."""
+    return ingest.run(store, d.source, d.drive, d.vehicle, gps=d.gps, fps=d.fps, gps_offset=d.gps_offset,
+                      start_time=d.start_time, progress=progress)
 
 
 def _same_source(store, d, known):
@@ -203,8 +208,7 @@ def run(store, d, options=UpdateOptions(), progress=None, steps=STEPS):
     _same_source(store, d, bool(done))
     out = {}
     todo = {
-        "ingest": lambda: ingest.run(store, d.source, drive, d.vehicle, gps=d.gps, fps=d.fps,
-                                     gps_offset=d.gps_offset, start_time=d.start_time, progress=progress),
+        "ingest": lambda: _ingest(store, d, progress),
         "detect": lambda: detect.run(store, drive, detector=o.detector, segmenter=o.segmenter, progress=progress),
         "observe": lambda: observe.run(store, drive, progress=progress),
         "detect-changes": lambda: detect_changes.run(store, drive, radius=o.radius, engine=o.engine, day=d.day),

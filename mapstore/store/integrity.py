@@ -17,6 +17,8 @@ from mapstore.store import gpkg
 
 # beyond this many, SQLite's findings are counted, not listed
 MAX_LISTED = 10
+# PRAGMA takes no bound parameters: the two statements are fixed text, chosen by name
+_PRAGMAS = {"quick_check": "PRAGMA quick_check(11)", "integrity_check": "PRAGMA integrity_check(11)"}
 
 
 def check(path, full=False):
@@ -51,7 +53,7 @@ def check(path, full=False):
 def _sqlite(conn, full):
     pragma = "integrity_check" if full else "quick_check"
     try:
-        rows = [r[0] for r in conn.execute(f"PRAGMA {pragma}({MAX_LISTED + 1})")]
+        rows = [r[0] for r in conn.execute(_PRAGMAS[pragma])]
     except sqlite3.DatabaseError as e:
         return [f"SQLite: {e}"]
     found = [r for r in rows if r != "ok"]

@@ -36,7 +36,7 @@ def _relax(conn, table, replacements, migration):
     # the schema again: a later ALTER TABLE of this table in the same transaction splices its column in
     # at an offset of the parsed text, which must be the new text's (N is SQLite's own integer)
     (cookie,) = conn.execute("PRAGMA schema_version").fetchone()
-    conn.execute(f"PRAGMA schema_version = {int(cookie) + 1:d}")
+    conn.execute("PRAGMA schema_version = " + str(int(cookie) + 1))   # no bound parameters in a PRAGMA
 
 
 def _frame_time_optional(conn):
