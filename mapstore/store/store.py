@@ -159,7 +159,7 @@ class Store:
                 store.recover_folders()
             store.seal_edits()
         except BaseException:
-            conn.close()
+            store.close()   # and forgotten: a Store that failed to open holds no lock a GDAL read must wait on
             raise
         return store
 
