@@ -60,15 +60,20 @@ def _train_cmd(kind):
     @click.option("--paste", type=click.FloatRange(0, 1), default=0.0, show_default=True,
                   help="Segmenter only: the share of real frames given 1-3 poles and signs of other frames "
                        "(copy-paste augmentation).")
+    @click.option("--start", default=None, metavar="MODEL",
+                  help="Segmenter only: fine-tune these weights (a shipped name such as 'real', or a path "
+                       "without suffix) instead of a fresh net.")
+    @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
+                  help="Segmenter only: the peak learning rate.  [default: 3e-3; 1e-3 with --start]")
     @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, camvid, loss,
-            real_share, box_share, focus, paste, quiet):
+            real_share, box_share, focus, paste, start, lr, quiet):
         rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
             options = training_mod.TrainOptions(
                 out=output, epochs=epochs, worlds=tuple(worlds), seed=seed, coco=tuple(coco), mtsd=tuple(mtsd),
                 gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb, camvid=camvid, spot_steps=spot_steps, loss=loss,
-                real_share=real_share, focus=focus, box_share=box_share, paste=paste)
+                real_share=real_share, focus=focus, box_share=box_share, paste=paste, start=start, lr=lr)
             card, out = training_mod.train(kind, work, options, progress=cb)
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
         t = card["training"]

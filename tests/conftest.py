@@ -111,6 +111,16 @@ def small_world(tmp_path_factory):
     return out
 
 
+# A smaller one (100 m, 320x180) for ingest's tests, which need a video and its truth, not a map.
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory):
+    from mapstore.synth.world import synth
+
+    out = tmp_path_factory.mktemp("world") / "w"
+    synth(out, seed=3, length_m=100, days=2, width=320, height=180, fps=10)
+    return out
+
+
 def copy_store(path, dst_dir):
     """A store and its frames folder, copied (stages under test must not change a shared store)."""
     dst_dir.mkdir(parents=True, exist_ok=True)

@@ -24,16 +24,8 @@ from mapstore.io.gps import read_exif
 from mapstore.stages import ingest
 from mapstore.store import gpkg
 from mapstore.store.store import Store
-from mapstore.synth.world import synth
 
 DATA = Path(__file__).parent / "data"
-
-
-@pytest.fixture(scope="session")
-def tiny_world(tmp_path_factory):
-    out = tmp_path_factory.mktemp("world") / "w"
-    synth(out, seed=3, length_m=100, days=2, width=320, height=180, fps=10)
-    return out
 
 
 def _poses(world, day):
@@ -297,7 +289,7 @@ def test_gopro_video_with_embedded_gps(tmp_path):
     need_realdata()
     store = Store.create(tmp_path / "m.gpkg")
     r = ingest.run(store, REALDATA / "gopro_gpmf" / "max-heromode.mp4", "gopro", "cam", fps=10)
-    assert r["start_time_from"] == "embedded GPS time (GoPro GPSU)" and r["gps_source"].startswith("gpmf:")
+    assert r["start_time_from"] == "embedded GPS time" and r["gps_source"].startswith("gpmf:")
     assert r["source_fps"] == pytest.approx(29.97, abs=0.01)
     assert 100 <= r["frames"] <= 106
     f = store.read("frames").sort_values("frame_index")

@@ -11,6 +11,7 @@ import av
 import cv2
 
 from mapstore.errors import BadInput
+from mapstore.io import embedded as embedded_io
 from mapstore.io import gps as gps_io
 from mapstore.io.frames import frame_image_name
 
@@ -46,7 +47,7 @@ def video_start_time(path, track_hint=None):
     creation time, a time in the file name (taken as UTC).
     """
     if track_hint is not None and getattr(track_hint, "video_start", None) is not None:
-        return track_hint.video_start, "embedded GPS time (GoPro GPSU)"
+        return track_hint.video_start, "embedded GPS time"
     try:
         with av.open(str(path)) as c:
             ct = c.metadata.get("creation_time")
@@ -205,16 +206,23 @@ def list_clips(folder, side="front"):
 
 
 def clip_track(clip, given=None):
-    """A clip's GPS: its own embedded track (GoPro GPMF), else a track file of the same name beside it
-    (GPX, NMEA, CSV, a BlackVue .gps), else ``given`` (the drive's --gps)."""
-    embedded = gps_io.read_gpmf(clip)
+    """A clip's GPS, as (track, its embedded track or None): ``given`` (the drive's --gps) first; else the
+    clip's own embedded track (GoPro GPMF, CAMM, BlackVue, Novatek...: :mod:`embedded`); else a track file of
+    the same name beside it (GPX, NMEA, CSV, a BlackVue .gps). The embedded track is read with --gps too,
+    for the clip's start time."""
+    if given is not None:
+        try:
+            return given, embedded_io.read_embedded(clip)
+        except BadInput:   # its own track is damaged, the one given is used: the clip still has a clock
+            return given, None
+    embedded = embedded_io.read_embedded(clip)
     if embedded is not None:
         return embedded, embedded
     for ext in (".gpx", ".nmea", ".csv", ".gps"):
         for side_file in (clip.with_suffix(ext), clip.with_suffix(ext.upper())):
             if side_file.exists():
                 return gps_io.read_track(side_file), None
-    return given, None
+    return None, None
 
 
 def decode_clips(clips, fps, tmp, progress, track=None):
@@ -234,8 +242,8 @@ def decode_clips(clips, fps, tmp, progress, track=None):
             raise BadInput(f"{clip.name}: no start time (no embedded GPS time, no creation time, no time in its "
                            f"name); a drive of clips is put in order by their start times")
         if own is None:
-            raise BadInput(f"{clip.name} carries no GPS of its own and has no track file of its name beside it; "
-                           f"pass --gps with the drive's track")
+            raise BadInput(f"{clip.name} carries no GPS of its own{embedded_io.missing_reader_hint()} and has no "
+                           f"track file of its name beside it; pass --gps with the drive's track")
         starts.append((start, clip, own, how))
     if not starts:
         raise BadInput(f"no clip of {clips[0].parent} could be read: " + "; ".join(skipped))

@@ -40,9 +40,12 @@ from mapstore.perception.nets import (
     SignNet,
     SpotNet,
     for_inference,
+    load_weights,
+    read_card,
     save_model,
     to_tensor,
 )
+from mapstore.perception.segmenter import weights_path as seg_weights_path
 from mapstore.perception.training_data import (
     augment_frames,
     background_frames,
@@ -153,15 +156,19 @@ class SegmenterRecipe:
     loss: str = "ce"
     focus: float = 0.0
     paste: float = 0.0
+    lr: float = 3e-3
 
 
-def train_segmenter(worlds, recipe=SegmenterRecipe(), out=None, progress=None, real=None, boxes=None):
+def train_segmenter(worlds, recipe=SegmenterRecipe(), out=None, progress=None, real=None, boxes=None, start=None):
     """Train the segmenter on labelled synthetic worlds and, with ``real`` = (frames, label maps) such as
     CamVid's, on real crops; returns (model, card).
 
     ``boxes``: real frames with box labels (:func:`sign_box_labels`). An epoch is one pass over the
     synthetic frames' count of samples, whatever the mix. Classes are weighted (``recipe.weight_power``):
-    poles and signs are a percent of the pixels and the map needs them."""
+    poles and signs are a percent of the pixels and the map needs them.
+
+    ``start``: weights (a path without suffix) to fine-tune instead of a fresh net, such as the CamVid
+    net taught the synthetic worlds beside its own frames."""
     r = recipe
     epochs, batch, seed, real_share, box_share = r.epochs, r.batch, r.seed, r.real_share, r.box_share
     width, weight_power, loss, focus, paste = r.width, r.weight_power, r.loss, r.focus, r.paste
@@ -191,7 +198,12 @@ def train_segmenter(worlds, recipe=SegmenterRecipe(), out=None, progress=None, r
             xt, yt = torch.flip(xt, [3]), torch.flip(yt, [2])
         return xt, yt
 
-    net = fit_net(SegNet(width=width), x, y, Schedule(epochs, batch, 3e-3), rng, batch_fn,
+    net = SegNet(width=width)
+    if start is not None:
+        width = int(read_card(start).get("width", 16))
+        net = SegNet(width=width)
+        load_weights(net, start)
+    net = fit_net(net, x, y, Schedule(epochs, batch, r.lr), rng, batch_fn,
                   lambda out, t: seg_loss(out, t, weight, loss), progress)
     card = dict(model="SegNet", classes=SEG_CLASSES, input_size=SEG_INPUT, width=width,
                 output_size=(SEG_INPUT[0] // 2, SEG_INPUT[1] // 2),
@@ -208,7 +220,8 @@ def train_segmenter(worlds, recipe=SegmenterRecipe(), out=None, progress=None, r
                               batch=batch, seed=seed,
                               loss=f"{loss}: class-weighted cross-entropy (weights (total / count) ** {weight_power})"
                                    + (" + soft Dice" if loss == "ce+dice" else ""),
-                              optimizer="AdamW + one-cycle 3e-3"))
+                              optimizer=f"AdamW + one-cycle {r.lr:g}",
+                              start=None if start is None else Path(start).name))
     if out:
         save_model(net, out, card)
     return net, card
@@ -293,7 +306,8 @@ class TrainOptions:
     numbered within ``gtsdb_range``), ``gtsrb`` (a GTSRB folder), ``coco`` (COCO files) and ``mtsd`` (MTSD
     folders) add real frames and crops. Segmenter: ``camvid`` (its ``train`` split) adds real frames,
     ``real_share`` of each batch; ``gtsdb`` adds box-labelled frames (:func:`sign_box_labels`), ``box_share``;
-    ``loss``, ``focus``, ``paste``: see :class:`SegmenterRecipe`."""
+    ``loss``, ``focus``, ``paste``: see :class:`SegmenterRecipe`; ``start``: a segmenter to fine-tune (a
+    shipped name or a path), ``lr``: the peak rate (default 3e-3, 1e-3 when fine-tuning)."""
 
     out: Path | None = None
     epochs: int | None = None
@@ -311,6 +325,8 @@ class TrainOptions:
     focus: float = 0.0
     box_share: float = 0.25
     paste: float = 0.0
+    start: str | None = None
+    lr: float | None = None
 
 
 def train(kind, workdir, options=TrainOptions(), progress=None):
@@ -325,9 +341,11 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
     if kind == "segmenter":
         real = read_camvid(camvid, "train") if camvid else None
         boxes = sign_box_labels([f for f in read_gtsdb(gtsdb, *gtsdb_range) if f[1]]) if gtsdb else None
+        start = seg_weights_path(o.start) if o.start else None
+        lr = o.lr or (1e-3 if start else 3e-3)
         recipe = SegmenterRecipe(epochs=epochs or 12, seed=seed, real_share=o.real_share, box_share=o.box_share,
-                                 loss=o.loss, focus=o.focus, paste=o.paste)
-        net, card = train_segmenter(worlds, recipe, progress=progress, real=real, boxes=boxes)
+                                 loss=o.loss, focus=o.focus, paste=o.paste, lr=lr)
+        net, card = train_segmenter(worlds, recipe, progress=progress, real=real, boxes=boxes, start=start)
         card["training"]["camvid"] = str(camvid) if camvid else None
         card["training"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None
     elif kind == "detector":

@@ -19,6 +19,7 @@ from shapely.geometry import Point
 
 from mapstore.errors import BadInput, StoreExists
 from mapstore.geo import bearing_deg
+from mapstore.io import embedded as embedded_io
 from mapstore.io import gps as gps_io
 from mapstore.io import video as video_mod
 from mapstore.io.frames import frame_image_name, frames_dir
@@ -122,11 +123,17 @@ def _decode(source, is_video, track, start_time, fps, tmp, progress, side="front
         return dict(frames=frames, size=size, source_fps=None, fps=None, how=how, kind="images", warnings=[],
                     track=track, exifs=exifs)
     check_video(source)
-    embedded = gps_io.read_gpmf(source)
     if track is None:
+        embedded = embedded_io.read_embedded(source)
         if embedded is None:
-            raise BadInput(f"{source.name} carries no GPS of its own; pass --gps with a GPX, NMEA or CSV track")
+            raise BadInput(f"{source.name} carries no GPS of its own{embedded_io.missing_reader_hint()}; pass "
+                           f"--gps with a GPX, NMEA or CSV track")
         track = embedded
+    else:   # --gps comes first; the video's own track, if it has a sound one, still gives its clock
+        try:
+            embedded = embedded_io.read_embedded(source)
+        except BadInput:
+            embedded = None
     how = "--start-time"
     if start_time is None:
         start_time, how = video_start_time(source, embedded)
