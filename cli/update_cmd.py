@@ -72,9 +72,12 @@ def _say(drive, reports, version):
               help="A first drive only: the camera's focal length in pixels (as reconstruct --focal-px).")
 @click.option("--min-baseline-m", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
               help="A first drive only: metres between key frames (as reconstruct --min-baseline-m).")
+@click.option("--localizer-epochs", type=click.IntRange(min=1), default=20, show_default=True,
+              help="A first drive only: the localizer's training epochs (as train localizer --epochs).")
 @quiet_opt
 def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset, manifest, engine, scheduler,
-           georeg, detector, segmenter, radius, min_vehicles, min_days, focal_px, min_baseline_m, quiet):
+           georeg, detector, segmenter, radius, min_vehicles, min_days, focal_px, min_baseline_m,
+           localizer_epochs, quiet):
     """A drive through the map update, a version each step.
 
     On a store with no map the drive builds it: ingest, reconstruct, detect, build-map, train localizer.
@@ -85,7 +88,7 @@ def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset
 
     options = update_mod.UpdateOptions(detector=detector, segmenter=segmenter, radius=radius,
                                        min_vehicles=min_vehicles, min_days=min_days, focal_px=focal_px,
-                                       min_baseline_m=min_baseline_m)
+                                       min_baseline_m=min_baseline_m, localizer_epochs=localizer_epochs)
     if manifest is not None:
         if source or drive or vehicle or gps:
             raise click.UsageError("give either --manifest or SOURCE with --drive and --vehicle, not both")

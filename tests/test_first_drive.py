@@ -12,7 +12,7 @@ def test_a_fresh_store_takes_a_first_and_a_later_drive_with_one_update_each(tiny
     focal = json.loads((tiny_world / "world.json").read_text())["cameras"]["day1"]["fx"]
     day1, day2 = tiny_world / "day1", tiny_world / "day2"
     r = run_cli("update", store, day1 / "video.mp4", "--gps", day1 / "track.gpx", "--drive", "d1", "--vehicle", "car1",
-                "--focal-px", focal, "-q")
+                "--focal-px", focal, "--fps", 5, "--localizer-epochs", 2, "-q")
     assert r.exit_code == 0, r.output
     assert "update d1 (first drive, the map built from it)" in r.output, r.output
     with Store.open(store) as s:
@@ -21,7 +21,7 @@ def test_a_fresh_store_takes_a_first_and_a_later_drive_with_one_update_each(tiny
         assert s.count("geometric_cameras") > 0
     assert first[-5:] == ["ingest", "reconstruct", "detect", "build-map", "train-localizer"], first
     r = run_cli("update", store, day2 / "video.mp4", "--gps", day2 / "track.nmea", "--drive", "d2", "--vehicle", "car2",
-                "-q")
+                "--fps", 5, "-q")
     assert r.exit_code == 0, r.output
     assert "update d2 (later drive" in r.output, r.output
     with Store.open(store) as s:

@@ -105,7 +105,7 @@ def first_drive(store, d, options, progress=None):
             focal_px=o.focal_px, min_baseline_m=o.min_baseline_m), progress=progress),
         "detect": lambda: detect.run(store, d.drive, detector=o.detector, segmenter=o.segmenter, progress=progress),
         "build-map": lambda: build_map.run(store, progress=progress),
-        "train-localizer": lambda: train_localizer.run(store, progress=progress),
+        "train-localizer": lambda: train_localizer.run(store, epochs=o.localizer_epochs, progress=progress),
     }
     out = {}
     for step in FIRST_STEPS:
@@ -183,6 +183,7 @@ class UpdateOptions:
     min_days: int = 2
     focal_px: float | None = None      # a first drive's camera, as reconstruct --focal-px
     min_baseline_m: float = 1.0        # a first drive's key frames, as reconstruct --min-baseline-m
+    localizer_epochs: int = 20         # a first drive's localizer, as train localizer --epochs
 
 
 def is_first(store, drive):
