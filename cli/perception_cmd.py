@@ -1,6 +1,8 @@
 """mapstore train and eval: the perception models."""
 
 import json
+import shlex
+import sys
 from pathlib import Path
 
 import click
@@ -73,7 +75,8 @@ def _train_cmd(kind):
             options = training_mod.TrainOptions(
                 out=output, epochs=epochs, worlds=tuple(worlds), seed=seed, coco=tuple(coco), mtsd=tuple(mtsd),
                 gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb, camvid=camvid, spot_steps=spot_steps, loss=loss,
-                real_share=real_share, focus=focus, box_share=box_share, paste=paste, start=start, lr=lr)
+                real_share=real_share, focus=focus, box_share=box_share, paste=paste, start=start, lr=lr,
+                command=shlex.join(["mapstore", *sys.argv[1:]]))
             card, out = training_mod.train(kind, work, options, progress=cb)
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
         t = card["training"]

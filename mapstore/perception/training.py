@@ -327,6 +327,7 @@ class TrainOptions:
     paste: float = 0.0
     start: str | None = None
     lr: float | None = None
+    command: str | None = None   # the command line, written into the card so that it can be run again
 
 
 def train(kind, workdir, options=TrainOptions(), progress=None):
@@ -368,6 +369,8 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
         raise BadInput(f"unknown model {kind!r}; train detector or segmenter")
     card["training"]["seconds"] = round(time.perf_counter() - t0, 1)
     card["training"]["threads"] = torch.get_num_threads()
+    if o.command:
+        card["training"]["command"] = o.command
     card["licences"] = DATA_LICENCES
     save_model(net, out, card)
     return card, out
