@@ -443,3 +443,43 @@ def test_synthetic_worlds_with_photographed_sign_faces(tmp_path, run_cli):
                ["features"]}
     assert classes & set(faces) and classes - set(faces)   # photographed and drawn faces, side by side
     assert (plain / "day1" / "video.mp4").read_bytes() != (real / "day1" / "video.mp4").read_bytes()
+
+
+def test_spotter_batches_keep_their_real_share_and_a_segmenter_fine_tunes_from_shipped_weights(tmp_path):
+    """`train detector --spot-real-share` and `train segmenter --start`, CI-sized."""
+    need_realdata()
+    from mapstore.perception import nets
+    from mapstore.perception.segmenter import weights_path
+
+    world = tmp_path / "w"
+    synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
+    frames = [f for f in datasets.read_gtsdb(GTSDB, 100, 110) if f[1]][:4]
+    recipe = training.DetectorRecipe(epochs=1, n_per_class=4, spot_steps=2, spot_real_share=0.5)
+    _, card = training.train_detector([world], recipe, gtsdb=frames)
+    assert card["spotter"]["real_share"] == 0.5 and card["spotter"]["steps"] == 2
+    drawn = []
+    real = training_data.spot_frames(frames, ())
+    real_ids = {id(img) for img, _ in real}
+    orig = training_data.spot_batch
+
+    def counting(rng, fr, n, *a, **k):
+        drawn.append((n, all(id(img) in real_ids for img, _ in fr)))
+        return orig(rng, fr, n, *a, **k)
+
+    training.spot_batch = counting
+    try:
+        training.train_spotter(training_data.spot_frames((), [world]), steps=2, batch=8, real=real, real_share=0.25)
+    finally:
+        training.spot_batch = orig
+    assert drawn == [(6, False), (2, True)] * 2, drawn
+    # fine-tuning: a few steps at a small rate leave the shipped CamVid net nearly as it was
+    start = weights_path("real")
+    recipe = training.SegmenterRecipe(epochs=1, batch=4, lr=1e-6)
+    net, card = training.train_segmenter([world], recipe, start=start)
+    assert card["training"]["start"] == start.name and card["training"]["optimizer"] == "AdamW + one-cycle 1e-06"
+    shipped = nets.SegNet()
+    nets.load_weights(shipped, start)
+    a, b = net.state_dict(), shipped.state_dict()
+    conv = [k for k in a if k.endswith("weight") and a[k].dim() == 4]
+    assert max(float((a[k] - b[k]).abs().max()) for k in conv) < 1e-3
+    assert max(float((a[k] - nets.SegNet().state_dict()[k]).abs().max()) for k in conv) > 0.01

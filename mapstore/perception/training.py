@@ -237,6 +237,7 @@ class DetectorRecipe:
     seed: int = 0
     n_per_class: int = 150
     spot_steps: int = 3000
+    spot_real_share: float | None = None   # the share of each spotter batch cut from the real frames (None: by count)
 
 
 def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, extra=None, gtsdb=(), gtsrb=None,
@@ -255,7 +256,14 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     gtsdb = list(gtsdb)
-    spot = spotter or train_spotter(spot_frames(gtsdb, worlds), steps=spot_steps, seed=seed, progress=progress)
+    share = recipe.spot_real_share if gtsdb else None
+    if spotter is not None:
+        spot = spotter
+    elif share is None:
+        spot = train_spotter(spot_frames(gtsdb, worlds), steps=spot_steps, seed=seed, progress=progress)
+    else:   # more synthetic worlds must not thin out the real frames the spotter learns from
+        spot = train_spotter(spot_frames((), worlds), steps=spot_steps, seed=seed, progress=progress,
+                             real=spot_frames(gtsdb, ()), real_share=share)
     net = DetectorNet()
     net.spot.load_state_dict(spot.state_dict())
     miner = for_inference(spot)   # the spotter alone, to mine its false alarms
@@ -286,8 +294,8 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
     net.eval()
     card = dict(model="SpotNet spotter + SignNet classifier", classes=DET_CLASSES, crop=CROP, crop_pad=CROP_PAD,
                 threshold=SCORE_THRESHOLD, spotter=dict(width=SPOT_WIDTH, infer_width=SPOT_INFER_WIDTH,
-                                                        stride=SPOT_STRIDE,
-                                                          steps=spot_steps),
+                                                        stride=SPOT_STRIDE, steps=spot_steps,
+                                                        real_share=share),
                 training=dict(worlds=[str(w) for w in worlds], gtsdb_frames=len(gtsdb),
                               gtsdb_boxes=sum(len(b) for _, b in gtsdb), gtsrb=str(gtsrb) if gtsrb else None,
                               samples=len(x), hard_negatives=len(hard), real_samples=len(rx), epochs=epochs,
@@ -320,6 +328,7 @@ class TrainOptions:
     gtsrb: Path | None = None
     camvid: Path | None = None
     spot_steps: int = 3000
+    spot_real_share: float | None = None
     loss: str = "ce"
     real_share: float = 0.6
     focus: float = 0.0
@@ -361,7 +370,8 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
             skipped += k
         extra = (np.concatenate(extra_x), extra_n) if extra_x else None
         frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
-        recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, spot_steps=o.spot_steps)
+        recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, spot_steps=o.spot_steps,
+                                spot_real_share=o.spot_real_share)
         net, card = train_detector(worlds, recipe, progress=progress, extra=extra, gtsdb=frames, gtsrb=gtsrb)
         card["training"]["real_skipped_labels"] = skipped
         card["training"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None
@@ -385,16 +395,22 @@ DATA_LICENCES = {
 }
 
 
-def train_spotter(frames, steps=3000, batch=16, lr=3e-3, seed=0, progress=None):
-    """Train the sign spotter on :func:`spot_frames` crops (AdamW, one-cycle); returns the net."""
+def train_spotter(frames, steps=3000, batch=16, lr=3e-3, seed=0, progress=None, real=None, real_share=0.5):
+    """Train the sign spotter on :func:`spot_frames` crops (AdamW, one-cycle); returns the net. ``real``:
+    more spotter frames, ``real_share`` of every batch drawn from them."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = SpotNet()
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
     net.train()
+    n_real = int(round(real_share * batch)) if real else 0
     for step in range(steps):
-        x, h, b, m = spot_batch(rng, frames, batch)
+        x, h, b, m = spot_batch(rng, frames, batch - n_real)
+        if n_real:
+            parts = spot_batch(rng, real, n_real)
+            x = np.concatenate([parts[0], x])
+            h, b, m = (torch.cat([p, q]) for p, q in zip(parts[1:], (h, b, m)))
         loss = spotting.loss(net(to_tensor(augment_frames(rng, x))), h, b, m)
         opt.zero_grad()
         loss.backward()
