@@ -40,7 +40,7 @@ def read_embedded(path):
     """The GPS track embedded in a video, or None if it carries none (or ExifTool is not installed).
 
     The track's ``video_start`` is the UTC time of the video's first frame where the file says when
-    each fix was taken within the video (GoPro, CAMM, Novatek); otherwise it is left to the container's
+    each fix was taken within the video (GoPro, CAMM); otherwise it is left to the container's
     clock. A track that is there but unusable (impossible coordinates, no times) raises BadInput naming
     the file."""
     track = gps_io.read_gpmf(path)

@@ -198,10 +198,10 @@ def train_segmenter(worlds, recipe=SegmenterRecipe(), out=None, progress=None, r
             xt, yt = torch.flip(xt, [3]), torch.flip(yt, [2])
         return xt, yt
 
+    if start is not None:   # the net's width is the start's, whatever the recipe says
+        width = int(read_card(start).get("width", 16))
     net = SegNet(width=width)
     if start is not None:
-        width = int(read_card(start).get("width", 16))
-        net = SegNet(width=width)
         load_weights(net, start)
     net = fit_net(net, x, y, Schedule(epochs, batch, r.lr), rng, batch_fn,
                   lambda out, t: seg_loss(out, t, weight, loss), progress)
