@@ -54,8 +54,9 @@ def test_a_first_drive_builds_the_map_through_update_and_resumes_where_it_stoppe
         head = s.head()
         assert not update.has_map(s) and update.first_done_steps(s, "day1") == list(update.FIRST_STEPS[:4])
     day1 = small_world / "day1"
+    # two epochs: the test is of the resumed steps, not of the localizer's quality (test_realtime has that)
     args = ["update", path, day1 / "video.mp4", "--gps", day1 / "track.gpx", "--drive", "day1", "--vehicle", "v1",
-            "-q"]
+            "--localizer-epochs", 2, "-q"]
     r = run_cli(*args)
     assert r.exit_code == 0, r.output
     assert ("update day1 (first drive, the map built from it): ingest done before; reconstruct done before; "
