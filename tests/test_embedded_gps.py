@@ -2,7 +2,6 @@
 
 import csv
 import datetime as dt
-import shutil
 import sys
 from pathlib import Path
 
@@ -143,4 +142,6 @@ def test_a_video_whose_embedded_fixes_have_no_time_is_refused(tmp_path):
     with pytest.raises(BadInput, match="no times"):
         embedded.track_from_exiftool({"Doc1:GPSLatitude": 52.5, "Doc1:GPSLongitude": 13.4}, "x.mp4")
     assert embedded.track_from_exiftool({"Main:Duration": 3.0}, "x.mp4") is None
-    assert shutil.which("exiftool") == embedded.exiftool()
+    assert embedded._exif_time("2024:01:13 17:56:33.5+01:00") == dt.datetime(2024, 1, 13, 16, 56, 33, 500000,
+                                                                               tzinfo=dt.UTC)
+    assert embedded._exif_time("0000:00:00 00:00:00") is None

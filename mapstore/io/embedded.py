@@ -49,6 +49,15 @@ def read_embedded(path):
     return read_exiftool(path)
 
 
+def read_clock(path):
+    """The embedded track of a video whose GPS is given another way (--gps): only its clock is wanted, so
+    a damaged one is None rather than an error."""
+    try:
+        return read_embedded(path)
+    except BadInput:
+        return None
+
+
 def read_exiftool(path):
     """The GPS fixes ExifTool finds embedded in ``path`` as a Track, or None if there are none."""
     exe = exiftool()
@@ -115,11 +124,7 @@ def _exif_time(text):
     """ExifTool's ``YYYY:MM:DD HH:MM:SS[.f][Z|+hh:mm]`` as a UTC datetime, or None."""
     if not isinstance(text, str) or len(text) < 19:
         return None
-    iso = text[:4] + "-" + text[5:7] + "-" + text[8:10] + "T" + text[11:]
-    try:
-        t = dt.datetime.fromisoformat(iso.replace("Z", "+00:00"))
-    except ValueError:
+    try:   # its date's colons made ISO 8601's dashes; the rest is ISO already
+        return gps_io.parse_time(text[:4] + "-" + text[5:7] + "-" + text[8:10] + "T" + text[11:])
+    except BadInput:
         return None
-    if t.tzinfo is None:   # GPS times are UTC
-        t = t.replace(tzinfo=dt.UTC)
-    return t.astimezone(dt.UTC)

@@ -211,10 +211,7 @@ def clip_track(clip, given=None):
     the same name beside it (GPX, NMEA, CSV, a BlackVue .gps). The embedded track is read with --gps too,
     for the clip's start time."""
     if given is not None:
-        try:
-            return given, embedded_io.read_embedded(clip)
-        except BadInput:   # its own track is damaged, the one given is used: the clip still has a clock
-            return given, None
+        return given, embedded_io.read_clock(clip)
     embedded = embedded_io.read_embedded(clip)
     if embedded is not None:
         return embedded, embedded

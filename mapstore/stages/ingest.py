@@ -130,10 +130,7 @@ def _decode(source, is_video, track, start_time, fps, tmp, progress, side="front
                            f"--gps with a GPX, NMEA or CSV track")
         track = embedded
     else:   # --gps comes first; the video's own track, if it has a sound one, still gives its clock
-        try:
-            embedded = embedded_io.read_embedded(source)
-        except BadInput:
-            embedded = None
+        embedded = embedded_io.read_clock(source)
     how = "--start-time"
     if start_time is None:
         start_time, how = video_start_time(source, embedded)
