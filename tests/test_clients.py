@@ -35,23 +35,17 @@ def test_ogrinfo_lists_every_layer_with_type_and_srs(filled_store):
     listed = dict(line.split(": ", 1)[1].rsplit(" (", 1) for line in out.splitlines() if ": " in line)
     with Store.open(filled_store) as s:
         for lay in s.layers().values():
-            for name in (lay.name, lay.current_view):
+            for name in (lay.name, lay.current_view, lay.history_view):
                 if lay.geometry:
                     expect = "3D Point)" if lay.has_z else "Polygon)"
                     assert listed[name] == expect, name
                 else:
                     assert listed[name] == "None)", name
-    info = subprocess.run(["ogrinfo", "-ro", "-so", "-json", str(filled_store), "semantic_signs_current"],
-                          capture_output=True, text=True)
-    if info.returncode == 0 and info.stdout.strip().startswith("{"):
-        doc = json.loads(info.stdout)
-        layer = doc["layers"][0]
-        assert layer["featureCount"] == 15
-        assert layer["geometryFields"][0]["coordinateSystem"]["projjson"]["id"]["code"] == 4326
-    else:
-        info = subprocess.run(["ogrinfo", "-ro", "-so", str(filled_store), "semantic_signs_current"],
+    # the layer's own name is the map now (15 signs), as its _current view; _history holds all 20 states
+    for name, count in (("semantic_signs", 15), ("semantic_signs_current", 15), ("semantic_signs_history", 20)):
+        info = subprocess.run(["ogrinfo", "-ro", "-so", str(filled_store), name],
                               capture_output=True, text=True, check=True).stdout
-        assert "Feature Count: 15" in info and 'ID["EPSG",4326]' in info
+        assert f"Feature Count: {count}" in info and 'ID["EPSG",4326]' in info, name
 
 
 def test_gdal_validator_reports_no_error(filled_store):
@@ -75,7 +69,8 @@ def test_fiona_and_geopandas_read_the_same_features(filled_store):
     assert list(theirs["sign_class"]) == list(ours["sign_class"])
     assert all(a.equals_exact(b, 1e-12) for a, b in zip(theirs.geometry, ours.geometry))
     assert theirs.crs.to_epsg() == 4326
-    all_rows = gpd.read_file(filled_store, layer="semantic_signs")
+    assert len(gpd.read_file(filled_store, layer="semantic_signs")) == 15
+    all_rows = gpd.read_file(filled_store, layer="semantic_signs_history")
     assert len(all_rows) == 20 and all_rows["v_removed"].notna().sum() == 5
     pts = gpd.read_file(filled_store, layer="geometric_points_current")
     assert len(pts) == len(points) == 30 and pts.geometry.has_z.all()
@@ -92,10 +87,12 @@ def test_qgis_opens_lists_and_renders(filled_store, tmp_path):
     seen = json.loads(r.stdout.strip().splitlines()[-1])
     with Store.open(filled_store) as s:
         for lay in s.layers().values():
-            for name in (lay.name, lay.current_view):
+            for name in (lay.name, lay.current_view, lay.history_view):
                 assert seen[name]["valid"], name
     assert seen["semantic_signs_current"]["features"] == seen["semantic_signs_current"]["drawn"] == 15
-    assert seen["semantic_signs"]["features"] == 20
+    assert seen["semantic_signs"]["features"] == seen["semantic_signs"]["drawn"] == 15
+    assert seen["semantic_signs"]["features"] == 15 and seen["semantic_signs_history"]["features"] == 20
+    assert seen["semantic_signs"]["renderer"] == "categorizedSymbol"
     assert seen["semantic_signs_current"]["crs"] == "EPSG:4326"
     assert seen["cautionary_areas_current"]["geometry"].startswith("Polygon")
     # the default styles in layer_styles: QGIS draws signs by colour and changes by type and status at once

@@ -103,12 +103,17 @@ def _edit_past_the_triggers(path, sql):
 
 
 def test_rows_edited_past_the_versions_rules_are_found(big_store, run_cli):
-    # a removed state of feature 1 alive again beside its own current state; a row added at version 99
-    _edit_past_the_triggers(big_store, "UPDATE semantic_signs SET v_removed = NULL WHERE feature_id = 1")
+    # a removed feature alive again in the store's past; a row added at version 99
+    _edit_past_the_triggers(big_store, "UPDATE semantic_signs_past SET v_removed = NULL WHERE feature_id = 1")
     _edit_past_the_triggers(big_store, "UPDATE semantic_signs SET v_added = 99 WHERE feature_id = 50")
+    # a state of feature 60 in its past that overlaps its current one (both alive at version 2)
+    _edit_past_the_triggers(big_store, "INSERT INTO semantic_signs_past (fid, feature_id, v_added, v_removed, "
+                                       "sign_class) VALUES (100000, 60, 2, 3, 'regulatory--stop--g1')")
     found = integrity.check(big_store)
     assert found["sqlite"] == [] and found["rtree"] == []
     assert "semantic_signs: 1 row(s) added at a version the store does not have" in found["versions"]
+    assert "semantic_signs: 1 state(s) in semantic_signs_past that no version ended" in found["versions"]
+    assert any(l.startswith("semantic_signs: feature 60 has two states alive at once") for l in found["versions"])
     r = run_cli("info", big_store, "--check")
     _assert_damaged(r, big_store)
     assert "check: semantic_signs: 1 row(s) added at a version the store does not have" in r.output

@@ -78,8 +78,11 @@ def test_rtree_rows_equal_features(store_path):
         w.update("semantic_signs", [dict(sign(i, lon=14.0), feature_id=f) for i, f in enumerate(ids[:10])])
     s.close()
     con = sqlite3.connect(store_path)
+    # the layer's table is the current map: 50 signs; the 10 states that version b ended are its history
     n_rows = con.execute("SELECT count(*) FROM semantic_signs").fetchone()[0]
-    assert n_rows == 60
+    assert n_rows == 50
+    assert con.execute("SELECT count(*) FROM semantic_signs_past WHERE v_removed = 2").fetchone()[0] == 10
+    assert con.execute("SELECT count(*) FROM semantic_signs_history").fetchone()[0] == 60
     assert con.execute("SELECT count(*) FROM rtree_semantic_signs_geom").fetchone()[0] == n_rows
     # the index answers a bounding-box query like GDAL would ask it
     hits = con.execute(
@@ -294,3 +297,82 @@ def test_no_read_goes_through_gdal_while_qgis_has_the_file_in_wal_mode(store_pat
     assert not gpkg.in_wal_mode(store_path)
     with Store.open(store_path) as s:
         assert _both_reads(s, "semantic_signs", monkeypatch)[2]
+
+
+def test_a_store_of_schema_0011_keeps_every_version_and_its_name_becomes_the_map(tmp_path, monkeypatch):
+    """Schema 0012: the plain layer name holds the current map, ``_history`` every state; a store made
+    before it reads back every version as it did, and a client's unsealed edit is kept."""
+    import mapstore.store.migrations as st
+    from mapstore.store import integrity
+
+    p = tmp_path / "old.gpkg"
+    known = migrations()
+    assert known[-1][0] == "0012_history_tables"
+    monkeypatch.setattr(st, "migrations", lambda: known[:-1])
+    with Store.create(p) as s:
+        with s.stage("a") as w:
+            ids = w.add("semantic_signs", [sign(i) for i in range(8)])
+        with s.stage("b") as w:
+            w.update("semantic_signs", [dict(sign(i, lon=13.5), feature_id=f) for i, f in enumerate(ids[:3])])
+            w.remove("semantic_signs", ids[6:])
+        with s.stage("c") as w:
+            w.remove("semantic_signs", ids[:1])
+        before = {v: s.read("semantic_signs", at=v) for v in range(4)}
+        diff = s.diff(1)["semantic_signs"]
+    con = sqlite3.connect(p)
+    gpkg.register_functions(con)   # the R-tree's triggers call them, as GDAL's and QGIS's connections have
+    assert con.execute("SELECT count(*) FROM semantic_signs").fetchone()[0] == 11   # every state, before 0012
+    with con:   # an editor's change, not yet a version when the new mapstore opens the store
+        con.execute("UPDATE semantic_signs SET confidence = 0.25 WHERE feature_id = 4 AND v_removed IS NULL")
+    con.close()
+    monkeypatch.undo()
+
+    with Store.open(p, write=True) as s:
+        assert s.head() == 4 and s.version(4)["command"] == "edit"
+        for v, df in before.items():
+            assert s.read("semantic_signs", at=v).equals(df), v
+        again = s.diff(1, 3)["semantic_signs"]
+        assert (len(again.added), len(again.removed), len(again.modified)) == \
+            (len(diff.added), len(diff.removed), len(diff.modified)) == (0, 3, 2)
+        assert s.read("semantic_signs").set_index("feature_id").loc[4, "confidence"] == 0.25
+        with s.stage("d") as w:   # a new feature's id is past every feature's, the ended ones' too
+            (new,) = w.add("semantic_signs", [sign(20)])
+        assert new == 9
+    con = sqlite3.connect(p)
+    current = con.execute("SELECT count(*) FROM semantic_signs").fetchone()[0]
+    assert current == 6 and con.execute("SELECT count(*) FROM semantic_signs WHERE v_removed IS NOT NULL"
+                                        ).fetchone()[0] == 0
+    assert con.execute("SELECT count(*) FROM semantic_signs_past").fetchone()[0] == 7
+    assert con.execute("SELECT count(*) FROM semantic_signs_history").fetchone()[0] == 13
+    assert con.execute("SELECT count(*) FROM semantic_signs_current").fetchone()[0] == current
+    assert con.execute("SELECT count(*) FROM rtree_semantic_signs_geom").fetchone()[0] == current
+    listed = {r[0] for r in con.execute("SELECT table_name FROM gpkg_contents")}
+    assert {"semantic_signs", "semantic_signs_current", "semantic_signs_history"} <= listed
+    assert "semantic_signs_past" not in listed
+    styled = {r[0] for r in con.execute("SELECT f_table_name FROM layer_styles")}
+    assert {"semantic_signs", "semantic_signs_current", "semantic_signs_history"} <= styled
+    con.close()
+    found = integrity.check(p, full=True)
+    assert found["checked"] == ["integrity_check", "rtree", "versions"]
+    assert not (found["sqlite"] or found["rtree"] or found["versions"]), found
+
+
+def test_an_ended_state_left_in_the_table_of_current_features_is_found(store_path):
+    from mapstore.store import integrity
+
+    with Store.open(store_path, write=True) as s:
+        with s.stage("a") as w:
+            w.add("semantic_signs", [sign(i) for i in range(3)])
+        with s.stage("b") as w:
+            w.add("semantic_signs", [sign(5)])
+    con = sqlite3.connect(store_path)
+    gpkg.register_functions(con)
+    with con:   # as a tool that knew nothing of the triggers would leave it
+        con.execute("DROP TRIGGER mapstore_history_semantic_signs_update")
+        con.execute("INSERT INTO mapstore_writing (command) VALUES ('test')")
+        con.execute("UPDATE semantic_signs SET v_removed = 2 WHERE feature_id = 1")
+        con.execute("DELETE FROM mapstore_writing")
+    con.close()
+    found = integrity.check(store_path)
+    assert found["versions"] == ["semantic_signs: 1 ended state(s) in the table of current features "
+                                 "(they belong in semantic_signs_past)"]

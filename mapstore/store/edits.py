@@ -9,8 +9,9 @@ the bookkeeping itself with triggers, in the manner of Kart's working copies:
   the last version into ``mapstore_edits_<layer>`` (only the first edit of a
   row counts: that is the state history must keep), and that refuse edits which
   would break the versioning (``fid``, ``feature_id``, ``v_added``,
-  ``v_removed``); rows of history are left as they are (an ``UPDATE ... WHERE
-  feature_id = 1`` changes the feature's current state only);
+  ``v_removed``). Since schema 0012 the table holds current states only, and
+  history is out of an editor's reach in ``<layer>_past``
+  (:mod:`mapstore.store.history`);
 - a feature added to a table without ``feature_id`` (as QGIS and GDAL add
   one) gets the next feature id; its ``v_added`` stays empty until the edit
   becomes a version;
@@ -18,8 +19,7 @@ the bookkeeping itself with triggers, in the manner of Kart's working copies:
   (``ogrinfo -sql``, sqlite3) edits the current state. GDAL's feature API
   (QGIS, fiona) cannot save through a view: it counts the rows the statement
   itself changed, which for a view is none, and calls the edit failed. Those
-  clients edit the layer's table, in QGIS with the filter ``"v_removed" IS NULL``
-  (the current state).
+  clients edit the layer's table, the layer's own name.
 
 Triggers fire per row and SQLite tells them neither where a client's
 transaction ends nor which program the client is, so the log is turned into a
@@ -39,7 +39,7 @@ import re
 from shapely.geometry import Point
 
 from mapstore.errors import BadInput
-from mapstore.store import gpkg
+from mapstore.store import gpkg, history
 from mapstore.taxonomy import MAP_CLASSES, OTHER_SIGN, SIGN_COLORS, short_name
 
 WRITING = "mapstore_writing"   # a row while mapstore itself writes (never committed)
@@ -107,6 +107,13 @@ def _install_layer(conn, t):
     old = ", ".join(f"OLD.{c}" for c in rest)
     log_cols = ", ".join(["fid", _OP, _WHEN] + rest)
     v = f"{t}_current"
+    # a new feature's id comes after every id of the layer, its past's too (schema 0012)
+    next_feature = f"(SELECT coalesce(max(feature_id), 0) + 1 FROM {t})"
+    if conn.execute("SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = ?",
+                    (f"{t}_past",)).fetchone()[0]:
+        p = history.past_table(t)
+        next_feature = (f"(SELECT max(coalesce((SELECT max(feature_id) FROM {t}), 0), "
+                        f"coalesce((SELECT max(feature_id) FROM {p}), 0)) + 1)")
     kept = (f"mapstore: fid, feature_id, v_added and v_removed of {t} are kept by mapstore and cannot be edited; "
             "edit the other columns, or delete the feature")
     # every name below is a column or table of the store's own schema, checked by check_identifier
@@ -145,7 +152,7 @@ END""",
 BEGIN
   INSERT OR IGNORE INTO {log} (fid, {_OP}, {_WHEN}) VALUES (NEW.fid, 'insert', {_NOW});
   INSERT INTO {WRITING} (command) VALUES ('edit');
-  UPDATE {t} SET feature_id = (SELECT coalesce(max(feature_id), 0) + 1 FROM {t})
+  UPDATE {t} SET feature_id = {next_feature}
    WHERE fid = NEW.fid AND NEW.feature_id IS NULL;
   DELETE FROM {WRITING};
 END""",
@@ -193,7 +200,9 @@ def seal(store, writer):
         got = dict(added=[], modified=[], removed=[])
         # t, rest: the store's own table and column names, each through check_identifier (_layers, _columns)
         sel = f"SELECT {', '.join(rest)} FROM {t} WHERE fid = ?"
-        insert = f"INSERT INTO {t} ({', '.join(['fid'] + rest)}) VALUES ({', '.join('?' * (len(rest) + 1))})"
+        # an ended state goes straight to the layer's past (schema 0012), with a fid of its own
+        ended = history.past_table(t) if history.installed(conn) else t
+        insert = f"INSERT INTO {ended} ({', '.join(['fid'] + rest)}) VALUES ({', '.join('?' * (len(rest) + 1))})"
         for r in rows:
             r = dict(zip(logged, r))
             fid = r["fid"]
@@ -209,12 +218,12 @@ def seal(store, writer):
                 got["added"].append(feature)
                 continue
             old = [r[c] for c in rest]
-            history = dict(zip(rest, old), v_removed=writer.version)
+            state = dict(zip(rest, old), v_removed=writer.version)
             if cur is None:                           # deleted: its last state comes back as history
-                conn.execute(insert, [fid] + [history[c] for c in rest])
+                conn.execute(insert, [fid] + [state[c] for c in rest])
                 got["removed"].append(r["feature_id"])
             elif not _same(lay, dict(zip(rest, cur)), dict(zip(rest, old))):
-                conn.execute(insert, [None] + [history[c] for c in rest])
+                conn.execute(insert, [history_fid(conn, t)] + [state[c] for c in rest])
                 conn.execute(gpkg.ddl("UPDATE {t} SET v_added = ? WHERE fid = ?", t=t), (writer.version, fid))
                 got["modified"].append(r["feature_id"])
         conn.execute(gpkg.ddl("DELETE FROM {l}", l=log))
@@ -224,14 +233,25 @@ def seal(store, writer):
     return out
 
 
+def history_fid(conn, t):
+    """A fid for a state written into the past: the next of the layer's, which the table's AUTOINCREMENT is
+    told, so that it never gives the number to a new row (fids are unique over a layer's whole history)."""
+    if not history.installed(conn):
+        return None
+    fid = history.next_ids(conn, t)[0] + 1
+    if not conn.execute("UPDATE sqlite_sequence SET seq = max(seq, ?) WHERE name = ?", (fid, t)).rowcount:
+        conn.execute("INSERT INTO sqlite_sequence (name, seq) VALUES (?, ?)", (t, fid))
+    return fid
+
+
 def _fresh_feature_id(conn, t, feature_id, fid):
     """The feature id an added row keeps: its own unless another row (of any version) has it."""
     if feature_id is not None:
-        clash = conn.execute(gpkg.ddl("SELECT count(*) FROM {t} WHERE feature_id = ? AND fid != ?", t=t),
-                             (feature_id, fid)).fetchone()[0]
+        clash = conn.execute(gpkg.ddl("SELECT count(*) FROM {h} WHERE feature_id = ? AND fid != ?",
+                                      h=history.all_states(conn, t)), (feature_id, fid)).fetchone()[0]
         if not clash:
             return int(feature_id)
-    return int(conn.execute(gpkg.ddl("SELECT coalesce(max(feature_id), 0) + 1 FROM {t}", t=t)).fetchone()[0])
+    return history.next_ids(conn, t)[1] + 1
 
 
 def _same(lay, a, b):

@@ -13,12 +13,13 @@ The file is opened read-only here, so a check never writes to a damaged store.
 
 import sqlite3
 
-from mapstore.store import gpkg
+from mapstore.store import gpkg, history
 
 # beyond this many, SQLite's findings are counted, not listed
 MAX_LISTED = 10
-# PRAGMA takes no bound parameters: the two statements are fixed text, chosen by name
-_PRAGMAS = {"quick_check": "PRAGMA quick_check(11)", "integrity_check": "PRAGMA integrity_check(11)"}
+# PRAGMA takes no bound parameters: the two statements are fixed text, chosen by name (one finding more
+# than are listed, to tell that there are more)
+_PRAGMAS = {p: f"PRAGMA {p}({MAX_LISTED + 1:d})" for p in ("quick_check", "integrity_check")}
 
 
 def check(path, full=False):
@@ -98,17 +99,28 @@ def _versions(conn, layers):
         # a client's new row waits for its v_added until the next mapstore command seals the edit
         unsealed = f"mapstore_edits_{t}" in pending and conn.execute(
             gpkg.ddl("SELECT EXISTS (SELECT 1 FROM {e})", e=f"mapstore_edits_{t}")).fetchone()[0]
+        h = history.all_states(conn, t)   # every state: the table's current ones and their past
         (bad_added,) = conn.execute(gpkg.ddl(
-            "SELECT count(*) FROM {t} WHERE " + ("v_added IS NOT NULL AND " if unsealed else "") +
-            "(v_added IS NULL OR v_added NOT IN (SELECT id FROM versions))", t=t)).fetchone()
+            "SELECT count(*) FROM {h} WHERE " + ("v_added IS NOT NULL AND " if unsealed else "") +
+            "(v_added IS NULL OR v_added NOT IN (SELECT id FROM versions))", h=h)).fetchone()
         (bad_removed,) = conn.execute(gpkg.ddl(
-            "SELECT count(*) FROM {t} WHERE v_removed IS NOT NULL "
-            "AND (v_removed NOT IN (SELECT id FROM versions) OR v_removed <= v_added)", t=t)).fetchone()
+            "SELECT count(*) FROM {h} WHERE v_removed IS NOT NULL "
+            "AND (v_removed NOT IN (SELECT id FROM versions) OR v_removed <= v_added)", h=h)).fetchone()
+        # schema 0012: the table holds the current states, its past the ended ones
+        (ended_here,) = conn.execute(gpkg.ddl("SELECT count(*) FROM {t} WHERE v_removed IS NOT NULL", t=t)
+                                     ).fetchone() if h != t else (0,)
+        (open_past,) = conn.execute(gpkg.ddl("SELECT count(*) FROM {p} WHERE v_removed IS NULL",
+                                             p=history.past_table(t))).fetchone() if h != t else (0,)
         overlaps = conn.execute(gpkg.ddl(
-            "SELECT a.feature_id, a.fid, b.fid FROM {t} a JOIN {t} b ON a.feature_id = b.feature_id "
+            "SELECT a.feature_id, a.fid, b.fid FROM {h} a JOIN {h} b ON a.feature_id = b.feature_id "
             "AND a.fid < b.fid AND a.v_added < coalesce(b.v_removed, 9e18) "
-            "AND b.v_added < coalesce(a.v_removed, 9e18) ORDER BY a.feature_id LIMIT ?", t=t),
+            "AND b.v_added < coalesce(a.v_removed, 9e18) ORDER BY a.feature_id LIMIT ?", h=h),
             (MAX_LISTED,)).fetchall()
+        if ended_here:
+            problems.append(f"{t}: {ended_here} ended state(s) in the table of current features "
+                            f"(they belong in {t}_past)")
+        if open_past:
+            problems.append(f"{t}: {open_past} state(s) in {t}_past that no version ended")
         if bad_added:
             problems.append(f"{t}: {bad_added} row(s) added at a version the store does not have")
         if bad_removed:

@@ -9,12 +9,19 @@ import importlib.resources
 import sqlite3
 
 from mapstore.errors import NotAGeoPackage, NotAMapstore, ReadOnlyStore, StoreTooNew, damaged, is_damaged
-from mapstore.store import edits, gpkg
+from mapstore.store import edits, gpkg, history
 from mapstore.store.styles import install
 
 
 def _install_styles(conn):
     install(conn)
+
+
+def _split_history(conn):
+    """Migration 0012: each layer's table keeps its current rows; the rest move to its past, shown with them
+    by ``<layer>_history`` (:mod:`mapstore.store.history`)."""
+    history.install(conn)
+    install(conn, suffixes=("_history",))
 
 
 def _relax(conn, table, replacements, migration):
@@ -68,7 +75,7 @@ def _current_indexes(conn):
 
 # what a migration needs that is easier to do in Python than to write in SQL
 _POST_STEPS = {"0007_layer_styles": _install_styles, "0008_frame_time_optional": _frame_time_optional,
-               "0009_edit_tracking": _ids_optional, "0010_sign_aggregation": _current_indexes}
+               "0009_edit_tracking": _ids_optional, "0010_sign_aggregation": _current_indexes, history.MIGRATION: _split_history}
 
 
 def utc_now():
@@ -114,10 +121,11 @@ def apply(conn, name, sql):
     tracked = edits.installed(conn)
     if tracked:   # a migration's own writes are mapstore's, not an editor's
         conn.execute("INSERT INTO mapstore_writing (command) VALUES ('migrate')")
+    split = history.installed(conn)
+    if split:   # the views and triggers that name every column are made again from the new columns below
+        history.drop_derived(conn)
     for stmt in _statements(sql):
         conn.execute(stmt)
-    if tracked:
-        conn.execute("DELETE FROM mapstore_writing")
     for (table,) in conn.execute("SELECT table_name FROM mapstore_layers").fetchall():
         if table in before:
             continue
@@ -150,6 +158,10 @@ def apply(conn, name, sql):
             gpkg.create_rtree(conn, t, geom[0])
     if name in _POST_STEPS:
         _POST_STEPS[name](conn)
+    if split:
+        history.install(conn)
+    if tracked:
+        conn.execute("DELETE FROM mapstore_writing")
     if edits.installed(conn):
         edits.install(conn)   # the edit triggers follow every layer's columns as the schema grows
     conn.execute("INSERT INTO mapstore_migrations VALUES (?, ?)", (name, utc_now()))

@@ -5,9 +5,11 @@ through :meth:`Store.stage`, which is one SQLite transaction and one row of the
 ``versions`` table: it commits on success and rolls back on any error,
 Ctrl-C included, so a store is always at a complete version.
 
-Versioning: each table row is one state of one feature (``feature_id``),
-alive from version ``v_added`` until ``v_removed``. Reading "at version v"
-selects ``v_added <= v AND (v_removed IS NULL OR v_removed > v)``.
+Versioning: each row is one state of one feature (``feature_id``), alive
+from version ``v_added`` until ``v_removed``. A layer's table holds the
+current states; ``<layer>_history`` every state (:mod:`mapstore.store.history`).
+Reading "at version v" selects ``v_added <= v AND (v_removed IS NULL OR
+v_removed > v)`` from the history.
 """
 
 import datetime as _dt
@@ -34,7 +36,7 @@ from mapstore.errors import (
     disk_full,
     is_disk_full,
 )
-from mapstore.store import arrow_read, edits, folders, gpkg, migrations, versions
+from mapstore.store import arrow_read, edits, folders, gpkg, history, migrations, versions
 from mapstore.store.blobs import json_default
 from mapstore.store.migrations import utc_now
 from mapstore.store.writer import VERSION_COLUMNS, Writer, _dtype
@@ -63,6 +65,10 @@ class Layer:
     @property
     def current_view(self):
         return self.name + "_current"
+
+    @property
+    def history_view(self):
+        return self.name + "_history"
 
 
 class Store:
@@ -201,8 +207,9 @@ class Store:
         """The :class:`Layer` called ``name``; raises NoSuchLayer with the valid names."""
         layers = self.layers()
         if name not in layers:
-            if isinstance(name, str) and name.endswith("_current") and name[:-8] in layers:
-                return layers[name[:-8]]
+            for suffix in ("_current", "_history"):
+                if isinstance(name, str) and name.endswith(suffix) and name[: -len(suffix)] in layers:
+                    return layers[name[: -len(suffix)]]
             raise NoSuchLayer(f"no layer {name!r} in {self.path.name}; layers are: {', '.join(layers)}")
         return layers[name]
 
@@ -279,21 +286,25 @@ class Store:
             return "v_removed IS NULL", ()
         return "v_added <= ? AND (v_removed IS NULL OR v_removed > ?)", (at, at)
 
+    def _states(self, lay, at):
+        """Where a read at ``at`` looks: the layer's table for the current state, else its whole history."""
+        return lay.name if at is None else history.all_states(self._conn, lay.name)
+
     def count(self, layer, at=None, where=None, args=()):
         """Number of features of a layer at a version (current by default); ``where`` as in :meth:`read`."""
         lay = self.layer(layer)
         cond, cargs = self._alive(at)
         if where:
             cond = f"({cond}) AND ({where})"
-        sql = gpkg.ddl("SELECT count(*) FROM {t} WHERE ", t=lay.name) + cond  # cond: mapstore's own condition
+        sql = gpkg.ddl("SELECT count(*) FROM {t} WHERE ", t=self._states(lay, at)) + cond  # mapstore's own cond
         return self._conn.execute(sql, (*cargs, *args)).fetchone()[0]
 
-    def _select(self, lay, where, args, with_version=False):
+    def _select(self, lay, where, args, with_version=False, table=None):
         cols = ["feature_id"] + (["fid", "v_added", "v_removed"] if with_version else []) + lay.columns
         sel = ", ".join(cols + ([lay.geometry] if lay.geometry else []))
         for c in cols:
             gpkg.check_identifier(c)
-        sql = "SELECT " + sel + gpkg.ddl(" FROM {t} WHERE ", t=lay.name) + where + " ORDER BY feature_id"
+        sql = "SELECT " + sel + gpkg.ddl(" FROM {t} WHERE ", t=table or lay.name) + where + " ORDER BY feature_id"
         cur = self._conn.execute(sql, args)
         return cols, cur.fetchall()
 
@@ -328,7 +339,7 @@ class Store:
         cond, cargs = self._alive(at)
         if where:
             cond = f"({cond}) AND ({where})"
-        cols, rows = self._select(lay, cond, tuple(cargs) + tuple(args))
+        cols, rows = self._select(lay, cond, tuple(cargs) + tuple(args), table=self._states(lay, at))
         return self._frame(lay, cols, rows)
 
     def query(self, sql, args=()):
@@ -344,7 +355,7 @@ class Store:
         if at is not None:
             self._check_version(at)
         cond, args = self._alive(at)
-        cols, rows = self._select(lay, cond, args)
+        cols, rows = self._select(lay, cond, args, table=self._states(lay, at))
         return [versions.row_dict(lay, cols, r) for r in rows]
 
     def stream(self, layer, columns, where=None, args=(), batch=64):
@@ -573,6 +584,7 @@ class Store:
     def _update_contents(self, lay):
         now = utc_now()
         names = (lay.name, lay.current_view)
+        grows = lay.history_view   # every state ever: its extent only grows
         if lay.geometry:
             t = f"rtree_{lay.name}_{lay.geometry}"
             ext = self._conn.execute(gpkg.ddl("SELECT min(minx), min(miny), max(maxx), max(maxy) FROM {t}",
@@ -583,7 +595,14 @@ class Store:
                     " WHERE table_name = ?",
                     (now, *ext, n),
                 )
+            if ext[0] is not None:
+                self._conn.execute(
+                    "UPDATE gpkg_contents SET last_change = ?, min_x = min(coalesce(min_x, ?), ?),"
+                    " min_y = min(coalesce(min_y, ?), ?), max_x = max(coalesce(max_x, ?), ?),"
+                    " max_y = max(coalesce(max_y, ?), ?) WHERE table_name = ?",
+                    (now, ext[0], ext[0], ext[1], ext[1], ext[2], ext[2], ext[3], ext[3], grows))
+            else:
+                self._conn.execute("UPDATE gpkg_contents SET last_change = ? WHERE table_name = ?", (now, grows))
         else:
-            for n in names:
+            for n in (*names, grows):
                 self._conn.execute("UPDATE gpkg_contents SET last_change = ? WHERE table_name = ?", (now, n))
-

@@ -114,11 +114,12 @@ DEFAULTS = {
 }
 
 
-def install(conn):
-    """Write the default styles for each layer and its ``_current`` view (inside the caller's transaction)."""
+def install(conn, suffixes=("", "_current")):
+    """Write the default styles for each layer and its views (``_current``; ``_history`` from schema 0012 on),
+    inside the caller's transaction."""
     for table, (name, qml) in DEFAULTS.items():
         text = qml()
-        for t in (table, f"{table}_current"):
+        for t in (table + s for s in suffixes):
             conn.execute(
                 "INSERT INTO layer_styles (f_table_catalog, f_table_schema, f_table_name, f_geometry_column, "
                 "styleName, styleQML, styleSLD, useAsDefault, description, owner, ui) "

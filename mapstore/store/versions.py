@@ -2,7 +2,7 @@
 
 from dataclasses import dataclass, field
 
-from mapstore.store import gpkg
+from mapstore.store import gpkg, history
 
 
 @dataclass
@@ -39,8 +39,9 @@ def diff(store, since, until=None, layers=None):
             # rows alive at `until` written after `since`; rows alive at `since` gone by `until`
             new_where = "v_added > ? AND v_added <= ? AND (v_removed IS NULL OR v_removed > ?)"
             old_where = "v_added <= ? AND v_removed > ? AND v_removed <= ?"
-            cols, new_rows = store._select(lay, new_where, (since, until_v, until_v))
-            _, old_rows = store._select(lay, old_where, (since, since, until_v))
+            states = history.all_states(store._conn, lay.name)
+            cols, new_rows = store._select(lay, new_where, (since, until_v, until_v), table=states)
+            _, old_rows = store._select(lay, old_where, (since, since, until_v), table=states)
             new = {r[0]: row_dict(lay, cols, r) for r in new_rows}
             old = {r[0]: row_dict(lay, cols, r) for r in old_rows}
             for fid in sorted(new.keys() | old.keys()):

@@ -8,7 +8,7 @@ import pandas as pd
 import shapely
 
 from mapstore.errors import BadInput
-from mapstore.store import folders, gpkg, rtree_bulk
+from mapstore.store import folders, gpkg, history, rtree_bulk
 
 VERSION_COLUMNS = ("fid", "feature_id", "v_added", "v_removed")
 _BULK_ROWS = 2000  # from this many rows a write fills the R-tree directly
@@ -33,8 +33,7 @@ class Writer:
         self.swaps.append(folders.Swap(str(tmp), str(final), str(trash)))
 
     def _next_ids(self, lay, n):
-        start = self._conn.execute(gpkg.ddl("SELECT coalesce(max(feature_id), 0) FROM {t}",
-                                            t=lay.name)).fetchone()[0] + 1
+        start = history.next_ids(self._conn, lay.name)[1] + 1   # past features' ids are never given again
         return list(range(start, start + n))
 
     def add(self, layer, data, feature_ids=None):
@@ -60,7 +59,7 @@ class Writer:
             raise ValueError("feature_ids must have one id a row")
         cols = [c for c in lay.columns if c in df.columns]
         values = [_column_values(df[c]) for c in cols]
-        start = self._conn.execute(gpkg.ddl("SELECT coalesce(max(fid), 0) FROM {t}", t=lay.name)).fetchone()[0] + 1
+        start = history.next_ids(self._conn, lay.name)[0] + 1
         fids = range(start, start + n)
         names = ["fid", "feature_id", "v_added"] + cols
         geoms = None
@@ -128,12 +127,12 @@ class Writer:
         """Mark current features as removed in this version. Returns how many were removed."""
         lay = self.store.layer(layer)
         ids = [(self.version, int(f)) for f in feature_ids]
-        before = self._conn.total_changes
-        self._conn.executemany(
+        # the rows the statements changed, not their triggers' (which move each ended state to the past)
+        cur = self._conn.executemany(
             f"UPDATE {lay.name} SET v_removed = ? WHERE feature_id = ? AND v_removed IS NULL", ids
         )
         self.touched.add(lay.name)
-        return self._conn.total_changes - before
+        return max(cur.rowcount, 0)
 
     def remove_where(self, layer, where, args=()):
         """Remove the current features matching a condition written by mapstore code."""

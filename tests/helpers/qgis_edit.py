@@ -15,7 +15,7 @@ from qgis.core import QgsApplication, QgsFeature, QgsGeometry, QgsPoint, QgsVect
 path, layer, move_id, retype_id, delete_id, new_class = sys.argv[1:7]
 app = QgsApplication([], False)
 app.initQgis()
-lyr = QgsVectorLayer(f"{path}|layername={layer}|subset=\"v_removed\" IS NULL", layer, "ogr")
+lyr = QgsVectorLayer(f"{path}|layername={layer}", layer, "ogr")   # the map now, as a user adds it
 out = {"valid": lyr.isValid(),
        "can_edit": bool(lyr.dataProvider().capabilities() & lyr.dataProvider().ChangeAttributeValues)}
 by_id = {f["feature_id"]: f for f in lyr.getFeatures()}

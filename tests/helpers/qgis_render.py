@@ -3,7 +3,8 @@
 Run with Debian's python3 (which has the qgis module):
     QT_QPA_PLATFORM=offscreen /usr/bin/python3 qgis_render.py STORE OUT.png
 Prints one JSON object: {layer name: {"valid": bool, "features": n, "geometry": type, ...}}; a
-``_current`` layer also has "drawn", the features its iterator yields.
+layer of the map now (a layer's own name, or its ``_current`` view) also has "drawn", the features its
+iterator yields. The layers drawn are those of the plain names, the ones a user opens.
 """
 
 import json
@@ -41,10 +42,11 @@ for sub in meta.querySublayers(path):
         "categories": len(lyr.renderer().categories()) if lyr.isValid() and lyr.isSpatial()
         and hasattr(lyr.renderer(), "categories") else 0,
     }
-    if lyr.isValid() and lyr.isSpatial() and name.endswith("_current"):
+    if lyr.isValid() and lyr.isSpatial() and not name.endswith("_history"):
         # the features QGIS's iterator yields: what a user sees drawn, beside the count it reports
         result[name]["drawn"] = sum(1 for _ in lyr.getFeatures())
-        layers.append(lyr)
+        if not name.endswith("_current"):
+            layers.append(lyr)
 settings = QgsMapSettings()
 settings.setLayers(layers)
 settings.setOutputSize(QSize(800, 600))

@@ -1,0 +1,11 @@
+-- mapstore schema 0012: a layer's name is its current map.
+--
+-- Each layer's table (semantic_signs, changes, ...) keeps the current state of its
+-- features only: that is what QGIS and ogr2ogr open by the layer's name, and where
+-- edits are made. The states a version ends move into <layer>_past, and the view
+-- <layer>_history shows every state ever stored (v_added, v_removed). The views
+-- <layer>_current stay, the same rows as the table, for the projects that name them.
+--
+-- Written in Python (mapstore.store.history), from each table's own columns: the
+-- past tables, the history views with their gpkg_contents rows, the triggers that
+-- move an ended state, and the move of the states existing stores already ended.
