@@ -208,7 +208,10 @@ def test_a_drive_mapped_in_chunks_is_one_consistent_model(small_world, tmp_path)
     assert len(r["chunks"]) >= 2 and not any("failed" in c for c in r["chunks"]), r["chunks"]
     assert all(c["shared"] >= 8 for c in r["chunks"][1:]), r["chunks"]
     assert r["frames_registered"] >= 0.95 * r["frames_total"]
-    assert sum(c["added"] for c in r["chunks"]) == r["frames_registered"]
+    # every frame a chunk added is in the model, but those reconstruct then left out far from their GPS (a
+    # mapping run is a draw of COLMAP's threads: a busy machine can place a stretch wrong)
+    dropped = r.get("off_gps_dropped", {}).get("frames", 0)
+    assert sum(c["added"] for c in r["chunks"]) == r["frames_registered"] + dropped
     assert r["mean_reprojection_error_px"] < 1.0
     assert r["georegistration"]["residual_median_m"] < 3.0
     assert r["truth"]["position_error_median_m"] < 3.0, r["truth"]

@@ -53,6 +53,11 @@ def _columns(conn, t):
     return out
 
 
+def columns(conn, t):
+    """The names of a layer's columns, in table order (its past's are the same)."""
+    return [c for c, _ in _columns(conn, t)]
+
+
 def next_ids(conn, t):
     """(highest fid, highest feature_id) over a layer's table and its past: the numbers a new row goes past."""
     parts = [t] + ([past_table(t)] if _exists(conn, f"{t}_past") else [])

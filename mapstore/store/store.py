@@ -207,9 +207,8 @@ class Store:
         """The :class:`Layer` called ``name``; raises NoSuchLayer with the valid names."""
         layers = self.layers()
         if name not in layers:
-            for suffix in ("_current", "_history"):
-                if isinstance(name, str) and name.endswith(suffix) and name[: -len(suffix)] in layers:
-                    return layers[name[: -len(suffix)]]
+            if isinstance(name, str) and name.endswith("_current") and name[:-8] in layers:
+                return layers[name[:-8]]   # the same rows (a _history name is not: reads take --at)
             raise NoSuchLayer(f"no layer {name!r} in {self.path.name}; layers are: {', '.join(layers)}")
         return layers[name]
 

@@ -126,22 +126,31 @@ class Writer:
     def remove(self, layer, feature_ids):
         """Mark current features as removed in this version. Returns how many were removed."""
         lay = self.store.layer(layer)
-        ids = [(self.version, int(f)) for f in feature_ids]
-        # the rows the statements changed, not their triggers' (which move each ended state to the past)
-        cur = self._conn.executemany(
-            f"UPDATE {lay.name} SET v_removed = ? WHERE feature_id = ? AND v_removed IS NULL", ids
-        )
-        self.touched.add(lay.name)
-        return max(cur.rowcount, 0)
+        ids = [(int(f),) for f in feature_ids]
+        self._conn.execute("CREATE TEMP TABLE IF NOT EXISTS mapstore_ended (feature_id INTEGER PRIMARY KEY)")
+        self._conn.execute("DELETE FROM temp.mapstore_ended")
+        try:
+            self._conn.executemany("INSERT OR IGNORE INTO temp.mapstore_ended VALUES (?)", ids)
+            return self._end(lay, "feature_id IN (SELECT feature_id FROM temp.mapstore_ended)", ())
+        finally:
+            self._conn.execute("DELETE FROM temp.mapstore_ended")
 
     def remove_where(self, layer, where, args=()):
         """Remove the current features matching a condition written by mapstore code."""
-        lay = self.store.layer(layer)
-        cur = self._conn.execute(
-            f"UPDATE {lay.name} SET v_removed = ? WHERE v_removed IS NULL AND ({where})", (self.version, *args)
-        )
+        return self._end(self.store.layer(layer), where, args)
+
+    def _end(self, lay, where, args):
+        """End the current states matching ``where`` at this version: into the layer's past in two statements
+        (schema 0012; its trigger would move them a row at a time), else by setting their v_removed."""
         self.touched.add(lay.name)
-        return cur.rowcount
+        cond = f" WHERE v_removed IS NULL AND ({where})"   # lay.name: a layer of the schema; where: mapstore's
+        if not history.installed(self._conn):
+            return self._conn.execute(f"UPDATE {lay.name} SET v_removed = ?" + cond, (self.version, *args)).rowcount
+        names = history.columns(self._conn, lay.name)
+        ended = ", ".join("?" if c == "v_removed" else c for c in names)
+        self._conn.execute(gpkg.ddl("INSERT INTO {p} (", p=history.past_table(lay.name)) + ", ".join(names) +
+                           ") SELECT " + ended + f" FROM {lay.name}" + cond, (self.version, *args))
+        return self._conn.execute(f"DELETE FROM {lay.name}" + cond, tuple(args)).rowcount
 
     def update(self, layer, data):
         """Rewrite features that keep their ``feature_id`` (a new state of each)."""
