@@ -146,6 +146,33 @@ def test_detect_stage_writes_one_version(heldout_world, tmp_path):
     s.close()
 
 
+def test_frames_perceived_side_by_side_give_the_rows_of_one_worker(heldout_world, tmp_path):
+    import cv2
+
+    from mapstore.stages import ingest
+    from mapstore.store.store import Store
+
+    s = Store.create(tmp_path / "m.gpkg")
+    ingest.run(s, heldout_world / "day1" / "video.mp4", "d", "v", gps=heldout_world / "day1" / "track.gpx", fps=2)
+    threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
+    got = {}
+    for workers in (1, 2):
+        # batch 5 of the frames into 2 workers: shares of 3 and 2, interleaved, and a short last batch
+        r = detect_mod.run(s, "d", batch=5, workers=workers)
+        cols = ["frame_index", "sign_class", "box_x0", "box_y0", "box_x1", "box_y1", "score", "sign_support"]
+        dets = s.read("frame_detections")[cols]
+        segs = s.read("frame_segmentations")
+        got[workers] = (r["detections"], r["per_class"], dets[cols[:6]].values.tolist(), segs["frame_index"].tolist(),
+                        dets[cols[6:]].to_numpy(float), np.stack([blobs.unpack_probs(b) for b in segs["probs"]]))
+    assert got[1][0] > 0 and got[1][3] == sorted(got[1][3])
+    assert got[1][:4] == got[2][:4]
+    # a batch split in two may round a convolution differently: scores and maps the same to that rounding
+    assert np.allclose(got[1][4], got[2][4], atol=1e-4, equal_nan=True)
+    assert np.abs(got[1][5] - got[2][5]).max() <= 1 / 255 + 1e-6
+    assert (torch.get_num_threads(), cv2.getNumThreads()) == (threads, cv_threads)   # the pools given back
+    s.close()
+
+
 def _annotated_images(tmp_path, n=2):
     """Images with signs pasted at known boxes, as a user's annotated data would have them."""
     import cv2

@@ -124,10 +124,12 @@ def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
     for name in FROZEN:  # frozen BatchNorm statistics too
         getattr(net, name).eval()
     ym = np.concatenate([y, m[:, None]], 1)
+    # channels-last weights and batches: oneDNN trains this net's convolutions about 1.4 times as fast so
+    net = net.to(memory_format=torch.channels_last)
 
     def batch_fn(xb, yb):
         t = torch.from_numpy(yb)
-        return to_tensor(xb), (t[:, :3], t[:, 3])
+        return to_tensor(xb).contiguous(memory_format=torch.channels_last), (t[:, :3], t[:, 3])
 
     class _Frozen(torch.nn.Module):
         # fit_net puts the whole net in train mode each epoch; the frozen stages keep their statistics
@@ -146,7 +148,7 @@ def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
 
     params_net = _Frozen(net)
     fit_net(params_net, x[tr], ym[tr], Schedule(epochs, batch, 2e-3), rng, batch_fn, _loss, progress)
-    net.eval()
+    net = net.to(memory_format=torch.contiguous_format).eval()
     table = evaluate(net, x[te], y[te], m[te])
     card = dict(model="LocNet", input_size=SEG_INPUT, output_size=OUT_SIZE, channels=["lateral", "height", "depth"],
                 init="shipped segmenter (encoder and first decoder stage frozen)", frozen=list(FROZEN),

@@ -2,6 +2,7 @@
 detector's sign classifier; tensors, safetensors weights and inference copies.
 """
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -184,6 +185,26 @@ def bf16_native():
         return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):   # a torch without the check: assume not
         return False
+
+
+@contextlib.contextmanager
+def one_thread_each(workers):
+    """torch and OpenCV on one thread each while ``workers`` threads run networks side by side (each would
+    otherwise start its own pool of threads on the same cores); their counts are restored after. With one
+    worker, nothing changes."""
+    if workers <= 1:
+        yield
+        return
+    import cv2
+
+    threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(cv_threads)
 
 
 def for_inference(model):

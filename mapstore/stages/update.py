@@ -93,9 +93,9 @@ def _in_order(last, steps):
     return done
 
 
-def first_drive(store, d, options, progress=None):
+def first_drive(store, d, options, progress=None, around=None):
     """The first drive ``d`` of a store with no map: the map built from it, a version each step.
-    Returns {step: its report}; the steps done before (a stopped run) are skipped."""
+    Returns {step: its report}; the steps done before (a stopped run) are skipped. ``around``: as :func:`run`."""
     o = options
     done = first_done_steps(store, d.drive)
     _same_source(store, d, bool(done))
@@ -113,8 +113,16 @@ def first_drive(store, d, options, progress=None):
             out[step] = {"skipped": True}
             continue
         log.info("update %s (first drive): %s", d.drive, step)
-        out[step] = todo[step]()
+        out[step] = _step(step, todo[step], around)
     return out
+
+
+def _step(step, call, around):
+    """``call()``, inside ``around(step)`` when given (a context manager: bench/drive.py measures each step)."""
+    if around is None:
+        return call()
+    with around(step):
+        return call()
 
 
 def _ingest(store, d, progress):
@@ -192,18 +200,18 @@ def is_first(store, drive):
     return not len(store.read("geometric_models")) or drive in map_drives(store)
 
 
-def run(store, d, options=UpdateOptions(), progress=None, steps=STEPS):
+def run(store, d, options=UpdateOptions(), progress=None, steps=STEPS, around=None):
     """One drive ``d`` (:class:`Drive`) through the five steps (one version each). Returns {step: its report}.
 
     On a store with no geometric model the drive builds the map instead (:func:`first_drive`). A drive
     already in the store from this same source continues where it stopped: the steps it has done are
     skipped (reported as ``{"skipped": True}``); one from another source is refused. ``steps``: the steps
     to run here, in order (a batch on Dask runs the perception steps in workers and the map's steps in
-    order)."""
+    order). ``around(step)``: a context manager each step that runs is run inside (None: none)."""
     o = options
     drive = d.drive
     if steps == STEPS and is_first(store, drive):
-        return first_drive(store, d, options, progress=progress)
+        return first_drive(store, d, options, progress=progress, around=around)
     ready(store)
     done = done_steps(store, drive)
     _same_source(store, d, bool(done))
@@ -220,7 +228,7 @@ def run(store, d, options=UpdateOptions(), progress=None, steps=STEPS):
             out[step] = {"skipped": True}
             continue
         log.info("update %s: %s", drive, step)
-        out[step] = todo[step]()
+        out[step] = _step(step, todo[step], around)
     return out
 
 

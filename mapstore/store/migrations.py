@@ -75,7 +75,8 @@ def _current_indexes(conn):
 
 # what a migration needs that is easier to do in Python than to write in SQL
 _POST_STEPS = {"0007_layer_styles": _install_styles, "0008_frame_time_optional": _frame_time_optional,
-               "0009_edit_tracking": _ids_optional, "0010_sign_aggregation": _current_indexes, history.MIGRATION: _split_history}
+               "0009_edit_tracking": _ids_optional, "0010_sign_aggregation": _current_indexes,
+               history.MIGRATION: _split_history}
 
 
 def utc_now():
