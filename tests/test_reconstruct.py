@@ -393,3 +393,24 @@ def test_a_mapping_that_fails_on_matched_frames_names_the_focal_not_the_frames(t
     assert not e.frames_match and "only 2 of the 10 frames match a neighbour" in str(e)
     assert "do not overlap or have too little texture" in str(reconstruct_mod._mapping_failure(e, 257, 257, 1.0,
                                                                                                estimated))
+
+
+def test_a_mapping_beside_the_caller_gives_its_result_its_error_or_stops_when_cancelled():
+    import threading
+
+    assert reconstruct_mod.Beside(lambda progress: 42).result() == 42
+    with pytest.raises(StageFailed, match="no model"):
+        reconstruct_mod.Beside(lambda progress: (_ for _ in ()).throw(StageFailed("no model"))).result()
+    started, ticks = threading.Event(), []
+
+    def mapping(progress):   # a mapper that would register frames for ever, calling progress after each
+        started.set()
+        while True:
+            progress("map", len(ticks), 10)
+            ticks.append(1)
+
+    b = reconstruct_mod.Beside(mapping)
+    started.wait()
+    b.cancel()   # returns once the run has stopped
+    with pytest.raises(reconstruct_mod._Cancelled):
+        b.result()

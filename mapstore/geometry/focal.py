@@ -7,6 +7,7 @@ windows of the drive: the estimate is the window nearest the others, their sprea
 
 import math
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -132,13 +133,9 @@ def _trial(c, tag, names, focal, seed=0):
     # points under less than its 16 degrees; with these the window still starts a model
     opts.mapper.init_max_forward_motion = TRIAL_MAX_FORWARD
     opts.mapper.init_min_tri_angle = TRIAL_MIN_TRI_ANGLE
-    # a trial field of view that gives no model is an expected outcome, not an error to print
-    level = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = max(level, 3)
     try:
         recs = pycolmap.incremental_mapping(trial_db, root, out, options=opts)
     finally:
-        pycolmap.logging.minloglevel = level
         trial_db.unlink()
     rec, _ = best_model(recs)
     if rec is not None and sanity_check(rec, cams, min_images=len(names) // 2):
@@ -149,17 +146,37 @@ def _trial(c, tag, names, focal, seed=0):
     return dict(start_px=focal, registered=0, error_px=None, focal_px=None)
 
 
+# Trials mapped side by side: one of a window's 40 frames keeps little more than one core busy, and each
+# has its own copy of the database and its own folder.
+TRIAL_WORKERS = 2
+
+
+def _trials(c, jobs, progress=None):
+    """``_trial(c, tag, names, focal, seed)`` for each of ``jobs``, TRIAL_WORKERS at a time; in their order."""
+    # a trial that gives no model is an expected outcome, not an error for COLMAP to print
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = max(level, 3)
+    try:
+        with ThreadPoolExecutor(max_workers=TRIAL_WORKERS) as pool:
+            futures = [pool.submit(_trial, c, *job) for job in jobs]
+            out = []
+            for k, f in enumerate(futures):
+                out.append(f.result())
+                if progress:
+                    progress("focal", k + 1, len(jobs))
+            return out
+    finally:
+        pycolmap.logging.minloglevel = level
+
+
 def _sweep(c, drive, names, progress, seed0=0):
     """Map ``names`` once for each candidate field of view (seeds from ``seed0``); one trial row each."""
-    trials = []
-    for k, fov in enumerate(CANDIDATE_FOV_DEG):
-        f = (c.cam.width / 2) / math.tan(math.radians(fov) / 2)
-        # each candidate its own seed: COLMAP re-estimates an unknown focal from its initial pair, so the
-        # candidates differ less by their start than by the draw of that pair
-        trials.append(dict(fov_deg=fov, **_trial(c, f"{drive}_{fov}", names, f, seed=seed0 + k)))
-        if progress:
-            progress("focal", k + 1, len(CANDIDATE_FOV_DEG))
-    return trials
+    starts = [(c.cam.width / 2) / math.tan(math.radians(fov) / 2) for fov in CANDIDATE_FOV_DEG]
+    # each candidate its own seed: COLMAP re-estimates an unknown focal from its initial pair, so the
+    # candidates differ less by their start than by the draw of that pair
+    found = _trials(c, [(f"{drive}_{fov}", names, f, seed0 + k)
+                        for k, (fov, f) in enumerate(zip(CANDIDATE_FOV_DEG, starts))], progress)
+    return [dict(fov_deg=fov, **t) for fov, t in zip(CANDIDATE_FOV_DEG, found)]
 
 
 def _shifted(all_names, names):
@@ -233,7 +250,7 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
             raise found
         best = max(good, key=lambda t: (t["registered"], -t["error_px"]))
         others = _shifted(group["image"].tolist(), names) + [w for w in windows[1:] if w != names][:CHECK_WINDOWS]
-        checks = [_trial(c, f"{drive}_check{k}", w, best["focal_px"]) for k, w in enumerate(others)]
+        checks = _trials(c, [(f"{drive}_check{k}", w, best["focal_px"], 0) for k, w in enumerate(others)])
         found = [best] + [c for c in checks if c["registered"]]
         focals = [t["focal_px"] for t in found]
         # the window whose focal is nearest all the others (the median's element; between two, the sweep's

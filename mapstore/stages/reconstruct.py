@@ -4,7 +4,9 @@
 import json
 import logging
 import math
+import shutil
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -202,6 +204,44 @@ def _fixed_wins(refined_frames, refined_res, fixed_frames, fixed_res, far):
         fixed_res < (1 + FIXED_MARGIN if far else 1 - FIXED_MARGIN) * refined_res
 
 
+class _Cancelled(Exception):
+    """Raised inside a mapping run on a thread that is no longer wanted (at its next registered frame)."""
+
+
+class Beside:
+    """``call(progress)`` on a thread beside the caller's; its ``progress`` stops it (:class:`_Cancelled`) at
+    the next frame the mapper registers once :meth:`cancel` is called (pycolmap releases the GIL while it maps,
+    and calls the progress back after each frame)."""
+
+    def __init__(self, call):
+        self._stop = threading.Event()
+        self._out = {}
+        self._thread = threading.Thread(target=self._run, args=(call,), name="mapstore-beside", daemon=True)
+        self._thread.start()
+
+    def _progress(self, *_):
+        if self._stop.is_set():
+            raise _Cancelled()
+
+    def _run(self, call):
+        try:
+            self._out["value"] = call(self._progress)
+        except BaseException as e:   # handed to the caller of result(), in its own thread
+            self._out["error"] = e
+
+    def result(self):
+        """What ``call`` returned, or what it raised, raised here."""
+        self._thread.join()
+        if "error" in self._out:
+            raise self._out["error"]
+        return self._out["value"]
+
+    def cancel(self):
+        """Stop the run if it is still going, and wait for it (it writes into the caller's folder)."""
+        self._stop.set()
+        self._thread.join()
+
+
 def _or_fixed(report, refined, doubted, far, map_fixed):
     """The refined mapping, or the one with the focal fixed (``map_fixed()``) when it fits the GPS clearly
     better (a bent model shows in its residual: FIXED_MARGIN lower) and holds at least 80 % of the other's
@@ -350,28 +390,43 @@ def run(store, drives, options=ReconstructOptions(), progress=None):
         # one drive's video in chunks when long (a photo folder, or drives of one street, map as one)
         ranges = chunk_ranges(len(frames), chunk_frames) \
             if mapper == "incremental" and len(drives) == 1 and not photos else [(0, len(frames))]
+        job = MappingJob(db, store.root, mapper, distortion, photos, refine, progress)
+        estimated = {d: h for d, h in report["focal"].items() if not h.get("given")}
+        checked = refine and mapper == "incremental" and len(ranges) == 1
+
+        def map_fixed(progress=None, db=db):
+            return _map_and_register(replace(job, db=db, refine_focal=False, progress=progress), Path(workdir),
+                                     frames, enu)
+
+        # an estimated focal is a hypothesis: the model mapped with it fixed is the other one, and the GPS
+        # (which the images never saw) judges between them (below). That mapping needs nothing of the refined
+        # one, so it runs beside it, on the share of the cores COLMAP's incremental mapper leaves idle, from
+        # its own copy of the database (COLMAP opens one for a single mapper at a time).
+        fixed = None
+        if checked and estimated:
+            own = shutil.copy(db, Path(workdir) / "database_fixed.db")
+            fixed = Beside(lambda progress: map_fixed(progress, db=Path(own)))
         try:
-            job = MappingJob(db, store.root, mapper, distortion, photos, refine, progress)
-            if len(ranges) > 1:
-                rec, others, geo, attempts = map_chunks(job, Path(workdir), frames, enu, ranges, report)
-            else:
-                estimated = {d: h for d, h in report["focal"].items() if not h.get("given")}
-                rec, others, geo, attempts = _map_and_register(job, Path(workdir), frames, enu,
-                                                               focal=estimated if refine else None)
-                report["focal_fixed"] = not refine
-        except StageFailed as e:
-            raise _mapping_failure(e, len(frames), len(all_frames), min_baseline_m, report["focal"]) from None
-        if refine and mapper == "incremental" and len(ranges) == 1:
-            doubts = _calibration_warnings(rec, geo, frames, by_name, report["focal"])
-            report["warnings"] += doubts
-            # an estimated focal is a hypothesis: the model mapped with it fixed is the other one, and the GPS
-            # (which the images never saw) judges between them; the refined mapping alone varies run to run.
-            if doubts or not all(h.get("given") for h in report["focal"].values()):
-                far = bool(_far_drifts(rec, frames, by_name, report["focal"]))
-                rec, others, geo, attempts = _or_fixed(report, (rec, others, geo, attempts), bool(doubts), far,
-                                                       lambda: _map_and_register(
-                                                           replace(job, refine_focal=False), Path(workdir), frames,
-                                                           enu))
+            try:
+                if len(ranges) > 1:
+                    rec, others, geo, attempts = map_chunks(job, Path(workdir), frames, enu, ranges, report)
+                else:
+                    rec, others, geo, attempts = _map_and_register(job, Path(workdir), frames, enu,
+                                                                   focal=estimated if refine else None)
+                    report["focal_fixed"] = not refine
+            except StageFailed as e:
+                raise _mapping_failure(e, len(frames), len(all_frames), min_baseline_m, report["focal"]) from None
+            if checked:
+                doubts = _calibration_warnings(rec, geo, frames, by_name, report["focal"])
+                report["warnings"] += doubts
+                # the refined mapping alone varies run to run; a given focal is checked only when in doubt
+                if doubts or estimated:
+                    far = bool(_far_drifts(rec, frames, by_name, report["focal"]))
+                    rec, others, geo, attempts = _or_fixed(report, (rec, others, geo, attempts), bool(doubts), far,
+                                                           fixed.result if fixed else map_fixed)
+        finally:
+            if fixed:
+                fixed.cancel()   # done by now, unless the refined mapping failed or was interrupted
         kept = rec.num_reg_images()
         others, geo = merge_split(rec, others, frames, enu, geo, report, travel=not photos)
         timings["map_s"] = time.perf_counter() - t0
