@@ -346,3 +346,34 @@ def test_bfloat16_classifier_gives_the_float32_detections(heldout_world):
                 match = [y for y in b if y.box == x.box and y.sign_class == x.sign_class]
                 assert not match or abs(match[0].score - x.score) < 0.03
     assert total >= 20 and same >= 0.9 * total, (same, total)
+
+
+def test_overlapping_single_thread_blocks_give_the_thread_counts_back_once_the_last_ends():
+    import threading
+
+    import cv2
+
+    before = (torch.get_num_threads(), cv2.getNumThreads())
+    a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
+    seen = {}
+
+    def first():
+        with nets.one_thread_each(2):
+            a_in.set()
+            b_in.wait()
+        a_out.set()
+
+    def second():   # enters while the first is inside, leaves after it
+        a_in.wait()
+        with nets.one_thread_each(2):
+            b_in.set()
+            a_out.wait()
+            seen["inside"] = (torch.get_num_threads(), cv2.getNumThreads())
+
+    threads = [threading.Thread(target=first), threading.Thread(target=second)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert seen["inside"] == (1, 1)
+    assert (torch.get_num_threads(), cv2.getNumThreads()) == before

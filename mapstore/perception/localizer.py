@@ -124,7 +124,7 @@ def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
     for name in FROZEN:  # frozen BatchNorm statistics too
         getattr(net, name).eval()
     ym = np.concatenate([y, m[:, None]], 1)
-    # channels-last weights and batches: oneDNN trains this net's convolutions about 1.4 times as fast so
+    # channels-last weights and batches: the layout oneDNN runs these convolutions and their gradients fastest in
     net = net.to(memory_format=torch.channels_last)
 
     def batch_fn(xb, yb):

@@ -4,6 +4,7 @@ detector's sign classifier; tensors, safetensors weights and inference copies.
 
 import contextlib
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -187,24 +188,35 @@ def bf16_native():
         return False
 
 
+_threads_lock = threading.Lock()
+_threads_held = {"n": 0, "saved": None}
+
+
 @contextlib.contextmanager
 def one_thread_each(workers):
     """torch and OpenCV on one thread each while ``workers`` threads run networks side by side (each would
-    otherwise start its own pool of threads on the same cores); their counts are restored after. With one
-    worker, nothing changes."""
+    otherwise start its own pool of threads on the same cores); their counts are restored when the last such
+    block ends (two drives' detect steps may overlap on one Dask worker). With one worker, nothing changes."""
     if workers <= 1:
         yield
         return
     import cv2
 
-    threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
+    with _threads_lock:
+        if _threads_held["n"] == 0:
+            _threads_held["saved"] = (torch.get_num_threads(), cv2.getNumThreads())
+            torch.set_num_threads(1)
+            cv2.setNumThreads(1)
+        _threads_held["n"] += 1
     try:
         yield
     finally:
-        torch.set_num_threads(threads)
-        cv2.setNumThreads(cv_threads)
+        with _threads_lock:
+            _threads_held["n"] -= 1
+            if _threads_held["n"] == 0:
+                threads, cv_threads = _threads_held["saved"]
+                torch.set_num_threads(threads)
+                cv2.setNumThreads(cv_threads)
 
 
 def for_inference(model):
