@@ -414,3 +414,15 @@ def test_a_mapping_beside_the_caller_gives_its_result_its_error_or_stops_when_ca
     b.cancel()   # returns once the run has stopped
     with pytest.raises(reconstruct_mod._Cancelled):
         b.result()
+
+
+def test_a_database_copy_for_another_mapper_holds_what_is_still_in_the_write_ahead_log(tmp_path):
+    con = sqlite3.connect(tmp_path / "database.db")
+    con.execute("PRAGMA journal_mode=WAL")   # COLMAP's mode
+    con.execute("CREATE TABLE cameras (camera_id INTEGER, focal REAL)")
+    con.execute("INSERT INTO cameras VALUES (1, 877.0)")
+    con.commit()   # still in database.db-wal while this connection is open
+    assert (tmp_path / "database.db-wal").stat().st_size > 0
+    copy = sfm.copy_database(tmp_path / "database.db", tmp_path / "copy.db")
+    assert sqlite3.connect(copy).execute("SELECT * FROM cameras").fetchall() == [(1, 877.0)]
+    con.close()

@@ -20,6 +20,7 @@ from mapstore.geometry.sfm import (
     SWEEP_FRAMES,
     NoModel,
     best_model,
+    copy_database,
     mapping_options,
     no_model,
     sanity_check,
@@ -122,7 +123,7 @@ def _trial(c, tag, names, focal, seed=0):
     a trial row."""
     db, root, workdir, cam_id, cams = c.db, c.root, c.workdir, c.cam_id, c.cams
     trial_db = Path(workdir) / f"trial_{tag}.db"
-    shutil.copy(db, trial_db)
+    copy_database(db, trial_db)
     set_focal(trial_db, cam_id, focal)
     out = Path(workdir) / f"trial_{tag}"
     shutil.rmtree(out, ignore_errors=True)

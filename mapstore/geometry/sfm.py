@@ -177,6 +177,18 @@ def check_matching(matching):
         raise BadInput(f"unknown --matching {matching!r}; use one of: {', '.join(MATCHING)}")
 
 
+def copy_database(db, dst):
+    """A copy of COLMAP's database ``db`` at ``dst`` for another mapper (COLMAP opens a database for one at a
+    time), by SQLite's backup: COLMAP keeps its database in WAL mode, where a file copy could miss pages."""
+    src, out = sqlite3.connect(f"file:{db}?mode=ro", uri=True), sqlite3.connect(dst)
+    try:
+        src.backup(out)
+    finally:
+        out.close()
+        src.close()
+    return Path(dst)
+
+
 def match_pairs(db, matching, frames, enu, workdir):
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = -1

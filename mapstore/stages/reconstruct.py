@@ -4,7 +4,6 @@
 import json
 import logging
 import math
-import shutil
 import tempfile
 import threading
 import time
@@ -38,6 +37,7 @@ from mapstore.geometry.sfm import (
     MappingJob,
     NoModel,
     check_matching,
+    copy_database,
     extract,
     georegister_model,
     keyframes,
@@ -404,8 +404,8 @@ def run(store, drives, options=ReconstructOptions(), progress=None):
         # its own copy of the database (COLMAP opens one for a single mapper at a time).
         fixed = None
         if checked and estimated:
-            own = shutil.copy(db, Path(workdir) / "database_fixed.db")
-            fixed = Beside(lambda progress: map_fixed(progress, db=Path(own)))
+            own = copy_database(db, Path(workdir) / "database_fixed.db")
+            fixed = Beside(lambda progress: map_fixed(progress, db=own))
         try:
             try:
                 if len(ranges) > 1:
