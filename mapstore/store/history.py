@@ -108,19 +108,18 @@ def _install_layer(conn, t):
         for c, ty in cols:
             if c not in have:
                 conn.execute(gpkg.ddl("ALTER TABLE {p} ADD COLUMN {c} ", p=p, c=c) + ty)
-    listed = ", ".join(names)   # every name is a column of the store's own schema, through check_identifier
+    listed = ", ".join(gpkg.check_identifier(c) for c in names)   # the columns of the store's own schema
     conn.execute(gpkg.ddl("DROP VIEW IF EXISTS {v}", v=v))
-    conn.execute(f"CREATE VIEW {v} AS SELECT {listed} FROM {t} UNION ALL SELECT {listed} FROM {p}")
+    conn.execute(gpkg.ddl("CREATE VIEW {v} AS SELECT ", v=v) + listed + gpkg.ddl(" FROM {t} UNION ALL SELECT ", t=t)
+                 + listed + gpkg.ddl(" FROM {p}", p=p))
     # an UPDATE of v_removed alone: the R-tree's triggers (UPDATE OF the geometry, or of the fid) do not
     # fire, so the row's index entry goes with the DELETE. An ended state written whole goes straight into
     # the past (edits.seal), not through the table, whose R-tree triggers would run after this one
     name = f"mapstore_history_{t}_update"
     conn.execute(gpkg.ddl("DROP TRIGGER IF EXISTS {n}", n=name))
-    conn.execute(f"""CREATE TRIGGER {name} AFTER UPDATE OF v_removed ON {t} WHEN NEW.v_removed IS NOT NULL
-BEGIN
-  INSERT INTO {p} ({listed}) SELECT {listed} FROM {t} WHERE fid = NEW.fid;
-  DELETE FROM {t} WHERE fid = NEW.fid;
-END""")
+    conn.execute(gpkg.ddl("CREATE TRIGGER {n} AFTER UPDATE OF v_removed ON {t} WHEN NEW.v_removed IS NOT NULL\n"
+                          "BEGIN\n  INSERT INTO {p} (", n=name, t=t, p=p) + listed + ") SELECT " + listed +
+                 gpkg.ddl(" FROM {t} WHERE fid = NEW.fid;\n  DELETE FROM {t} WHERE fid = NEW.fid;\nEND", t=t))
     _register(conn, t, v)
 
 

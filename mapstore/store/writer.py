@@ -143,14 +143,15 @@ class Writer:
         """End the current states matching ``where`` at this version: into the layer's past in two statements
         (schema 0012; its trigger would move them a row at a time), else by setting their v_removed."""
         self.touched.add(lay.name)
-        cond = f" WHERE v_removed IS NULL AND ({where})"   # lay.name: a layer of the schema; where: mapstore's
+        cond = " WHERE v_removed IS NULL AND (" + where + ")"   # where: written by mapstore code, values bound
         if not history.installed(self._conn):
-            return self._conn.execute(f"UPDATE {lay.name} SET v_removed = ?" + cond, (self.version, *args)).rowcount
-        names = history.columns(self._conn, lay.name)
+            return self._conn.execute(gpkg.ddl("UPDATE {t} SET v_removed = ?", t=lay.name) + cond,
+                                      (self.version, *args)).rowcount
+        names = [gpkg.check_identifier(c) for c in history.columns(self._conn, lay.name)]
         ended = ", ".join("?" if c == "v_removed" else c for c in names)
         self._conn.execute(gpkg.ddl("INSERT INTO {p} (", p=history.past_table(lay.name)) + ", ".join(names) +
-                           ") SELECT " + ended + f" FROM {lay.name}" + cond, (self.version, *args))
-        return self._conn.execute(f"DELETE FROM {lay.name}" + cond, tuple(args)).rowcount
+                           ") SELECT " + ended + gpkg.ddl(" FROM {t}", t=lay.name) + cond, (self.version, *args))
+        return self._conn.execute(gpkg.ddl("DELETE FROM {t}", t=lay.name) + cond, tuple(args)).rowcount
 
     def update(self, layer, data):
         """Rewrite features that keep their ``feature_id`` (a new state of each)."""
