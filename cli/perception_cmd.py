@@ -51,6 +51,9 @@ def _train_cmd(kind):
     @click.option("--spot-real-share", type=click.FloatRange(0, 1, min_open=True), default=None,
                   help="Detector only, with --gtsdb: the share of each spotter batch cut from the GTSDB frames "
                        "(default: as many as their count among all frames).")
+    @click.option("--spot-paste", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+                  help="Detector only: the share of the synthetic worlds' spotter frames given 1-3 drawn signs "
+                       "of any of the map's classes (a world holds only some of them).")
     @click.option("--camvid", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
                   help="Segmenter only: CamVid as SegNet splits it (its train split is used).")
     @click.option("--loss", type=click.Choice(training_mod.SEG_LOSSES), default="ce", show_default=True,
@@ -72,13 +75,13 @@ def _train_cmd(kind):
                   help="Segmenter only: the peak learning rate.  [default: 3e-3; 1e-3 with --start]")
     @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, spot_real_share,
-            camvid, loss, real_share, box_share, focus, paste, start, lr, quiet):
+            spot_paste, camvid, loss, real_share, box_share, focus, paste, start, lr, quiet):
         rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
             options = training_mod.TrainOptions(
                 out=output, epochs=epochs, worlds=tuple(worlds), seed=seed, coco=tuple(coco), mtsd=tuple(mtsd),
                 gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb, camvid=camvid, spot_steps=spot_steps,
-                spot_real_share=spot_real_share, loss=loss,
+                spot_real_share=spot_real_share, spot_paste=spot_paste, loss=loss,
                 real_share=real_share, focus=focus, box_share=box_share, paste=paste, start=start, lr=lr,
                 command=shlex.join(["mapstore", *sys.argv[1:]]))
             card, out = training_mod.train(kind, work, options, progress=cb)

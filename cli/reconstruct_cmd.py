@@ -30,10 +30,11 @@ from .progress import progress_bar
                    f"refined once the field of view is wider than {sfm.WIDE_FOV_DEG:.0f} degrees; RADIAL, OPENCV "
                    "and OPENCV_FISHEYE have their distortion refined.")
 @click.option("--focal-px", type=float, default=None,
-              help="The camera's focal length in pixels, held fixed (else EXIF, else estimated from the drive).")
+              help="The camera's focal length in pixels, held fixed (else the video's metadata or the images' EXIF, "
+                   "else estimated from the drive).")
 @click.option("--refine-focal", is_flag=True,
-              help="Let bundle adjustment refine a given focal (--focal-px or EXIF); a move beyond 2 % is warned "
-                   "about and mapped again with it fixed.")
+              help="Let bundle adjustment refine a given focal (--focal-px, the video's or EXIF); a move beyond "
+                   "2 % is warned about and mapped again with it fixed.")
 @click.option("--max-features", type=int, default=None,
               help="SIFT features per image [default: 4096; 1200 on video frames under 960 px, which SIFT sees "
                    "upsampled].")

@@ -170,3 +170,32 @@ def test_a_pitched_dashcam_is_levelled_by_the_way_it_travels():
     Rp = np.array([Rot.from_euler("y", rng.uniform(-180, 180), degrees=True).as_matrix() @ r for r in R])
     downs, pitch = travel_downs(names, Rp, c)
     assert pitch == {} and np.allclose(downs, Rp[:, 1, :])
+
+
+def test_synthetic_gps_can_be_noisier_and_carry_a_drifting_bias(tmp_path, run_cli):
+    """``synth --gps-noise-m --gps-bias-m`` (issue 44's battery): the same world and drive, fixes off the
+    true path by white noise plus a bias that holds over tens of seconds."""
+    import pyproj
+
+    from mapstore.io.gps import read_track
+
+    args = ["--seed", "3", "--length-m", "400", "--days", "1", "--width", "160", "--height", "90", "--fps", "2",
+            "--labels-every", "0", "-q"]
+    exact, rough = tmp_path / "exact", tmp_path / "rough"
+    assert run_cli("synth", exact, *args, "--gps-noise-m", "0", "--gps-bias-m", "0").exit_code == 0
+    r = run_cli("synth", rough, *args, "--gps-noise-m", "3", "--gps-bias-m", "4")
+    assert r.exit_code == 0, r.output
+    assert (exact / "truth" / "poses_day1.csv").read_bytes() == (rough / "truth" / "poses_day1.csv").read_bytes()
+    gps = json.loads((rough / "world.json").read_text())["gps"]
+    assert gps == dict(rate_hz=1, noise_m=3.0, bias_m=4.0, vertical_noise_m=2.0)
+    a, b = read_track(exact / "day1" / "track.gpx"), read_track(rough / "day1" / "track.gpx")
+    assert np.array_equal(a.t, b.t) and len(a) >= 30, len(a)
+    az, _, d = pyproj.Geod(ellps="WGS84").inv(a.lon, a.lat, b.lon, b.lat)
+    e, n = d * np.sin(np.radians(az)), d * np.cos(np.radians(az))
+    assert 1.5 < np.median(d) < 9, np.median(d)
+    # a 20-fix mean leaves white noise of 3 m at 0.7 m: what stays is the bias
+    k = np.ones(20) / 20
+    drift = np.hypot(np.convolve(e, k, "valid"), np.convolve(n, k, "valid"))
+    assert drift.max() > 1.5, drift.max()
+    r = run_cli("synth", tmp_path / "bad", *args, "--gps-noise-m", "-1")
+    assert r.exit_code == 2 and "--gps-noise-m" in r.output

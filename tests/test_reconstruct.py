@@ -99,6 +99,43 @@ def test_export_colmap_model(reconstructed, tmp_path, run_cli):
 # GoPro test (848x480) run (sfm.sift_settings).
 
 
+def test_a_video_that_says_its_focal_length_is_reconstructed_from_it(small_world, tmp_path):
+    """A phone or dashcam video whose metadata gives the 35 mm equivalent focal length (written here with
+    ExifTool, as a camera writes it: whole millimetres): ingest keeps it, and reconstruct starts from it
+    instead of searching (issue 44); a value no lens has is no prior."""
+    import math
+    import shutil
+    import subprocess
+
+    from mapstore.io import lens as lens_io
+
+    if lens_io.exiftool() is None:
+        pytest.skip("ExifTool is not installed (make system-deps)")
+    true_f = json.loads((small_world / "world.json").read_text())["cameras"]["day1"]["fx"]
+    assert lens_io.focal_px_of_35mm(50, 36, 24) == pytest.approx(50)   # the definition: a full frame's diagonal
+    f35 = round(true_f * math.hypot(36, 24) / math.hypot(640, 360))
+    video = tmp_path / "phone.mp4"
+    shutil.copy(small_world / "day1" / "video.mp4", video)
+    subprocess.run(["exiftool", f"-XMP-exif:FocalLengthIn35mmFormat={f35}", "-XMP-tiff:Model=Dash 1",
+                    "-overwrite_original", str(video)], check=True, capture_output=True)
+    s = Store.create(tmp_path / "m.gpkg")
+    rep = ingest.run(s, video, "day1", "v1", gps=small_world / "day1" / "track.nmea", fps=5)
+    prior = lens_io.focal_px_of_35mm(f35, 640, 360)
+    assert rep["lens"]["focal_px"] == pytest.approx(prior, abs=0.01) and abs(prior / true_f - 1) < 0.02
+    row = s.rows("drives")[0]
+    assert row["focal_px"] == rep["lens"]["focal_px"]
+    assert row["focal_source"] == f"FocalLengthIn35mmFormat {f35} mm, Dash 1"
+    r = reconstruct_mod.run(s, ["day1"], Options(first_octave=0))
+    f = r["focal"]["day1"]
+    assert f["method"] == f"the video's metadata (FocalLengthIn35mmFormat {f35} mm, Dash 1)" and f["given"], f
+    assert f["refined_focal_px"] == pytest.approx(row["focal_px"], rel=1e-6)   # held, as an EXIF focal is
+    assert r["frames_registered"] >= 0.9 * r["frames_total"]
+    subprocess.run(["exiftool", "-XMP-exif:FocalLengthIn35mmFormat=2000", "-overwrite_original", str(video)],
+                   check=True, capture_output=True)
+    assert lens_io.read_lens(video, 640, 360) is None
+    assert lens_io.read_lens(small_world / "day1" / "video.mp4", 640, 360) is None   # the renderer says nothing
+
+
 def test_spatial_matching_with_a_focal_hint(small_world, tmp_path):
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.nmea", fps=5)

@@ -307,8 +307,8 @@ def test_a_store_of_schema_0011_keeps_every_version_and_its_name_becomes_the_map
 
     p = tmp_path / "old.gpkg"
     known = migrations()
-    assert known[-1][0] == "0012_history_tables"
-    monkeypatch.setattr(st, "migrations", lambda: known[:-1])
+    at = [n for n, _ in known].index("0012_history_tables")
+    monkeypatch.setattr(st, "migrations", lambda: known[:at])   # 0012 and the later ones applied on opening
     with Store.create(p) as s:
         with s.stage("a") as w:
             ids = w.add("semantic_signs", [sign(i) for i in range(8)])
@@ -349,6 +349,9 @@ def test_a_store_of_schema_0011_keeps_every_version_and_its_name_becomes_the_map
     listed = {r[0] for r in con.execute("SELECT table_name FROM gpkg_contents")}
     assert {"semantic_signs", "semantic_signs_current", "semantic_signs_history"} <= listed
     assert "semantic_signs_past" not in listed
+    # 0013 after the split: a new column reaches the table, its past and its history view alike
+    for t in ("drives", "drives_past", "drives_history", "drives_current"):
+        assert {"focal_px", "focal_source"} <= {r[1] for r in con.execute(f"PRAGMA table_info({t})")}, t
     styled = {r[0] for r in con.execute("SELECT f_table_name FROM layer_styles")}
     assert {"semantic_signs", "semantic_signs_current", "semantic_signs_history"} <= styled
     con.close()

@@ -203,10 +203,11 @@ TRIAL_MIN_TRI_ANGLE = 6.0
 MIN_UNCERTAINTY = 0.02
 
 
-def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, progress, drives=None):
-    """Initial focal of every camera (of ``drives``, all by default): hint, EXIF, or the best of a
-    field-of-view sweep checked on more windows of the drive. Returns {drive: how} (``uncertainty``: a
-    share of the focal). With ``refine_distortion`` the windows estimate the distortion too."""
+def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, progress, drives=None, priors=None):
+    """Initial focal of every camera (of ``drives``, all by default): hint, the video's metadata
+    (``priors``: {drive: (focal px, where it came from)}), EXIF, or the best of a field-of-view sweep
+    checked on more windows of the drive. Returns {drive: how} (``uncertainty``: a share of the focal).
+    With ``refine_distortion`` the windows estimate the distortion too."""
     d = pycolmap.Database.open(str(db))
     try:
         cams = {c.camera_id: c for c in d.read_all_cameras()}
@@ -223,6 +224,11 @@ def estimate_focals(db, root, frames, workdir, focal_px, refine_distortion, prog
         if focal_px:
             set_focal(db, cam_id, focal_px, prior=True)
             how[drive] = dict(method="hint (--focal-px)", focal_px=float(focal_px), given=True, **ids)
+            continue
+        if drive in (priors or {}):
+            f, source = priors[drive]
+            set_focal(db, cam_id, f, prior=True)
+            how[drive] = dict(method=f"the video's metadata ({source})", focal_px=float(f), given=True, **ids)
             continue
         if cam.has_prior_focal_length:
             how[drive] = dict(method="EXIF focal length", focal_px=float(cam.mean_focal_length()), given=True, **ids)

@@ -238,6 +238,7 @@ class DetectorRecipe:
     n_per_class: int = 150
     spot_steps: int = 3000
     spot_real_share: float | None = None   # the share of each spotter batch cut from the real frames (None: by count)
+    spot_paste: float = 0.0   # the share of the worlds' spotter frames given drawn signs of any class
 
 
 def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, extra=None, gtsdb=(), gtsrb=None,
@@ -260,9 +261,11 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
     if spotter is not None:
         spot = spotter
     elif share is None:
-        spot = train_spotter(spot_frames(gtsdb, worlds), steps=spot_steps, seed=seed, progress=progress)
+        spot = train_spotter(spot_frames(gtsdb, worlds, paste=recipe.spot_paste, seed=seed), steps=spot_steps,
+                             seed=seed, progress=progress)
     else:   # more synthetic worlds must not thin out the real frames the spotter learns from
-        spot = train_spotter(spot_frames((), worlds), steps=spot_steps, seed=seed, progress=progress,
+        spot = train_spotter(spot_frames((), worlds, paste=recipe.spot_paste, seed=seed), steps=spot_steps,
+                             seed=seed, progress=progress,
                              real=spot_frames(gtsdb, ()), real_share=share)
     net = DetectorNet()
     net.spot.load_state_dict(spot.state_dict())
@@ -295,7 +298,7 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
     card = dict(model="SpotNet spotter + SignNet classifier", classes=DET_CLASSES, crop=CROP, crop_pad=CROP_PAD,
                 threshold=SCORE_THRESHOLD, spotter=dict(width=SPOT_WIDTH, infer_width=SPOT_INFER_WIDTH,
                                                         stride=SPOT_STRIDE, steps=spot_steps,
-                                                        real_share=share),
+                                                        real_share=share, paste=recipe.spot_paste),
                 training=dict(worlds=[str(w) for w in worlds], gtsdb_frames=len(gtsdb),
                               gtsdb_boxes=sum(len(b) for _, b in gtsdb), gtsrb=str(gtsrb) if gtsrb else None,
                               samples=len(x), hard_negatives=len(hard), real_samples=len(rx), epochs=epochs,
@@ -329,6 +332,7 @@ class TrainOptions:
     camvid: Path | None = None
     spot_steps: int = 3000
     spot_real_share: float | None = None
+    spot_paste: float = 0.0
     loss: str = "ce"
     real_share: float = 0.6
     focus: float = 0.0
@@ -371,7 +375,7 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
         extra = (np.concatenate(extra_x), extra_n) if extra_x else None
         frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
         recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, spot_steps=o.spot_steps,
-                                spot_real_share=o.spot_real_share)
+                                spot_real_share=o.spot_real_share, spot_paste=o.spot_paste)
         net, card = train_detector(worlds, recipe, progress=progress, extra=extra, gtsdb=frames, gtsrb=gtsrb)
         card["training"]["real_skipped_labels"] = skipped
         card["training"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None

@@ -284,12 +284,42 @@ def spot_batch(rng, frames, n, crop=SPOT_CROP, zoom=(0.7, 1.5)):
             torch.from_numpy(np.stack(ms)))
 
 
-def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH):
+def paste_signs(rng, img, boxes, count, size=(10, 56)):
+    """``img`` (changed in place) with ``count`` drawn signs of classes drawn evenly from SIGN_CLASSES pasted
+    where no box is; returns the boxes with theirs added.
+
+    A world holds nine or so of the map's classes: without these the spotter never sees the others (a
+    supplementary plate, say) and no classifier can name what it does not propose."""
+    H, W = img.shape[:2]
+    boxes = list(boxes)
+    for _ in range(count):
+        s = int(rng.integers(*size))
+        for _try in range(10):
+            # above the road's vanishing height or a little under it, where signs stand
+            x, y = int(rng.integers(0, W - s)), int(rng.integers(0, max(1, int(0.6 * H) - s)))
+            b = (x, y, x + s, y + s)
+            if all(box_iou(b, o) == 0 for o in boxes):
+                break
+        else:
+            continue
+        sign = _warp_sign(rng, SIGN_CLASSES[int(rng.integers(len(SIGN_CLASSES)))], s)
+        a = sign[..., 3:].astype(np.float32) / 255.0
+        roi = img[y:y + s, x:x + s]
+        roi[:] = (sign[..., :3] * a + roi * (1 - a)).astype(np.uint8)
+        ys, xs = np.nonzero(a[..., 0] > 0.5)
+        if len(xs):   # the plate's own extent (a plate is wider than tall)
+            boxes.append((float(x + xs.min()), float(y + ys.min()), float(x + xs.max() + 1), float(y + ys.max() + 1)))
+    return boxes
+
+
+def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH, paste=0.0, seed=0):
     """Spotter training frames, scaled to ``width``: [(image, boxes in scaled pixels)].
 
     ``real``: [(image path, [(box, class)])] as :func:`datasets.read_gtsdb` gives; ``worlds``:
-    synthetic worlds with truth/boxes_dayN.json (every ``every``-th frame).
+    synthetic worlds with truth/boxes_dayN.json (every ``every``-th frame). ``paste``: the share of the
+    worlds' frames given one to three drawn signs of any class (:func:`paste_signs`).
     """
+    rng = np.random.default_rng(seed)
     out = []
     for path, boxes in real:
         img = cv2.imread(str(path))
@@ -303,7 +333,11 @@ def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH):
             video = Path(w) / bp.stem.split("_")[-1] / "video.mp4"
             for i, img in video_frames(video, every):
                 s, (sx, sy) = scaled(img, width)
-                out.append((s, [(b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy) for b in by_frame.get(i, [])]))
+                boxes = [(b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy) for b in by_frame.get(i, [])]
+                if paste and rng.random() < paste:
+                    s = s.copy()
+                    boxes = paste_signs(rng, s, boxes, int(rng.integers(1, 4)))
+                out.append((s, boxes))
     if not out:
         raise BadInput("no spotter training frames")
     return out

@@ -21,6 +21,7 @@ from mapstore.errors import BadInput, StoreExists
 from mapstore.geo import bearing_deg
 from mapstore.io import embedded as embedded_io
 from mapstore.io import gps as gps_io
+from mapstore.io import lens as lens_io
 from mapstore.io import video as video_mod
 from mapstore.io.frames import frame_image_name, frames_dir
 from mapstore.io.video import VIDEO_EXTS, check_video, decode_video, exif_track, read_images, video_start_time
@@ -82,6 +83,9 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
                 start_time_from=src["how"], gps_source=gps_source, gps_fixes=gps_fixes, width=size[0],
                 height=size[1], warnings=warnings, frames_dir=str(rel_dir),
             )
+            # the focal the file says (phones, some dashcams): reconstruct starts from it, no search
+            lens = lens_io.read_lens(src["first_video"], *size) if src.get("first_video") else None
+            report["lens"] = lens
             if src["kind"] == "clips":
                 report.update(clips=src["clips"], side=side, other_camera_clips=src["other_clips"],
                               gaps_s=[c["gap_before_s"] for c in src["clips"] if "gap_before_s" in c])
@@ -90,7 +94,8 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
             drive_row = dict(drive=drive, vehicle=vehicle, camera=camera or "camera0", source=str(source),
                              gps_source=gps_source, start_time=rows[0]["time"], end_time=rows[-1]["time"],
                              fps=src["fps"], n_frames=len(rows), n_dropped=dropped, width=size[0], height=size[1],
-                             frames_dir=str(rel_dir))
+                             frames_dir=str(rel_dir), focal_px=lens["focal_px"] if lens else None,
+                             focal_source=lens["source"] if lens else None)
             _commit(store, params, existing, drive_row, rows, report, tmp, final)
             return report
     except BaseException:
@@ -111,7 +116,8 @@ def _decode(source, is_video, track, start_time, fps, tmp, progress, side="front
         frames, size, (src_fps, used), warnings, track, report = video_mod.decode_clips(mine, fps, tmp, progress,
                                                                                        track=track)
         return dict(frames=frames, size=size, source_fps=src_fps, fps=used, how="each clip's own start time",
-                    kind="clips", warnings=warnings, track=track, clips=report, other_clips=others)
+                    kind="clips", warnings=warnings, track=track, clips=report, other_clips=others,
+                    first_video=mine[0] if mine else None)
     if not is_video:
         frames, size, exifs, how = read_images(source, tmp, start_time, fps, progress)
         timed = all(t is not None for _, t in frames)
@@ -139,7 +145,7 @@ def _decode(source, is_video, track, start_time, fps, tmp, progress, side="front
                            f"pass --start-time")
     frames, size, src_fps, used_fps, warnings = decode_video(source, fps, start_time, tmp, progress)
     return dict(frames=frames, size=size, source_fps=src_fps, fps=used_fps, how=how, kind="video",
-                warnings=list(warnings), track=track)
+                warnings=list(warnings), track=track, first_video=source)
 
 
 def _place(frames, track, drive, rel_dir, tmp, warnings):

@@ -365,7 +365,10 @@ def run(store, drives, options=ReconstructOptions(), progress=None):
         if progress:
             progress("match", 1, 1)
         t0 = time.perf_counter()
-        report["focal"] = estimate_focals(db, store.root, frames, workdir, focal_px, refine_distortion, progress)
+        # a focal the video's metadata gives (ingest's lens) is where the search would have to get to
+        priors = {r["drive"]: (r["focal_px"], r["focal_source"]) for r in drive_rows if r.get("focal_px")}
+        report["focal"] = estimate_focals(db, store.root, frames, workdir, focal_px, refine_distortion, progress,
+                                          priors=priors)
         timings["focal_s"] = time.perf_counter() - t0
         wide = widen_cameras(db, report["focal"]) if camera_model == "auto" else []
         if wide:
@@ -373,7 +376,7 @@ def run(store, drives, options=ReconstructOptions(), progress=None):
             redo = [d for d in wide if not report["focal"][d].get("given")]
             if redo:
                 report["focal"].update(estimate_focals(db, store.root, frames, workdir, focal_px, True, progress,
-                                                       drives=redo))
+                                                       drives=redo, priors=priors))
         for drive, h in report["focal"].items():
             h["camera_model"] = "RADIAL" if drive in wide else (
                 "SIMPLE_RADIAL" if camera_model == "auto" else camera_model)

@@ -34,7 +34,8 @@ from mapstore.taxonomy import SEG_CLASSES
 
 
 def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10, progress=None,
-          overwrite=False, labels_every=5, route="loop", fov_deg=None, k1=0.0, k2=0.0, real_faces=None):
+          overwrite=False, labels_every=5, route="loop", fov_deg=None, k1=0.0, k2=0.0, real_faces=None,
+          gps_noise_m=1.5, gps_bias_m=1.5):
     """Write a synthetic world to ``outdir`` (layout in the module docstring). Returns world.json's dict.
 
     ``progress(step, done, total)`` is called as frames are rendered. Every
@@ -44,6 +45,8 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     this horizontal field as a pinhole (otherwise each day draws its own, 66-78 degrees); ``k1``, ``k2``:
     radial distortion on top (COLMAP's RADIAL model, negative for a barrel lens). ``real_faces``: a
     GTSRB-layout folder whose photographs become the faces of the classes it has (:mod:`.faces`).
+    ``gps_noise_m``: each fix's white noise (horizontal sigma); ``gps_bias_m``: the amplitude of the bias
+    that drifts under it over one to three minutes, as a receiver's does.
     """
     outdir = Path(outdir)
     if outdir.exists() and any(outdir.iterdir()) and not overwrite:
@@ -54,6 +57,8 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
         raise BadInput("--length-m must be at least 60 metres")
     if width < 160 or height < 90:
         raise BadInput("the image size must be at least 160x90")
+    if gps_noise_m < 0 or gps_bias_m < 0:
+        raise BadInput("--gps-noise-m and --gps-bias-m must not be negative")
     if route not in ROUTES:
         raise BadInput(f"unknown --route {route!r}; use one of: {', '.join(ROUTES)}")
     focal = focal_for_fov(width, fov_deg) if fov_deg else None
@@ -75,7 +80,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
                  width=width, height=height, origin=frame.as_dict(),
                  quaternion_convention="camera-to-local-ENU; camera x right, y down, z forward",
                  real_faces=dict(folder=str(real_faces), classes=sorted(faces)) if faces else None,
-                 gps=dict(rate_hz=1, noise_m=1.5, bias_m=1.5, vertical_noise_m=2.0),
+                 gps=dict(rate_hz=1, noise_m=gps_noise_m, bias_m=gps_bias_m, vertical_noise_m=2.0),
                  change_radius_m=CHANGE_RADIUS, cameras={})
     total = 0
     plans = []
@@ -110,7 +115,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
                                                Street(scene, extra, signs, frame), fps, labels_every, seed,
                                                (done, total, progress))
         write_day_truth(outdir / "truth", cfg.day, poses_rows, boxes, signs_geojson(signs, frame))
-        track = gps_track(rng, times, C, frame, cfg.start)
+        track = gps_track(rng, times, C, frame, cfg.start, noise_m=gps_noise_m, bias_m=gps_bias_m)
         write_gpx(track, day_dir / "track.gpx")
         write_nmea(track, day_dir / "track.nmea")
     (outdir / "truth" / "changes.geojson").write_text(json.dumps(changes_geojson(changes, frame), indent=1))
