@@ -1,11 +1,13 @@
-"""Perception speed on this machine: milliseconds per 1280x720 frame, the real-data detector (``real``:
-spotter + classifier) with the segmenter beside the baseline pair (the default colour-proposal detector
-and the same segmenter), in one run, so the ratio holds whatever the machine.
+"""Perception speed on this machine: milliseconds per 1280x720 frame, the default pair (the detector and
+segmenter trained on real frames and synthetic worlds: spotter + classifier, and the segmenter's windowed
+sign gate on every box) beside the baseline pair (``synthetic``: the earlier default, colour proposals and
+the segmenter trained on synthetic worlds alone), in one run, so the ratio holds whatever the machine.
 
     python bench/perception.py [--world sample_data/world] [--frames 40]
 
-Each pair: the segmenter (batch 1), the detector given the segmenter's sign map, and both. The paper's
-detector took 60 ms a frame on an RTX 3070. The last line is for scripts:
+Each pair: the segmenter (batch 1), the detector given the segmenter's sign map, and all that detect does
+for a frame (the windowed gate too, where the segmenter has one). The paper's detector took 60 ms a frame
+on an RTX 3070. The last line is for scripts:
 ``result: pair_ms=... baseline_pair_ms=... pair_vs_baseline=...`` (a time ratio, under 1 is quicker).
 """
 
@@ -38,7 +40,8 @@ def main():
     ap.add_argument("--frames", type=int, default=40)
     args = ap.parse_args()
     imgs = frames(args.world, args.frames)
-    pairs = {"real": (Segmenter(), load_detector("real")), "baseline": (Segmenter(), load_detector())}
+    pairs = {"default": (Segmenter(), load_detector()),
+             "baseline": (Segmenter("synthetic"), load_detector("synthetic"))}
     k = SEG_SIGN
     rows, per = [], {}
     for name, (seg, det) in pairs.items():
@@ -55,17 +58,22 @@ def main():
         probs = []
         timed("segmenter", lambda: [probs.extend(seg.probabilities([f])) for f in imgs])
         timed(f"detector ({det.card.get('model', '?')})", lambda: [det.detect(f, p[k]) for f, p in zip(imgs, probs)])
-        per[name] = timed("segmenter + detector", lambda: [det.detect(f, seg.probabilities([f])[0][k]) for f in imgs])
+        def frame(f, seg=seg, det=det):
+            p = seg.probabilities([f])[0]
+            found = det.detect(f, p[k])
+            seg.box_supports(f, p, [d.box for d in found])   # None without a windowed gate
+
+        per[name] = timed("segmenter + detector + gate", lambda: [frame(f) for f in imgs])
     h, w = imgs[0].shape[:2]
     print(f"perception benchmark: {len(imgs)} frames {w}x{h}, torch {torch.__version__}, {torch.get_num_threads()} "
           "threads")
     print(f"{'step':<72}{'ms/frame':>10}")
     for step, ms in rows:
         print(f"{step:<72}{ms:>10.1f}")
-    ratio = per["real"] / per["baseline"]
-    print(f"real-data pair vs baseline pair: {ratio:.2f}x the time; vs the paper's 60 ms detector: "
-          f"{per['real'] / 60:.2f}x")
-    print(f"result: pair_ms={per['real']:.1f} baseline_pair_ms={per['baseline']:.1f} pair_vs_baseline={ratio:.3f}")
+    ratio = per["default"] / per["baseline"]
+    print(f"default pair vs baseline (synthetic) pair: {ratio:.2f}x the time; vs the paper's 60 ms detector: "
+          f"{per['default'] / 60:.2f}x")
+    print(f"result: pair_ms={per['default']:.1f} baseline_pair_ms={per['baseline']:.1f} pair_vs_baseline={ratio:.3f}")
 
 
 if __name__ == "__main__":

@@ -16,11 +16,12 @@ from .progress import progress_bar
               show_default=True, help="A world written by mapstore synth.")
 @click.option("--overwrite", is_flag=True, help="Replace OUTDIR's contents.")
 @click.option("--detector", default=None,
-              help="The detect stage's detector: 'real' (trained on real street frames), weights, or an .onnx model "
-                   "(default: the colour-proposal detector).")
+              help="The detect stage's detector: 'synthetic' (the earlier default, trained on synthetic worlds "
+                   "alone), weights, or an .onnx model (default, or 'real': trained on real frames and synthetic "
+                   "worlds).")
 @click.option("--segmenter", default=None,
-              help="The detect stage's segmenter: 'real' (trained on CamVid's real street frames) or weights "
-                   "(default: the one trained on synthetic worlds).")
+              help="The detect stage's segmenter: 'synthetic' (synthetic worlds alone) or weights (default, or "
+                   "'real': trained on CamVid, GTSDB's signs and synthetic worlds).")
 @quiet_opt
 def demo(outdir, world, overwrite, detector, segmenter, quiet):
     """Run every pipeline stage on WORLD into OUTDIR (a store, exports, pictures, evaluation)."""

@@ -45,8 +45,7 @@ ORDER = ["init", "update", "ingest", "reconstruct", "georegister", "detect", "bu
 EXAMPLES = """\b
 Examples:
   mapstore init street.gpkg
-  mapstore update street.gpkg drive1.mp4 --gps drive1.gpx --drive d1 --vehicle car1 \\
-      --detector real --segmenter real    # the first drive builds the map
+  mapstore update street.gpkg drive1.mp4 --gps drive1.gpx --drive d1 --vehicle car1   # builds the map
   mapstore update street.gpkg drive2.mp4 --gps drive2.nmea --drive d2 --vehicle car2
   mapstore info street.gpkg --check
   mapstore diff street.gpkg --since 2026-01-01

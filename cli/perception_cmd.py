@@ -59,8 +59,7 @@ def _train_cmd(kind):
     @click.option("--loss", type=click.Choice(training_mod.SEG_LOSSES), default="ce", show_default=True,
                   help="Segmenter only: cross-entropy, or cross-entropy plus soft Dice.")
     @click.option("--real-share", type=click.FloatRange(0, 1), default=0.6, show_default=True,
-                  help="Segmenter only, with --camvid: the share of each batch that is real crops (1: real only, "
-                       "as the shipped 'real' segmenter).")
+                  help="Segmenter only, with --camvid: the share of each batch that is real crops (1: real only).")
     @click.option("--box-share", type=click.FloatRange(0, 1), default=0.25, show_default=True,
                   help="Segmenter only, with --gtsdb: the share of each batch that is box-labelled GTSDB crops.")
     @click.option("--focus", type=click.FloatRange(0, 1), default=0.0, show_default=True,
@@ -216,12 +215,12 @@ for _k in ("detector", "segmenter"):
 @click.argument("store", type=click.Path(dir_okay=False, path_type=Path), metavar="MAP.gpkg")
 @click.option("--drive", required=True)
 @click.option("--detector", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Detector: 'real' (the shipped detector trained on real street frames), .safetensors weights "
-                   "of mapstore's, or a user's .onnx model (layout in docs/models.md). Default: the colour-proposal "
-                   "detector.")
+              help="Detector: .safetensors weights of mapstore's, a user's .onnx model (layout in docs/models.md), "
+                   "or 'synthetic' (the earlier default, trained on synthetic worlds alone). Default, or 'real': "
+                   "the shipped detector trained on real street frames and synthetic worlds.")
 @click.option("--segmenter", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Segmenter: 'real' (the shipped segmenter trained on CamVid's real street frames) or weights of "
-                   "mapstore's. Default: the segmenter trained on synthetic worlds.")
+              help="Segmenter: weights of mapstore's, or 'synthetic' (synthetic worlds alone). Default, or 'real': "
+                   "the shipped segmenter trained on CamVid, GTSDB's signs and synthetic worlds.")
 @click.option("--every", type=int, default=1, show_default=True, help="Every N-th frame.")
 @click.option("--fast", is_flag=True,
               help="The sign spotter on a frame 3/4 as wide (the colour baseline: proposals at half size): "

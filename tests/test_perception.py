@@ -30,7 +30,7 @@ def heldout_world(tmp_path_factory):
 
 def test_default_weights_are_small_safetensors_with_cards():
     total = 0
-    for name in ("detector", "detector-real", "segmenter", "segmenter-real"):
+    for name in ("detector", "detector-synthetic", "segmenter", "segmenter-synthetic"):
         st = MODELS / f"{name}.safetensors"
         assert st.exists(), f"{st} missing: run mapstore train {name}"
         total += st.stat().st_size
@@ -294,10 +294,10 @@ def test_segmenter_training_runs(heldout_world):
 
 def test_inference_copies_give_the_trained_models_outputs():
     torch.manual_seed(0)
-    n_classes = len(nets.read_card(MODELS / "detector")["classes"])   # the default detector's 24 + background
+    n_classes = len(nets.read_card(MODELS / "detector-synthetic")["classes"])   # the paper's 24 + background
     real = detector_mod.DetectorNet()
-    nets.load_weights(real, MODELS / "detector-real")
-    for net, x, name in ((nets.SignNet(n_classes), torch.rand(7, 3, 32, 32), "detector"),
+    nets.load_weights(real, MODELS / "detector")
+    for net, x, name in ((nets.SignNet(n_classes), torch.rand(7, 3, 32, 32), "detector-synthetic"),
                          (nets.SegNet(), torch.rand(2, 3, 96, 160), "segmenter"),
                          (real.spot, torch.rand(1, 3, 192, 320), None), (real.cls, torch.rand(7, 3, 32, 32), None)):
         if name:
@@ -377,3 +377,24 @@ def test_overlapping_single_thread_blocks_give_the_thread_counts_back_once_the_l
         t.join()
     assert seen["inside"] == (1, 1)
     assert (torch.get_num_threads(), cv2.getNumThreads()) == before
+
+
+def test_spotter_frames_get_drawn_signs_of_every_class_pasted_where_no_sign_is(heldout_world):
+    """``train detector --spot-paste``: a world holds some of the map's classes; the spotter's frames get
+    drawn signs of the others, each with its box, none over a sign the frame has."""
+    from mapstore.perception.training_data import paste_signs, spot_frames
+
+    rng = np.random.default_rng(0)
+    img = np.full((360, 640, 3), 90, np.uint8)
+    there = [(100.0, 50.0, 140.0, 90.0)]
+    boxes = paste_signs(rng, img, there, 3)
+    assert boxes[:1] == there and len(boxes) == 4
+    for x0, y0, x1, y1 in boxes[1:]:
+        assert detector_mod.box_iou((x0, y0, x1, y1), there[0]) == 0 and x1 - x0 >= 8
+        assert (img[int(y0):int(y1), int(x0):int(x1)] != 90).any()   # the sign is drawn inside its box
+    assert (img[50:90, 100:140] == 90).all()   # the frame's own sign is left alone
+    plain = spot_frames((), [heldout_world], every=10)
+    pasted = spot_frames((), [heldout_world], every=10, paste=1.0)
+    assert len(plain) == len(pasted)
+    assert all(len(q) > len(p) and q[:len(p)] == p for (_, p), (_, q) in zip(plain, pasted))
+    assert sum(len(q) - len(p) for (_, p), (_, q) in zip(plain, pasted)) >= 1.5 * len(plain)

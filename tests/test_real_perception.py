@@ -92,12 +92,20 @@ def test_gtsrb_and_camvid_readers():
 
 
 def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, run_cli):
-    """The shipped real-data weights on 40 of the held-out frames (docs/measurements.md has all 100)."""
+    """The default detector on 40 of the held-out frames (docs/measurements.md has all 100); ``real``, the
+    name users' scripts give, is the same weights."""
     need_realdata()
+    assert detector_mod.weights_path("real") == detector_mod.weights_path(None)
     frames = datasets.read_gtsdb(GTSDB, 700, 739)
-    det = detector_mod.load_detector("real")
+    det = detector_mod.load_detector()
     r = eval_perception.eval_detector_frames(det, frames)
     assert r["boxes"] >= 30 and r["proposal_recall"] >= 0.85 and r["ap_any"] >= 0.7, r
+    # one frame's signs, each found with its class and no other: 00701's 50 limit under a priority-road sign
+    (path, boxes), = datasets.read_gtsdb(GTSDB, 701, 701)
+    found = det.detect(cv2.imread(str(path)))
+    for box, cls in boxes:
+        assert any(d.sign_class == cls and detector_mod.box_iou(d.box, box) >= 0.5 for d in found), (box, cls, found)
+    assert len(found) == len(boxes), found
     # the same frames through the user's COCO file
     images = [{"id": i, "file_name": p.name, "width": 1360, "height": 800} for i, (p, _) in enumerate(frames)]
     cats = sorted({c for _, b in frames for _, c in b})
@@ -121,9 +129,10 @@ def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, ru
 
 
 def test_the_shipped_real_segmenter_sees_real_street_frames(run_cli):
-    """``--segmenter real`` (CamVid train alone) on CamVid val and on GTSDB frames no segmenter trained on:
-    the issue's mean IoU, vehicles the occlusion rule can use, and a sign gate that accepts real signs
-    while it rejects the empty places the default takes for signs (docs/measurements.md has all 100 frames)."""
+    """The default segmenter (``--segmenter real`` names it too) on CamVid val and on GTSDB frames no
+    segmenter trained on: the mean IoU, vehicles the occlusion rule can use, and a sign gate that accepts
+    real signs while it rejects the empty places the synthetic-only segmenter takes for signs
+    (docs/measurements.md has all 100 frames)."""
     need_realdata()
     res = run_cli("eval", "segmenter", "--weights", "real", "--camvid", CAMVID, "--gtsdb", GTSDB,
                   "--gtsdb-frames", "750-799", "--json")
@@ -138,13 +147,16 @@ def test_the_shipped_real_segmenter_sees_real_street_frames(run_cli):
     assert gate["accepted_windowed"] > gate["accepted"] + 0.2 and gate["false_accepted_windowed"] < 0.1, gate
     from mapstore.perception.segmenter import Segmenter
 
-    default = eval_perception.eval_sign_gate(Segmenter(), datasets.read_gtsdb(GTSDB, 750, 799))
-    assert default["false_accepted"] > gate["false_accepted"] + 0.05, default
+    synthetic = eval_perception.eval_sign_gate(Segmenter("synthetic"), datasets.read_gtsdb(GTSDB, 750, 799))
+    assert synthetic["false_accepted"] > gate["false_accepted"] + 0.05, synthetic
     res = run_cli("eval", "segmenter", "--weights", "real", "--gtsdb", GTSDB, "--gtsdb-frames", "750-751")
     assert res.exit_code == 0 and "the sign gate (support >= 0.15) accepts" in res.output, res.output
 
 
 def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
+    """The default pair, no option given, on a real 3840x2160 photo: the STOP sign is detected, named, and
+    held by the sign gate that build-map and observe read; ``--detector real --segmenter real`` (users'
+    scripts) name the same weights and give the same rows."""
     need_realdata()
     photos = tmp_path / "sony"
     photos.mkdir()
@@ -154,19 +166,7 @@ def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
     assert run_cli("init", s).exit_code == 0
     r = run_cli("ingest", s, photos, "--drive", "sony", "--vehicle", "cam", "-q")
     assert r.exit_code == 0, r.output
-    r = run_cli("detect", s, "--drive", "sony", "--detector", "real", "-q")
-    assert r.exit_code == 0, r.output
-    with Store.open(s) as store:
-        d = store.read("frame_detections")
-    assert d["sign_support"].isna().all()   # the default segmenter has no windowed gate: the stages use the maps
-    d = d[d["frame_index"] == 0]   # DSC00001.JPG, the first by name
-    stop = d[d["sign_class"] == "regulatory--stop--g1"]
-    # the octagon stands at about x 2980-3110, y 1125-1255 of the 3840x2160 photo
-    assert len(stop) >= 1, d[["sign_class", "score"]]
-    b = stop.iloc[0]
-    assert 2900 < (b["box_x0"] + b["box_x1"]) / 2 < 3200 and 1050 < (b["box_y0"] + b["box_y1"]) / 2 < 1330
-    # with the segmenter trained on real frames too: the sign gate of build-map holds the STOP sign's box
-    r = run_cli("detect", s, "--drive", "sony", "--detector", "real", "--segmenter", "real", "-q")
+    r = run_cli("detect", s, "--drive", "sony", "-q")
     assert r.exit_code == 0, r.output
     from mapstore.perception.segmenter import box_support
     from mapstore.perception.tracking import MIN_BOX_SUPPORT
@@ -176,15 +176,23 @@ def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
     with Store.open(s) as store:
         d = store.read("frame_detections")
         seg = store.read("frame_segmentations")
-        assert store.versions()[-1]["params"]["segmenter"] == "real"
-    stop = d[(d["frame_index"] == 0) & (d["sign_class"] == "regulatory--stop--g1")]
-    assert len(stop) >= 1
-    p = unpack_probs(seg[seg["frame_index"] == 0].iloc[0]["probs"])
+    stop = d[(d["frame_index"] == 0) & (d["sign_class"] == "regulatory--stop--g1")]   # DSC00001.JPG
+    # the octagon stands at about x 2980-3110, y 1125-1255 of the 3840x2160 photo
+    assert len(stop) >= 1, d[["frame_index", "sign_class", "score"]]
     b = stop.iloc[0]
+    assert 2900 < (b["box_x0"] + b["box_x1"]) / 2 < 3200 and 1050 < (b["box_y0"] + b["box_y1"]) / 2 < 1330
+    p = unpack_probs(seg[seg["frame_index"] == 0].iloc[0]["probs"])
     box = (b["box_x0"], b["box_y0"], b["box_x1"], b["box_y1"])
+    # the whole photo's map already calls the octagon sign, and the windowed gate's support is stored
     assert box_support(p.argmax(0) == SEG_SIGN, box, 3840, 2160) >= MIN_BOX_SUPPORT
-    # and the windowed gate's support, which build-map and observe read, is stored with every detection
     assert d["sign_support"].notna().all() and b["sign_support"] >= MIN_BOX_SUPPORT
+    r = run_cli("detect", s, "--drive", "sony", "--detector", "real", "--segmenter", "real", "-q")
+    assert r.exit_code == 0, r.output
+    with Store.open(s) as store:
+        again = store.read("frame_detections")
+        assert store.versions()[-1]["params"]["segmenter"] == "real"
+    cols = ["frame_index", "sign_class", "box_x0", "box_y0", "box_x1", "box_y1"]
+    assert again[cols].reset_index(drop=True).equals(d[cols].reset_index(drop=True))
 
 
 def test_detector_training_on_real_and_synthetic_data_tiny(tmp_path):
@@ -447,6 +455,25 @@ def test_synthetic_worlds_with_photographed_sign_faces(tmp_path, run_cli):
     assert (plain / "day1" / "video.mp4").read_bytes() != (real / "day1" / "video.mp4").read_bytes()
 
 
+def test_the_default_pair_names_a_photographed_sign_face(tmp_path):
+    """The default pair on a world whose keep-right sign wears a GTSRB photograph (``synth --real-faces``):
+    the photograph is found and named, where the synthetic-only pair, which learned drawn faces, finds
+    nothing there."""
+    from mapstore.perception.segmenter import Segmenter
+
+    need_realdata()
+    world = tmp_path / "w"
+    synth(world, seed=77, length_m=150, days=1, width=640, height=360, fps=5, labels_every=0,
+          real_faces=GTSRB_CROPS)
+    keep = "regulatory--keep-right--g1"
+    r = eval_perception.eval_detector(detector_mod.load_detector(), world, day=1, segmenter=Segmenter())
+    assert r["per_class"][keep]["true"] >= 4 and r["per_class"][keep]["recall"] >= 0.6, r["per_class"][keep]
+    assert r["per_class"][keep]["precision"] >= 0.8 and r["mAP"] > 0.7, r
+    before = eval_perception.eval_detector(detector_mod.load_detector("synthetic"), world, day=1,
+                                           segmenter=Segmenter("synthetic"))
+    assert before["per_class"][keep]["recall"] < 0.3, before["per_class"][keep]
+
+
 def test_spotter_batches_keep_their_real_share_and_a_segmenter_fine_tunes_from_shipped_weights(tmp_path):
     """`train detector --spot-real-share` and `train segmenter --start`, CI-sized."""
     need_realdata()
@@ -474,7 +501,7 @@ def test_spotter_batches_keep_their_real_share_and_a_segmenter_fine_tunes_from_s
     finally:
         training.spot_batch = orig
     assert drawn == [(6, False), (2, True)] * 2, drawn
-    # fine-tuning: a few steps at a small rate leave the shipped CamVid net nearly as it was
+    # fine-tuning: a few steps at a small rate leave the shipped net nearly as it was
     start = weights_path("real")
     recipe = training.SegmenterRecipe(epochs=1, batch=4, lr=1e-6)
     net, card = training.train_segmenter([world], recipe, start=start)

@@ -79,6 +79,30 @@ def test_two_signs_of_one_class_keep_their_tracks_at_the_end_of_a_turn():
     assert all(len({d["sign"] for d in t.items}) == 1 for t in tracks)
 
 
+def test_a_box_that_jumps_in_size_is_another_sign():
+    """Boxes measured on the sample world's second day (observe): a far sign read as other-sign, 17 px, then
+    the near no-stopping sign coming into view beside it at 140 px; a shared-path sign passing out of view
+    and the BUS plate under the next sign, half its size. A car's own motion cannot double a box in a frame
+    or halve it (tracking.MAX_GROWTH, MAX_SHRINK): each is its own track, not one sign localised between."""
+    far = {95: (1162, 305, 1179, 322), 98: (1187, 301, 1205, 317), 99: (1201, 302, 1214, 315)}
+    near = {101: (1039, 116, 1151, 249), 102: (1035, 58, 1177, 232), 103: (1197, 19, 1279, 208)}
+    path = {438: (1188, 259, 1238, 307), 439: (1173, 259, 1220, 306), 440: (1097, 258, 1149, 307),
+            441: (1062, 260, 1110, 306)}
+    plate = {442: (983, 291, 1007, 314), 444: (887, 294, 910, 315), 445: (822, 292, 848, 316)}
+    dets = [dict(frame_index=f, sign_class=c, score=0.8, box=b, sign=name)
+            for name, c, boxes in (("far", "other-sign", far), ("near", "regulatory--no-stopping--g1", near),
+                                   ("path", "regulatory--shared-path-pedestrians-and-bicycles--g1", path),
+                                   ("plate", "complementary--buses--g1", plate)) for f, b in boxes.items()]
+    tracks = track_detections(dets, max_gap=4)
+    assert all(len({d["sign"] for d in t.items}) == 1 for t in tracks)
+    whole = {t.items[0]["sign"]: len(t.items) for t in tracks if t.items[0]["sign"] != "plate"}
+    assert whole == {"far": 3, "near": 3, "path": 4}, whole
+    # a sign approached at 8 m/s: its box grows by a third a frame at 3 m and stays one track
+    approach = [dict(frame_index=f, sign_class="s", box=(600, 200, 600 + w, 200 + w))
+                for f, w in enumerate((20, 22, 25, 29, 35, 44, 58))]
+    assert [len(t.items) for t in track_detections(approach)] == [7]
+
+
 def test_a_banner_read_as_a_stop_sign_has_no_stop_signs_shape():
     # boxes measured on a synthetic world (640x360, day 2): a red shop banner on a facade at the image's left
     # edge, read as a stop sign in five frames, and the true stop sign of that world passing out at the right

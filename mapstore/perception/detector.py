@@ -264,8 +264,10 @@ class OnnxDetector:
         return out
 
 
-# detectors shipped beside the default, by name: ``--detector real``
-NAMED = {"real": "detector-real"}
+# shipped detectors by name. ``real`` is the default itself (trained on real frames and synthetic worlds),
+# the name users' scripts give; ``synthetic`` is the earlier default, trained on synthetic worlds alone,
+# kept to compare against
+NAMED = {"real": "detector", "synthetic": "detector-synthetic"}
 
 
 def weights_path(weights):
@@ -274,8 +276,8 @@ def weights_path(weights):
 
 
 def load_detector(weights=None, fast=False):
-    """The default detector, a shipped one by name (``real``: the two-stage detector trained on real
-    frames), a retrained one (``.safetensors``), or a user's ONNX model (``.onnx``)."""
+    """The default detector (the two-stage one trained on real frames and synthetic worlds; ``real`` names
+    it too), a shipped one by name, a retrained one (``.safetensors``), or a user's ONNX model (``.onnx``)."""
     if weights is not None and str(weights).endswith(".onnx"):
         return OnnxDetector(weights)
     return Detector(weights, fast=fast)

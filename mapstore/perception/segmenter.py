@@ -17,8 +17,8 @@ from mapstore.perception.nets import (
 )
 from mapstore.taxonomy import SEG_SIGN
 
-# segmenters shipped beside the default, by name: ``--segmenter real``
-NAMED = {"real": "segmenter-real"}
+# shipped segmenters by name, as the detectors (``real`` is the default; ``synthetic`` the earlier one)
+NAMED = {"real": "segmenter", "synthetic": "segmenter-synthetic"}
 
 
 def weights_path(weights):
@@ -29,8 +29,8 @@ def weights_path(weights):
 class Segmenter:
     """Per-pixel class probabilities at a quarter of SEG_INPUT... of the frame (160x90).
 
-    ``weights``: None (the default, trained on synthetic worlds), ``real`` (trained on CamVid's real
-    street frames), or a path of weights without suffix."""
+    ``weights``: None or ``real`` (the default, trained on CamVid's real street frames, GTSDB's boxed signs
+    and synthetic worlds), ``synthetic`` (synthetic worlds alone), or a path of weights without suffix."""
 
     def __init__(self, weights=None):
         path = weights_path(weights)

@@ -53,6 +53,15 @@ SHAPE_SLACK = 1.5
 SIZE_COST = 1.0     # per unit of |log size ratio|: a sign's box grows smoothly, a box twice the size is another sign
 CLASS_COST = 0.5    # another class costs half a box size: a far sign's misreading still joins its track
 
+# A camera driving past a sign sees its box grow as the distance d falls by v / fps a frame: twice the size
+# in one frame only within 2 v / fps of it (1.6 m at 8 m/s and 10 frames/s), where it is out of view; so
+# growth is bounded per frame between the boxes. It shrinks only as the box is cut at the frame's edge
+# (which leaves its larger side) or the car backs away, however many frames lie between. A box beyond
+# these bounds is another sign: a far sign's track must not take the near sign that comes into view
+# beside it, nor a sign's track the plate under the next one.
+MAX_GROWTH = 2.0
+MAX_SHRINK = 1.5
+
 
 def _predicted(t, f):
     """Where track ``t``'s box centre should be in frame ``f``: its mean image velocity over its last four boxes
@@ -98,6 +107,10 @@ def track_detections(dets, max_gap=3, reach=1.5, min_px=20.0, by_class=False):
             c = _centre(d["box"])
             for j, t in enumerate(open_):
                 if by_class and t.sign_class != d["sign_class"]:
+                    continue
+                gap = f - t.last["frame_index"]
+                grown = max(_size(d["box"]), 1.0) / max(_size(t.last["box"]), 1.0)
+                if not 1 / MAX_SHRINK <= grown <= MAX_GROWTH ** gap:
                     continue
                 size = max(_size(d["box"]), _size(t.last["box"]))
                 ahead = np.linalg.norm(c - _predicted(t, f))

@@ -236,7 +236,7 @@ def real_negatives(rng, gtsdb, n_random=4):
     return xs
 
 
-TRAINING_SEEDS = (101, 102)
+TRAINING_SEEDS = (101, 102, 103, 104)   # 9 or so classes each: the four hold 20 of the 24
 
 
 def training_worlds(workdir, seeds=TRAINING_SEEDS, length_m=200, progress=None):
