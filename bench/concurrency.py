@@ -116,9 +116,12 @@ def reader(kind, path, work, seconds, out, env):
             png = work / "render.png"
             r = subprocess.run(["/usr/bin/python3", str(QGIS_RENDER), str(path), str(png)], capture_output=True,
                                text=True, env=dict(env, QT_QPA_PLATFORM="offscreen", XDG_RUNTIME_DIR=str(work)))
-            lyr = json.loads(r.stdout.strip().splitlines()[-1])["semantic_signs_current"] \
-                if r.returncode == 0 else None
-            n = (lyr["features"], lyr["drawn"]) if lyr else None
+            if r.returncode == 0:
+                # a sublayer list read mid-commit may lack the layer: a torn read, as a wrong count is
+                lyr = json.loads(r.stdout.strip().splitlines()[-1]).get("semantic_signs_current")
+                n = (lyr["features"], lyr["drawn"]) if lyr else (-1, -1)
+            else:
+                n = None
         else:
             r = subprocess.run(["ogrinfo", "-ro", "-so", str(path), "semantic_signs_current"], capture_output=True,
                                text=True, env=env)

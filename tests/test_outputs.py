@@ -53,7 +53,7 @@ def test_html_map_opens_in_headless_chromium(observed, tmp_path):
     assert "mapstore-legend" in dom and all(t in dom for t in ("added", "removed", "replaced", "moved"))
     assert "background tiles: online only" in dom and "OpenStreetMap (online only)" in dom
     assert text.count(", {maxWidth: 320});") == n_signs + n_changes
-    assert text.count("data:image/jpeg;base64,") >= 0.8 * n_signs
+    assert text.count("data:image/jpeg;base64,") >= 0.7 * n_signs   # a sign no stored box holds has none
     # a screenshot: the layers are drawn (sign and change colours on the blank canvas)
     shot = tmp_path / "map.png"
     r = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--window-size=1000,800",

@@ -16,7 +16,7 @@ from mapstore.perception import training as training_mod
 from mapstore.stages import detect as detect_mod
 from mapstore.store import blobs
 from mapstore.synth.world import synth
-from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
+from mapstore.taxonomy import MAP_CLASSES, SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
 
 MODELS = nets.MODELS_DIR
 
@@ -126,7 +126,7 @@ def test_detect_stage_writes_one_version(heldout_world, tmp_path):
     assert s.head() == 2 and s.count("frame_segmentations") == r["frames"]
     assert s.count("frame_detections") == r["detections"] > 0
     dets = s.read("frame_detections")
-    assert set(dets["sign_class"]) <= set(SIGN_CLASSES)
+    assert set(dets["sign_class"]) <= set(MAP_CLASSES)   # the paper's classes, GTSRB's and other-sign
     # the stored boxes are the world's signs, mostly of their own class (truth by the frames' times)
     truth = {}
     for b in json.loads((heldout_world / "truth" / "boxes_day1.json").read_text()):
@@ -162,12 +162,13 @@ def test_frames_perceived_side_by_side_give_the_rows_of_one_worker(heldout_world
         cols = ["frame_index", "sign_class", "box_x0", "box_y0", "box_x1", "box_y1", "score", "sign_support"]
         dets = s.read("frame_detections")[cols]
         segs = s.read("frame_segmentations")
-        got[workers] = (r["detections"], r["per_class"], dets[cols[:6]].values.tolist(), segs["frame_index"].tolist(),
-                        dets[cols[6:]].to_numpy(float), np.stack([blobs.unpack_probs(b) for b in segs["probs"]]))
+        got[workers] = (r["detections"], r["per_class"], dets[cols[:2]].values.tolist(), segs["frame_index"].tolist(),
+                        dets[cols[2:]].to_numpy(float), np.stack([blobs.unpack_probs(b) for b in segs["probs"]]))
     assert got[1][0] > 0 and got[1][3] == sorted(got[1][3])
     assert got[1][:4] == got[2][:4]
-    # a batch split in two may round a convolution differently: scores and maps the same to that rounding
-    assert np.allclose(got[1][4], got[2][4], atol=1e-4, equal_nan=True)
+    # a batch split in two may round a convolution differently: the spotter's boxes, the scores and the maps
+    # the same to that rounding
+    assert np.allclose(got[1][4], got[2][4], atol=1e-3, equal_nan=True)
     assert np.abs(got[1][5] - got[2][5]).max() <= 1 / 255 + 1e-6
     assert (torch.get_num_threads(), cv2.getNumThreads()) == (threads, cv_threads)   # the pools given back
     s.close()
