@@ -16,7 +16,7 @@ from mapstore.perception import training as training_mod
 from mapstore.stages import detect as detect_mod
 from mapstore.store import blobs
 from mapstore.synth.world import synth
-from mapstore.taxonomy import MAP_CLASSES, SEG_CLASSES, SEG_SIGN, SIGN_CLASSES
+from mapstore.taxonomy import MAP_CLASSES, SEG_CLASSES, SEG_SIGN
 
 MODELS = nets.MODELS_DIR
 
