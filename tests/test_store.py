@@ -351,7 +351,8 @@ def test_a_store_of_schema_0011_keeps_every_version_and_its_name_becomes_the_map
     assert "semantic_signs_past" not in listed
     # 0013 after the split: a new column reaches the table, its past and its history view alike
     for t in ("drives", "drives_past", "drives_history", "drives_current"):
-        assert {"focal_px", "focal_source"} <= {r[1] for r in con.execute(f"PRAGMA table_info({t})")}, t
+        assert {"focal_px", "focal_source"} <= {r[0] for r in con.execute("SELECT name FROM pragma_table_info(?)",
+                                                                             (t,))}, t
     styled = {r[0] for r in con.execute("SELECT f_table_name FROM layer_styles")}
     assert {"semantic_signs", "semantic_signs_current", "semantic_signs_history"} <= styled
     con.close()

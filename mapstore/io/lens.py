@@ -12,7 +12,7 @@ import math
 import subprocess
 from pathlib import Path
 
-from mapstore.io.embedded import exiftool
+from mapstore.io.embedded import _number, exiftool
 
 log = logging.getLogger(__name__)
 
@@ -41,18 +41,14 @@ def read_lens(path, width, height):
     except (subprocess.TimeoutExpired, json.JSONDecodeError, IndexError):
         meta = {}
     f35, how = _number(meta.get("FocalLengthIn35mmFormat")), "FocalLengthIn35mmFormat"
-    if f35 is None and _number(meta.get("FocalLength")) and _number(meta.get("ScaleFactor35efl")):
+    if not f35 and _number(meta.get("FocalLength")) and _number(meta.get("ScaleFactor35efl")):
         f35, how = meta["FocalLength"] * meta["ScaleFactor35efl"], "FocalLength x ScaleFactor35efl"
     # 8 mm (a 180-degree fisheye's diagonal) to 600 mm: outside it the tag is a placeholder, not a lens
     if f35 is None or not 8 <= f35 <= 600:
-        if f35 is not None:
+        if f35:
             log.warning("%s: its metadata's 35 mm equivalent focal length %s mm is no lens's; ignored",
                         path.name, f35)
         return None
     camera = " ".join(str(meta[k]) for k in ("Make", "Model") if meta.get(k))
     source = f"{how} {f35:g} mm" + (f", {camera}" if camera else "")
     return dict(focal_px=round(focal_px_of_35mm(f35, width, height), 2), focal_35mm=float(f35), source=source)
-
-
-def _number(v):
-    return float(v) if isinstance(v, (int, float)) and v > 0 else None
