@@ -134,6 +134,11 @@ def _warp_sign(rng, cls, size):
     return img
 
 
+def _blend(roi, sign, alpha):
+    """Paint a drawn sign (BGRA) over ``roi`` in place, through ``alpha`` (its shape, 0-1)."""
+    roi[:] = (sign[..., :3] * alpha + roi * (1 - alpha)).astype(np.uint8)
+
+
 def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
     """Classifier training crops: signs pasted on background crops, plus background crops (label last)."""
     xs, ys = [], []
@@ -152,8 +157,7 @@ def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
             if rng.random() < 0.15:  # occlusion by a pole or a branch
                 c0 = int(rng.integers(0, size))
                 a[:, c0:c0 + max(1, size // 6)] = 0
-            roi = patch[oy:oy + size, ox:ox + size]
-            roi[:] = (sign[..., :3] * a + roi * (1 - a)).astype(np.uint8)
+            _blend(patch[oy:oy + size, ox:ox + size], sign, a)
             # the box as the spotter gives it (shifted, resized), with the classifier's context around it
             jitter = rng.uniform(-0.12, 0.12, 4) * size
             box = (ox + jitter[0], oy + jitter[1], ox + size + jitter[2], oy + size + jitter[3])
@@ -304,8 +308,7 @@ def paste_signs(rng, img, boxes, count, size=(10, 56)):
             continue
         sign = _warp_sign(rng, SIGN_CLASSES[int(rng.integers(len(SIGN_CLASSES)))], s)
         a = sign[..., 3:].astype(np.float32) / 255.0
-        roi = img[y:y + s, x:x + s]
-        roi[:] = (sign[..., :3] * a + roi * (1 - a)).astype(np.uint8)
+        _blend(img[y:y + s, x:x + s], sign, a)
         ys, xs = np.nonzero(a[..., 0] > 0.5)
         if len(xs):   # the plate's own extent (a plate is wider than tall)
             boxes.append((float(x + xs.min()), float(y + ys.min()), float(x + xs.max() + 1), float(y + ys.max() + 1)))
