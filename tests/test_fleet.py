@@ -2,6 +2,7 @@
 
 import inspect
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from mapstore.stages import detect_changes, update
 from mapstore.store.store import Store
 from mapstore.synth.fleet import FleetPlan, Video, fleet
 from mapstore.synth.scene import MOVE_RADIUS, make_changes
-from mapstore.synth.world import street
+from mapstore.synth.world import street, synth
 
 
 def test_fleet_world_layout_and_truth(tmp_path):
@@ -56,6 +57,19 @@ def test_fleet_world_layout_and_truth(tmp_path):
     hidden, seen = shares(drive), shares(other)
     assert hidden and seen and all(0.0 <= v <= 1.0 for v in hidden + seen)
     assert max(hidden) < 0.5 and sorted(seen)[len(seen) // 2] > 0.9, (hidden, seen)
+
+
+def test_a_world_is_the_same_file_for_file_each_time_it_is_made(tmp_path):
+    """A seed names one world: tests and benchmarks that compare runs compare the pipeline, not the video
+    encoder (x264 once gave other pixels for the same frames from run to run)."""
+    made = []
+    for name in ("a", "b"):
+        synth(tmp_path / name, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=10)
+        made.append({p.relative_to(tmp_path / name): p.read_bytes()
+                     for p in sorted((tmp_path / name).rglob("*")) if p.is_file()})
+    assert Path("day1/video.mp4") in made[0]
+    assert made[0].keys() == made[1].keys()
+    assert [k for k in made[0] if made[0][k] != made[1][k]] == []
 
 
 @pytest.mark.parametrize("seed", [506, 509])

@@ -255,8 +255,8 @@ def test_segmenter_trains_on_camvid_crops_and_is_scored_at_label_resolution(tmp_
     r = eval_perception.eval_segmenter_frames(Segmenter(tmp_path / "seg"), vx[:3], vy[:3])
     assert r["frames"] == 3 and set(r["iou"]) == set(SEG_CLASSES)
     assert all(v is None or 0 <= v <= 1 for v in r["iou"].values())
-    # ten steps on 3 validation frames swing by tens of points from a world rendered a few pixel values
-    # apart (synth is not bit-exact from run to run): asked of the mean, and of road or sky, not of each
+    # ten steps on 3 validation frames move by points with torch's thread count (the order of its sums):
+    # asked of the mean, and of road or sky, not of each
     assert max(r["iou"]["road"], r["iou"]["sky"]) > 0.1, r["iou"]
     untrained = eval_perception.eval_segmenter_frames(_untrained_segmenter(tmp_path / "seg0", card), vx[:3], vy[:3])
     assert r["mean_iou"] > untrained["mean_iou"] + 0.05, (r["mean_iou"], untrained["mean_iou"])

@@ -75,7 +75,9 @@ def open_video(path, width, height, fps, start):
     out.metadata["creation_time"] = start.strftime("%Y-%m-%dT%H:%M:%S.000000Z")
     stream = out.add_stream("libx264", rate=int(fps))
     stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
-    stream.options = {"crf": "24", "preset": "medium"}
+    # x264's macroblock-tree pass reads memory it never wrote (its output changed from run to run for the same
+    # frames, by tens of grey levels, until mbtree or asm was turned off): without it a world is the same each time
+    stream.options = {"crf": "24", "preset": "medium", "x264-params": "mbtree=0"}
     return out, stream
 
 
