@@ -76,8 +76,10 @@ def open_video(path, width, height, fps, start):
     stream = out.add_stream("libx264", rate=int(fps))
     stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
     # x264's macroblock-tree pass reads memory it never wrote (its output changed from run to run for the same
-    # frames, by tens of grey levels, until mbtree or asm was turned off): without it a world is the same each time
-    stream.options = {"crf": "24", "preset": "medium", "x264-params": "mbtree=0"}
+    # frames, by tens of grey levels, until mbtree or asm was turned off): without it a world is the same each
+    # time. Without it crf 24 also blurs a small world's signs more than mbtree did; crf 20 is nearer the
+    # bitrate dashcams record at
+    stream.options = {"crf": "20", "preset": "medium", "x264-params": "mbtree=0"}
     return out, stream
 
 
