@@ -21,7 +21,7 @@ prints the version; `-v`/`-q` before the command set the log level.
 
 Errors are one line on stderr with an exit code (2 usage, 3 not found, 4 not a mapstore
 GeoPackage, 5 store too new, 6 locked, 7 read-only, 8 bad input, 9 stage failed,
-10 store damaged, 130 interrupted). A damaged store (SQLite finds it malformed, truncated or
+10 store damaged, 11 some drives failed, 130 interrupted). A damaged store (SQLite finds it malformed, truncated or
 unreadable) is never written to: restore it from a copy; `mapstore info MAP --check` says
 what is wrong. Scripts may rely on them: `tests/test_exit_codes.py` reads this list and
 checks it for every command that takes a store.

@@ -54,8 +54,13 @@ def _say(drive, reports, version):
               help="A CSV of drives (source,gps,drive,vehicle[,start_time,date,fps,gps_offset]) run in its order "
                    "instead of SOURCE; run it again to finish a batch that stopped.")
 @click.option("--engine", type=click.Choice(["local", "dask"]), default="local", show_default=True,
-              help="With --manifest, dask: the drives' ingest, detect and observe as parallel Dask tasks.")
+              help="With --manifest, dask: each drive's ingest, detect and observe computed as a task on a Dask "
+                   "worker, in parallel; this process writes every version, in the manifest's order. A drive "
+                   "that fails is left out and the rest are done (exit code 11).")
 @scheduler_opt
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="With --engine dask and no --scheduler: the local cluster's worker processes, one thread each "
+                   "[default: one a core].")
 @click.option("--georegister", "georeg", is_flag=True,
               help="With --manifest: once the batch is in, fit the geo-registration to its drives' GPS too "
                    "(georegister --with-map with them, one more version): the map's place, heading and scale "
@@ -76,7 +81,7 @@ def _say(drive, reports, version):
               help="A first drive only: the localizer's training epochs (as train localizer --epochs).")
 @quiet_opt
 def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset, manifest, engine, scheduler,
-           georeg, detector, segmenter, radius, min_vehicles, min_days, focal_px, min_baseline_m,
+           workers, georeg, detector, segmenter, radius, min_vehicles, min_days, focal_px, min_baseline_m,
            localizer_epochs, quiet):
     """A drive through the map update, a version each step.
 
@@ -93,7 +98,8 @@ def update(store, source, gps, drive, vehicle, date, start_time, fps, gps_offset
         if source or drive or vehicle or gps:
             raise click.UsageError("give either --manifest or SOURCE with --drive and --vehicle, not both")
         with Store.open(store, write=True) as s, progress_bar(quiet) as cb:
-            done = update_mod.run_manifest(s, manifest, options, engine=engine, scheduler=scheduler, progress=cb,
+            done = update_mod.run_manifest(s, manifest, options, engine=engine, scheduler=scheduler, workers=workers,
+                                           progress=cb,
                                            on_drive=lambda r, rep: _say(r["drive"], rep, s.head()),
                                            then_georegister=georeg, on_georegister=_said_georegister)
             v = s.head()

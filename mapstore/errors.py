@@ -19,6 +19,7 @@ EXIT_READ_ONLY = 7
 EXIT_BAD_INPUT = 8
 EXIT_STAGE_FAILED = 9
 EXIT_DAMAGED = 10
+EXIT_DRIVES_FAILED = 11   # a batch (update --manifest) did some drives, not all
 EXIT_INTERRUPTED = 130
 
 
@@ -68,6 +69,17 @@ class ReadOnlyStore(MapstoreError, PermissionError):
     """A write to a store that is read-only (file mode, or opened for reading)."""
 
     exit_code = EXIT_READ_ONLY
+
+
+class DrivesFailed(MapstoreError, RuntimeError):
+    """Some drives of a batch (``update --manifest``) failed and the others are in the store; ``failed``:
+    [(manifest row, its error)]."""
+
+    exit_code = EXIT_DRIVES_FAILED
+
+    def __init__(self, message, failed=()):
+        super().__init__(message)
+        self.failed = list(failed)
 
 
 class NoSuchLayer(MapstoreError, KeyError):

@@ -67,6 +67,7 @@ def test_the_docs_list_the_codes_the_code_uses():
     assert codes["bad input"] == errors.EXIT_BAD_INPUT
     assert codes["stage failed"] == errors.EXIT_STAGE_FAILED
     assert codes["store damaged"] == errors.EXIT_DAMAGED   # tests/test_integrity.py runs every command on one
+    assert codes["some drives failed"] == errors.EXIT_DRIVES_FAILED   # update --manifest (tests/test_batch.py)
     assert codes["interrupted"] == errors.EXIT_INTERRUPTED
     # and every error class carries one of them (none falls back to a bare 1)
     classes = [c for c in vars(errors).values() if isinstance(c, type) and issubclass(c, errors.MapstoreError)]

@@ -62,6 +62,17 @@ def _to_uint8_scale(desc):
     return np.minimum(np.round(desc * 512.0), 255.0).astype(np.float32)
 
 
+def _seed_flann(seed):
+    """Seed the random draws of OpenCV's FLANN (its randomised k-d trees split on OpenCV's RNG of the calling
+    thread): a frame is matched the same way in any process, so a drive observed on a Dask worker gets
+    the poses it gets here."""
+    cv2.setRNGSeed(seed)
+
+
+# the seed of every RANSAC of a pose (COLMAP's default draws a new one each time)
+RANSAC_SEED = 0
+
+
 # Registration finds the frame's SIFT features on the frame scaled to at most this width: at 1280x720 a
 # quarter of the pixels and several times less time, with camera positions as good (bench/realtime.py)
 REGISTER_WIDTH = 640
@@ -112,6 +123,7 @@ class PoseEstimator:
             rkp, rdesc, rpid = self.ref.feats[self.ref.names[i]]
             if len(rdesc) < 2:
                 continue
+            _seed_flann(int(i))
             for pair in self.flann.knnMatch(desc, rdesc, k=2):
                 if len(pair) == 2 and pair[0].distance < 0.8 * pair[1].distance:
                     p2.append(kp[pair[0].queryIdx, :2])
@@ -120,6 +132,7 @@ class PoseEstimator:
             return None
         est = pycolmap.AbsolutePoseEstimationOptions()
         est.ransac.max_error = 8.0
+        est.ransac.random_seed = RANSAC_SEED
         ref_opts = pycolmap.AbsolutePoseRefinementOptions()
         refine_focal = not self.fixed_focal and len(self.focals) < 5
         ref_opts.refine_focal_length = refine_focal
@@ -158,6 +171,7 @@ class PoseEstimator:
         p2, p3 = nxt.reshape(-1, 2)[ok], self.track_p3[ok]
         est = pycolmap.AbsolutePoseEstimationOptions()
         est.ransac.max_error = 4.0
+        est.ransac.random_seed = RANSAC_SEED
         r = pycolmap.estimate_and_refine_absolute_pose(p2.astype(float), p3, self.camera, est)
         if r is None or r["num_inliers"] < self.min_inliers:
             return None

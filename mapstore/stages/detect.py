@@ -8,6 +8,7 @@ every image that sees a point: it reads them one frame at a time.
 import json
 import os
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import cv2
 
@@ -29,7 +30,29 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
     """Detect signs and segment every ``every``-th frame of ``drive``; returns the report.
 
     ``batch`` frames at a time, split among ``workers`` threads (None: WORKERS, at most the cores)."""
-    frames = frames_mod.read(store, drive).iloc[::max(1, every)]
+    found = perceive(frames_mod.read(store, drive), lambda rel: store.root / rel, drive, detector, segmenter,
+                     every=every, batch=batch, progress=progress, fast=fast, workers=workers)
+    commit(store, found)
+    return found.report
+
+
+@dataclass
+class Perceived:
+    """A drive's detections and segmentations, computed and not yet written: the rows of
+    ``frame_detections`` and ``frame_segmentations``, the version's ``params`` and its ``report``."""
+
+    params: dict
+    det_rows: list
+    seg_rows: list
+    report: dict
+
+
+def perceive(frames, image, drive, detector=None, segmenter=None, every=1, batch=8, progress=None, fast=False,
+             workers=None):
+    """Everything of :func:`run` but the write, on ``frames`` (a drive's rows of the frames layer), reading
+    each frame's image from ``image(row's path)``: a Dask worker perceives a drive it has not written yet.
+    Returns :class:`Perceived`."""
+    frames = frames.iloc[::max(1, every)]
     seg = segmenter if isinstance(segmenter, Segmenter) else Segmenter(segmenter)
     det = detector if isinstance(detector, (Detector, OnnxDetector)) else load_detector(detector, fast=fast)
     model = "default" if detector is None else str(detector)
@@ -38,11 +61,11 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
     rows = list(frames.itertuples())
     n = max(1, min(workers or WORKERS, os.cpu_count() or 1, batch))
 
-    def perceive(chunk):
+    def perceive_chunk(chunk):
         """The detection and segmentation rows of a few frames (one worker's share of a batch)."""
         imgs = []
         for r in chunk:
-            img = cv2.imread(str(store.root / r.image))
+            img = cv2.imread(str(image(r.image)))
             if img is None:
                 raise BadInput(f"cannot read frame image {r.image}; ingest the drive again with --replace")
             imgs.append(img)
@@ -62,7 +85,7 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
     with one_thread_each(n), ThreadPoolExecutor(max_workers=n) as pool:
         for i in range(0, len(rows), batch):
             chunk = rows[i:i + batch]
-            for dets, segs in pool.map(perceive, [chunk[k::n] for k in range(n) if chunk[k::n]]):
+            for dets, segs in pool.map(perceive_chunk, [chunk[k::n] for k in range(n) if chunk[k::n]]):
                 det_rows += dets
                 seg_rows += segs
             if progress:
@@ -74,11 +97,16 @@ def run(store, drive, detector=None, segmenter=None, every=1, batch=8, progress=
     report = dict(drive=drive, frames=len(rows), detections=len(det_rows), per_class=counts,
                   sign_gate="windowed" if seg.sign_gate else "full frame",
                   classifier_precision="bfloat16" if getattr(det, "bf16", False) else "float32")
-    with store.stage("detect", dict(drive=drive, every=every, detector=str(detector), segmenter=str(segmenter),
-                                    fast=fast)) as w:
+    params = dict(drive=drive, every=every, detector=str(detector), segmenter=str(segmenter), fast=fast)
+    return Perceived(params, det_rows, seg_rows, report)
+
+
+def commit(store, found):
+    """The :class:`Perceived` drive as one version, replacing the drive's earlier detections."""
+    drive = found.params["drive"]
+    with store.stage("detect", found.params) as w:
         w.remove_where("frame_detections", "drive = ?", (drive,))
         w.remove_where("frame_segmentations", "drive = ?", (drive,))
-        w.add("frame_detections", det_rows)
-        w.add("frame_segmentations", seg_rows)
-        w.report = report
-    return report
+        w.add("frame_detections", found.det_rows)
+        w.add("frame_segmentations", found.seg_rows)
+        w.report = found.report

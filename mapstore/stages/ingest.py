@@ -12,6 +12,8 @@ import datetime as dt
 import os
 import re
 import shutil
+import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +41,35 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
     ``gps_offset`` (seconds) is added to the track's clock; ``start_time``
     overrides the video's own start time.
     """
+    staged = prepare(store, source, drive, vehicle, gps=gps, fps=fps, gps_offset=gps_offset, start_time=start_time,
+                     replace=replace, camera=camera, progress=progress, side=side, then=lambda st: commit(store, st))
+    return staged.report
+
+
+@dataclass
+class Staged:
+    """A drive decoded and placed but not yet in the store: its version's ``params``, ``drive_row`` and frame
+    ``rows`` (their images named as they will be once in the store), its ``report``, and the folder ``tmp``
+    beside the store that holds the images until :func:`commit` makes it ``final``."""
+
+    params: dict
+    drive_row: dict
+    rows: list
+    report: dict
+    tmp: Path
+    final: Path
+
+    def image(self, rel):
+        """Where the image a row names (``rel``) is before the commit."""
+        return self.tmp / Path(rel).name
+
+
+def prepare(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start_time=None, replace=False,
+            camera=None, progress=None, side="front", then=None, hand_over_to=None):
+    """Everything of :func:`run` but the write: decodes and places the drive's frames into a folder beside
+    the store, reading the store only. Returns the :class:`Staged` drive, after ``then(staged)`` (run while the
+    folder is still marked as this process's; :func:`run` commits there). ``hand_over_to``: the pid of the
+    process on this machine that will commit it (a Dask batch's driver; see :func:`folders.filling`)."""
     source = Path(source)
     if not _DRIVE_NAME.match(drive or ""):
         raise BadInput(f"drive name {drive!r}: use letters, digits, '-', '_' or '.', up to 64 characters")
@@ -60,12 +91,13 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
     track = gps_io.read_track(gps) if gps else None
     rel_dir = frames_dir(store, drive)
     final = store.root / rel_dir
-    tmp = final.parent / f".{drive}.ingest-{os.getpid()}"
+    # the pid and thread: drives of a batch are staged side by side, in processes and threads
+    tmp = final.parent / f".{drive}.ingest-{os.getpid()}-{threading.get_ident()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        with folders.filling(store.path, tmp):
+        with folders.filling(store.path, tmp, hand_over_to=hand_over_to):
             src = _decode(source, is_video, track, start_time, fps, tmp, progress, side)
             frames, size, warnings = src["frames"], src["size"], src["warnings"]
             if src["track"] is None:   # images without capture times: each where its own EXIF puts it
@@ -96,8 +128,10 @@ def run(store, source, drive, vehicle, gps=None, fps=10.0, gps_offset=0.0, start
                              fps=src["fps"], n_frames=len(rows), n_dropped=dropped, width=size[0], height=size[1],
                              frames_dir=str(rel_dir), focal_px=lens["focal_px"] if lens else None,
                              focal_source=lens["source"] if lens else None)
-            _commit(store, params, existing, drive_row, rows, report, tmp, final)
-            return report
+            staged = Staged(params, drive_row, rows, report, tmp, final)
+            if then is not None:
+                then(staged)
+            return staged
     except BaseException:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -218,17 +252,22 @@ def _renumber(tmp, kept):
     return kept_names
 
 
-def _commit(store, params, existing, drive_row, rows, report, tmp, final):
-    """One version: the drive and its frames (replacing an earlier ingest of it); the images from ``tmp``
-    become ``final`` at the commit, journalled by the store so that a kill leaves rows and images together."""
-    with store.stage("ingest", params) as w:
+def commit(store, staged):
+    """One version: the :class:`Staged` drive and its frames (replacing an earlier ingest of it); its images
+    become its ``final`` folder at the commit, journalled by the store so that a kill leaves rows and images
+    together."""
+    drive = staged.drive_row["drive"]
+    existing = store.read("drives", where="drive = ?", args=(drive,))
+    if len(existing) and not staged.params["replace"]:
+        raise StoreExists(f"drive {drive!r} is already in {store.path.name}; pass --replace to ingest it again")
+    with store.stage("ingest", staged.params) as w:
         if len(existing):
             w.remove("drives", existing["feature_id"].tolist())
-            w.remove_where("frames", "drive = ?", (drive_row["drive"],))
-        w.add("drives", [drive_row])
-        w.add("frames", rows)
-        w.report = report
-        w.replace_folder(tmp, final, final.parent / f".{drive_row['drive']}.old-{os.getpid()}")
+            w.remove_where("frames", "drive = ?", (drive,))
+        w.add("drives", [staged.drive_row])
+        w.add("frames", staged.rows)
+        w.report = staged.report
+        w.replace_folder(staged.tmp, staged.final, staged.final.parent / f".{drive}.old-{os.getpid()}")
 
 
 def _iso(t):

@@ -64,24 +64,61 @@ class ObserveOptions:
     run_frames: int = 100
 
 
-def _observe_frames(store, drive, lo, hi, opts, ctx=None, progress=None):
+_DET_COLUMNS = ["frame_index", "sign_class", "score", "box_x0", "box_y0", "box_x1", "box_y1", "sign_support"]
+
+
+class StoredPerception:
+    """A drive's detections, segmentations and images as the store holds them (``observe`` after ``detect``)."""
+
+    def __init__(self, store, drive):
+        self.store, self.drive = store, drive
+
+    def _span(self, layer, columns, f0, f1):
+        return self.store.stream(layer, columns, where="drive = ? AND frame_index >= ? AND frame_index <= ?",
+                                 args=(self.drive, f0, f1))
+
+    def detections(self, f0, f1):
+        return self._span("frame_detections", _DET_COLUMNS, f0, f1)
+
+    def segmentations(self, f0, f1):
+        return self._span("frame_segmentations", ["frame_index", "probs"], f0, f1)
+
+    def image(self, rel):
+        return self.store.root / rel
+
+
+class HeldPerception:
+    """The same, of a drive not written yet: ``detect``'s rows in memory and its images where ``image`` says
+    (a Dask worker observing the drive it has just perceived)."""
+
+    def __init__(self, det_rows, seg_rows, image):
+        self.det_rows, self.seg_rows, self.image = det_rows, seg_rows, image
+
+    def detections(self, f0, f1):
+        return [tuple(d[c] for c in _DET_COLUMNS) for d in self.det_rows if f0 <= d["frame_index"] <= f1]
+
+    def segmentations(self, f0, f1):
+        return [(d["frame_index"], d["probs"]) for d in self.seg_rows if f0 <= d["frame_index"] <= f1]
+
+
+def _observe_frames(store, drive, lo, hi, opts, ctx=None, progress=None, source=None):
     """Poses and 3D sign detections of the drive's frames ``lo``..``hi - 1`` (positions in time order).
 
     A run of frames has its own pose estimator, which starts by registering, so runs are independent:
     ``observe --engine dask`` hands them to Dask workers. ``ctx``: (frames, reference, localizer) when the
-    caller has them loaded already."""
+    caller has them loaded already; ``source``: where the detections and images are (StoredPerception of
+    ``store`` by default)."""
     frames, ref, net = ctx or (frames_mod.read(store, drive), Reference(store), for_inference(loc.load(store)[0]))
+    source = source or StoredPerception(store, drive)
     gps = np.column_stack(ref.frame.to_local(*lon_lat_h(frames.geometry)))
     f0, f1 = int(frames["frame_index"].iloc[lo]), int(frames["frame_index"].iloc[hi - 1])
-    span = "drive = ? AND frame_index >= ? AND frame_index <= ?"
     dets = defaultdict(list)
-    for row in store.stream("frame_detections", ["frame_index", "sign_class", "score", "box_x0", "box_y0", "box_x1",
-                                                 "box_y1", "sign_support"], where=span, args=(drive, f0, f1)):
+    for row in source.detections(f0, f1):
         dets[row[0]].append(row)
     segs = {}   # compressed sign maps, a few tens of kB a frame
-    for fi, blob in store.stream("frame_segmentations", ["frame_index", "probs"], where=span, args=(drive, f0, f1)):
+    for fi, blob in source.segmentations(f0, f1):
         segs[fi] = blob
-    first = cv2.imread(str(store.root / frames["image"].iloc[lo]))
+    first = cv2.imread(str(source.image(frames["image"].iloc[lo])))
     if first is None:
         raise BadInput(f"cannot read {frames['image'].iloc[lo]}; ingest the drive again with --replace")
     height, width = first.shape[:2]
@@ -92,7 +129,7 @@ def _observe_frames(store, drive, lo, hi, opts, ctx=None, progress=None):
     for k in range(lo, hi):
         r = frames.iloc[k]
         t0 = time.perf_counter()
-        img = cv2.imread(str(store.root / r["image"]))
+        img = cv2.imread(str(source.image(r["image"])))
         if img is None:
             raise BadInput(f"cannot read {r['image']}; ingest the drive again with --replace")
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
@@ -160,6 +197,28 @@ def run(store, drive, options=ObserveOptions(), progress=None, products=None):
     write stay here, in one version (:class:`ObserveOptions`). ``products``, a dict,
     receives the per-frame poses and the signs (``frame``, ``frames``, ``poses``, ``obs``) that the store
     keeps only in part: :func:`mapstore.evaluation.signs.observed` measures them against a world's truth."""
+    found = compute(store, drive, options, progress=progress, products=products)
+    commit(store, found)
+    return found.report
+
+
+@dataclass
+class Observed:
+    """A drive's observations, computed and not yet written: the version's ``params`` and ``report``, the
+    rows of ``realtime_observations`` and ``realtime_detections`` (each detection's ``observation`` the
+    position of its sign in ``obs_rows``, or None)."""
+
+    params: dict
+    obs_rows: list
+    det_rows: list
+    report: dict
+
+
+def compute(store, drive, options=ObserveOptions(), progress=None, products=None, frames=None, source=None,
+            vehicle=None):
+    """Everything of :func:`run` but the write, reading the store only. ``frames``, ``source`` and ``vehicle``:
+    a drive not written yet (its rows of the frames layer, a :class:`HeldPerception`, its vehicle); by default
+    the store's. Returns :class:`Observed`."""
     o = options
     every, u_min, u_max, group_radius, min_frames = o.every, o.u_min, o.u_max, o.group_radius, o.min_frames
     engine, run_frames = o.engine, o.run_frames
@@ -173,22 +232,26 @@ def run(store, drive, options=ObserveOptions(), progress=None, products=None):
         raise BadInput(f"unknown --engine {engine!r}; use local or dask")
     if engine == "dask" and run_frames < 2 * every:
         raise BadInput("--run-frames must be at least twice --register-every (each run starts by registering)")
+    if engine == "dask" and source is not None:
+        raise BadInput("observe --engine dask reads the drive's detections from the store; detect it first")
     quiet_colmap()
-    frames = frames_mod.read(store, drive)
+    frames = frames_mod.read(store, drive) if frames is None else frames
     ref = Reference(store)
     net, card = loc.load(store)
     if u_max is None:
         u_max = loc.distance_limit(card)
         o = replace(o, u_max=u_max)
     frame = ref.frame
-    if not store.count("frame_segmentations", where="drive = ?", args=(drive,)):
+    if source is None and not store.count("frame_segmentations", where="drive = ?", args=(drive,)):
         raise BadInput(f"drive {drive!r} has no detections yet; run mapstore detect {store.path.name} --drive {drive}")
-    vehicle = next((r["vehicle"] for r in store.rows("drives") if r["drive"] == drive), None)
+    if vehicle is None:
+        vehicle = next((r["vehicle"] for r in store.rows("drives") if r["drive"] == drive), None)
     n = len(frames)
     if engine == "dask":
         parts = _observe_on_dask(store, drive, n, o, progress)
     else:
-        parts = [_observe_frames(store, drive, 0, n, o, ctx=(frames, ref, for_inference(net)), progress=progress)]
+        parts = [_observe_frames(store, drive, 0, n, o, ctx=(frames, ref, for_inference(net)), progress=progress,
+                                 source=source)]
     if progress:
         progress("observe", n, n)
     per_frame = [d for p in parts for d in p["per_frame"]]
@@ -215,12 +278,12 @@ def run(store, drive, options=ObserveOptions(), progress=None, products=None):
     params = dict(drive=drive, every=every, u_min=u_min, u_max=u_max, group_radius=group_radius,
                   min_frames=min_frames, tracking=o.tracking, model=model_id, engine=engine,
                   run_frames=run_frames if engine == "dask" else None)
-    _write(store, params, vehicle, frame, obs, per_frame, report)
-    return report
+    obs_rows, det_rows = _rows(params, vehicle, frame, obs, per_frame)
+    return Observed(params, obs_rows, det_rows, report)
 
 
-def _write(store, params, vehicle, frame, obs, per_frame, report):
-    """The drive's observations and detections (with their poses, in WGS84) as one version."""
+def _rows(params, vehicle, frame, obs, per_frame):
+    """The drive's observations and detections (with their poses), in WGS84, as rows of the two layers."""
     drive, (u_min, u_max) = params["drive"], (params["u_min"], params["u_max"])
     det_rows, obs_rows = [], []
     for o in obs:
@@ -229,27 +292,35 @@ def _write(store, params, vehicle, frame, obs, per_frame, report):
                              time=o["time"], sign_class=o["sign_class"], score=o["score"],
                              camera_distance=o["distance"], method=o["method"], n_frames=o["n_frames"],
                              distance_min=u_min, distance_max=u_max, expected_error_m=o["expected_error_m"]))
-    with store.stage("observe", params) as w:
+    member_of = {id(d): k for k, o in enumerate(obs) for d in o["members"]}
+    for d in per_frame:
+        lon_, lat_, h_ = frame.to_wgs84(*d["P"])
+        clon, clat, ch = frame.to_wgs84(*d["C"])
+        q = pycolmap.Rotation3d(d["R"]).quat  # x, y, z, w
+        det_rows.append(dict(geometry=Point(float(lon_), float(lat_), float(h_)), drive=drive,
+                             frame_index=d["frame_index"], time=d["time"], sign_class=d["sign_class"],
+                             score=d["score"], box_x0=d["box"][0], box_y0=d["box"][1], box_x1=d["box"][2],
+                             box_y1=d["box"][3], camera_distance=d["distance"], cam_lon=float(clon),
+                             cam_lat=float(clat), cam_height=float(ch), qw=float(q[3]), qx=float(q[0]),
+                             qy=float(q[1]), qz=float(q[2]), pose_method=d["pose_method"],
+                             observation=member_of.get(id(d))))
+    return obs_rows, det_rows
+
+
+def commit(store, found):
+    """The :class:`Observed` drive as one version, replacing the drive's earlier observations."""
+    drive = found.params["drive"]
+    with store.stage("observe", found.params) as w:
         w.remove_where("realtime_observations", "drive = ?", (drive,))
         w.remove_where("realtime_detections", "drive = ?", (drive,))
-        ids = w.add("realtime_observations", obs_rows)
-        obs_id = {}
-        for o, fid in zip(obs, ids):
-            for d in o["members"]:
-                obs_id[id(d)] = fid
-        for d in per_frame:
-            lon_, lat_, h_ = frame.to_wgs84(*d["P"])
-            clon, clat, ch = frame.to_wgs84(*d["C"])
-            q = pycolmap.Rotation3d(d["R"]).quat  # x, y, z, w
-            det_rows.append(dict(geometry=Point(float(lon_), float(lat_), float(h_)), drive=drive,
-                                 frame_index=d["frame_index"], time=d["time"], sign_class=d["sign_class"],
-                                 score=d["score"], box_x0=d["box"][0], box_y0=d["box"][1], box_x1=d["box"][2],
-                                 box_y1=d["box"][3], camera_distance=d["distance"], cam_lon=float(clon),
-                                 cam_lat=float(clat), cam_height=float(ch), qw=float(q[3]), qx=float(q[0]),
-                                 qy=float(q[1]), qz=float(q[2]), pose_method=d["pose_method"],
-                                 observation_id=obs_id.get(id(d))))
-        w.add("realtime_detections", det_rows)
-        w.report = report
+        ids = w.add("realtime_observations", found.obs_rows)
+        rows = []
+        for d in found.det_rows:
+            k = d["observation"]
+            rows.append({**{c: v for c, v in d.items() if c != "observation"},
+                         "observation_id": None if k is None else ids[k]})
+        w.add("realtime_detections", rows)
+        w.report = found.report
 
 
 def _touch(a, b):

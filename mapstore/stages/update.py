@@ -13,12 +13,17 @@ done are read from the store's versions and skipped, so no drive is counted twic
 import csv
 import json
 import logging
+import os
 import re
+import shutil
+import socket
+import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 from mapstore.cluster import dask_client
-from mapstore.errors import BadInput, MapstoreError
+from mapstore.errors import BadInput, DrivesFailed, MapstoreError, StageFailed
 from mapstore.geometry.joins import DEFAULT_ENGINE
 from mapstore.stages import (
     build_map,
@@ -31,6 +36,7 @@ from mapstore.stages import (
     reconstruct,
     train_localizer,
 )
+from mapstore.store import folders
 from mapstore.store.store import Store
 
 log = logging.getLogger(__name__)
@@ -293,7 +299,7 @@ MAP_STEPS = STEPS[3:]     # the belief's steps: in the manifest's order, each dr
 
 
 def run_manifest(store, manifest, options=UpdateOptions(), engine="local", scheduler=None, progress=None,
-                 on_drive=None, then_georegister=False, on_georegister=None):
+                 on_drive=None, then_georegister=False, on_georegister=None, workers=None):
     """Every drive of ``manifest`` (see :func:`run`, with ``options``), resuming what a stopped batch left.
     Returns [(row, reports)]; ``on_drive(row, reports)`` is called after each drive.
 
@@ -301,14 +307,22 @@ def run_manifest(store, manifest, options=UpdateOptions(), engine="local", sched
     (``mapstore georegister --with-map`` with its drives, one more version; see :func:`georegister_batch`),
     and ``on_georegister(report)`` is called with its report (None when nothing was left to average).
 
-    ``engine`` "dask": the drives' ingest, detect and observe run as parallel Dask tasks (a local cluster,
-    or ``scheduler`` with the store on a disk the workers share); their writes are serialised by the
-    store's lock, one version each. detect-changes and promote then run here, drive after drive in the
-    manifest's order, so that the belief each drive is judged against is the one a serial batch gives."""
+    ``engine`` "dask": each drive's ingest, detect and observe are computed as a Dask task on a worker
+    (:func:`perceive_drive`; ``scheduler``'s workers, with the store on a disk they share, else a local
+    cluster of ``workers`` processes, one a core by default), which reads the store and writes nothing.
+    This process is the one writer: drive after drive in the manifest's order it writes the drive's
+    three versions, then runs detect-changes and promote, so each drive is judged against the belief a
+    serial batch gives it. A task whose worker dies is run again on another one.
+
+    A drive that fails with a mapstore error (a bad video in row k) is left out and the batch goes on;
+    once the rest are done, :class:`DrivesFailed` names every such row (exit code 11). The first row,
+    which builds the map, stops the batch instead."""
     if engine not in ("local", "dask"):
         raise BadInput(f"unknown --engine {engine!r}; use local or dask")
+    if workers is not None and workers < 1:
+        raise BadInput("--workers must be at least 1")
     rows = read_manifest(manifest)
-    out = []
+    out, failed = [], []
 
     def finish(r, reports):
         out.append((r, reports))
@@ -323,27 +337,175 @@ def run_manifest(store, manifest, options=UpdateOptions(), engine="local", sched
         ready(store)
     if engine == "local":
         for r in rows:
-            finish(r, _drive(store, r, options, progress=progress))
-    else:
-        with dask_client(scheduler) as client:
-            futures = {r["drive"]: client.submit(_perceive, str(store.path), r, options, key=f"perceive-{r['drive']}",
-                                                 pure=False) for r in rows if not is_first(store, r["drive"])}
-            for r in rows:
-                f = futures.get(r["drive"])
-                if f is None:   # the map's own drive again: every step is done
-                    finish(r, _drive(store, r, options, progress=progress))
-                    continue
-                try:
-                    first = f.result()
-                except MapstoreError as e:   # a worker's refusal, raised here: name the drive it belongs to
-                    raise type(e)(_where(r, e)) from None
-                reports = dict(first, **_drive(store, r, options, steps=MAP_STEPS))
-                finish(r, reports)
+            try:
+                finish(r, _drive(store, r, options, progress=progress))
+            except MapstoreError as e:
+                failed.append((r, e))
+    elif rows:
+        _dask_batch(store, rows, options, scheduler, workers, finish, failed, progress)
+    if failed:
+        said = "; ".join(_where(r, e, hint=False) for r, e in failed)
+        raise DrivesFailed(f"{len(failed)} of the {len(everything)} drives failed: {said}. The other drives are in "
+                           f"the store; fix those rows and run the same manifest again to do them", failed)
     if then_georegister:
         later = [r["drive"] for r in everything if r["drive"] not in map_drives(store)]
         g = georegister_batch(store, later, progress=progress) if later else None
         if on_georegister:
             on_georegister(g)
+    return out
+
+
+def _dask_batch(store, rows, options, scheduler, workers, finish, failed, progress):
+    """The later drives of a batch on Dask (see :func:`run_manifest`): perceived in workers, written here."""
+    ahead = {}
+    for r in rows:
+        try:
+            done = done_steps(store, r["drive"])
+            _same_source(store, Drive.of_row(r), bool(done))
+        except MapstoreError as e:
+            failed.append((r, e))
+            continue
+        ahead[r["drive"]] = done
+    n = len(ahead)
+    try:
+        _dask_drives(store, rows, options, scheduler, workers, finish, failed, progress, ahead)
+    finally:
+        folders.drop_handed(store.path)   # a drive a worker staged, then died before handing it over
+    log.info("update --engine dask: %d drives perceived in workers", n)
+
+
+def _dask_drives(store, rows, options, scheduler, workers, finish, failed, progress, ahead):
+    todo = {}
+    with dask_client(scheduler, processes=workers or os.cpu_count() or 1) as client:
+        me = folders.owner()
+        for r in rows:
+            done = ahead.get(r["drive"])
+            if done is not None and not set(PERCEPTION) <= set(done):
+                todo[r["drive"]] = client.submit(perceive_drive, str(store.path), r, options, done, me,
+                                                 key=f"perceive-{r['drive']}-{uuid.uuid4().hex[:8]}", pure=False)
+        finished = 0
+        if progress and todo:
+            progress("perceive", 0, len(todo))
+        for r in rows:
+            if r["drive"] not in ahead:
+                continue
+            f = todo.get(r["drive"])
+            try:
+                reports = {}
+                if f is not None:
+                    work = _result(f, r)
+                    finished += 1
+                    if progress:
+                        progress("perceive", finished, len(todo))
+                    reports = _write_perceived(store, work)
+                reports.update(_drive(store, r, options, steps=STEPS if f is None else MAP_STEPS))
+            except MapstoreError as e:
+                failed.append((r, e))
+                continue
+            finish(r, reports)
+
+
+def _result(future, r):
+    """A drive's task's result; a task Dask gave up on (its workers died each time it ran) is the drive's
+    failure, not the batch's."""
+    from distributed.scheduler import KilledWorker
+
+    try:
+        return future.result()
+    except KilledWorker:
+        raise StageFailed(f"the workers that perceived drive {r['drive']} died each time (out of memory?); "
+                          f"see the workers' logs") from None
+
+
+@dataclass
+class Perceived:
+    """What a worker hands the writer for one drive: the steps' results not yet in the store (None for a
+    step a stopped batch had written), the worker's name and peak resident memory (MB), and the task's
+    seconds."""
+
+    drive: str
+    ingest: object
+    detect: object
+    observe: object
+    worker: str
+    peak_mb: float
+    seconds: float
+
+
+def perceive_drive(store_path, r, options, done=(), owner=None):
+    """A Dask task: drive ``r``'s (a manifest row's) ingest, detect and observe, the ones not ``done``, computed
+    on this worker from the store at ``store_path`` (its model and localizer, and the drive's steps a stopped
+    batch wrote); nothing is written to it. The decoded frames wait in a folder beside the store, handed to
+    the writer ``owner`` ((host, pid)); the frames stream from that folder, a batch at a time, and never
+    all sit in memory. One thread each for torch and OpenCV: a worker runs a task a thread."""
+    import resource
+
+    import cv2
+    import torch
+
+    from mapstore.geometry.registration import quiet_colmap
+    from mapstore.io import frames as frames_mod
+
+    t0 = time.perf_counter()
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    quiet_colmap()
+    d = Drive.of_row(r)
+    staged = found = None
+    with Store.open(store_path) as s:
+        try:
+            if "ingest" in done:
+                frames, image = frames_mod.read(s, d.drive), (lambda rel: s.root / rel)
+            else:
+                staged = ingest.prepare(s, d.source, d.drive, d.vehicle, gps=d.gps, fps=d.fps,
+                                        gps_offset=d.gps_offset, start_time=d.start_time, hand_over_to=owner)
+                frames, image = frames_of(staged.rows), staged.image
+            if "detect" not in done:
+                found = detect.perceive(frames, image, d.drive, options.detector, options.segmenter, workers=1)
+            folders.pause_point("perceive")   # tests: a worker killed mid-drive
+            source = observe.HeldPerception(found.det_rows, found.seg_rows, image) if found else None
+            seen = observe.compute(s, d.drive, frames=frames if staged else None, source=source, vehicle=d.vehicle)
+        except BaseException:
+            if staged is not None:
+                drop_staged(s.path, staged, owner)
+            raise
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return Perceived(d.drive, staged, found, seen, f"{socket.gethostname()}:{os.getpid()}", peak,
+                     time.perf_counter() - t0)
+
+
+def frames_of(rows):
+    """A drive's rows of the frames layer, as :func:`mapstore.io.frames.read` gives them (before the write)."""
+    import geopandas as gpd
+
+    return gpd.GeoDataFrame(rows, geometry="geometry", crs="EPSG:4326").reset_index(drop=True)
+
+
+def drop_staged(store_path, staged, owner=None):
+    """A staged drive's folder that will not be committed, and its hand-over marker, removed."""
+    shutil.rmtree(staged.tmp, ignore_errors=True)
+    folders.release(store_path, staged.tmp, owner)
+
+
+def _write_perceived(store, work):
+    """The writer's part of a drive a worker perceived (:class:`Perceived`): its versions, one a step."""
+    out = {}
+    if work.ingest is not None:
+        try:
+            ingest.commit(store, work.ingest)
+            out["ingest"] = work.ingest.report
+        finally:
+            drop_staged(store.path, work.ingest)   # moved into the store by now, unless the commit failed
+    else:
+        out["ingest"] = {"skipped": True}
+    if work.detect is not None:
+        detect.commit(store, work.detect)
+        out["detect"] = work.detect.report
+    else:
+        out["detect"] = {"skipped": True}
+    observe.commit(store, work.observe)
+    out["observe"] = dict(work.observe.report, worker=work.worker, worker_peak_mb=round(work.peak_mb, 1),
+                          worker_s=round(work.seconds, 2))
     return out
 
 
@@ -359,9 +521,9 @@ def georegister_batch(store, drives, progress=None):
     return georegister.run(store, list(drives), progress=progress, with_map=True)
 
 
-def _where(r, e):
-    return (f"line {r['line']} (drive {r['drive']}): {e} (the drives before it are in the store; run the same "
-            f"manifest again to go on)")
+def _where(r, e, hint=True):
+    said = f"line {r['line']} (drive {r['drive']}): {e}"
+    return said + (" (the drives before it are in the store; run the same manifest again to go on)" if hint else "")
 
 
 def _drive(store, r, options, steps=STEPS, progress=None):
@@ -369,9 +531,3 @@ def _drive(store, r, options, steps=STEPS, progress=None):
         return run(store, Drive.of_row(r), options, progress=progress, steps=steps)
     except MapstoreError as e:
         raise type(e)(_where(r, e)) from None
-
-
-def _perceive(store_path, r, options):
-    """A Dask task: one drive's ingest, detect and observe, on the worker's own connection to the store."""
-    with Store.open(store_path, write=True) as s:
-        return run(s, Drive.of_row(r), options, steps=PERCEPTION)

@@ -7,10 +7,12 @@ the store reads it: if the version it names was committed, the old folder is thr
 folders are put back as they were, so the images always match the rows of the store's version.
 """
 
+import hashlib
 import json
 import os
 import shutil
 import signal
+import socket
 import threading
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -23,13 +25,17 @@ PAUSE_ENV = "MAPSTORE_PAUSE_AT"
 
 def pause_point(name):
     """For tests: with ``MAPSTORE_PAUSE_AT=NAME:FLAG`` in the environment, the process writes its pid to
-    the file FLAG at the step NAME and waits there for a signal, so that a test interrupts a stage at a
-    known step instead of racing it. Without the variable it does nothing."""
+    the file FLAG at the step NAME (unless FLAG exists) and waits there for a signal, so that a test
+    interrupts a stage at a known step instead of racing it. Without the variable it does nothing."""
     want = os.environ.get(PAUSE_ENV, "")
     point, _, flag = want.partition(":")
     if point != name or not flag:
         return
-    Path(flag).write_text(str(os.getpid()))
+    try:   # the first process to get there pauses; a task run again elsewhere (Dask) goes on
+        with open(flag, "x") as f:
+            f.write(str(os.getpid()))
+    except FileExistsError:
+        return
     while True:
         signal.pause()   # SIGINT's handler raises KeyboardInterrupt here, as in any step of the stage
 
@@ -123,25 +129,57 @@ def undo(store_path, swaps):
     journal_path(store_path).unlink(missing_ok=True)
 
 
-def _filling_marker(store_path, pid):
+def _filling_marker(store_path, pid, tag=None):
     # one marker a thread: a batch's drives may fill their folders in threads of one process (update --engine dask)
     p = Path(store_path)
-    return p.with_name(f".{p.name}.filling-{pid}-{threading.get_ident()}.json")
+    return p.with_name(f".{p.name}.filling-{pid}-{threading.get_ident() if tag is None else tag}.json")
+
+
+def _mark(marker, pid, folder, host=None):
+    # the host too: a worker on another machine that shares the disk has pids this machine cannot judge
+    marker.write_text(json.dumps(dict(pid=pid, host=host or socket.gethostname(), folder=str(folder))))
+
+
+def owner():
+    """This process, as :func:`filling`'s ``hand_over_to`` names a process: (host, pid)."""
+    return socket.gethostname(), os.getpid()
 
 
 @contextmanager
-def filling(store_path, folder):
+def filling(store_path, folder, hand_over_to=None):
     """A stage fills ``folder`` beside the store: a marker names it, so that if the process is killed the
-    next open of the store removes the half-filled folder (:func:`recover`)."""
+    next open of the store removes the half-filled folder (:func:`recover`).
+
+    ``hand_over_to``: the process, (host, pid) as :func:`owner` gives it, that will move the filled folder
+    into the store (a Dask batch's writer). When the block ends without an error the folder is left for it,
+    marked as that process's before this one's marker goes (:func:`release` once moved or thrown away), so
+    that at no moment a kill of either leaves it unmarked. On an error it is removed."""
     marker = _filling_marker(store_path, os.getpid())
     try:
         # written inside the try: a Ctrl-C that lands while the marker is being written (the file exists,
         # its text not yet) or just after must still remove it
-        marker.write_text(json.dumps(dict(pid=os.getpid(), folder=str(folder))))
+        _mark(marker, os.getpid(), folder)
         pause_point("filling")
         yield folder
+        if hand_over_to is not None:
+            host, pid = hand_over_to
+            _mark(_handed_marker(store_path, pid, folder), pid, folder, host)
+    except BaseException:
+        if hand_over_to is not None:
+            shutil.rmtree(folder, ignore_errors=True)
+        raise
     finally:
         marker.unlink(missing_ok=True)
+
+
+def _handed_marker(store_path, pid, folder):
+    return _filling_marker(store_path, pid, "h" + hashlib.sha1(str(folder).encode()).hexdigest()[:12])
+
+
+def release(store_path, folder, to=None):
+    """The marker :func:`filling` left on ``folder`` for the process ``to`` ((host, pid); this one by default),
+    removed: the folder was moved into the store, or thrown away."""
+    _handed_marker(store_path, (to or owner())[1], folder).unlink(missing_ok=True)
 
 
 def _alive(pid):
@@ -154,6 +192,21 @@ def _alive(pid):
     return True
 
 
+def drop_handed(store_path):
+    """The folders handed to this process (:func:`filling`) and never released, removed with their markers:
+    a Dask batch's writer, at its end, throws away what a worker that died after staging a drive left."""
+    p = Path(store_path)
+    for marker in p.parent.glob(f".{p.name}.filling-{os.getpid()}-h*.json"):
+        try:
+            folder = Path(json.loads(marker.read_text())["folder"])
+        except (ValueError, KeyError, TypeError, OSError):
+            folder = None
+        if folder is not None:
+            _refuse_outside(store_path, marker, [folder])
+            shutil.rmtree(folder, ignore_errors=True)
+        marker.unlink(missing_ok=True)
+
+
 def _clear_abandoned(store_path):
     p = Path(store_path)
     for marker in p.parent.glob(f".{p.name}.filling-*.json"):
@@ -162,9 +215,11 @@ def _clear_abandoned(store_path):
             pid, folder = int(data["pid"]), Path(data["folder"])
         except (ValueError, KeyError, TypeError, OSError):
             # a process killed while writing its marker: the name still says whose it was
-            pid, folder = _pid_in_name(marker), None
+            data, pid, folder = {}, _pid_in_name(marker), None
             if pid is None:
                 continue
+        if data.get("host", socket.gethostname()) != socket.gethostname():
+            continue   # another machine's process: alive or not, this one cannot tell
         if pid != os.getpid() and not _alive(pid):
             if folder is not None:
                 _refuse_outside(store_path, marker, [folder])
