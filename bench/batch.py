@@ -94,7 +94,8 @@ def manifest_of(world, n, path):
     """The first ``n`` rows of the world's fleet.csv, with absolute paths."""
     rows = update.read_manifest(world / "fleet.csv")[:n]
     lines = ["source,gps,drive,vehicle,date,fps"]
-    lines += [f"{r['source']},{r['gps']},{r['drive']},{r['vehicle']},{r['date'] or ''},{r['fps']:g}" for r in rows]
+    lines += [",".join([str(Path(r["source"]).resolve()), str(Path(r["gps"]).resolve()), r["drive"], r["vehicle"],
+                        r["date"] or "", f"{r['fps']:g}"]) for r in rows]
     path.write_text("\n".join(lines) + "\n")
     return rows
 

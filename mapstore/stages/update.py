@@ -344,6 +344,7 @@ def run_manifest(store, manifest, options=UpdateOptions(), engine="local", sched
     elif rows:
         _dask_batch(store, rows, options, scheduler, workers, finish, failed, progress)
     if failed:
+        failed.sort(key=lambda f: f[0]["line"])
         said = "; ".join(_where(r, e, hint=False) for r, e in failed)
         raise DrivesFailed(f"{len(failed)} of the {len(everything)} drives failed: {said}. The other drives are in "
                            f"the store; fix those rows and run the same manifest again to do them", failed)
@@ -452,7 +453,7 @@ def perceive_drive(store_path, r, options, done=(), owner=None):
     quiet_colmap()
     d = Drive.of_row(r)
     staged = found = None
-    with Store.open(store_path) as s:
+    with Store.open(store_path, only_read=True) as s:
         try:
             if "ingest" in done:
                 frames, image = frames_mod.read(s, d.drive), (lambda rel: s.root / rel)

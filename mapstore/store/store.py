@@ -133,8 +133,10 @@ class Store:
         return cls.open(path, write=True)
 
     @classmethod
-    def open(cls, path, write=False):
-        """Open an existing store. ``write=True`` checks that the file can be written.
+    def open(cls, path, write=False, only_read=False):
+        """Open an existing store. ``write=True`` checks that the file can be written; ``only_read=True``
+        opens it read-only even when it could be written, with no recovery of folders and no sealing of
+        edits: a batch's Dask workers read the store while one process writes it.
 
         The file's header is checked before SQLite touches it, so a file that is
         not a mapstore store is left exactly as it was.
@@ -152,7 +154,7 @@ class Store:
             raise NotAGeoPackage(
                 f"{path} is not a GeoPackage; give the path of a store made by mapstore init"
             )
-        can_write = os.access(path, os.W_OK) and os.access(path.parent, os.W_OK)
+        can_write = not only_read and os.access(path, os.W_OK) and os.access(path.parent, os.W_OK)
         if write and not can_write:
             raise ReadOnlyStore(
                 f"{path} is read-only; make it writable (chmod u+w) or copy it to a writable folder"
