@@ -189,12 +189,18 @@ def copy_database(db, dst):
     return Path(dst)
 
 
+# Each key frame is matched with the next SEQUENTIAL_OVERLAP ones, and (COLMAP's quadratic overlap) with those
+# 2, 4, 8, ... frames on: 5, not COLMAP's 10, halves the pairs to verify and bundle-adjust, and the
+# quadratic pairs still tie each frame to ones tens of metres on
+SEQUENTIAL_OVERLAP = 5
+
+
 def match_pairs(db, matching, frames, enu, workdir):
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = -1
     if matching == "sequential":
         po = pycolmap.SequentialPairingOptions()
-        po.overlap = 10
+        po.overlap = SEQUENTIAL_OVERLAP
         # loop detection would fetch a vocabulary tree and abort the process offline
         po.loop_detection = False
         pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
