@@ -41,14 +41,14 @@ def video_seconds(path):
 
 class WriterClock:
     """Seconds the writer spends on each drive: wraps the writer's two calls (its versions of the perceived
-    steps, and detect-changes with promote) while a run is measured."""
+    steps, and ``update.run`` of detect-changes with promote) while a run is measured."""
 
     def __init__(self):
         self.seconds = 0.0
 
     @contextlib.contextmanager
     def installed(self):
-        saved = update._write_perceived, update._drive
+        saved = update._write_perceived, update.run
 
         def timed(fn):
             @functools.wraps(fn)
@@ -60,11 +60,11 @@ class WriterClock:
                     self.seconds += time.perf_counter() - t
             return call
 
-        update._write_perceived, update._drive = timed(saved[0]), timed(saved[1])
+        update._write_perceived, update.run = timed(saved[0]), timed(saved[1])
         try:
             yield self
         finally:
-            update._write_perceived, update._drive = saved
+            update._write_perceived, update.run = saved
 
 
 def world_and_map(out, a):

@@ -148,3 +148,4 @@ def test_a_bad_video_in_row_k_is_reported_and_the_rest_are_done(trained, small_w
     with Store.open(path, write=True) as s, pytest.raises(DrivesFailed) as e:
         update.run_manifest(s, manifest, engine="local")
     assert [row["drive"] for row, _ in e.value.failed] == ["bad"]
+    assert str(e.value).count("line 3") == 1 and "bad.mp4" in str(e.value), str(e.value)

@@ -25,6 +25,8 @@ from pathlib import Path
 from mapstore.cluster import dask_client
 from mapstore.errors import BadInput, DrivesFailed, MapstoreError, StageFailed
 from mapstore.geometry.joins import DEFAULT_ENGINE
+from mapstore.geometry.registration import quiet_colmap
+from mapstore.io import frames as frames_mod
 from mapstore.stages import (
     build_map,
     detect,
@@ -337,8 +339,8 @@ def run_manifest(store, manifest, options=UpdateOptions(), engine="local", sched
         ready(store)
     if engine == "local":
         for r in rows:
-            try:
-                finish(r, _drive(store, r, options, progress=progress))
+            try:   # the error is said with its row at the end, with the others (DrivesFailed)
+                finish(r, run(store, Drive.of_row(r), options, progress=progress))
             except MapstoreError as e:
                 failed.append((r, e))
     elif rows:
@@ -399,7 +401,7 @@ def _dask_drives(store, rows, options, scheduler, workers, finish, failed, progr
                     if progress:
                         progress("perceive", finished, len(todo))
                     reports = _write_perceived(store, work)
-                reports.update(_drive(store, r, options, steps=STEPS if f is None else MAP_STEPS))
+                reports.update(run(store, Drive.of_row(r), options, steps=STEPS if f is None else MAP_STEPS))
             except MapstoreError as e:
                 failed.append((r, e))
                 continue
@@ -443,9 +445,6 @@ def perceive_drive(store_path, r, options, done=(), owner=None):
 
     import cv2
     import torch
-
-    from mapstore.geometry.registration import quiet_colmap
-    from mapstore.io import frames as frames_mod
 
     t0 = time.perf_counter()
     torch.set_num_threads(1)
