@@ -22,21 +22,13 @@ import shutil
 import time
 from pathlib import Path
 
-import cv2
+from drive import video_seconds  # bench/drive.py, beside this script
 
 from mapstore.stages import update
 from mapstore.store.store import Store
 from mapstore.synth.fleet import FleetPlan, Video, fleet
 
 FLEET_DRIVES, FLEET_DRIVE_S, NIGHT_H = 1000, 600.0, 8.0   # the estimate's fleet: 1,000 ten-minute drives in 8 hours
-
-
-def video_seconds(path):
-    cap = cv2.VideoCapture(str(path))
-    try:
-        return cap.get(cv2.CAP_PROP_FRAME_COUNT) / cap.get(cv2.CAP_PROP_FPS)
-    finally:
-        cap.release()
 
 
 class WriterClock:
