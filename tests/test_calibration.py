@@ -13,7 +13,7 @@ from shapely.geometry import Point
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame
 from mapstore.geometry.focal import _shifted, _sweep_windows, track_headings
-from mapstore.geometry.sfm import sift_settings, travel_downs
+from mapstore.geometry.sfm import VIDEO_SIFT_PX, sift_image_size, sift_settings, travel_downs
 from mapstore.stages import ingest
 from mapstore.store.store import Store
 from mapstore.synth.lens import Lens, distort, focal_for_fov
@@ -87,6 +87,10 @@ def test_small_frames_and_photos_get_the_finer_sift_octave():
     # small as SIFT sees it: a 1920x1080 drive extracted at 800 px is a small frame, at 1600 px it is not
     assert sift_settings(False, [(1920, 1080)], max_image_size=800) == (-1, 1200)
     assert sift_settings(False, [(1920, 1080)], max_image_size=1600) == (0, 4096)
+    # video frames are scaled down to VIDEO_SIFT_PX for SIFT unless told; photos keep their size
+    assert sift_image_size(False) == VIDEO_SIFT_PX
+    assert sift_image_size(False, 1600) == 1600
+    assert sift_image_size(True) is None
 
 
 @pytest.fixture(scope="session")

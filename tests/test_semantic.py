@@ -204,6 +204,19 @@ def test_points_scattered_off_a_sign_along_its_boxes_are_no_second_sign():
     assert len(build_map.sign_clusters(X, votes, np.ones(len(X), bool), 3.0, 3, 2)) == 2
 
 
+def test_an_other_sign_on_a_named_signs_face_is_that_sign_and_one_beside_it_stays():
+    """A few points of a named sign whose boxes the classifier could not name in some frames group as an
+    other-sign at the named sign's place (0.1 m off): no sign of its own. An other-sign a face away stays."""
+    def sign(cls, x):
+        return dict(sign_class=cls, centre=np.array([x, 0.0, 2.0]))
+    signs = [sign("regulatory--roundabout--g1", 0.0), sign("other-sign", 0.1), sign("other-sign", 0.7),
+             sign("regulatory--stop--g1", 5.0)]
+    kept, dropped = build_map._named_first(signs)
+    assert dropped == 1 and [s["centre"][0] for s in kept] == [0.0, 0.7, 5.0]
+    alone, dropped = build_map._named_first([sign("other-sign", 0.0)])   # with no named sign, it stays
+    assert dropped == 0 and len(alone) == 1
+
+
 def test_rays_of_forward_motion_place_a_far_sign_only_along_the_line_of_sight():
     # build-map keeps a triangulated track only when its rays place it within T_D (3 m): the case of a plate
     # 25 m ahead seen over 4 m of driving, beside a sign 9 m away seen over 16 m

@@ -130,6 +130,20 @@ def sift_settings(photos, sizes, max_features=None, first_octave=None, max_image
     return int(first_octave), int(max_features)
 
 
+# The long side video frames larger than this are scaled down to for SIFT: a 1280x720 frame gives as good a
+# model from 960x540, with 0.6x the features to match and map (measured on the sample world and the
+# calibration batteries); photos keep their size (the Lund photos need their finest scale)
+VIDEO_SIFT_PX = SMALL_FRAME_PX
+
+
+def sift_image_size(photos, max_image_size=None):
+    """The long side (pixels) COLMAP scales a frame down to before SIFT: ``max_image_size`` when given, else
+    VIDEO_SIFT_PX for video frames, None (their own size) for photos."""
+    if max_image_size:
+        return int(max_image_size)
+    return None if photos else VIDEO_SIFT_PX
+
+
 def _seen_long_side(width, height, max_image_size=None):
     """A frame's long side in pixels as SIFT sees it: COLMAP scales a frame down (never up) to
     ``max_image_size`` on its long side."""
@@ -249,9 +263,15 @@ def mapping_options(refine_distortion, names=None, photos=False, seed=0, refine_
     opts.mapper.abs_pose_refine_extra_params = refine_distortion
     opts.ba_refine_focal_length = refine_focal
     opts.mapper.abs_pose_refine_focal_length = refine_focal
-    # global BA when the model grew by half (COLMAP's 10% made long drives take minutes per frame)
-    opts.ba_global_frames_ratio = 1.5
-    opts.ba_global_points_ratio = 1.5
+    # global BA when the model grew by 2.5 times (COLMAP's 10% made long drives take minutes per frame), fewer
+    # iterations and refinements of each BA, and the global BA's points that add no coverage left out: mapping
+    # in 0.6x the time, to the same cameras (bench/drive.py and the calibration battery measure both)
+    opts.ba_global_frames_ratio = 2.5
+    opts.ba_global_points_ratio = 2.5
+    opts.mapper.ba_global_ignore_redundant_points3D = True
+    opts.ba_local_max_num_iterations = 10
+    opts.ba_global_max_num_iterations = 20
+    opts.ba_global_max_refinements = 2
     opts.num_threads = -1
     opts.random_seed = seed
     if names is not None:

@@ -26,7 +26,7 @@ from mapstore.perception.segmenter import box_support
 from mapstore.perception.tracking import TRACK_MAX_GAP, shape_fits, track_detections
 from mapstore.store.blobs import unpack_probs
 from mapstore.store.colmap import load_model
-from mapstore.taxonomy import SEG_CLASSES, SEG_SIGN, SIGN_COLORS
+from mapstore.taxonomy import OTHER_SIGN, SEG_CLASSES, SEG_SIGN, SIGN_COLORS
 
 
 def kmeans_td(X, td, max_k=None, seed=0):
@@ -364,6 +364,16 @@ def _reprojection_support(xyz, cls, images, by_image, facing, max_range_m=25.0, 
     return seen, hit
 
 
+def _named_first(signs, min_gap_m=MIN_SIGN_SIZE_M):
+    """The signs without the other-sign groups whose centre is within ``min_gap_m`` of a sign of a named class,
+    and how many went. Two faces' centres are never nearer than the smallest face: such a group is the named
+    sign's face, which the classifier could not name in a few frames, not a sign of its own."""
+    named = np.array([s["centre"] for s in signs if s["sign_class"] != OTHER_SIGN]).reshape(-1, 3)
+    keep = [s for s in signs if s["sign_class"] != OTHER_SIGN or not len(named)
+            or np.linalg.norm(named - s["centre"], axis=1).min() >= min_gap_m]
+    return keep, len(signs) - len(keep)
+
+
 def run(store, td=3.0, min_points=3, min_images=2, force=False, progress=None):
     """Build the semantic layer (and its copy in the temporary layer) as one version; returns the report."""
     if td <= 0:
@@ -390,6 +400,7 @@ def run(store, td=3.0, min_points=3, min_images=2, force=False, progress=None):
     for s in signs:
         s["method"] = "points"
     signs += triangulated_signs(store, rec, signs, td, min_images, lab["box_support"])
+    signs, unnamed = _named_first(signs)
 
     drives = json.loads(model["drives"])
     starts = [r["start_time"] for r in store.rows("drives") if r["drive"] in drives and r["start_time"]]
@@ -422,7 +433,7 @@ def run(store, td=3.0, min_points=3, min_images=2, force=False, progress=None):
     report = dict(td=td, min_points=min_points, min_images=min_images, points=len(pids),
                   points_observed=int(observed.sum()), images_segmented=lab["images_segmented"],
                   sign_points=int(is_sign.sum()), sign_points_typed=int(sum(len(s["members"]) for s in signs)),
-                  signs=len(sign_rows), per_class=dict(sorted(counts.items())),
+                  signs=len(sign_rows), per_class=dict(sorted(counts.items())), other_signs_on_named=unnamed,
                   point_classes={c: int((classes[observed] == c).sum()) for c in SEG_CLASSES})
     if edited:
         report["warnings"] = [f"build-map --force dropped {len(edited)} sign(s) edited by hand (feature ids "

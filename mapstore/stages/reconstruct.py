@@ -43,6 +43,7 @@ from mapstore.geometry.sfm import (
     keyframes,
     map_largest,
     match_pairs,
+    sift_image_size,
     sift_settings,
     widen_cameras,
 )
@@ -277,8 +278,9 @@ class ReconstructOptions:
     """How ``reconstruct`` maps (``mapstore reconstruct``'s options): the image pairs matched
     (``matching``), COLMAP's camera model, a known focal (``focal_px``, refined only with
     ``refine_focal``), SIFT's budget (``max_features``, ``max_image_size``, ``first_octave``; None:
-    :func:`sift_settings`' choice), whether distortion is refined, the mapper, the key frames' spacing
-    (``min_baseline_m``) and the chunks of a long drive (``chunk_frames``, 0: never)."""
+    :func:`sift_settings`' and :func:`sift_image_size`' choice), whether distortion is refined, the
+    mapper, the key frames' spacing (``min_baseline_m``) and the chunks of a long drive (``chunk_frames``,
+    0: never)."""
 
     matching: str = "auto"
     camera_model: str = "auto"
@@ -337,12 +339,13 @@ def run(store, drives, options=ReconstructOptions(), progress=None):
     photos = all(r["fps"] is None for r in drive_rows)
     octave, n_features = sift_settings(photos, [(r["width"], r["height"]) for r in drive_rows], max_features,
                                        first_octave, max_image_size)
+    max_image_size = sift_image_size(photos, max_image_size)
     asked = matching
     if matching == "auto":
         matching = ("exhaustive" if len(frames) <= EXHAUSTIVE_PHOTOS else "spatial") if photos else "sequential"
     report = dict(drives=drives, matching=matching, mapper=mapper, frames_ingested=len(all_frames),
                   frames_total=len(frames), min_baseline_m=min_baseline_m, sift_first_octave=octave,
-                  sift_max_features=n_features, warnings=[])
+                  sift_max_features=n_features, sift_max_image_size=max_image_size, warnings=[])
     timings = {}
     with tempfile.TemporaryDirectory(prefix="mapstore-sfm-") as workdir:
         db = Path(workdir) / "database.db"
@@ -479,8 +482,8 @@ def run(store, drives, options=ReconstructOptions(), progress=None):
         cam_rows, point_rows = layer_rows(rec, imgs, frames, by_name, frame)
 
     params = dict(drives=drives, matching=asked, camera_model=camera_model, focal_px=focal_px,
-                  refine_focal=refine_focal, max_features=n_features, first_octave=octave,
-                  refine_distortion=refine_distortion,
+                  refine_focal=refine_focal, max_features=n_features, max_image_size=max_image_size,
+                  first_octave=octave, refine_distortion=refine_distortion,
                   mapper=mapper, min_baseline_m=min_baseline_m, chunk_frames=chunk_frames)
     with store.stage("reconstruct", params) as w:
         w.replace_all("geometric_cameras", cam_rows)
