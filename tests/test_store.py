@@ -70,6 +70,13 @@ def test_failed_stage_leaves_previous_version(store_path):
     s.close()
 
 
+def test_a_store_opened_only_to_read_cannot_be_asked_to_write(store_path):
+    with Store.open(store_path, only_read=True) as s:
+        assert not s.writable
+    with pytest.raises(ValueError, match="exclude each other"):
+        Store.open(store_path, write=True, only_read=True)
+
+
 def test_rtree_rows_equal_features(store_path):
     s = Store.open(store_path, write=True)
     with s.stage("a") as w:

@@ -263,15 +263,20 @@ def mapping_options(refine_distortion, names=None, photos=False, seed=0, refine_
     opts.mapper.abs_pose_refine_extra_params = refine_distortion
     opts.ba_refine_focal_length = refine_focal
     opts.mapper.abs_pose_refine_focal_length = refine_focal
-    # global BA when the model grew by 2.5 times (COLMAP's 10% made long drives take minutes per frame), fewer
-    # iterations and refinements of each BA, and the global BA's points that add no coverage left out: mapping
-    # in 0.6x the time, to the same cameras (bench/drive.py and the calibration battery measure both)
-    opts.ba_global_frames_ratio = 2.5
-    opts.ba_global_points_ratio = 2.5
-    opts.mapper.ba_global_ignore_redundant_points3D = True
-    opts.ba_local_max_num_iterations = 10
-    opts.ba_global_max_num_iterations = 20
-    opts.ba_global_max_refinements = 2
+    # global BA when the model grew by half (COLMAP's 10% made long drives take minutes per frame)
+    opts.ba_global_frames_ratio = 1.5
+    opts.ba_global_points_ratio = 1.5
+    if not photos:
+        # a video's frames a metre apart: global BA when the model grew 2.5 times, fewer iterations and
+        # refinements of each BA, and the global BA's points that add no coverage left out map in 0.6x the
+        # time, to the same cameras (bench/drive.py and the calibration batteries); a few photos metres
+        # apart keep COLMAP's thorough BA, which costs them little
+        opts.ba_global_frames_ratio = 2.5
+        opts.ba_global_points_ratio = 2.5
+        opts.mapper.ba_global_ignore_redundant_points3D = True
+        opts.ba_local_max_num_iterations = 10
+        opts.ba_global_max_num_iterations = 20
+        opts.ba_global_max_refinements = 2
     opts.num_threads = -1
     opts.random_seed = seed
     if names is not None:

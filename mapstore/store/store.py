@@ -141,6 +141,9 @@ class Store:
         The file's header is checked before SQLite touches it, so a file that is
         not a mapstore store is left exactly as it was.
         """
+        if write and only_read:
+            # a caller's mistake, not a user's: it would otherwise read as "the file is read-only"
+            raise ValueError("Store.open: write=True and only_read=True exclude each other")
         path = Path(path)
         if not path.exists():
             raise StoreNotFound(f"no store at {path}; create one with: mapstore init {path}")
