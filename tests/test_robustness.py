@@ -217,3 +217,27 @@ def test_a_ctrl_c_while_the_filling_marker_is_written_leaves_no_marker(tmp_path,
     left.write_text("")   # killed mid-write: no JSON, the pid only in the name
     folders._clear_abandoned(store)
     assert not left.exists()
+
+
+def test_a_marker_of_another_host_with_the_same_pid_is_left_alone(tmp_path):
+    """Workers in containers on one shared disk often have the same pids: a marker's name carries its host's
+    tag, so one machine's half-filled folder is neither overwritten by nor cleared for another's process."""
+    from mapstore.store import folders
+
+    store = tmp_path / "m.gpkg"
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True).stdout)
+    folders_of = {}
+    for who in ("this", "other"):
+        host = None if who == "this" else "another-machine"
+        folder = tmp_path / "m_frames" / f".d1-{who}.ingest"
+        folder.mkdir(parents=True)
+        marker = folders._filling_marker(store, dead, 1, host)
+        folders._mark(marker, dead, folder, host)
+        folders_of[who] = (folder, marker)
+    assert folders_of["this"][1] != folders_of["other"][1]   # the same pid and thread, two markers
+    half = folders._filling_marker(store, dead, 2, "another-machine")
+    half.write_text("")   # another machine's process killed mid-write: only its name says whose it was
+    folders._clear_abandoned(store)
+    assert not folders_of["this"][0].exists() and not folders_of["this"][1].exists()   # a dead process here
+    assert folders_of["other"][0].exists() and folders_of["other"][1].exists() and half.exists()

@@ -129,10 +129,16 @@ def undo(store_path, swaps):
     journal_path(store_path).unlink(missing_ok=True)
 
 
-def _filling_marker(store_path, pid, tag=None):
-    # one marker a thread: a batch's drives may fill their folders in threads of one process (update --engine dask)
+def _host_tag(host=None):
+    return hashlib.sha1((host or socket.gethostname()).encode()).hexdigest()[:8]
+
+
+def _filling_marker(store_path, pid, tag=None, host=None):
+    # one marker a thread: a batch's drives may fill their folders in threads of one process (update --engine
+    # dask); and a host's tag after "@": workers in containers on a shared disk often have the same pids
     p = Path(store_path)
-    return p.with_name(f".{p.name}.filling-{pid}-{threading.get_ident() if tag is None else tag}.json")
+    tag = threading.get_ident() if tag is None else tag
+    return p.with_name(f".{p.name}.filling-{pid}-{tag}@{_host_tag(host)}.json")
 
 
 def _mark(marker, pid, folder, host=None):
@@ -163,7 +169,7 @@ def filling(store_path, folder, hand_over_to=None):
         yield folder
         if hand_over_to is not None:
             host, pid = hand_over_to
-            _mark(_handed_marker(store_path, pid, folder), pid, folder, host)
+            _mark(_handed_marker(store_path, pid, folder, host), pid, folder, host)
     except BaseException:
         if hand_over_to is not None:
             shutil.rmtree(folder, ignore_errors=True)
@@ -172,14 +178,15 @@ def filling(store_path, folder, hand_over_to=None):
         marker.unlink(missing_ok=True)
 
 
-def _handed_marker(store_path, pid, folder):
-    return _filling_marker(store_path, pid, "h" + hashlib.sha1(str(folder).encode()).hexdigest()[:12])
+def _handed_marker(store_path, pid, folder, host=None):
+    return _filling_marker(store_path, pid, "h" + hashlib.sha1(str(folder).encode()).hexdigest()[:12], host)
 
 
 def release(store_path, folder, to=None):
     """The marker :func:`filling` left on ``folder`` for the process ``to`` ((host, pid); this one by default),
     removed: the folder was moved into the store, or thrown away."""
-    _handed_marker(store_path, (to or owner())[1], folder).unlink(missing_ok=True)
+    host, pid = to or owner()
+    _handed_marker(store_path, pid, folder, host).unlink(missing_ok=True)
 
 
 def _alive(pid):
@@ -196,7 +203,7 @@ def drop_handed(store_path):
     """The folders handed to this process (:func:`filling`) and never released, removed with their markers:
     a Dask batch's writer, at its end, throws away what a worker that died after staging a drive left."""
     p = Path(store_path)
-    for marker in p.parent.glob(f".{p.name}.filling-{os.getpid()}-h*.json"):
+    for marker in p.parent.glob(f".{p.name}.filling-{os.getpid()}-h*@{_host_tag()}.json"):
         try:
             folder = Path(json.loads(marker.read_text())["folder"])
         except (ValueError, KeyError, TypeError, OSError):
@@ -218,7 +225,10 @@ def _clear_abandoned(store_path):
             data, pid, folder = {}, _pid_in_name(marker), None
             if pid is None:
                 continue
-        if data.get("host", socket.gethostname()) != socket.gethostname():
+        # a marker of before the host tags names no host: this machine's, as it was then
+        rest = marker.name.rsplit(".filling-", 1)[1][:-len(".json")]
+        named = rest.rsplit("@", 1)[1] if "@" in rest else _host_tag()
+        if data.get("host", socket.gethostname()) != socket.gethostname() or named != _host_tag():
             continue   # another machine's process: alive or not, this one cannot tell
         if pid != os.getpid() and not _alive(pid):
             if folder is not None:
@@ -228,7 +238,7 @@ def _clear_abandoned(store_path):
 
 
 def _pid_in_name(marker):
-    # .NAME.filling-PID-THREAD.json
+    # .NAME.filling-PID-THREAD@HOST.json (before host tags: .NAME.filling-PID-THREAD.json)
     try:
         return int(marker.name.rsplit(".filling-", 1)[1].split("-", 1)[0])
     except (IndexError, ValueError):
