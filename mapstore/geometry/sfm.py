@@ -130,9 +130,9 @@ def sift_settings(photos, sizes, max_features=None, first_octave=None, max_image
     return int(first_octave), int(max_features)
 
 
-# The long side video frames larger than this are scaled down to for SIFT: a 1280x720 frame gives as good a
-# model from 960x540, with 0.6x the features to match and map (measured on the sample world and the
-# calibration batteries); photos keep their size (the Lund photos need their finest scale)
+# The long side video frames larger than this are scaled down to for SIFT: from 960x540 a 1280x720 frame gives
+# a model nearly as good (the calibration batteries stay within their aims), with 0.6x the features to match
+# and map; photos keep their size
 VIDEO_SIFT_PX = SMALL_FRAME_PX
 
 
@@ -267,10 +267,10 @@ def mapping_options(refine_distortion, names=None, photos=False, seed=0, refine_
     opts.ba_global_frames_ratio = 1.5
     opts.ba_global_points_ratio = 1.5
     if not photos:
-        # a video's frames a metre apart: global BA when the model grew 2.5 times, fewer iterations and
-        # refinements of each BA, and the global BA's points that add no coverage left out map in 0.6x the
-        # time, to the same cameras (bench/drive.py and the calibration batteries); a few photos metres
-        # apart keep COLMAP's thorough BA, which costs them little
+        # a video's frames a metre apart: with global BA when the model grew 2.5 times, fewer iterations and
+        # refinements of each BA, and the global BA without the points that add no coverage, mapping takes
+        # 0.6x the time, to the same cameras (bench/drive.py, the calibration batteries); a few photos metres
+        # apart keep the thorough BA, which costs them little
         opts.ba_global_frames_ratio = 2.5
         opts.ba_global_points_ratio = 2.5
         opts.mapper.ba_global_ignore_redundant_points3D = True
