@@ -204,6 +204,26 @@ def test_points_scattered_off_a_sign_along_its_boxes_are_no_second_sign():
     assert len(build_map.sign_clusters(X, votes, np.ones(len(X), bool), 3.0, 3, 2)) == 2
 
 
+def test_two_signs_one_behind_the_other_are_two_though_their_far_boxes_overlap():
+    """Two signs of one class 2.5 m apart along the line of sight: in the far frames their boxes overlap
+    and share points (one group, within T_D), in the near frames they are boxes of their own: two signs.
+    A duplicate box of one sign, sharing its points, makes no second sign."""
+    rng = np.random.default_rng(3)
+    X = np.vstack([rng.normal([0, 0, 2], 0.1, (8, 3)), rng.normal([0, 2.5, 2], 0.1, (8, 3))])
+    votes = []
+    for k in range(3):   # far: each box holds points of both signs
+        votes += [(i, k, "s", 0.9, f"far{k}") for i in range(0, 12)]
+        votes += [(i, 10 + k, "s", 0.9, f"far{k}") for i in range(4, 16)]
+    for k in range(3):   # near: one box a sign
+        votes += [(i, 20 + k, "s", 0.9, f"near{k}") for i in range(0, 8)]
+        votes += [(i, 30 + k, "s", 0.9, f"near{k}") for i in range(8, 16)]
+    signs = build_map.sign_clusters(X, votes, np.ones(len(X), bool), td=3.0, min_points=3, min_images=2)
+    assert len(signs) == 2
+    assert np.allclose(sorted(s["centre"][1] for s in signs), [0, 2.5], atol=0.3)
+    one = [v for v in votes if v[0] < 8 and v[1] < 20] + [(i, 40, "s", 0.9, "far0") for i in range(8)]
+    assert len(build_map.sign_clusters(X[:8], one, np.ones(8, bool), 3.0, 3, 2)) == 1
+
+
 def test_an_other_sign_on_a_named_signs_face_is_that_sign_and_one_beside_it_stays():
     """A few points of a named sign whose boxes the classifier could not name in some frames group as an
     other-sign at the named sign's place (0.1 m off): no sign of its own. An other-sign a face away stays."""

@@ -29,8 +29,9 @@ from mapstore.store.colmap import load_model
 from mapstore.taxonomy import OTHER_SIGN, SEG_CLASSES, SEG_SIGN, SIGN_COLORS
 
 
-def kmeans_td(X, td, max_k=None, seed=0):
-    """K-means with the smallest k whose every cluster radius (centre to furthest point) is under ``td``.
+def kmeans_td(X, td, max_k=None, seed=0, min_k=1):
+    """K-means with the smallest k (at least ``min_k``) whose every cluster radius (centre to furthest point)
+    is under ``td``.
 
     Returns (labels, centres). The paper's Eq. 1: max_i D_i < T_D.
     """
@@ -39,7 +40,7 @@ def kmeans_td(X, td, max_k=None, seed=0):
     if n == 0:
         return np.zeros(0, int), np.zeros((0, X.shape[1] if X.ndim == 2 else 3))
     max_k = min(n, max_k or n)
-    for k in range(1, max_k + 1):
+    for k in range(min(max(1, min_k), max_k), max_k + 1):
         if k == 1:
             labels, centres = np.zeros(n, int), X.mean(axis=0, keepdims=True)
         else:
@@ -173,9 +174,10 @@ def sign_clusters(X, votes, is_sign, td, min_points, min_images):
             images_of[i].add(image)
             score_of[i].append((cls, s))
     signs = []
-    for (cls, _), pts in sorted(groups.items(), key=lambda kv: (kv[0][0], min(kv[1]))):
+    apart = _signs_apart(groups, by_box, members, votes)
+    for (cls, root), pts in sorted(groups.items(), key=lambda kv: (kv[0][0], min(kv[1]))):
         pts = np.array(pts)
-        labels, centres = kmeans_td(X[pts], td)
+        labels, centres = kmeans_td(X[pts], td, min_k=apart[(cls, root)])
         for c in range(len(centres)):
             m = pts[labels == c]
             imgs = set().union(*(images_of[i] for i in m))
@@ -187,6 +189,37 @@ def sign_clusters(X, votes, is_sign, td, min_points, min_images):
                               confidence=_confidence(all_votes, cls), radius=radius, images=imgs,
                               votes=all_votes))
     return _merge_passes(X, _box_owners(signs, votes, min_images), td)
+
+
+# the points a box must hold of a group to count as framing a sign of its own in that image
+APART_MIN_POINTS = 2
+
+
+def _signs_apart(groups, by_box, members, votes):
+    """{group: the most boxes of its class one image has that share under half their points}.
+
+    One box frames one sign. Two signs of one class a few metres apart along the line of sight overlap in
+    the far frames, where their boxes share points and link the two into one group; T_D then keeps them in
+    one cluster. Nearer, the same two are boxes that share few points: at least that many signs."""
+    image_of = {fid: image for _, fid, _, _, image in votes}
+    group_of = {i: key for key, pts in groups.items() for i in pts}
+    in_box = defaultdict(set)
+    for fid, ks in by_box.items():
+        for k in ks:
+            in_box[(group_of[members[k]], fid)].add(k)
+    held = defaultdict(lambda: defaultdict(list))
+    for (key, fid), ks in in_box.items():
+        if len(ks) >= APART_MIN_POINTS:
+            held[key][image_of[fid]].append(ks)
+    most = defaultdict(lambda: 1)
+    for key, by_image in held.items():
+        for sets in by_image.values():
+            apart = []
+            for ks in sorted(sets, key=len, reverse=True):   # a duplicate box of one sign shares most points
+                if all(len(ks & c) < 0.5 * min(len(ks), len(c)) for c in apart):
+                    apart.append(ks)
+            most[key] = max(most[key], len(apart))
+    return most
 
 
 def _box_owners(signs, votes, min_images):
