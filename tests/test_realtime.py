@@ -33,6 +33,29 @@ def test_localizer_is_trained_on_the_store_and_stored_safely(observed):
         assert np.isclose(again[1]["depth_abs_m"], rows["10-25 m"]["depth_abs_m"], rtol=1e-4)
 
 
+def test_training_from_the_frozen_stages_features_is_training_from_the_frames():
+    """The localizer trains its unfrozen stages on the frozen ones' features, computed once: the same outputs
+    and gradients as the whole net run on the frames, and no cache past its byte budget."""
+    import torch
+
+    torch.manual_seed(0)
+    net = localizer.LocNet().eval()
+    x = np.random.default_rng(0).integers(0, 256, (3, 180, 320, 3), dtype=np.uint8)
+    feats = localizer.frozen_features(net, x)
+    whole = net(localizer.to_tensor(x))
+    split = net.head_of(net.trunk_end(*feats))
+    assert torch.allclose(whole, split, rtol=1e-4, atol=1e-4)
+    whole.sum().backward()
+    g_whole = net.d1[0].weight.grad.clone()
+    net.zero_grad()
+    split.sum().backward()
+    assert torch.allclose(g_whole, net.d1[0].weight.grad, rtol=1e-3, atol=1e-3)
+    assert localizer.frozen_features(net, x, max_bytes=1000) is None
+    net.train()
+    localizer.frozen_features(net, x[:1])
+    assert net.training   # left in the mode it was in
+
+
 def test_corrupt_stored_weights_are_a_clear_error(observed, tmp_path):
     path = copy_store(observed[0], tmp_path / "c")
     with Store.open(path, write=True) as s:

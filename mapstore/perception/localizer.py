@@ -45,7 +45,10 @@ class LocNet(SegNet):
         self.head = torch.nn.Conv2d(self.head.in_channels + 2, 3, 1)
 
     def forward(self, x):
-        d1 = self.trunk(x)
+        return self.head_of(self.trunk(x))
+
+    def head_of(self, d1):
+        """The three outputs from the trunk's last features."""
         n, _, h, w = d1.shape
         gy, gx = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
         o = self.head(torch.cat([d1, gx.expand(n, 1, h, w), gy.expand(n, 1, h, w)], 1))
@@ -104,6 +107,29 @@ def _loss(out, target):
     return (rel * m).sum() / m.sum().clamp(min=1)
 
 
+# The frozen stages' features of every training image are computed once, not in each epoch (they do not
+# change while the rest trains; that pass was about a quarter of the training), when they fit in this many
+# bytes: some 1,300 reference images. A longer drive computes them minibatch by minibatch.
+FEATURE_CACHE_BYTES = 2 << 30
+
+
+@torch.no_grad()
+def frozen_features(net, x, max_bytes=FEATURE_CACHE_BYTES, batch=32):
+    """(e1, e2, d3) of :meth:`SegNet.trunk_start` for uint8 images ``x``, channels-last float tensors; None
+    when they would take more than ``max_bytes``."""
+    was = net.training
+    net.eval()
+    try:
+        parts = []
+        for i in range(0, len(x), batch):
+            parts.append(net.trunk_start(to_tensor(x[i:i + batch]).contiguous(memory_format=torch.channels_last)))
+            if i == 0 and len(x) * sum(f[:1].nbytes for f in parts[0]) > max_bytes:
+                return None
+    finally:
+        net.train(was)
+    return tuple(torch.cat([p[k] for p in parts]).contiguous(memory_format=torch.channels_last) for k in range(3))
+
+
 def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
     """Fine-tune the localizer on the store's geometric layer; returns (net, card) with the held-out evaluation."""
 
@@ -127,8 +153,16 @@ def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
     # channels-last weights and batches: the layout oneDNN runs these convolutions and their gradients fastest in
     net = net.to(memory_format=torch.channels_last)
 
+    xs, ys = x[tr], ym[tr]
+    feats = frozen_features(net, xs)
+    if feats is not None:   # minibatches of indices into the features
+        xs = np.arange(len(xs))
+
     def batch_fn(xb, yb):
         t = torch.from_numpy(yb)
+        if feats is not None:
+            i = torch.from_numpy(xb)
+            return tuple(f[i].contiguous(memory_format=torch.channels_last) for f in feats), (t[:, :3], t[:, 3])
         return to_tensor(xb).contiguous(memory_format=torch.channels_last), (t[:, :3], t[:, 3])
 
     class _Frozen(torch.nn.Module):
@@ -144,10 +178,12 @@ def train(store, epochs=20, batch=8, seed=0, progress=None, every=5):
             return self
 
         def forward(self, x):
+            if isinstance(x, tuple):   # the frozen stages' features
+                return self.net.head_of(self.net.trunk_end(*x))
             return self.net(x)
 
     params_net = _Frozen(net)
-    fit_net(params_net, x[tr], ym[tr], Schedule(epochs, batch, 2e-3), rng, batch_fn, _loss, progress)
+    fit_net(params_net, xs, ys, Schedule(epochs, batch, 2e-3), rng, batch_fn, _loss, progress)
     net = net.to(memory_format=torch.contiguous_format).eval()
     table = evaluate(net, x[te], y[te], m[te])
     card = dict(model="LocNet", input_size=SEG_INPUT, output_size=OUT_SIZE, channels=["lateral", "height", "depth"],

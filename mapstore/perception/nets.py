@@ -46,11 +46,19 @@ class SegNet(nn.Module):
 
     def trunk(self, x):
         """The encoder-decoder's last features (before the head), at half the input's resolution."""
+        return self.trunk_end(*self.trunk_start(x))
+
+    def trunk_start(self, x):
+        """The encoder and the first decoder stage (what the localizer freezes): e1, e2 and d3."""
         e1 = self.e1(x)
         e2 = self.e2(e1)
         e3 = self.e3(e2)
         e4 = self.e4(e3)
         d3 = self.d3(torch.cat([F.interpolate(e4, size=e3.shape[-2:], mode="bilinear", align_corners=False), e3], 1))
+        return e1, e2, d3
+
+    def trunk_end(self, e1, e2, d3):
+        """The last two decoder stages, from :meth:`trunk_start`'s features."""
         d2 = self.d2(torch.cat([F.interpolate(d3, size=e2.shape[-2:], mode="bilinear", align_corners=False), e2], 1))
         return self.d1(torch.cat([F.interpolate(d2, size=e1.shape[-2:], mode="bilinear", align_corners=False), e1], 1))
 
