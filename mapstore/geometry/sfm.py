@@ -65,14 +65,22 @@ SWEEP_FRAMES = 40
 MIN_FRAMES = 8
 
 
-def keyframes(frames, min_baseline_m, turn_deg_per_m=1.5):
-    """Reference frames: at least ``min_baseline_m`` apart on straights, every frame in turns.
+# A key frame at least every this many degrees the drive turns (its GPS heading, smoothed over +-2 s)
+KEY_TURN_DEG = 4.0
+
+
+def keyframes(frames, min_baseline_m, max_turn_deg=KEY_TURN_DEG):
+    """Reference frames: the next one when the car has gone ``min_baseline_m`` or turned ``max_turn_deg``.
 
     Consecutive 10 fps frames of a slow car are 0.5-1 m apart: one a metre
     halves matching and bundle adjustment on straights and loses nothing
     (sample world: 219 of 469 frames, all registered, 0.45 px). In turns
-    forward views share little, so every frame is kept there; turns are found
-    from the GPS track smoothed over +-2 s, which its noise cannot fake.
+    forward views share less, so key frames are as close as the heading asks:
+    a few degrees apart, which a neighbour SEQUENTIAL_OVERLAP key frames on
+    still mostly overlaps. (Every frame of a turn, the rule before, kept every
+    frame within 2 s of a corner: 0.7x the key frames on the sample world,
+    which mapping, matching and the localizer's training take time with.) The
+    heading is the GPS track's over +-2 s, which its noise cannot fake.
     """
     if not min_baseline_m:
         return frames
@@ -90,17 +98,14 @@ def keyframes(frames, min_baseline_m, turn_deg_per_m=1.5):
             w = 1
         idx = np.arange(len(g))
         a, b = np.clip(idx - w, 0, len(g) - 1), np.clip(idx + w, 0, len(g) - 1)
-        heading = np.unwrap(np.arctan2(n[b] - n[a], e[b] - e[a]))
+        heading = np.degrees(np.unwrap(np.arctan2(n[b] - n[a], e[b] - e[a])))
         step = np.r_[0.0, np.hypot(np.diff(e), np.diff(n))]
-        path = np.cumsum(step)
-        lo, hi = np.clip(idx - w, 0, len(g) - 1), np.clip(idx + w, 0, len(g) - 1)
-        turn = np.degrees(np.abs(heading[hi] - heading[lo])) / np.maximum(path[hi] - path[lo], 1e-3)
-        travelled = 0.0
+        travelled, last = 0.0, heading[0]
         for k, row in enumerate(g.index):
             travelled += step[k]
-            if k == 0 or k == len(g) - 1 or travelled >= min_baseline_m or turn[k] > turn_deg_per_m:
+            if k == 0 or k == len(g) - 1 or travelled >= min_baseline_m or abs(heading[k] - last) >= max_turn_deg:
                 keep.append(row)
-                travelled = 0.0
+                travelled, last = 0.0, heading[k]
     return frames.loc[keep].reset_index(drop=True)
 
 
