@@ -276,7 +276,7 @@ def test_a_split_drive_is_merged_with_each_part_on_its_gps(small_world, tmp_path
 
     s = Store.create(tmp_path / "m.gpkg")
     ingest.run(s, small_world / "day1" / "video.mp4", "day1", "v1", gps=small_world / "day1" / "track.gpx")
-    frames = sfm.keyframes(frames_mod.read(s, ["day1"]), 1.0)
+    frames = sfm.keyframes(frames_mod.read(s, ["day1"]), 1.0, every_turn_frame=True)   # as reconstruct: small frames
     lon, lat, h = lon_lat_h(frames.geometry)
     enu = np.column_stack(LocalFrame(float(np.mean(lon)), float(np.mean(lat)), float(np.mean(h))).to_local(lon, lat, h))
     db = tmp_path / "database.db"
@@ -463,3 +463,37 @@ def test_a_database_copy_for_another_mapper_holds_what_is_still_in_the_write_ahe
     copy = sfm.copy_database(tmp_path / "database.db", tmp_path / "copy.db")
     assert sqlite3.connect(copy).execute("SELECT * FROM cameras").fetchall() == [(1, 877.0)]
     con.close()
+
+
+def _corner_drive(step_m=0.8, radius_m=15.0, straight_m=60.0, fps=10):
+    """Frames of a drive along a straight, a 90-degree corner and a straight, ``step_m`` apart."""
+    import geopandas as gpd
+
+    from mapstore.geo import LocalFrame
+
+    pts = [(0.0, y) for y in np.arange(0.0, straight_m, step_m)]
+    for a in np.arange(0.0, np.pi / 2, step_m / radius_m):
+        pts.append((radius_m - radius_m * np.cos(a), straight_m + radius_m * np.sin(a)))
+    pts += [(radius_m + x, straight_m + radius_m) for x in np.arange(0.0, straight_m, step_m)]
+    e, n = np.array(pts).T
+    lon, lat, _ = LocalFrame(13.4, 52.5).to_wgs84(e, n, np.zeros_like(e))
+    t0 = np.datetime64("2026-05-04T13:31:00.000")
+    times = [str(t0 + np.timedelta64(int(k * 1000 / fps), "ms")) + "Z" for k in range(len(e))]
+    return gpd.GeoDataFrame(dict(drive="d", image=[f"{k:06d}.jpg" for k in range(len(e))], time=times),
+                            geometry=gpd.points_from_xy(lon, lat), crs="EPSG:4326"), np.array(pts)
+
+
+def test_key_frames_in_a_turn_are_a_few_degrees_apart_and_small_frames_keep_every_one():
+    frames, enu = _corner_drive()
+    few = sfm.keyframes(frames, 1.0)
+    every = sfm.keyframes(frames, 1.0, every_turn_frame=True)
+    assert len(few) < len(every) < len(frames)
+    idx = few["image"].str[:6].astype(int).to_numpy()
+    # on the straights a key frame a metre or more on; in the corner at most the turn's few degrees apart
+    d = np.diff(idx)
+    assert d.max() <= 2
+    heading = np.degrees(np.unwrap(np.arctan2(*np.diff(enu[idx], axis=0).T[::-1])))
+    assert np.abs(np.diff(heading)).max() <= sfm.KEY_TURN_DEG + 3
+    # every frame of the corner and near it stays a key frame of small frames
+    corner = slice(int(60 / 0.8), int(60 / 0.8) + int(np.pi / 2 * 15 / 0.8))
+    assert set(frames["image"][corner]) <= set(every["image"])

@@ -67,20 +67,25 @@ MIN_FRAMES = 8
 
 # A key frame at least every this many degrees the drive turns (its GPS heading, smoothed over +-2 s)
 KEY_TURN_DEG = 4.0
+# Small frames keep every frame of a turn: a turn is one where the heading changes this fast
+TURN_DEG_PER_M = 1.5
 
 
-def keyframes(frames, min_baseline_m, max_turn_deg=KEY_TURN_DEG):
-    """Reference frames: the next one when the car has gone ``min_baseline_m`` or turned ``max_turn_deg``.
+def keyframes(frames, min_baseline_m, max_turn_deg=KEY_TURN_DEG, every_turn_frame=False):
+    """Reference frames: the next one when the car has gone ``min_baseline_m`` or turned ``max_turn_deg``;
+    with ``every_turn_frame``, every frame within 2 s of a turn instead of the turn's few degrees.
 
     Consecutive 10 fps frames of a slow car are 0.5-1 m apart: one a metre
     halves matching and bundle adjustment on straights and loses nothing
     (sample world: 219 of 469 frames, all registered, 0.45 px). In turns
     forward views share less, so key frames are as close as the heading asks:
     a few degrees apart, which a neighbour SEQUENTIAL_OVERLAP key frames on
-    still mostly overlaps. (Every frame of a turn, the rule before, kept every
-    frame within 2 s of a corner: 0.7x the key frames on the sample world,
-    which mapping, matching and the localizer's training take time with.) The
-    heading is the GPS track's over +-2 s, which its noise cannot fake.
+    still mostly overlaps. That keeps 0.7x the key frames of a 1280x720 drive
+    with corners, with cameras as close to the truth. Small frames (under
+    SMALL_FRAME_PX as SIFT sees them, SMALL_FRAME_FEATURES each) give too few
+    points from so few: their models register a later drive's frames less
+    surely, so they keep every frame of a turn. The heading is the GPS
+    track's over +-2 s, which its noise cannot fake.
     """
     if not min_baseline_m:
         return frames
@@ -100,10 +105,13 @@ def keyframes(frames, min_baseline_m, max_turn_deg=KEY_TURN_DEG):
         a, b = np.clip(idx - w, 0, len(g) - 1), np.clip(idx + w, 0, len(g) - 1)
         heading = np.degrees(np.unwrap(np.arctan2(n[b] - n[a], e[b] - e[a])))
         step = np.r_[0.0, np.hypot(np.diff(e), np.diff(n))]
+        path = np.cumsum(step)
+        turning = np.abs(heading[b] - heading[a]) / np.maximum(path[b] - path[a], 1e-3) > TURN_DEG_PER_M
         travelled, last = 0.0, heading[0]
         for k, row in enumerate(g.index):
             travelled += step[k]
-            if k == 0 or k == len(g) - 1 or travelled >= min_baseline_m or abs(heading[k] - last) >= max_turn_deg:
+            turned = turning[k] if every_turn_frame else abs(heading[k] - last) >= max_turn_deg
+            if k == 0 or k == len(g) - 1 or travelled >= min_baseline_m or turned:
                 keep.append(row)
                 travelled, last = 0.0, heading[k]
     return frames.loc[keep].reset_index(drop=True)
@@ -113,6 +121,12 @@ def keyframes(frames, min_baseline_m, max_turn_deg=KEY_TURN_DEG):
 SMALL_FRAME_PX = 960
 DEFAULT_FEATURES = 4096
 SMALL_FRAME_FEATURES = 1200
+
+
+def small_frames(photos, sizes, max_image_size=None):
+    """Whether video frames of ``sizes`` ((width, height) per drive) are small: a long side under
+    SMALL_FRAME_PX as SIFT sees them (scaled down to ``max_image_size`` where that is given)."""
+    return not photos and any(w and h and _seen_long_side(w, h, max_image_size) < SMALL_FRAME_PX for w, h in sizes)
 
 
 def sift_settings(photos, sizes, max_features=None, first_octave=None, max_image_size=None):
@@ -126,8 +140,7 @@ def sift_settings(photos, sizes, max_features=None, first_octave=None, max_image
     comes out biased low at octave 0 on a wide lens. 1200 features keep small frames' mapping quick; the
     calibration battery (``bench/calibration.py``) measures what that costs.
     """
-    small = not photos and any(w and h and _seen_long_side(w, h, max_image_size) < SMALL_FRAME_PX
-                               for w, h in sizes)
+    small = small_frames(photos, sizes, max_image_size)
     if max_features is None:
         max_features = SMALL_FRAME_FEATURES if small else DEFAULT_FEATURES
     if first_octave is None:

@@ -31,6 +31,7 @@ from mapstore.geometry.sfm import (
     DISTORTED_MODELS,
     EXHAUSTIVE_PHOTOS,
     GOOD_SHARE,
+    KEY_TURN_DEG,
     MAPPING_SEEDS,
     MIN_FRAMES,
     WIDE_FOV_DEG,
@@ -45,6 +46,7 @@ from mapstore.geometry.sfm import (
     match_pairs,
     sift_image_size,
     sift_settings,
+    small_frames,
     widen_cameras,
 )
 from mapstore.io import frames as frames_mod
@@ -328,23 +330,26 @@ def run(store, drives, options=ReconstructOptions(), progress=None):
     if camera_model not in CAMERA_MODELS:
         raise BadInput(f"unknown --camera-model {camera_model!r}; use one of: {', '.join(CAMERA_MODELS)}")
     all_frames = frames_mod.read(store, drives)
-    frames = keyframes(all_frames, min_baseline_m)
+    # photo folders (no frame rate: images, not a video) are few frames far apart
+    drive_rows = [r for r in store.rows("drives") if r["drive"] in drives]
+    photos = all(r["fps"] is None for r in drive_rows)
+    sizes = [(r["width"], r["height"]) for r in drive_rows]
+    max_image_size = sift_image_size(photos, max_image_size)
+    every_turn_frame = small_frames(photos, sizes, max_image_size)
+    frames = keyframes(all_frames, min_baseline_m, every_turn_frame=every_turn_frame)
     if len(frames) < MIN_FRAMES:
         raise StageFailed(f"{len(frames)} frames are too few to reconstruct; at least {MIN_FRAMES} are needed")
     lon, lat, hgt = lon_lat_h(frames.geometry)
     frame = LocalFrame(float(np.mean(lon)), float(np.mean(lat)), float(np.mean(hgt)))
     enu = np.column_stack(frame.to_local(lon, lat, hgt))
-    # photo folders (no frame rate: images, not a video) are few frames far apart
-    drive_rows = [r for r in store.rows("drives") if r["drive"] in drives]
-    photos = all(r["fps"] is None for r in drive_rows)
-    octave, n_features = sift_settings(photos, [(r["width"], r["height"]) for r in drive_rows], max_features,
-                                       first_octave, max_image_size)
-    max_image_size = sift_image_size(photos, max_image_size)
+    octave, n_features = sift_settings(photos, sizes, max_features, first_octave, max_image_size)
     asked = matching
     if matching == "auto":
         matching = ("exhaustive" if len(frames) <= EXHAUSTIVE_PHOTOS else "spatial") if photos else "sequential"
     report = dict(drives=drives, matching=matching, mapper=mapper, frames_ingested=len(all_frames),
-                  frames_total=len(frames), min_baseline_m=min_baseline_m, sift_first_octave=octave,
+                  frames_total=len(frames), min_baseline_m=min_baseline_m,
+                  key_frames_in_turns="every frame" if every_turn_frame else f"every {KEY_TURN_DEG:g} degrees",
+                  sift_first_octave=octave,
                   sift_max_features=n_features, sift_max_image_size=max_image_size, warnings=[])
     timings = {}
     with tempfile.TemporaryDirectory(prefix="mapstore-sfm-") as workdir:
