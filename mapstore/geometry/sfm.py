@@ -80,8 +80,8 @@ def keyframes(frames, min_baseline_m, max_turn_deg=KEY_TURN_DEG, every_turn_fram
     (sample world: 219 of 469 frames, all registered, 0.45 px). In turns
     forward views share less, so key frames are as close as the heading asks:
     a few degrees apart, which a neighbour SEQUENTIAL_OVERLAP key frames on
-    still mostly overlaps. That keeps 0.7x the key frames of a 1280x720 drive
-    with corners, with cameras as close to the truth. Small frames (under
+    still mostly overlaps: a drive with corners maps from fewer key frames, its
+    cameras as close to the truth (bench/drive.py). Small frames (under
     SMALL_FRAME_PX as SIFT sees them, SMALL_FRAME_FEATURES each) give too few
     points from so few: their models register a later drive's frames less
     surely, so they keep every frame of a turn. The heading is the GPS
