@@ -203,14 +203,10 @@ def _signs_apart(groups, by_box, members, votes):
     one cluster. Nearer, the same two are boxes that share few points: at least that many signs."""
     image_of = {fid: image for _, fid, _, _, image in votes}
     group_of = {i: key for key, pts in groups.items() for i in pts}
-    in_box = defaultdict(set)
-    for fid, ks in by_box.items():
-        for k in ks:
-            in_box[(group_of[members[k]], fid)].add(k)
     held = defaultdict(lambda: defaultdict(list))
-    for (key, fid), ks in in_box.items():
+    for fid, ks in by_box.items():   # a box's points are one group's: they were joined by it
         if len(ks) >= APART_MIN_POINTS:
-            held[key][image_of[fid]].append(ks)
+            held[group_of[members[ks[0]]]][image_of[fid]].append(set(ks))
     most = defaultdict(lambda: 1)
     for key, by_image in held.items():
         for sets in by_image.values():
