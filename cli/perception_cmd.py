@@ -54,6 +54,9 @@ def _train_cmd(kind):
     @click.option("--spot-paste", type=click.FloatRange(0, 1), default=0.0, show_default=True,
                   help="Detector only: the share of the synthetic worlds' spotter frames given 1-3 drawn signs "
                        "of any of the map's classes (a world holds only some of them).")
+    @click.option("--spot-paste-photos", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+                  help="Detector only, with --gtsrb and --spot-paste: the share of the pasted signs that are "
+                       "GTSRB photographs (masked by their plate's outline) instead of drawn ones.")
     @click.option("--camvid", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
                   help="Segmenter only: CamVid as SegNet splits it (its train split is used).")
     @click.option("--loss", type=click.Choice(training_mod.SEG_LOSSES), default="ce", show_default=True,
@@ -74,13 +77,14 @@ def _train_cmd(kind):
                   help="Segmenter only: the peak learning rate.  [default: 3e-3; 1e-3 with --start]")
     @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, spot_real_share,
-            spot_paste, camvid, loss, real_share, box_share, focus, paste, start, lr, quiet):
+            spot_paste, spot_paste_photos, camvid, loss, real_share, box_share, focus, paste, start, lr, quiet):
         rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
             options = training_mod.TrainOptions(
                 out=output, epochs=epochs, worlds=tuple(worlds), seed=seed, coco=tuple(coco), mtsd=tuple(mtsd),
                 gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb, camvid=camvid, spot_steps=spot_steps,
-                spot_real_share=spot_real_share, spot_paste=spot_paste, loss=loss,
+                spot_real_share=spot_real_share, spot_paste=spot_paste,
+                spot_paste_photos=spot_paste_photos, loss=loss,
                 real_share=real_share, focus=focus, box_share=box_share, paste=paste, start=start, lr=lr,
                 command=shlex.join(["mapstore", *sys.argv[1:]]))
             card, out = training_mod.train(kind, work, options, progress=cb)

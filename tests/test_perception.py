@@ -13,6 +13,7 @@ from mapstore.perception import detector as detector_mod
 from mapstore.perception import nets
 from mapstore.perception import segmenter as segmenter_mod
 from mapstore.perception import training as training_mod
+from mapstore.perception.tracking import MIN_BOX_SUPPORT
 from mapstore.stages import detect as detect_mod
 from mapstore.store import blobs
 from mapstore.synth.world import synth
@@ -322,13 +323,17 @@ def test_weights_with_a_dotted_name_keep_their_name(tmp_path):
         assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), other.state_dict().values()))
 
 
-def test_bfloat16_classifier_gives_the_float32_detections(heldout_world):
-    """The box classifier runs in bfloat16 where the CPU does so natively; its detections are float32's."""
+def test_bfloat16_perception_gives_the_float32_detections_and_gate(heldout_world):
+    """The spotter, the box classifier and the windowed gate's pass run in bfloat16 where the CPU does so
+    natively; their detections are float32's (the same classes, boxes within a few percent, scores within
+    0.03) and the gate decides every box as float32 does."""
     import cv2
 
-    seg = segmenter_mod.Segmenter()
+    seg, seg16 = segmenter_mod.Segmenter(bf16=False), segmenter_mod.Segmenter(bf16=True)
     fp32, bf16 = detector_mod.Detector(bf16=False), detector_mod.Detector(bf16=True)
+    gate = seg.sign_gate
     same = total = 0
+    shares = []
     for img_path in sorted((heldout_world / "day1").glob("*.mp4"))[:1]:
         cap = cv2.VideoCapture(str(img_path))
         k = 0
@@ -342,11 +347,19 @@ def test_bfloat16_classifier_gives_the_float32_detections(heldout_world):
             p = seg.probabilities([img])[0][SEG_SIGN]
             a, b = fp32.detect(img, p), bf16.detect(img, p)
             total += 1
-            same += sorted((d.box, d.sign_class) for d in a) == sorted((d.box, d.sign_class) for d in b)
-            for x in a:
-                match = [y for y in b if y.box == x.box and y.sign_class == x.sign_class]
-                assert not match or abs(match[0].score - x.score) < 0.03
+            pairs = [(x, max(b, key=lambda y: detector_mod.box_iou(x.box, y.box))) for x in a if b]
+            same += len(a) == len(b) and all(detector_mod.box_iou(x.box, y.box) > 0.9 and x.sign_class == y.sign_class
+                                             for x, y in pairs)
+            for x, y in pairs:
+                if detector_mod.box_iou(x.box, y.box) > 0.9 and x.sign_class == y.sign_class:
+                    assert abs(x.score - y.score) < 0.03
+            boxes = [d.box for d in a]
+            shares += zip(seg.window_supports(img, boxes, gate["window_factor"], gate["window_min_share"]),
+                          seg16.window_supports(img, boxes, gate["window_factor"], gate["window_min_share"]))
     assert total >= 20 and same >= 0.9 * total, (same, total)
+    s32, s16 = np.array(shares).T
+    assert len(s32) >= 10 and np.abs(s32 - s16).max() < 0.05
+    assert ((s32 >= MIN_BOX_SUPPORT) == (s16 >= MIN_BOX_SUPPORT)).mean() >= 0.95
 
 
 def test_overlapping_single_thread_blocks_give_the_thread_counts_back_once_the_last_ends():

@@ -91,6 +91,30 @@ def test_gtsrb_and_camvid_readers():
     assert np.all(mapped[raw == 11] == 255) and set(np.unique(mapped)) <= set(range(8)) | {255}
 
 
+def test_gtsrb_photographs_are_cut_to_their_plate_and_pasted_as_signs_for_the_spotter():
+    """``train detector --spot-paste-photos``: GTSRB crops, cut to their region of interest and masked by
+    their plate's outline (a yield is a point-down triangle, a limit a disc), pasted into spotter frames
+    with the box of the plate and not of the square crop."""
+    need_realdata()
+    photos = datasets.read_gtsrb_photos(GTSRB_CROPS, min_px=24)
+    assert photos.shape[1:] == (64, 64, 4) and 900 < len(photos) < 1290   # the crops under 24 px left out
+    yield_ = datasets.plate_mask("yield", 64) > 127
+    assert yield_[2, 32] and yield_[2, 2] and not yield_[60, 4] and yield_[58, 32]   # wide at the top
+    disc = datasets.plate_mask("round", 64) > 127
+    assert disc[32, 32] and not disc[1, 1] and abs(disc.mean() - np.pi / 4) < 0.03
+    # every photo carries one of the outlines: two of its corners or more are street, not sign
+    corners = photos[:, [0, 0, -1, -1], [0, -1, 0, -1], 3] < 128
+    assert (corners.sum(1) >= 2).all() and (photos[:, 32, 32, 3] > 127).all()
+    rng = np.random.default_rng(0)
+    img = np.full((360, 640, 3), 90, np.uint8)
+    boxes = training_data.paste_signs(rng, img, [], 3, size=(40, 41), photos=photos[:1], photo_share=1.0)
+    assert len(boxes) == 3
+    for x0, y0, x1, y1 in boxes:
+        patch = img[int(y0):int(y1), int(x0):int(x1)]
+        assert 30 <= x1 - x0 <= 41 and (patch != 90).any()
+        assert (img[int(y0), int(x0)] == 90).all()   # a corner of the disc's box is the frame's own
+
+
 def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, run_cli):
     """The default detector on 40 of the held-out frames (docs/measurements.md has all 100); ``real``, the
     name users' scripts give, is the same weights."""

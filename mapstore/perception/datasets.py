@@ -159,26 +159,72 @@ def read_gtsdb(root, first=None, last=None):
     return out
 
 
-def read_gtsrb(root):
-    """Sign crops of a folder in the GTSRB training layout: one folder a class, each with GT-NNNNN.csv
-    (``Filename;Width;Height;Roi.X1;Roi.Y1;Roi.X2;Roi.Y2;ClassId``). Returns (crops, map class names)."""
+def _gtsrb_rows(root):
+    """(crop path, region of interest, class id) of every row of a GTSRB-layout folder's GT-NNNNN.csv files."""
     root = Path(root)
     csvs = sorted(root.glob("*/GT-*.csv"))
     if not csvs:
         raise BadInput(f"{root}: no */GT-*.csv; the GTSRB layout is one folder a class with its GT-NNNNN.csv")
-    crops, names = [], []
     for c in csvs:
-        lines = c.read_text().splitlines()
-        for line in lines[1:]:
+        for line in c.read_text().splitlines()[1:]:
             p = line.strip().split(";")
-            if len(p) < 8:
-                continue
-            img = cv2.imread(str(c.parent / p[0]))
-            if img is None:
-                raise BadInput(f"cannot read {c.parent / p[0]}")
-            crops.append(crop_box(img, tuple(float(v) for v in p[3:7])))
-            names.append(map_class(int(p[7])))
+            if len(p) >= 8:
+                yield c.parent / p[0], tuple(float(v) for v in p[3:7]), int(p[7])
+
+
+def _read_crop(path):
+    img = cv2.imread(str(path))
+    if img is None:
+        raise BadInput(f"cannot read {path}")
+    return img
+
+
+def read_gtsrb(root):
+    """Sign crops of a folder in the GTSRB training layout: one folder a class, each with GT-NNNNN.csv
+    (``Filename;Width;Height;Roi.X1;Roi.Y1;Roi.X2;Roi.Y2;ClassId``). Returns (crops, map class names)."""
+    crops, names = [], []
+    for path, roi, cid in _gtsrb_rows(root):
+        crops.append(crop_box(_read_crop(path), roi))
+        names.append(map_class(cid))
     return np.array(crops).reshape(-1, CROP, CROP, 3), names
+
+
+# The outline of each GTSRB class's plate: the warnings are triangles, 12 the priority road's diamond,
+# 13 yield, 14 stop; the rest are round.
+GTSRB_OUTLINES = {**{i: "triangle" for i in (11, *range(18, 32))}, 12: "diamond", 13: "yield", 14: "octagon"}
+
+
+def plate_mask(outline, size):
+    """A (size, size) uint8 mask, 255 on a plate of ``outline`` (round, triangle, yield, diamond, octagon)
+    that fills the square."""
+    m = np.zeros((size, size), np.uint8)
+    s = size - 1
+    corners = {"triangle": [(s / 2, 0), (s, s), (0, s)], "yield": [(0, 0), (s, 0), (s / 2, s)],
+               "diamond": [(s / 2, 0), (s, s / 2), (s / 2, s), (0, s / 2)],
+               "octagon": [(s * a, s * b) for a, b in ((0.29, 0), (0.71, 0), (1, 0.29), (1, 0.71), (0.71, 1),
+                                                       (0.29, 1), (0, 0.71), (0, 0.29))]}
+    if outline in corners:
+        cv2.fillPoly(m, [np.round(np.array(corners[outline]) * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
+    else:
+        cv2.circle(m, (s * 8, s * 8), s * 8, 255, -1, cv2.LINE_AA, shift=4)
+    return m
+
+
+def read_gtsrb_photos(root, size=64, min_px=24):
+    """The sign photographs of a GTSRB-layout folder as (N, size, size, 4) BGRA: each crop at least
+    ``min_px`` wide, cut to its region of interest and masked by its plate's outline (GTSRB_OUTLINES), so
+    that it can be pasted into a frame as a sign and not as a square of another street."""
+    out = []
+    for path, (x0, y0, x1, y1), cid in _gtsrb_rows(root):
+        if x1 - x0 + 1 < min_px:
+            continue
+        face = _read_crop(path)[int(y0):int(y1) + 1, int(x0):int(x1) + 1]
+        bgra = np.dstack([cv2.resize(face, (size, size), interpolation=cv2.INTER_AREA),
+                          plate_mask(GTSRB_OUTLINES.get(cid, "round"), size)])
+        out.append(bgra)
+    if not out:
+        raise BadInput(f"{root}: no GTSRB crop of at least {min_px} px to paste")
+    return np.stack(out)
 
 
 def read_coco_frames(json_path, images_dir=None):

@@ -156,8 +156,8 @@ class Detector:
 
     def __init__(self, weights=None, threshold=SCORE_THRESHOLD, fast=False, bf16=None):
         path = weights_path(weights)
-        # The box classifier (most of a frame's detection time) in bfloat16 where the CPU runs it natively,
-        # about twice as quick for the same boxes and classes (bench/perception.py).
+        # The spotter and the box classifier in bfloat16 where the CPU runs it natively, each about twice
+        # as quick for the same boxes and classes (bench/perception.py, tests/test_perception.py).
         # None: wherever native; False: always float32.
         self.bf16 = bf16_native() if bf16 is None else bool(bf16)
         card = read_card(path)
@@ -183,7 +183,7 @@ class Detector:
         """The spotter's candidate boxes (frame pixels) and heat scores: the frame at ``spot_width`` pixels
         wide, or its own width (to a multiple of 16) when narrower."""
         width = max(16, min(self.spot_width, frame_bgr.shape[1] // 16 * 16))
-        return spotting.spot(self.spot_net, frame_bgr, width, SPOT_THRESHOLD)
+        return spotting.spot(self.spot_net, frame_bgr, width, SPOT_THRESHOLD, bf16=self.bf16)
 
     @torch.no_grad()
     def detect(self, frame_bgr, sign_prob=None):

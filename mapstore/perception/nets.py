@@ -101,7 +101,11 @@ class SpotNet(nn.Module):
         e4 = self.e4(e3)
         d3 = self.d3(torch.cat([F.interpolate(e4, size=e3.shape[-2:], mode="nearest"), e3], 1))
         d2 = self.d2(torch.cat([F.interpolate(d3, size=e2.shape[-2:], mode="nearest"), e2], 1))
-        return torch.cat([self.heat(d2), self.box(d2)], 1)
+        # the two heads in float32 when the trunk runs in bfloat16: with its 8 bits, neighbouring cells'
+        # heat ties into twin peaks and box sizes round by a percent; they are 1x1 convolutions, cheap
+        with torch.autocast("cpu", enabled=False):
+            d2 = d2.float()
+            return torch.cat([self.heat(d2), self.box(d2)], 1)
 
 
 class SignNet(nn.Module):

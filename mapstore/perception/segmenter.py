@@ -9,6 +9,7 @@ from mapstore.errors import BadInput
 from mapstore.perception.nets import (
     SEG_INPUT,
     SegNet,
+    bf16_native,
     for_inference,
     load_weights,
     named_weights,
@@ -32,8 +33,11 @@ class Segmenter:
     ``weights``: None or ``real`` (the default, trained on CamVid's real street frames, GTSDB's boxed signs
     and synthetic worlds), ``synthetic`` (synthetic worlds alone), or a path of weights without suffix."""
 
-    def __init__(self, weights=None):
+    def __init__(self, weights=None, bf16=None):
         path = weights_path(weights)
+        # the windowed gate's pass in bfloat16 where the CPU runs it natively, as the detector: 0.6x the
+        # time, its shares within 0.02. The frame's own maps stay float32: build-map averages them.
+        self.bf16 = bf16_native() if bf16 is None else bool(bf16)
         self.net = SegNet(width=int(read_card(path).get("width", 16)))
         self.card = load_weights(self.net, path)
         self.infer_net = for_inference(self.net)
@@ -75,9 +79,10 @@ class Segmenter:
             # (warpAffine has no area interpolation: it would take INTER_AREA as linear, so say linear)
             crops.append(cv2.warpAffine(frame_bgr, M, SEG_INPUT, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
             cells.append(((x0 - ox) / ww, (y0 - oy) / wh, (x1 - ox) / ww, (y1 - oy) / wh))
-        x = to_tensor(crops)
-        p = torch.softmax(self.infer_net(x.contiguous(memory_format=torch.channels_last)), 1).numpy()
-        sign = p.argmax(1) == SEG_SIGN
+        x = to_tensor(crops).contiguous(memory_format=torch.channels_last)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+            logits = self.infer_net(x)
+        sign = logits.float().argmax(1).numpy() == SEG_SIGN   # argmax of the logits is argmax of the softmax
         return [box_support(m, c, 1.0, 1.0) for m, c in zip(sign, cells)]
 
     def box_supports(self, frame_bgr, probs, boxes):

@@ -74,8 +74,10 @@ def scaled(frame_bgr, width):
 
 
 @torch.no_grad()
-def spot(net, frame_bgr, width, threshold):
+def spot(net, frame_bgr, width, threshold, bf16=False):
     """Candidate sign boxes (frame pixels) and heat scores of one frame: ``net`` (an inference copy of
-    a SpotNet) on the frame scaled to ``width``."""
+    a SpotNet) on the frame scaled to ``width``; ``bf16``: the net in bfloat16 (decoded in float32)."""
     small, scale = scaled(frame_bgr, width)
-    return decode(net(to_tensor([small]).contiguous(memory_format=torch.channels_last))[0], scale, threshold)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out = net(to_tensor([small]).contiguous(memory_format=torch.channels_last))
+    return decode(out[0].float(), scale, threshold)

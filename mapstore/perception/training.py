@@ -20,6 +20,7 @@ from mapstore.perception.datasets import (
     crops_from_mtsd,
     read_camvid,
     read_gtsdb,
+    read_gtsrb_photos,
     seg_training_data,
     sign_box_labels,
     video_frame_list,
@@ -239,6 +240,7 @@ class DetectorRecipe:
     spot_steps: int = 3000
     spot_real_share: float | None = None   # the share of each spotter batch cut from the real frames (None: by count)
     spot_paste: float = 0.0   # the share of the worlds' spotter frames given drawn signs of any class
+    spot_paste_photos: float = 0.0   # the share of those pasted signs that are GTSRB photographs (with gtsrb)
 
 
 def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, extra=None, gtsdb=(), gtsrb=None,
@@ -258,13 +260,16 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
     rng = np.random.default_rng(seed)
     gtsdb = list(gtsdb)
     share = recipe.spot_real_share if gtsdb else None
+    photo_share = recipe.spot_paste_photos if gtsrb is not None else 0.0
+    paste = dict(paste=recipe.spot_paste, photo_share=photo_share,
+                 photos=read_gtsrb_photos(gtsrb) if photo_share and spotter is None else None)
     if spotter is not None:
         spot = spotter
     elif share is None:
-        spot = train_spotter(spot_frames(gtsdb, worlds, paste=recipe.spot_paste, seed=seed), steps=spot_steps,
+        spot = train_spotter(spot_frames(gtsdb, worlds, seed=seed, **paste), steps=spot_steps,
                              seed=seed, progress=progress)
     else:   # more synthetic worlds must not thin out the real frames the spotter learns from
-        spot = train_spotter(spot_frames((), worlds, paste=recipe.spot_paste, seed=seed), steps=spot_steps,
+        spot = train_spotter(spot_frames((), worlds, seed=seed, **paste), steps=spot_steps,
                              seed=seed, progress=progress,
                              real=spot_frames(gtsdb, ()), real_share=share)
     net = DetectorNet()
@@ -298,7 +303,8 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
     card = dict(model="SpotNet spotter + SignNet classifier", classes=DET_CLASSES, crop=CROP, crop_pad=CROP_PAD,
                 threshold=SCORE_THRESHOLD, spotter=dict(width=SPOT_WIDTH, infer_width=SPOT_INFER_WIDTH,
                                                         stride=SPOT_STRIDE, steps=spot_steps,
-                                                        real_share=share, paste=recipe.spot_paste),
+                                                        real_share=share, paste=recipe.spot_paste,
+                                                        paste_photos=photo_share),
                 training=dict(worlds=[str(w) for w in worlds], gtsdb_frames=len(gtsdb),
                               gtsdb_boxes=sum(len(b) for _, b in gtsdb), gtsrb=str(gtsrb) if gtsrb else None,
                               samples=len(x), hard_negatives=len(hard), real_samples=len(rx), epochs=epochs,
@@ -333,6 +339,7 @@ class TrainOptions:
     spot_steps: int = 3000
     spot_real_share: float | None = None
     spot_paste: float = 0.0
+    spot_paste_photos: float = 0.0
     loss: str = "ce"
     real_share: float = 0.6
     focus: float = 0.0
@@ -375,7 +382,8 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
         extra = (np.concatenate(extra_x), extra_n) if extra_x else None
         frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
         recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, spot_steps=o.spot_steps,
-                                spot_real_share=o.spot_real_share, spot_paste=o.spot_paste)
+                                spot_real_share=o.spot_real_share, spot_paste=o.spot_paste,
+                                spot_paste_photos=o.spot_paste_photos)
         net, card = train_detector(worlds, recipe, progress=progress, extra=extra, gtsdb=frames, gtsrb=gtsrb)
         card["training"]["real_skipped_labels"] = skipped
         card["training"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None

@@ -118,10 +118,11 @@ def rare_pixels(labels, classes=("pole", "traffic-sign"), per_frame=2000, seed=0
     return out
 
 
-def _warp_sign(rng, cls, size):
-    """A sign picture with perspective, blur and lighting, as BGRA of about ``size`` pixels."""
+def _warp_sign(rng, cls, size, photo=None):
+    """A sign picture with perspective, blur and lighting, as BGRA of about ``size`` pixels: ``cls`` drawn,
+    or ``photo`` (64x64 BGRA, :func:`datasets.read_gtsrb_photos`) where given."""
     s = 64
-    img = draw_sign(cls, s)
+    img = draw_sign(cls, s) if photo is None else photo.copy()
     d = rng.uniform(-0.12, 0.12, (4, 2)) * s
     src = np.float32([[0, 0], [s, 0], [s, s], [0, s]])
     M = cv2.getPerspectiveTransform(src, src + d.astype(np.float32))
@@ -288,12 +289,14 @@ def spot_batch(rng, frames, n, crop=SPOT_CROP, zoom=(0.7, 1.5)):
             torch.from_numpy(np.stack(ms)))
 
 
-def paste_signs(rng, img, boxes, count, size=(10, 56)):
+def paste_signs(rng, img, boxes, count, size=(10, 56), photos=None, photo_share=0.0):
     """``img`` (changed in place) with ``count`` drawn signs of classes drawn evenly from SIGN_CLASSES pasted
-    where no box is; returns the boxes with theirs added.
+    where no box is; returns the boxes with theirs added. ``photo_share`` of them are instead ``photos``
+    (BGRA sign photographs, :func:`datasets.read_gtsrb_photos`) drawn evenly.
 
     A world holds nine or so of the map's classes: without these the spotter never sees the others (a
-    supplementary plate, say) and no classifier can name what it does not propose."""
+    supplementary plate, say) and no classifier can name what it does not propose. A drawn face is clean
+    and bright; a photographed one may be dark, washed out or faded, and the spotter must find it too."""
     H, W = img.shape[:2]
     boxes = list(boxes)
     for _ in range(count):
@@ -306,7 +309,9 @@ def paste_signs(rng, img, boxes, count, size=(10, 56)):
                 break
         else:
             continue
-        sign = _warp_sign(rng, SIGN_CLASSES[int(rng.integers(len(SIGN_CLASSES)))], s)
+        cls = SIGN_CLASSES[int(rng.integers(len(SIGN_CLASSES)))]
+        photo = photos[int(rng.integers(len(photos)))] if photo_share and rng.random() < photo_share else None
+        sign = _warp_sign(rng, cls, s, photo)
         a = sign[..., 3:].astype(np.float32) / 255.0
         _blend(img[y:y + s, x:x + s], sign, a)
         ys, xs = np.nonzero(a[..., 0] > 0.5)
@@ -315,12 +320,13 @@ def paste_signs(rng, img, boxes, count, size=(10, 56)):
     return boxes
 
 
-def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH, paste=0.0, seed=0):
+def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH, paste=0.0, seed=0, photos=None, photo_share=0.0):
     """Spotter training frames, scaled to ``width``: [(image, boxes in scaled pixels)].
 
     ``real``: [(image path, [(box, class)])] as :func:`datasets.read_gtsdb` gives; ``worlds``:
     synthetic worlds with truth/boxes_dayN.json (every ``every``-th frame). ``paste``: the share of the
-    worlds' frames given one to three drawn signs of any class (:func:`paste_signs`).
+    worlds' frames given one to three signs of any class (:func:`paste_signs`), ``photo_share`` of them
+    ``photos``.
     """
     rng = np.random.default_rng(seed)
     out = []
@@ -339,7 +345,8 @@ def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH, paste=0.0, seed=0
                 boxes = [(b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy) for b in by_frame.get(i, [])]
                 if paste and rng.random() < paste:
                     s = s.copy()
-                    boxes = paste_signs(rng, s, boxes, int(rng.integers(1, 4)))
+                    boxes = paste_signs(rng, s, boxes, int(rng.integers(1, 4)), photos=photos,
+                                        photo_share=photo_share)
                 out.append((s, boxes))
     if not out:
         raise BadInput("no spotter training frames")
