@@ -55,8 +55,8 @@ def _train_cmd(kind):
                   help="Detector only: the share of the synthetic worlds' spotter frames given 1-3 drawn signs "
                        "of any of the map's classes (a world holds only some of them).")
     @click.option("--spot-paste-photos", type=click.FloatRange(0, 1), default=0.0, show_default=True,
-                  help="Detector only, with --gtsrb and --spot-paste: the share of the pasted signs that are "
-                       "GTSRB photographs (masked by their plate's outline) instead of drawn ones.")
+                  help="Detector only, with --gtsrb and --spot-paste: the share of the frames given drawn signs "
+                       "that also get 1-2 GTSRB photographs of signs (masked by their plate's outline).")
     @click.option("--camvid", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
                   help="Segmenter only: CamVid as SegNet splits it (its train split is used).")
     @click.option("--loss", type=click.Choice(training_mod.SEG_LOSSES), default="ce", show_default=True,

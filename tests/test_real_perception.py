@@ -107,7 +107,7 @@ def test_gtsrb_photographs_are_cut_to_their_plate_and_pasted_as_signs_for_the_sp
     assert (corners.sum(1) >= 2).all() and (photos[:, 32, 32, 3] > 127).all()
     rng = np.random.default_rng(0)
     img = np.full((360, 640, 3), 90, np.uint8)
-    boxes = training_data.paste_signs(rng, img, [], 3, size=(40, 41), photos=photos[:1], photo_share=1.0)
+    boxes = training_data.paste_signs(rng, img, [], 0, size=(40, 41), photos=photos[:1], n_photos=3)
     assert len(boxes) == 3
     for x0, y0, x1, y1 in boxes:
         patch = img[int(y0):int(y1), int(x0):int(x1)]

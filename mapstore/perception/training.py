@@ -240,7 +240,7 @@ class DetectorRecipe:
     spot_steps: int = 3000
     spot_real_share: float | None = None   # the share of each spotter batch cut from the real frames (None: by count)
     spot_paste: float = 0.0   # the share of the worlds' spotter frames given drawn signs of any class
-    spot_paste_photos: float = 0.0   # the share of those pasted signs that are GTSRB photographs (with gtsrb)
+    spot_paste_photos: float = 0.0   # the share of those frames also given 1-2 GTSRB photographs (with gtsrb)
 
 
 def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, extra=None, gtsdb=(), gtsrb=None,

@@ -289,17 +289,19 @@ def spot_batch(rng, frames, n, crop=SPOT_CROP, zoom=(0.7, 1.5)):
             torch.from_numpy(np.stack(ms)))
 
 
-def paste_signs(rng, img, boxes, count, size=(10, 56), photos=None, photo_share=0.0):
-    """``img`` (changed in place) with ``count`` drawn signs of classes drawn evenly from SIGN_CLASSES pasted
-    where no box is; returns the boxes with theirs added. ``photo_share`` of them are instead ``photos``
-    (BGRA sign photographs, :func:`datasets.read_gtsrb_photos`) drawn evenly.
+def paste_signs(rng, img, boxes, count, size=(10, 56), photos=None, n_photos=0):
+    """``img`` (changed in place) with ``count`` drawn signs of classes drawn evenly from SIGN_CLASSES, then
+    ``n_photos`` of ``photos`` (BGRA sign photographs, :func:`datasets.read_gtsrb_photos`) drawn evenly,
+    pasted where no box is; returns the boxes with theirs added.
 
     A world holds nine or so of the map's classes: without these the spotter never sees the others (a
     supplementary plate, say) and no classifier can name what it does not propose. A drawn face is clean
-    and bright; a photographed one may be dark, washed out or faded, and the spotter must find it too."""
+    and bright; a photographed one may be dark, washed out or faded, and the spotter must find it too. The
+    photographs come on top of the drawn signs: in their place they would halve how often the spotter sees
+    the drawn classes GTSRB lacks (a supplementary plate)."""
     H, W = img.shape[:2]
     boxes = list(boxes)
-    for _ in range(count):
+    for k in range(count + (n_photos if photos is not None else 0)):
         s = int(rng.integers(*size))
         for _try in range(10):
             # above the road's vanishing height or a little under it, where signs stand
@@ -310,7 +312,7 @@ def paste_signs(rng, img, boxes, count, size=(10, 56), photos=None, photo_share=
         else:
             continue
         cls = SIGN_CLASSES[int(rng.integers(len(SIGN_CLASSES)))]
-        photo = photos[int(rng.integers(len(photos)))] if photo_share and rng.random() < photo_share else None
+        photo = photos[int(rng.integers(len(photos)))] if k >= count else None
         sign = _warp_sign(rng, cls, s, photo)
         a = sign[..., 3:].astype(np.float32) / 255.0
         _blend(img[y:y + s, x:x + s], sign, a)
@@ -325,8 +327,8 @@ def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH, paste=0.0, seed=0
 
     ``real``: [(image path, [(box, class)])] as :func:`datasets.read_gtsdb` gives; ``worlds``:
     synthetic worlds with truth/boxes_dayN.json (every ``every``-th frame). ``paste``: the share of the
-    worlds' frames given one to three signs of any class (:func:`paste_signs`), ``photo_share`` of them
-    ``photos``.
+    worlds' frames given one to three drawn signs of any class (:func:`paste_signs`), ``photo_share`` of
+    those frames one or two of ``photos`` as well.
     """
     rng = np.random.default_rng(seed)
     out = []
@@ -345,8 +347,8 @@ def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH, paste=0.0, seed=0
                 boxes = [(b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy) for b in by_frame.get(i, [])]
                 if paste and rng.random() < paste:
                     s = s.copy()
-                    boxes = paste_signs(rng, s, boxes, int(rng.integers(1, 4)), photos=photos,
-                                        photo_share=photo_share)
+                    n_photos = int(rng.integers(1, 3)) if photos is not None and rng.random() < photo_share else 0
+                    boxes = paste_signs(rng, s, boxes, int(rng.integers(1, 4)), photos=photos, n_photos=n_photos)
                 out.append((s, boxes))
     if not out:
         raise BadInput("no spotter training frames")
