@@ -3,10 +3,12 @@ segmenter trained on real frames and synthetic worlds: spotter + classifier, and
 sign gate on every box) beside the baseline pair (``synthetic``: the earlier default, colour proposals and
 the segmenter trained on synthetic worlds alone), in one run, so the ratio holds whatever the machine.
 
-    python bench/perception.py [--world sample_data/world] [--frames 40]
+    python bench/perception.py [--world sample_data/world] [--frames 40] [--rounds 5]
 
 Each pair: the segmenter (batch 1), the detector given the segmenter's sign map, and all that detect does
-for a frame (the windowed gate too, where the segmenter has one). The paper's detector took 60 ms a frame
+for a frame (the windowed gate too, where the segmenter has one); each the best of ``--rounds`` rounds, the
+two pairs taking turns within a round, so that a slow moment of a shared machine does not fall on one pair
+alone. The paper's detector took 60 ms a frame
 on an RTX 3070. The last line is for scripts:
 ``result: pair_ms=... baseline_pair_ms=... pair_vs_baseline=...`` (a time ratio, under 1 is quicker).
 """
@@ -18,7 +20,7 @@ from pathlib import Path
 import cv2
 import torch
 
-from mapstore.perception.detector import load_detector
+from mapstore.perception.detector import Detector, load_detector
 from mapstore.perception.segmenter import Segmenter
 from mapstore.taxonomy import SEG_SIGN
 
@@ -38,35 +40,45 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--world", default="sample_data/world")
     ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
     imgs = frames(args.world, args.frames)
     pairs = {"default": (Segmenter(), load_detector()),
              "baseline": (Segmenter("synthetic"), load_detector("synthetic"))}
     k = SEG_SIGN
-    rows, per = [], {}
-    for name, (seg, det) in pairs.items():
+    best = {}
+    if pairs["default"][1].bf16:   # what bfloat16 gives, beside
+        pairs["default, float32"] = (Segmenter(bf16=False), Detector(bf16=False))
+    for seg, det in pairs.values():
         seg.probabilities(imgs[:2])  # warm up
         det.detect(imgs[0], seg.probabilities(imgs[:1])[0][k])
 
-        def timed(step, fn):
-            t = time.perf_counter()
-            fn()
-            dt = time.perf_counter() - t
-            rows.append((f"{name}: {step}", 1000 * dt / len(imgs)))
-            return 1000 * dt / len(imgs)
+    def timed(key, fn):
+        t = time.perf_counter()
+        fn()
+        ms = 1000 * (time.perf_counter() - t) / len(imgs)
+        best[key] = min(best.get(key, ms), ms)
 
-        probs = []
-        timed("segmenter", lambda: [probs.extend(seg.probabilities([f])) for f in imgs])
-        timed(f"detector ({det.card.get('model', '?')})", lambda: [det.detect(f, p[k]) for f, p in zip(imgs, probs)])
-        def frame(f, seg=seg, det=det):
-            p = seg.probabilities([f])[0]
-            found = det.detect(f, p[k])
-            seg.box_supports(f, p, [d.box for d in found])   # None without a windowed gate
+    for _ in range(args.rounds):
+        for name, (seg, det) in pairs.items():
+            probs = []
+            timed((name, "segmenter"),
+                  lambda seg=seg, probs=probs: [probs.extend(seg.probabilities([f])) for f in imgs])
+            timed((name, f"detector ({det.card.get('model', '?')})"),
+                  lambda det=det, probs=probs: [det.detect(f, p[k]) for f, p in zip(imgs, probs)])
 
-        per[name] = timed("segmenter + detector + gate", lambda: [frame(f) for f in imgs])
+            def frame(f, seg=seg, det=det):
+                p = seg.probabilities([f])[0]
+                found = det.detect(f, p[k])
+                seg.box_supports(f, p, [d.box for d in found])   # None without a windowed gate
+
+            timed((name, "segmenter + detector + gate"), lambda frame=frame: [frame(f) for f in imgs])
+    rows = [(f"{name}: {step}", ms) for (name, step), ms in best.items()]
+    per = {name: best[(name, "segmenter + detector + gate")] for name in pairs}
     h, w = imgs[0].shape[:2]
     print(f"perception benchmark: {len(imgs)} frames {w}x{h}, torch {torch.__version__}, {torch.get_num_threads()} "
-          "threads")
+          f"threads, best of {args.rounds} rounds; spotter, classifiers and gate in "
+          f"{'bfloat16' if pairs['default'][1].bf16 else 'float32'}")
     print(f"{'step':<72}{'ms/frame':>10}")
     for step, ms in rows:
         print(f"{step:<72}{ms:>10.1f}")
