@@ -91,7 +91,7 @@ def test_gtsrb_and_camvid_readers():
     assert np.all(mapped[raw == 11] == 255) and set(np.unique(mapped)) <= set(range(8)) | {255}
 
 
-def test_gtsrb_photographs_are_cut_to_their_plate_and_pasted_as_signs_for_the_spotter():
+def test_gtsrb_photographs_are_cut_to_their_plate_and_pasted_as_signs_for_the_spotter(tmp_path):
     """``train detector --spot-paste-photos``: GTSRB crops, cut to their region of interest and masked by
     their plate's outline (a yield is a point-down triangle, a limit a disc), pasted into spotter frames
     with the box of the plate and not of the square crop."""
@@ -113,6 +113,11 @@ def test_gtsrb_photographs_are_cut_to_their_plate_and_pasted_as_signs_for_the_sp
         patch = img[int(y0):int(y1), int(x0):int(x1)]
         assert 30 <= x1 - x0 <= 41 and (patch != 90).any()
         assert (img[int(y0), int(x0)] == 90).all()   # a corner of the disc's box is the frame's own
+    # photographs without the folder or the frames to paste them in are refused before anything trains
+    for opts in (dict(spot_paste=0.5), dict(gtsrb=GTSRB_CROPS)):
+        with pytest.raises(BadInput, match="--spot-paste-photos .* --gtsrb DIR and --spot-paste P"):
+            training.train("detector", tmp_path, training.TrainOptions(spot_paste_photos=0.5, **opts))
+    assert not any(tmp_path.iterdir())
 
 
 def test_shipped_detector_finds_real_signs_on_held_out_gtsdb_frames(tmp_path, run_cli):

@@ -354,6 +354,9 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
     """``mapstore train detector|segmenter``: train on training worlds and the real labelled sets of
     ``options``, save safetensors + card; returns (card, weights path)."""
     o = options
+    if kind == "detector" and o.spot_paste_photos and not (o.gtsrb and o.spot_paste):
+        raise BadInput("--spot-paste-photos pastes GTSRB photographs into the frames that --spot-paste gives drawn "
+                       "signs: give --gtsrb DIR and --spot-paste P too")
     worlds, out, epochs, seed, coco, mtsd = o.worlds, o.out, o.epochs, o.seed, o.coco, o.mtsd
     gtsdb, gtsdb_range, gtsrb, camvid = o.gtsdb, o.gtsdb_range, o.gtsrb, o.camvid
     worlds = [Path(w) for w in worlds] if worlds else training_worlds(workdir, progress=progress)
