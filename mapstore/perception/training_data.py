@@ -118,11 +118,11 @@ def rare_pixels(labels, classes=("pole", "traffic-sign"), per_frame=2000, seed=0
     return out
 
 
-def _warp_sign(rng, cls, size, photo=None):
-    """A sign picture with perspective, blur and lighting, as BGRA of about ``size`` pixels: ``cls`` drawn,
-    or ``photo`` (64x64 BGRA, :func:`datasets.read_gtsrb_photos`) where given."""
+def _warp_sign(rng, picture, size):
+    """A sign ``picture`` (64x64 BGRA: a drawn sign, or a photograph of :func:`datasets.read_gtsrb_photos`)
+    with perspective, blur and lighting, as BGRA of about ``size`` pixels."""
     s = 64
-    img = draw_sign(cls, s) if photo is None else photo.copy()
+    img = picture
     d = rng.uniform(-0.12, 0.12, (4, 2)) * s
     src = np.float32([[0, 0], [s, 0], [s, s], [0, s]])
     M = cv2.getPerspectiveTransform(src, src + d.astype(np.float32))
@@ -152,7 +152,7 @@ def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
             y, x = int(rng.integers(0, H - size - 1)), int(rng.integers(0, W - size - 1))
             pad = int(size * rng.uniform(0.05, 0.3))
             patch = bg[max(0, y - pad):y + size + pad, max(0, x - pad):x + size + pad].copy()
-            sign = _warp_sign(rng, cls, size)
+            sign = _warp_sign(rng, draw_sign(cls, 64), size)
             oy, ox = min(pad, y), min(pad, x)
             a = sign[..., 3:].astype(np.float32) / 255.0
             if rng.random() < 0.15:  # occlusion by a pole or a branch
@@ -311,9 +311,11 @@ def paste_signs(rng, img, boxes, count, size=(10, 56), photos=None, n_photos=0):
                 break
         else:
             continue
-        cls = SIGN_CLASSES[int(rng.integers(len(SIGN_CLASSES)))]
-        photo = photos[int(rng.integers(len(photos)))] if k >= count else None
-        sign = _warp_sign(rng, cls, s, photo)
+        if k < count:
+            picture = draw_sign(SIGN_CLASSES[int(rng.integers(len(SIGN_CLASSES)))], 64)
+        else:
+            picture = photos[int(rng.integers(len(photos)))]
+        sign = _warp_sign(rng, picture, s)
         a = sign[..., 3:].astype(np.float32) / 255.0
         _blend(img[y:y + s, x:x + s], sign, a)
         ys, xs = np.nonzero(a[..., 0] > 0.5)
