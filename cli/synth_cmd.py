@@ -44,17 +44,21 @@ from .progress import progress_bar
               help="Each GPS fix's white noise, horizontal sigma in metres.")
 @click.option("--gps-bias-m", type=click.FloatRange(min=0), default=1.5, show_default=True,
               help="The amplitude in metres of a GPS bias that drifts under the noise over one to three minutes.")
+@click.option("--clutter", is_flag=True,
+              help="Posters, logos and red brick on the facades and advertising boards by the kerb, none of them a "
+                   "sign: a test of false signs. The street and its signs are those of the plain world of the seed.")
 @click.option("--overwrite", is_flag=True, help="Write into a non-empty folder.")
 @quiet_opt
 def synth(outdir, seed, length_m, days, width, height, fps, labels_every, route, fov_deg, k1, k2, vehicles,
-          drives_per_day, change_days, occlusions, no_knockdown, real_faces, gps_noise_m, gps_bias_m, overwrite,
-          quiet):
+          drives_per_day, change_days, occlusions, no_knockdown, real_faces, gps_noise_m, gps_bias_m, clutter,
+          overwrite, quiet):
     """Write a synthetic world to OUTDIR: day videos, GPX/NMEA tracks and the truth."""
     if vehicles:
         from mapstore.synth.fleet import FleetPlan, Video, fleet
 
-        if real_faces or (gps_noise_m, gps_bias_m) != (1.5, 1.5):
-            raise click.UsageError("--real-faces and the GPS options make a two-day world; leave out --vehicles")
+        if real_faces or clutter or (gps_noise_m, gps_bias_m) != (1.5, 1.5):
+            raise click.UsageError("--real-faces, --clutter and the GPS options make a two-day world; leave out "
+                                   "--vehicles")
         try:
             days_list = [int(x) for x in change_days.split(",") if x.strip()]
         except ValueError:
@@ -74,7 +78,8 @@ def synth(outdir, seed, length_m, days, width, height, fps, labels_every, route,
         world = synth_world(outdir, seed=seed, length_m=length_m, days=days, width=width, height=height,
                             fps=fps, progress=cb, overwrite=overwrite, labels_every=labels_every,
                             route=route, fov_deg=fov_deg, k1=k1, k2=k2, real_faces=real_faces,
-                            gps_noise_m=gps_noise_m, gps_bias_m=gps_bias_m)
+                            gps_noise_m=gps_noise_m, gps_bias_m=gps_bias_m, clutter=clutter)
     frames = ", ".join(f"{k}: {v['frames']} frames" for k, v in world["cameras"].items())
     faces = f"; photographed faces: {', '.join(world['real_faces']['classes'])}" if world.get("real_faces") else ""
-    click.echo(f"wrote {outdir}: route {world['route_length_m']:.0f} m, {frames}{faces}")
+    boards = f"; clutter: {world['clutter']['boards']} boards and decorated facades" if world.get("clutter") else ""
+    click.echo(f"wrote {outdir}: route {world['route_length_m']:.0f} m, {frames}{faces}{boards}")

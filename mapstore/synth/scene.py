@@ -9,6 +9,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point
 
+from mapstore.synth.clutter import decorate_facade, poster
 from mapstore.synth.faces import face_texture
 from mapstore.synth.textures import facade_texture, fence_texture, solid_texture, tree_texture, value_noise
 from mapstore.taxonomy import SEG_CLASSES, SIGN_CLASSES
@@ -29,7 +30,7 @@ CHANGE_RADIUS = 20.0  # the paper's R; a moved sign moves further than this
 MOVE_RADIUS = 5 * CHANGE_RADIUS   # detect-changes' default move radius (MOVE_FACTOR R)
 
 
-KIND_CLASS = {"facade": 3, "fence": 0, "tree": 4, "pole": 5, "sign": 6, "signback": 0, "vehicle": 7}
+KIND_CLASS = {"facade": 3, "fence": 0, "tree": 4, "pole": 5, "sign": 6, "signback": 0, "vehicle": 7, "board": 0}
 
 
 def route_polyline(length_m, corner_r=12.0, step=0.5):
@@ -133,7 +134,7 @@ class Scene:
         return len(self.textures) - 1
 
 
-def build_static_scene(rng, xy, s):
+def build_static_scene(rng, xy, s, clutter_rng=None):
     """Facades, fences, trees and poles along both sides of the route (everything but signs)."""
     scene = Scene()
     route = LineString(xy)
@@ -164,7 +165,10 @@ def build_static_scene(rng, xy, s):
                 height = rng.uniform(5, 14)
                 setback = rng.uniform(0, 1.5)
                 seg = seg + side * nrm[i:j + 1] * setback
-                tex = scene.add_texture(facade_texture(rng, s[j] - s[i], height))
+                tex = facade_texture(rng, s[j] - s[i], height)
+                if clutter_rng is not None:
+                    decorate_facade(clutter_rng, tex)
+                tex = scene.add_texture(tex)
                 _strip(scene, seg, 0.0, height, tex, "facade", flip=(side == 1))
             elif kind == "fence":
                 tex = scene.add_texture(fence_texture(rng, s[j] - s[i]))
@@ -219,6 +223,23 @@ def pole_quads(c, height, radius, tex):
     for ang in (0.0, math.pi / 2):
         d = np.array([math.cos(ang), math.sin(ang)]) * radius
         out.append(vertical_quad(c - d, c + d, 0.0, height, tex, "pole"))
+    return out
+
+
+def board_quads(scene, rng, places, post_tex):
+    """Advertising boards on a post by the kerb (``places``: :func:`.clutter.board_places`), a poster on
+    each face, 0.7-1.2 m wide, their lower edge 0.5-1.2 m above the pavement; labelled ``other``."""
+    out = []
+    for c, (fx, fy) in places:
+        w, h, z0 = rng.uniform(0.7, 1.2), rng.uniform(0.9, 1.6), rng.uniform(0.5, 1.2)
+        vr = np.array([-fy, fx]) * w / 2
+        f = np.array([fx, fy]) * 0.03
+        for a, b in ((c - vr + f, c + vr + f), (c + vr - f, c - vr - f)):
+            px = 96
+            tex = scene.add_texture(np.dstack([poster(rng, px, int(px * h / w)),
+                                               np.full((int(px * h / w), px), 255, np.uint8)]))
+            out.append(vertical_quad(a, b, z0, z0 + h, tex, "board"))
+        out += pole_quads(c, z0 + 0.1, 0.05, post_tex)
     return out
 
 

@@ -12,13 +12,16 @@ import numpy as np
 
 from mapstore.errors import BadInput
 from mapstore.geo import LocalFrame
+from mapstore.synth.clutter import board_places
 from mapstore.synth.drive import day_configs, drive_poses, gps_track, quat_from_matrix
 from mapstore.synth.faces import read_faces
 from mapstore.synth.lens import Lens, focal_for_fov
 from mapstore.synth.render import Renderer, sign_box
 from mapstore.synth.scene import (
     CHANGE_RADIUS,
+    ROAD_HALF_WIDTH,
     ROUTES,
+    board_quads,
     build_static_scene,
     gentle_polyline,
     ground_texture,
@@ -27,6 +30,7 @@ from mapstore.synth.scene import (
     pole_quads,
     route_polyline,
     sign_quads,
+    tangent,
 )
 from mapstore.synth.textures import solid_texture
 from mapstore.synth.writers import changes_geojson, open_video, signs_geojson, write_day_truth, write_gpx, write_nmea
@@ -35,7 +39,7 @@ from mapstore.taxonomy import SEG_CLASSES
 
 def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10, progress=None,
           overwrite=False, labels_every=5, route="loop", fov_deg=None, k1=0.0, k2=0.0, real_faces=None,
-          gps_noise_m=1.5, gps_bias_m=1.5):
+          gps_noise_m=1.5, gps_bias_m=1.5, clutter=False):
     """Write a synthetic world to ``outdir`` (layout in the module docstring). Returns world.json's dict.
 
     ``progress(step, done, total)`` is called as frames are rendered. Every
@@ -46,7 +50,9 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     radial distortion on top (COLMAP's RADIAL model, negative for a barrel lens). ``real_faces``: a
     GTSRB-layout folder whose photographs become the faces of the classes it has (:mod:`.faces`).
     ``gps_noise_m``: each fix's white noise (horizontal sigma); ``gps_bias_m``: the amplitude of the bias
-    that drifts under it over one to three minutes, as a receiver's does.
+    that drifts under it over one to three minutes, as a receiver's does. ``clutter``: posters, logos and
+    red brick on the facades and advertising boards by the kerb (:mod:`.clutter`), none of them a sign;
+    the street, its signs and changes stay those of the plain world of the seed.
     """
     outdir = Path(outdir)
     if outdir.exists() and any(outdir.iterdir()) and not overwrite:
@@ -64,7 +70,7 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     focal = focal_for_fov(width, fov_deg) if fov_deg else None
     faces = read_faces(real_faces) if real_faces else None   # read before any frame is rendered
     rng = np.random.default_rng(seed)
-    frame, xy, s, scene, first = street(rng, seed, length_m, route)
+    frame, xy, s, scene, first = street(rng, seed, length_m, route, clutter)
     signs_by_day = {1: first}
     changes = []
     for d in range(2, days + 1):
@@ -74,12 +80,20 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     configs = day_configs(rng, days, width)
     back_tex = scene.add_texture(solid_texture((140, 140, 140), 16, 16))
     pole_tex = scene.add_texture(solid_texture((150, 150, 150)))
+    boards = []
+    if clutter:   # after every day's signs are known: a board keeps clear of each
+        crng = np.random.default_rng([seed, 3])
+        t = tangent(xy)
+        boards = board_places(crng, xy, s, [c for day in signs_by_day.values() for c in day],
+                              np.stack([t[:, 1], -t[:, 0]], -1), ROAD_HALF_WIDTH)
+        scene.quads += board_quads(scene, crng, boards, pole_tex)
     (outdir / "truth").mkdir(parents=True, exist_ok=True)
     world = dict(seed=seed, length_m=length_m, route=route, seg_classes=SEG_CLASSES, labels_every=labels_every,
                  route_length_m=float(s[-1]), days=days, fps=fps,
                  width=width, height=height, origin=frame.as_dict(),
                  quaternion_convention="camera-to-local-ENU; camera x right, y down, z forward",
                  real_faces=dict(folder=str(real_faces), classes=sorted(faces)) if faces else None,
+                 clutter=dict(boards=len(boards), facades="posters, logos, red brick") if clutter else None,
                  gps=dict(rate_hz=1, noise_m=gps_noise_m, bias_m=gps_bias_m, vertical_noise_m=2.0),
                  change_radius_m=CHANGE_RADIUS, cameras={})
     total = 0
@@ -125,14 +139,15 @@ def synth(outdir, seed=0, length_m=300.0, days=2, width=1280, height=720, fps=10
     return world
 
 
-def street(rng, seed, length_m, route):
+def street(rng, seed, length_m, route, clutter=False):
     """The street of a world: its local frame, route (points, arc length), static scene with its ground, and
-    day 1's signs, drawn from ``rng`` in this order (a world of a seed stays the world it was)."""
+    day 1's signs, drawn from ``rng`` in this order (a world of a seed stays the world it was). ``clutter``
+    decorates the facades from a generator of its own, so the rest is drawn as without it."""
     frame = LocalFrame(lon0=float(13.40 + rng.uniform(-0.05, 0.05)), lat0=float(52.50 + rng.uniform(-0.05, 0.05)),
                        h0=float(rng.uniform(30, 60)))
     # the gentle route draws from its own generator: a loop world of a seed stays the world it was
     xy, s = route_polyline(length_m) if route == "loop" else gentle_polyline(np.random.default_rng([seed, 1]), length_m)
-    scene = build_static_scene(rng, xy, s)
+    scene = build_static_scene(rng, xy, s, np.random.default_rng([seed, 2]) if clutter else None)
     pad = 40.0
     bounds = (xy[:, 0].min() - pad, xy[:, 1].min() - pad, xy[:, 0].max() + pad, xy[:, 1].max() + pad)
     scene.ground_ppm = 20.0
