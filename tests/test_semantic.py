@@ -237,6 +237,20 @@ def test_an_other_sign_on_a_named_signs_face_is_that_sign_and_one_beside_it_stay
     assert dropped == 0 and len(alone) == 1
 
 
+def test_an_other_sign_needs_the_images_of_an_observed_sign_and_a_named_one_its_min_images():
+    """An unnamed group seen in 3 images (a board the classifier took for a sign of no known class) stays off
+    the map; one seen in 5 stays on it, as do named signs of 2 images."""
+    def sign(cls, n):
+        return dict(sign_class=cls, centre=np.zeros(3), n_images=n)
+    signs = [sign("other-sign", 3), sign("other-sign", 5), sign("regulatory--stop--g1", 2), sign("other-sign", 4)]
+    kept, dropped = build_map._other_signs_seen_enough(signs)
+    assert dropped == 2 and [(s["sign_class"], s["n_images"]) for s in kept] == [
+        ("other-sign", 5), ("regulatory--stop--g1", 2)]
+    from mapstore.stages.observe import ObserveOptions
+
+    assert build_map.OTHER_SIGN_MIN_IMAGES == ObserveOptions().min_frames
+
+
 def test_rays_of_forward_motion_place_a_far_sign_only_along_the_line_of_sight():
     # build-map keeps a triangulated track only when its rays place it within T_D (3 m): the case of a plate
     # 25 m ahead seen over 4 m of driving, beside a sign 9 m away seen over 16 m

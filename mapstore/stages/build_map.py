@@ -393,6 +393,19 @@ def _reprojection_support(xyz, cls, images, by_image, facing, max_range_m=25.0, 
     return seen, hit
 
 
+# An other-sign is a sign the classifier saw in every frame but could name in none: a class it never learned,
+# or a poster, a shop logo or a board, which look like signs to it. A named sign needs min_images images; an
+# unnamed one the frames the real-time layer asks of any sign it maps (observe's min_frames): a passing look
+# at a board does not put a sign on the map.
+OTHER_SIGN_MIN_IMAGES = 5
+
+
+def _other_signs_seen_enough(signs, min_images=OTHER_SIGN_MIN_IMAGES):
+    """The signs without the other-sign groups seen in fewer than ``min_images`` images, and how many went."""
+    keep = [s for s in signs if s["sign_class"] != OTHER_SIGN or s["n_images"] >= min_images]
+    return keep, len(signs) - len(keep)
+
+
 def _named_first(signs, min_gap_m=MIN_SIGN_SIZE_M):
     """The signs without the other-sign groups whose centre is within ``min_gap_m`` of a sign of a named class,
     and how many went. Two faces' centres are never nearer than the smallest face: such a group is the named
@@ -430,6 +443,7 @@ def run(store, td=3.0, min_points=3, min_images=2, force=False, progress=None):
         s["method"] = "points"
     signs += triangulated_signs(store, rec, signs, td, min_images, lab["box_support"])
     signs, unnamed = _named_first(signs)
+    signs, unseen = _other_signs_seen_enough(signs, max(min_images, OTHER_SIGN_MIN_IMAGES))
 
     drives = json.loads(model["drives"])
     starts = [r["start_time"] for r in store.rows("drives") if r["drive"] in drives and r["start_time"]]
@@ -463,6 +477,7 @@ def run(store, td=3.0, min_points=3, min_images=2, force=False, progress=None):
                   points_observed=int(observed.sum()), images_segmented=lab["images_segmented"],
                   sign_points=int(is_sign.sum()), sign_points_typed=int(sum(len(s["members"]) for s in signs)),
                   signs=len(sign_rows), per_class=dict(sorted(counts.items())), other_signs_on_named=unnamed,
+                  other_signs_seen_too_little=unseen,
                   point_classes={c: int((classes[observed] == c).sum()) for c in SEG_CLASSES})
     if edited:
         report["warnings"] = [f"build-map --force dropped {len(edited)} sign(s) edited by hand (feature ids "
