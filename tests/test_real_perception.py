@@ -171,8 +171,9 @@ def test_the_shipped_real_segmenter_sees_real_street_frames(run_cli):
     assert cv["frames"] == 101 and cv["mean_iou"] >= 0.55 and cv["iou"]["vehicle"] > 0.4, cv
     assert cv["iou"]["traffic-sign"] > 0.25, cv
     assert gate["boxes"] >= 50 and gate["accepted"] > 0.25 and gate["false_accepted"] < 0.1, gate
-    # the card's windowed gate, chosen on frames 100-699: far more of the real signs, few more empty places
-    assert gate["windowed_gate"]["chosen_on"] == "gtsdb 100-699", gate
+    # the card's windowed gate, chosen on frames 500-699 (the segmenter learned the boxes of 100-499): far
+    # more of the real signs, few more empty places
+    assert gate["windowed_gate"]["chosen_on"] == "gtsdb 500-699", gate
     assert gate["accepted_windowed"] > gate["accepted"] + 0.2 and gate["false_accepted_windowed"] < 0.1, gate
     from mapstore.perception.segmenter import Segmenter
 
