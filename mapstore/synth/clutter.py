@@ -16,6 +16,10 @@ from mapstore.synth.textures import value_noise
 # bold colours of advertising (BGR), the reds and blues of signs among them on purpose
 POSTER_COLOURS = [(40, 40, 200), (200, 90, 30), (30, 200, 230), (255, 255, 255), (30, 30, 30), (60, 160, 60),
                   (150, 50, 150), (0, 120, 255)]
+# A red ring or disc, or a blue disc, on a plain ground is a regulatory sign to anyone who reads the Vienna
+# convention's signs (a 30 limit, a no-entry, a mandatory turn): a map should hold it, so it is no clutter.
+# Logos take the other colours; red and blue stay as grounds and letters.
+LOGO_COLOURS = [c for c in POSTER_COLOURS if c not in ((40, 40, 200), (200, 90, 30))]
 LETTERS = list("ABCDEFGHKMNPRSTUVWXYZ0123456789")
 # a board must not hide a sign, nor stand where a sign's 20 m change radius would make it a confusion of
 # that sign rather than a false one
@@ -28,7 +32,7 @@ def poster(rng, w, h):
     bg = np.array(POSTER_COLOURS[rng.integers(len(POSTER_COLOURS))], np.float32)
     img = bg * (0.85 + 0.3 * value_noise(rng, h, w, scales=(2, 8), amps=(0.6, 0.4))[..., None])
     img = np.clip(img, 0, 255).astype(np.uint8)
-    fg = POSTER_COLOURS[rng.integers(len(POSTER_COLOURS))]
+    fg = LOGO_COLOURS[rng.integers(len(LOGO_COLOURS))]
     if rng.random() < 0.5:   # a logo: a disc or a ring, perhaps with letters on it
         r = int(min(w, h) * rng.uniform(0.25, 0.45))
         c = (int(w * rng.uniform(0.35, 0.65)), int(h * rng.uniform(0.3, 0.6)))
