@@ -393,8 +393,8 @@ def _reprojection_support(xyz, cls, images, by_image, facing, max_range_m=25.0, 
     return seen, hit
 
 
-# An other-sign is a sign the classifier saw in every frame but could name in none: a class it never learned,
-# or a poster, a shop logo or a board, which look like signs to it. A named sign needs min_images images; an
+# An other-sign is a group whose boxes the classifier took for a sign but could not name: a class it never
+# learned, or a poster, a shop logo or a board, which look like signs to it. A named sign needs min_images images; an
 # unnamed one the frames the real-time layer asks of any sign it maps (observe's min_frames): a passing look
 # at a board does not put a sign on the map.
 OTHER_SIGN_MIN_IMAGES = 5
