@@ -119,7 +119,7 @@ def eval_localizer(store):
               help="Largest distance (m) at which two estimates of one sign are averaged (they must also agree within "
                    "their expected errors).")
 @click.option("--min-frames", type=click.IntRange(min=1), default=5, show_default=True,
-              help="Fewest frames a sign must be detected in to be observed.")
+              help="Fewest frames a sign must be detected in to be observed (an other-sign: twice as many).")
 @click.option("--no-tracking", is_flag=True,
               help="Between registrations use only the paper's method 2 (GPS + propagated orientation), not KLT "
                    "tracking.")

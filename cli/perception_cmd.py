@@ -71,8 +71,9 @@ def _train_cmd(kind):
                   help="Segmenter only: the share of real frames given 1-3 poles and signs of other frames "
                        "(copy-paste augmentation).")
     @click.option("--start", default=None, metavar="MODEL",
-                  help="Segmenter only: fine-tune these weights (a shipped name such as 'real', or a path "
-                       "without suffix) instead of a fresh net.")
+                  help="Segmenter: fine-tune these weights (a shipped name such as 'real', or a path without "
+                       "suffix) instead of a fresh net. Detector: keep this detector's spotter and classifier and "
+                       "train only its box refiner (--epochs are the refiner's, default 10).")
     @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
                   help="Segmenter only: the peak learning rate.  [default: 3e-3; 1e-3 with --start]")
     @quiet_opt
@@ -89,7 +90,8 @@ def _train_cmd(kind):
                 command=shlex.join(["mapstore", *sys.argv[1:]]))
             card, out = training_mod.train(kind, work, options, progress=cb)
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
-        t = card["training"]
+        # with --start a detector keeps its spotter and classifier: what was trained is the refiner
+        t = card["refiner"] if kind == "detector" and start else card["training"]
         click.echo(f"trained the {kind} on {t.get('frames', t.get('samples'))} samples in {t['seconds']:.0f} s "
                    f"({t['threads']} threads); weights in {weights_file(out, '.safetensors')}, card beside them")
         for label, r in held.items():

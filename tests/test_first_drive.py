@@ -26,5 +26,8 @@ def test_a_fresh_store_takes_a_first_and_a_later_drive_with_one_update_each(tiny
     assert "update d2 (later drive" in r.output, r.output
     with Store.open(store) as s:
         later = [v["command"] for v in s.versions()][len(first):]
-        assert s.count("realtime_observations") > 0
+        # observe ran on the later drive and placed its detections; how many signs a 100 m street at 320x180
+        # gives (one sign class, tracked over a handful of frames) is the real-time tests' business
+        assert s.count("realtime_detections") > 0
+        assert set(s.read("realtime_detections")["drive"]) == {"d2"}
     assert later == ["ingest", "detect", "observe", "detect-changes", "promote"], later

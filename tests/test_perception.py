@@ -168,8 +168,13 @@ def test_frames_perceived_side_by_side_give_the_rows_of_one_worker(heldout_world
     assert got[1][0] > 0 and got[1][3] == sorted(got[1][3])
     assert got[1][:4] == got[2][:4]
     # a batch split in two may round a convolution differently: the spotter's boxes, the scores and the maps
-    # the same to that rounding
-    assert np.allclose(got[1][4], got[2][4], atol=1e-3, equal_nan=True)
+    # the same to that rounding; the refiner redraws each box from a window of the frame resampled at the
+    # spotter's box, so its corners agree to a hundredth of a pixel, and a box's sign share (a count of its
+    # pixels in the window's map) to a pixel or two of it
+    boxes, score, support = (slice(0, 4), slice(4, 5), slice(5, 6))
+    assert np.allclose(got[1][4][:, boxes], got[2][4][:, boxes], atol=1e-2)
+    assert np.allclose(got[1][4][:, score], got[2][4][:, score], atol=1e-3)
+    assert np.allclose(got[1][4][:, support], got[2][4][:, support], atol=1e-2, equal_nan=True)
     assert np.abs(got[1][5] - got[2][5]).max() <= 1 / 255 + 1e-6
     assert (torch.get_num_threads(), cv2.getNumThreads()) == (threads, cv_threads)   # the pools given back
     s.close()
@@ -232,7 +237,7 @@ def test_training_with_real_crops_runs(heldout_world, tmp_path):
     crops = np.stack([detector_mod.crop_box(__import__("cv2").imread(str(imgs[0][0])), (b[1], b[2], b[1] + b[3],
                                                                                         b[2] + b[4]))
                       for b in imgs[0][1][:2]])
-    recipe = training_mod.DetectorRecipe(epochs=1, n_per_class=4, spot_steps=3)
+    recipe = training_mod.DetectorRecipe(epochs=1, n_per_class=4, spot_steps=3, refine_epochs=1)
     net, card = training_mod.train_detector([heldout_world], recipe, extra=(crops, [b[0] for b in imgs[0][1][:2]]))
     assert card["training"]["real_samples"] == 2
     out = net.cls(nets.to_tensor(crops))
@@ -297,11 +302,12 @@ def test_segmenter_training_runs(heldout_world):
 def test_inference_copies_give_the_trained_models_outputs():
     torch.manual_seed(0)
     n_classes = len(nets.read_card(MODELS / "detector-synthetic")["classes"])   # the paper's 24 + background
-    real = detector_mod.DetectorNet()
+    real = detector_mod.DetectorNet(refiner=True)
     nets.load_weights(real, MODELS / "detector")
     for net, x, name in ((nets.SignNet(n_classes), torch.rand(7, 3, 32, 32), "detector-synthetic"),
                          (nets.SegNet(), torch.rand(2, 3, 96, 160), "segmenter"),
-                         (real.spot, torch.rand(1, 3, 192, 320), None), (real.cls, torch.rand(7, 3, 32, 32), None)):
+                         (real.spot, torch.rand(1, 3, 192, 320), None), (real.cls, torch.rand(7, 3, 32, 32), None),
+                         (real.box, torch.rand(5, 3, nets.REFINE_SIZE, nets.REFINE_SIZE), None)):
         if name:
             nets.load_weights(net, MODELS / name)
         fast = nets.for_inference(net)

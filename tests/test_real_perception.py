@@ -14,6 +14,7 @@ from mapstore.errors import BadInput
 from mapstore.evaluation import perception as eval_perception
 from mapstore.perception import datasets, training, training_data
 from mapstore.perception import detector as detector_mod
+from mapstore.perception.nets import save_model
 from mapstore.store.store import Store
 from mapstore.synth.world import synth
 from mapstore.taxonomy import (
@@ -233,7 +234,7 @@ def test_detector_training_on_real_and_synthetic_data_tiny(tmp_path):
     synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
     frames = datasets.read_gtsdb(GTSDB, 100, 107)
     shipped = detector_mod.Detector("real")
-    recipe = training.DetectorRecipe(epochs=1, n_per_class=4)
+    recipe = training.DetectorRecipe(epochs=1, n_per_class=4, refine_epochs=0)   # the classifier alone
     net, card = training.train_detector([world], recipe, out=tmp_path / "det", gtsdb=frames, gtsrb=None,
                                         spotter=shipped.net.spot)
     assert card["training"]["gtsdb_frames"] == 8 and card["training"]["real_samples"] > 0
@@ -513,9 +514,10 @@ def test_spotter_batches_keep_their_real_share_and_a_segmenter_fine_tunes_from_s
     world = tmp_path / "w"
     synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
     frames = [f for f in datasets.read_gtsdb(GTSDB, 100, 110) if f[1]][:4]
-    recipe = training.DetectorRecipe(epochs=1, n_per_class=4, spot_steps=2, spot_real_share=0.5)
+    recipe = training.DetectorRecipe(epochs=1, n_per_class=4, spot_steps=2, spot_real_share=0.5, refine_epochs=1)
     _, card = training.train_detector([world], recipe, gtsdb=frames)
     assert card["spotter"]["real_share"] == 0.5 and card["spotter"]["steps"] == 2
+    assert card["refiner"]["epochs"] == 1 and card["refiner"]["real_samples"] == 40 * sum(len(b) for _, b in frames)
     drawn = []
     real = training_data.spot_frames(frames, ())
     real_ids = {id(img) for img, _ in real}
@@ -542,3 +544,46 @@ def test_spotter_batches_keep_their_real_share_and_a_segmenter_fine_tunes_from_s
     conv = [k for k in a if k.endswith("weight") and a[k].dim() == 4]
     assert max(float((a[k] - b[k]).abs().max()) for k in conv) < 1e-3
     assert max(float((a[k] - nets.SegNet().state_dict()[k]).abs().max()) for k in conv) > 0.01
+
+
+def test_the_shipped_refiner_redraws_missed_boxes_of_held_out_real_signs():
+    """The default detector's box refiner on GTSDB frames none of its networks learned: true boxes moved and
+    resized as a spotter misses them come back closer to the sign."""
+    need_realdata()
+    det = detector_mod.load_detector()
+    assert det.box_net is not None and det.card["refiner"]["gtsdb"]["frames"] == [100, 699]
+    rng = np.random.default_rng(0)
+    before, after = [], []
+    for path, boxes in datasets.read_gtsdb(GTSDB, 700, 739):
+        img = cv2.imread(str(path))
+        truth = [b for b, _ in boxes]
+        moved = [training_data.jitter_box(rng, b) for b in truth]
+        for t, m, r in zip(truth, moved, detector_mod.refine_boxes(det.box_net, img, moved)):
+            before.append(detector_mod.box_iou(t, m))
+            after.append(detector_mod.box_iou(t, r))
+    before, after = np.array(before), np.array(after)
+    assert len(before) >= 30
+    assert after.mean() >= before.mean() + 0.15 and (after >= 0.5).mean() >= 0.9, (before.mean(), after.mean())
+
+
+def test_a_box_refiner_is_trained_for_a_kept_spotter_and_classifier(tmp_path, run_cli):
+    """`train detector --start`, CI-sized: the start's spotter and classifier are kept and the card says
+    what the refiner learned from; a detector without a spotter is refused."""
+    need_realdata()
+    world = tmp_path / "w"
+    synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
+    frames = datasets.read_gtsdb(GTSDB, 100, 103)
+    recipe = training.DetectorRecipe(refine_epochs=1, refine_shift=0.2)
+    net, card = training.add_refiner("real", [world], frames, recipe)
+    assert card["refiner"]["jitter"] == dict(shift=0.2, scale=0.3)
+    save_model(net, tmp_path / "det", card)
+    det, shipped = detector_mod.Detector(tmp_path / "det"), detector_mod.Detector("real")
+    assert det.card["refiner"]["epochs"] == 1 and det.card["refiner"]["start"] == "real"
+    assert det.card["refiner"]["real_samples"] == 40 * sum(len(b) for _, b in frames)
+    for part in ("spot", "cls"):
+        kept = zip(getattr(det.net, part).state_dict().values(), getattr(shipped.net, part).state_dict().values())
+        assert all(torch.equal(a, b) for a, b in kept), part
+    (path, _), = datasets.read_gtsdb(GTSDB, 701, 701)
+    assert all(d.sign_class in MAP_CLASSES for d in det.detect(cv2.imread(str(path))))
+    res = run_cli("train", "detector", "--start", "synthetic", "--world", world, "-o", tmp_path / "no")
+    assert res.exit_code == 8 and "not a two-stage detector" in res.output, res.output

@@ -12,6 +12,7 @@ from mapstore.geo import lon_lat_h
 from mapstore.perception import localizer
 from mapstore.stages import observe as observe_stage
 from mapstore.store.store import Store
+from mapstore.taxonomy import OTHER_SIGN
 
 
 def test_localizer_is_trained_on_the_store_and_stored_safely(observed):
@@ -91,6 +92,9 @@ def test_signs_observed_against_truth(observed):
     assert len(obs) == r["signs"] and (obs["drive"] == "day2").all()
     assert set(obs["method"]) <= {"localizer", "triangulated"}
     assert (obs["n_frames"] >= 5).all() and obs["expected_error_m"].notna().all()
+    assert (obs.loc[obs["sign_class"] == OTHER_SIGN, "n_frames"] >= 10).all()
+    assert observe_stage.frames_needed(OTHER_SIGN, 5) == 10
+    assert observe_stage.frames_needed("regulatory--stop--g1", 5) == 5
     assert len(det) == r["detections"]
     assert set(det["pose_method"]) <= {"registered", "tracked", "propagated"}
     linked = det["observation_id"].dropna().astype(int)

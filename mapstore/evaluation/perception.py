@@ -303,9 +303,10 @@ def _record(weights, results, keep=True):
 def eval_detector_frames(detector, frames, iou_thr=0.5, min_class_boxes=5):
     """AP on real labelled frames ([(image path, [(box, map class)])], as the GTSDB and COCO readers give).
 
-    Returns class-agnostic AP and recall, the spotter's proposal recall (the boxes it offers the classifier:
-    where the loss is), per-class AP, and mAP over the classes with at least ``min_class_boxes`` true boxes;
-    ``curve`` holds the class-agnostic precision-recall points for a plot.
+    Returns class-agnostic AP and recall, the spotter's proposal recall (the boxes it offers the classifier,
+    after the box refiner where the weights have one: where the loss is), per-class AP, and mAP over the
+    classes with at least ``min_class_boxes`` true boxes; ``curve`` holds the class-agnostic
+    precision-recall points for a plot.
     """
     dets_any, dets_cls, truth_any, truth_cls = [], {}, {}, {}
     proposed = n_true = 0
@@ -317,7 +318,7 @@ def eval_detector_frames(detector, frames, iou_thr=0.5, min_class_boxes=5):
         for b, c in boxes:
             truth_cls.setdefault(c, {}).setdefault(i, []).append(b)
         if getattr(detector, "two_stage", False):
-            spots = detector.spot(img)[0]
+            spots = detector.candidates(img)[0]
             n_true += len(boxes)
             proposed += sum(max([box_iou(b, s) for s in spots] or [0]) >= iou_thr for b, _ in boxes)
         for d in detector.detect(img):

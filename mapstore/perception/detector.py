@@ -15,6 +15,9 @@ from mapstore.errors import BadInput
 from mapstore.perception import spotting
 from mapstore.perception.nets import (
     CROP,
+    REFINE_PAD,
+    REFINE_SIZE,
+    BoxNet,
     SignNet,
     SpotNet,
     bf16_native,
@@ -117,13 +120,50 @@ def crop_box(frame, box):
     return cv2.resize(c, (CROP, CROP), interpolation=cv2.INTER_AREA if c.shape[0] > CROP else cv2.INTER_LINEAR)
 
 
-class DetectorNet(torch.nn.Module):
-    """The two-stage detector's networks in one weights file: the spotter and the box classifier."""
+def refine_window(frame, box, pad=REFINE_PAD, size=REFINE_SIZE):
+    """The box refiner's input for one box: the box grown by ``pad`` of its size on each side, scaled to
+    ``size`` square (the frame's edge repeated past it), and the window (x0, y0, width, height) in frame
+    pixels."""
+    x0, y0, x1, y1 = box
+    w, h = max(x1 - x0, 2.0), max(y1 - y0, 2.0)
+    win = (x0 - pad * w, y0 - pad * h, w * (1 + 2 * pad), h * (1 + 2 * pad))
+    kx, ky = size / win[2], size / win[3]
+    M = np.array([[kx, 0, -win[0] * kx], [0, ky, -win[1] * ky]], np.float32)
+    return cv2.warpAffine(frame, M, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), win
 
-    def __init__(self, n_classes=len(DET_CLASSES)):
+
+def box_in_window(box, win):
+    """A frame box's corners as shares of a window (the refiner's target)."""
+    x0, y0, w, h = win
+    return np.array([(box[0] - x0) / w, (box[1] - y0) / h, (box[2] - x0) / w, (box[3] - y0) / h], np.float32)
+
+
+def box_from_window(t, win):
+    """The frame box whose corners are the shares ``t`` of a window."""
+    x0, y0, w, h = win
+    return (x0 + float(t[0]) * w, y0 + float(t[1]) * h, x0 + float(t[2]) * w, y0 + float(t[3]) * h)
+
+
+@torch.no_grad()
+def refine_boxes(box_net, frame, boxes):
+    """The refiner's boxes for spotted ``boxes`` of one frame (float32: its corners are the output)."""
+    if not len(boxes):
+        return []
+    images, windows = zip(*[refine_window(frame, b) for b in boxes])
+    t = box_net(to_tensor(list(images)).contiguous(memory_format=torch.channels_last)).numpy()
+    return [box_from_window(t[i], w) for i, w in enumerate(windows)]
+
+
+class DetectorNet(torch.nn.Module):
+    """The two-stage detector's networks in one weights file: the spotter, the box classifier and (in
+    weights whose card has a ``refiner``) the box refiner."""
+
+    def __init__(self, n_classes=len(DET_CLASSES), refiner=False):
         super().__init__()
         self.spot = SpotNet()
         self.cls = SignNet(n_classes)
+        if refiner:
+            self.box = BoxNet()
 
 
 def pad_box(box, pad=CROP_PAD):
@@ -166,9 +206,10 @@ class Detector:
         # fast: colour proposals at half resolution with padded boxes, about twice as quick
         self.proposal = dict(scale=0.5, pad=0.12) if fast else {}
         if self.two_stage:
-            self.net = DetectorNet(len(self.classes))
+            self.net = DetectorNet(len(self.classes), refiner="refiner" in card)
             self.card = load_weights(self.net, path)
             self.spot_net, self.infer_net = for_inference(self.net.spot), for_inference(self.net.cls)
+            self.box_net = for_inference(self.net.box) if "refiner" in card else None
             self.spot_width = int(card["spotter"].get("infer_width", SPOT_INFER_WIDTH))
             if fast:   # the spotter on a smaller frame: quicker, fewer far signs
                 self.spot_width = self.spot_width * 3 // 4 // 16 * 16
@@ -176,6 +217,7 @@ class Detector:
             self.net = SignNet(len(self.classes))
             self.card = load_weights(self.net, path)
             self.infer_net = for_inference(self.net)
+            self.box_net = None
         self.threshold = threshold
 
     @torch.no_grad()
@@ -186,14 +228,26 @@ class Detector:
         return spotting.spot(self.spot_net, frame_bgr, width, SPOT_THRESHOLD, bf16=self.bf16)
 
     @torch.no_grad()
+    def candidates(self, frame_bgr, min_heat=SPOT_THRESHOLD):
+        """The boxes (frame pixels) the classifier is given, and their heat: the spotter's peaks of at
+        least ``min_heat``, each box redrawn by the refiner where the weights have one, cut to the frame."""
+        boxes, heat = self.spot(frame_bgr)
+        keep = heat >= min_heat
+        boxes, heat = boxes[keep], heat[keep]
+        if self.box_net is not None and len(boxes):
+            boxes = np.asarray(refine_boxes(self.box_net, frame_bgr, boxes)).reshape(-1, 4)
+        # boxes of signs at the frame's edge reach past it: the stored box is the part in view
+        H, W = frame_bgr.shape[:2]
+        boxes = np.clip(boxes, 0, [W - 1, H - 1, W - 1, H - 1])
+        ok = (boxes[:, 2] - boxes[:, 0] >= 2) & (boxes[:, 3] - boxes[:, 1] >= 2)
+        return [tuple(float(v) for v in b) for b in boxes[ok]], heat[ok]
+
+    @torch.no_grad()
     def detect(self, frame_bgr, sign_prob=None):
         if self.two_stage:
-            boxes, heat = self.spot(frame_bgr)
-            # boxes of signs at the frame's edge reach past it: the stored box is the part in view
-            H, W = frame_bgr.shape[:2]
-            boxes = np.clip(boxes, 0, [W - 1, H - 1, W - 1, H - 1])
-            ok = (boxes[:, 2] - boxes[:, 0] >= 2) & (boxes[:, 3] - boxes[:, 1] >= 2)
-            boxes, heat = [tuple(float(v) for v in b) for b in boxes[ok]], heat[ok]
+            # the score is sqrt(heat x sign probability), so a peak under threshold squared cannot pass:
+            # neither the refiner nor the classifier need see it
+            boxes, heat = self.candidates(frame_bgr, min_heat=self.threshold ** 2)
             crops = [crop_box(frame_bgr, pad_box(b)) for b in boxes]
         else:
             boxes = propose(frame_bgr, sign_prob, **self.proposal)

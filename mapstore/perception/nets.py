@@ -108,6 +108,28 @@ class SpotNet(nn.Module):
             return torch.cat([self.heat(d2), self.box(d2)], 1)
 
 
+REFINE_SIZE = 40   # the box refiner's input: a window of the candidate box, scaled to this square
+REFINE_PAD = 0.5   # the window is the box grown by this share of its size on each side
+
+
+class BoxNet(nn.Module):
+    """The detector's box refiner: from a window around a spotted box (:data:`REFINE_PAD` of context on
+    each side, :data:`REFINE_SIZE` square), the true box's corners as shares of the window.
+
+    The spotter's boxes are a 4-pixel grid's guesses at 960 px wide: a sign 30 px across in a 1360 px
+    frame is five heat-map cells, and a one-cell error in centre and size leaves it under IoU 0.5."""
+
+    def __init__(self, w=24):
+        super().__init__()
+        self.f = nn.Sequential(_conv(3, w), nn.MaxPool2d(2), _conv(w, 2 * w), nn.MaxPool2d(2),
+                               _conv(2 * w, 4 * w), nn.MaxPool2d(2), _conv(4 * w, 4 * w))   # 5x5 cells
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(4 * w * (REFINE_SIZE // 8) ** 2, 128), nn.ReLU(inplace=True),
+                                  nn.Linear(128, 4))
+
+    def forward(self, x):
+        return self.head(self.f(x))
+
+
 class SignNet(nn.Module):
     """A small CNN classifying 32x32 crops into the sign classes and background."""
 

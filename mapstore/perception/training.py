@@ -31,12 +31,16 @@ from mapstore.perception.detector import (
     SPOT_INFER_WIDTH,
     DetectorNet,
 )
+from mapstore.perception.detector import weights_path as det_weights_path
 from mapstore.perception.nets import (
     CROP,
     MODELS_DIR,
+    REFINE_PAD,
+    REFINE_SIZE,
     SEG_INPUT,
     SPOT_STRIDE,
     SPOT_WIDTH,
+    BoxNet,
     SegNet,
     SignNet,
     SpotNet,
@@ -56,6 +60,7 @@ from mapstore.perception.training_data import (
     real_negatives,
     real_seg_crops,
     real_training_crops,
+    refiner_samples,
     spot_batch,
     spot_frames,
     spotter_negatives,
@@ -241,6 +246,66 @@ class DetectorRecipe:
     spot_real_share: float | None = None   # the share of each spotter batch cut from the real frames (None: by count)
     spot_paste: float = 0.0   # the share of the worlds' spotter frames given drawn signs of any class
     spot_paste_photos: float = 0.0   # the share of those frames also given 1-2 GTSRB photographs (with gtsrb)
+    refine_epochs: int = 10   # the box refiner's (0: none)
+    refine_copies: int = 40   # jittered copies of each real box the refiner learns from
+    refine_copies_synthetic: int = 6   # ... of each synthetic box (every third frame of the worlds)
+    refine_shift: float = 0.3   # how far the refiner's training boxes are moved (a share of their size)
+    refine_scale: float = 0.3   # ... and resized (the sigma of a log-normal factor)
+
+
+def _refiner_frames(gtsdb, worlds, paste=0.0, seed=0):
+    """The refiner's frames, one at a time: GTSDB frames at their own size and the worlds' labelled frames
+    as the spotter learns them (at its width: the refiner sees a window scaled to its box, whatever the
+    frame), ``paste`` of them given drawn signs of any class (a world holds only some: without them the
+    refiner never sees a supplementary plate, wider than any GTSDB sign, and snaps it to the sign above)."""
+    for path, boxes in gtsdb:
+        if boxes:
+            yield cv2.imread(str(path)), [b for b, _ in boxes]
+    if worlds:
+        yield from (f for f in spot_frames((), worlds, paste=paste, seed=seed) if f[1])
+
+
+def train_refiner(gtsdb, worlds, recipe=DetectorRecipe(), progress=None):
+    """Train the detector's box refiner (:class:`nets.BoxNet`) on jittered true boxes of the GTSDB frames
+    ``gtsdb`` ([(path, [(box, class)])]) and the synthetic ``worlds``; returns (net, card entry)."""
+    torch.manual_seed(recipe.seed)
+    rng = np.random.default_rng(recipe.seed)
+    jitter = dict(shift=recipe.refine_shift, scale=recipe.refine_scale)
+    real = refiner_samples(rng, _refiner_frames(gtsdb, ()), recipe.refine_copies, **jitter)
+    synthetic = refiner_samples(rng, _refiner_frames((), worlds, recipe.spot_paste, recipe.seed),
+                                recipe.refine_copies_synthetic, **jitter)
+    x, y = np.concatenate([real[0], synthetic[0]]), np.concatenate([real[1], synthetic[1]])
+    if not len(x):
+        raise BadInput("no sign boxes to train the box refiner on: give --gtsdb frames or worlds with signs in view")
+    net = fit_net(BoxNet(), x, y, Schedule(recipe.refine_epochs, recipe.batch, 2e-3), rng,
+                  lambda xb, yb: (to_tensor(augment_frames(rng, xb)), torch.from_numpy(yb)),
+                  lambda out, t: F.smooth_l1_loss(out, t, beta=0.05), progress)
+    entry = dict(size=REFINE_SIZE, pad=REFINE_PAD, epochs=recipe.refine_epochs, samples=len(x),
+                 real_samples=len(real[0]), copies=recipe.refine_copies,
+                 copies_synthetic=recipe.refine_copies_synthetic, paste=recipe.spot_paste, jitter=jitter,
+                 gtsdb_frames=len(gtsdb), worlds=[str(w) for w in worlds], seed=recipe.seed)
+    return net, entry
+
+
+def add_refiner(start, worlds, gtsdb=(), recipe=DetectorRecipe(), progress=None):
+    """A detector's spotter and classifier (weights ``start``) with a box refiner trained for them;
+    returns (DetectorNet, card): the start's card with a ``refiner`` entry."""
+    path = det_weights_path(start)
+    card = read_card(path)
+    if "spotter" not in card:
+        raise BadInput(f"{path.name} is not a two-stage detector (no spotter): a box refiner needs one")
+    old = DetectorNet(len(card["classes"]), refiner="refiner" in card)
+    load_weights(old, path)
+    box, entry = train_refiner(gtsdb, worlds, recipe, progress)
+    net = DetectorNet(len(card["classes"]), refiner=True)
+    net.spot.load_state_dict(old.spot.state_dict())
+    net.cls.load_state_dict(old.cls.state_dict())
+    net.box.load_state_dict(box.state_dict())
+    net.eval()
+    card = {k: v for k, v in card.items() if k != "evaluation"}   # the evaluation was of the start's boxes
+    card["model"] = "SpotNet spotter + SignNet classifier + BoxNet refiner"
+    card["refiner"] = dict(entry, start=str(start))
+    return net, card
 
 
 def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, extra=None, gtsdb=(), gtsrb=None,
@@ -272,7 +337,7 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
         spot = train_spotter(spot_frames((), worlds, seed=seed, **paste), steps=spot_steps,
                              seed=seed, progress=progress,
                              real=spot_frames(gtsdb, ()), real_share=share)
-    net = DetectorNet()
+    net = DetectorNet(refiner=bool(recipe.refine_epochs))
     net.spot.load_state_dict(spot.state_dict())
     miner = for_inference(spot)   # the spotter alone, to mine its false alarms
 
@@ -299,12 +364,18 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
                   lambda xb, yb: (to_tensor(augment_frames(rng, xb)), torch.from_numpy(yb)),
                   lambda out, t: F.cross_entropy(out, t, label_smoothing=0.05), progress)
     net.cls.load_state_dict(cls.state_dict())
+    refiner = None
+    if recipe.refine_epochs:
+        box, refiner = train_refiner(gtsdb, worlds, recipe, progress)
+        net.box.load_state_dict(box.state_dict())
     net.eval()
-    card = dict(model="SpotNet spotter + SignNet classifier", classes=DET_CLASSES, crop=CROP, crop_pad=CROP_PAD,
+    model = "SpotNet spotter + SignNet classifier" + (" + BoxNet refiner" if refiner else "")
+    card = dict(model=model, classes=DET_CLASSES, crop=CROP, crop_pad=CROP_PAD,
                 threshold=SCORE_THRESHOLD, spotter=dict(width=SPOT_WIDTH, infer_width=SPOT_INFER_WIDTH,
                                                         stride=SPOT_STRIDE, steps=spot_steps,
                                                         real_share=share, paste=recipe.spot_paste,
                                                         paste_photos=photo_share),
+                **(dict(refiner=refiner) if refiner else {}),
                 training=dict(worlds=[str(w) for w in worlds], gtsdb_frames=len(gtsdb),
                               gtsdb_boxes=sum(len(b) for _, b in gtsdb), gtsrb=str(gtsrb) if gtsrb else None,
                               samples=len(x), hard_negatives=len(hard), real_samples=len(rx), epochs=epochs,
@@ -384,6 +455,16 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
             skipped += k
         extra = (np.concatenate(extra_x), extra_n) if extra_x else None
         frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
+        if o.start:   # keep the start's spotter and classifier; --epochs are the refiner's
+            recipe = DetectorRecipe(seed=seed, refine_epochs=epochs or 10, spot_paste=o.spot_paste)
+            net, card = add_refiner(o.start, worlds, frames, recipe, progress=progress)
+            card["refiner"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None
+            card["refiner"]["seconds"] = round(time.perf_counter() - t0, 1)
+            card["refiner"]["threads"] = torch.get_num_threads()
+            card["refiner"]["command"] = o.command
+            card["licences"] = DATA_LICENCES
+            save_model(net, out, card)
+            return card, out
         recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, spot_steps=o.spot_steps,
                                 spot_real_share=o.spot_real_share, spot_paste=o.spot_paste,
                                 spot_paste_photos=o.spot_paste_photos)

@@ -17,12 +17,15 @@ from mapstore.perception.datasets import (
 )
 from mapstore.perception.detector import (
     SPOT_THRESHOLD,
+    box_in_window,
     box_iou,
     crop_box,
     pad_box,
+    refine_window,
 )
 from mapstore.perception.nets import (
     CROP,
+    REFINE_SIZE,
     SEG_INPUT,
     SPOT_STRIDE,
     SPOT_WIDTH,
@@ -206,6 +209,35 @@ def _jittered_crops(rng, img, box, n, jitter=0.12):
         d = rng.uniform(-jitter, jitter, 4) * np.array([w, h, w, h])
         out.append(crop_box(img, pad_box(tuple(np.asarray(box) + d))))
     return out
+
+
+def jitter_box(rng, box, shift=0.3, scale=0.3):
+    """A true box as a spotter might miss it: its centre moved by up to ``shift`` of its size, its size
+    scaled by a log-normal factor (sigma ``scale``) and its aspect by half that."""
+    w, h = box[2] - box[0], box[3] - box[1]
+    cx = (box[0] + box[2]) / 2 + rng.uniform(-shift, shift) * w
+    cy = (box[1] + box[3]) / 2 + rng.uniform(-shift, shift) * h
+    s, a = np.exp(rng.normal(0, scale)), np.exp(rng.normal(0, scale / 2))
+    nw, nh = w * s * a, h * s / a
+    return (cx - nw / 2, cy - nh / 2, cx + nw / 2, cy + nh / 2)
+
+
+def refiner_samples(rng, frames, copies, min_px=6, shift=0.3, scale=0.3):
+    """Box refiner samples from [(image, true boxes)]: each box ``copies`` times jittered
+    (:func:`jitter_box` with ``shift`` and ``scale``), its window (:func:`detector.refine_window`) and the true
+    box in it. Returns (windows uint8 (N, S, S, 3), targets float32 (N, 4))."""
+    xs, ys = [], []
+    for img, boxes in frames:
+        for b in boxes:
+            if min(b[2] - b[0], b[3] - b[1]) < min_px:
+                continue
+            for _ in range(copies):
+                x, win = refine_window(img, jitter_box(rng, b, shift, scale))
+                xs.append(x)
+                ys.append(box_in_window(b, win))
+    if not xs:
+        return np.zeros((0, REFINE_SIZE, REFINE_SIZE, 3), np.uint8), np.zeros((0, 4), np.float32)
+    return np.stack(xs), np.stack(ys)
 
 
 def real_training_crops(rng, gtsdb=(), gtsrb=None, copies=4):

@@ -39,7 +39,7 @@ from mapstore.perception.segmenter import box_support
 from mapstore.perception.tracking import MIN_BOX_SUPPORT, TRACK_MAX_GAP, shape_fits, track_detections
 from mapstore.store.blobs import unpack_probs
 from mapstore.store.store import Store
-from mapstore.taxonomy import SEG_SIGN
+from mapstore.taxonomy import OTHER_SIGN, SEG_SIGN
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,8 @@ class ObserveOptions:
     ``every``: register every N-th frame (KLT tracking or the paper's method 2 between, ``tracking``);
     ``u_min``, ``u_max``: the distances (m) at which the localizer's positions are used (None: the far end
     of its error table); ``group_radius``: metres within which a class's tracks are one sign; ``focal_px``:
-    the later drive's focal (None: found by the first registrations); ``min_frames``: frames a sign needs;
+    the later drive's focal (None: found by the first registrations); ``min_frames``: frames a sign needs
+    (an other-sign twice as many, :func:`frames_needed`);
     ``engine`` "dask": runs of ``run_frames`` frames as Dask tasks (a local cluster, or ``scheduler``)."""
 
     every: int = 10
@@ -378,11 +379,22 @@ def merge(obs, radius):
 LOCALIZER_DRIVE_FACTOR = 1.9
 
 
+# An other-sign track has no class the classifier could name in any of its frames: only the look of a sign,
+# which a letter of a shop sign or a poster can have for a few frames. It needs more frames than a named sign
+# (issue 48: an unknown class enters with the evidence a known one needs, or more).
+OTHER_SIGN_FRAMES_FACTOR = 2
+
+
+def frames_needed(sign_class, min_frames):
+    """The frames a track of ``sign_class`` needs to become an observation."""
+    return min_frames * OTHER_SIGN_FRAMES_FACTOR if sign_class == OTHER_SIGN else min_frames
+
+
 def group(per_frame, poses, camera, card, radius, min_frames=5, min_support=MIN_BOX_SUPPORT):
     """One observation a sign: tracks of detections, averaged within ``radius``, or triangulated."""
     out = []
     for t in track_detections(per_frame, max_gap=TRACK_MAX_GAP):
-        if len(t.items) < min_frames:
+        if len(t.items) < frames_needed(t.sign_class, min_frames):
             continue
         # as in build-map: the segmenter must agree, in the nearest few frames, that the boxes hold a sign
         if np.mean(sorted(d["support"] for d in t.items)[-3:]) < min_support:
