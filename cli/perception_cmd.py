@@ -65,6 +65,9 @@ def _train_cmd(kind):
                   help="Segmenter only, with --camvid: the share of each batch that is real crops (1: real only).")
     @click.option("--box-share", type=click.FloatRange(0, 1), default=0.25, show_default=True,
                   help="Segmenter only, with --gtsdb: the share of each batch that is box-labelled GTSDB crops.")
+    @click.option("--box-zoom", type=click.FloatRange(0.05, 1), default=0.6, show_default=True,
+                  help="Segmenter only, with --gtsdb: the smallest box-labelled crop, a share of the frame's "
+                       "width (the windowed sign gate looks at a quarter to a third of a frame around a far sign).")
     @click.option("--focus", type=click.FloatRange(0, 1), default=0.0, show_default=True,
                   help="Segmenter only: the share of real crops centred on a pole or sign pixel.")
     @click.option("--paste", type=click.FloatRange(0, 1), default=0.0, show_default=True,
@@ -78,7 +81,8 @@ def _train_cmd(kind):
                   help="Segmenter only: the peak learning rate.  [default: 3e-3; 1e-3 with --start]")
     @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, spot_real_share,
-            spot_paste, spot_paste_photos, camvid, loss, real_share, box_share, focus, paste, start, lr, quiet):
+            spot_paste, spot_paste_photos, camvid, loss, real_share, box_share, box_zoom, focus, paste, start, lr,
+            quiet):
         rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
             options = training_mod.TrainOptions(
@@ -86,7 +90,8 @@ def _train_cmd(kind):
                 gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb, camvid=camvid, spot_steps=spot_steps,
                 spot_real_share=spot_real_share, spot_paste=spot_paste,
                 spot_paste_photos=spot_paste_photos, loss=loss,
-                real_share=real_share, focus=focus, box_share=box_share, paste=paste, start=start, lr=lr,
+                real_share=real_share, focus=focus, box_share=box_share, box_zoom=box_zoom, paste=paste, start=start,
+                lr=lr,
                 command=shlex.join(["mapstore", *sys.argv[1:]]))
             card, out = training_mod.train(kind, work, options, progress=cb)
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)

@@ -337,6 +337,10 @@ def test_gtsdb_boxes_label_the_sign_class_and_the_ring_around_it():
     rare = training_data.rare_pixels(y)
     crops_x, crops_y = training_data.real_seg_crops(np.random.default_rng(0), x, y, 12, 1.0, rare)
     assert crops_x.shape == (12, 180, 320, 3) and all((c == sign).any() for c in crops_y)
+    # --box-zoom: crops down to a quarter of the frame show the same signs at about twice the size
+    zoomed = training_data.real_seg_crops(np.random.default_rng(0), x, y, 12, 1.0, rare, zoom=0.25)[1]
+    assert all((c == sign).any() for c in zoomed)
+    assert np.mean([(c == sign).sum() for c in zoomed]) > 1.8 * np.mean([(c == sign).sum() for c in crops_y])
 
 
 def test_poles_and_signs_pasted_into_other_frames_keep_their_row_and_pixels():
@@ -568,7 +572,8 @@ def test_the_shipped_refiner_redraws_missed_boxes_of_held_out_real_signs():
 
 def test_a_box_refiner_is_trained_for_a_kept_spotter_and_classifier(tmp_path, run_cli):
     """`train detector --start`, CI-sized: the start's spotter and classifier are kept and the card says
-    what the refiner learned from; a detector without a spotter is refused."""
+    what the refiner learned from; a detector without a spotter, or sets only a classifier learns from, are
+    refused."""
     need_realdata()
     world = tmp_path / "w"
     synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
@@ -587,3 +592,8 @@ def test_a_box_refiner_is_trained_for_a_kept_spotter_and_classifier(tmp_path, ru
     assert all(d.sign_class in MAP_CLASSES for d in det.detect(cv2.imread(str(path))))
     res = run_cli("train", "detector", "--start", "synthetic", "--world", world, "-o", tmp_path / "no")
     assert res.exit_code == 8 and "not a two-stage detector" in res.output, res.output
+    # the classifier's own sets would be ignored: said, before minutes of reading them
+    res = run_cli("train", "detector", "--start", "real", "--world", world, "--gtsrb", GTSRB_CROPS,
+                  "-o", tmp_path / "no")
+    assert res.exit_code == 8 and "leave out --gtsrb" in res.output, res.output
+    assert not (tmp_path / "no.safetensors").exists()

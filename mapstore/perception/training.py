@@ -150,7 +150,10 @@ class SegmenterRecipe:
     """How :func:`train_segmenter` trains: ``real_share`` and ``box_share`` of each batch are real crops and
     box-labelled crops (when those sets are given), the synthetic frames fill the rest; classes are weighted
     by (total / count) ** ``weight_power``; ``loss``: see :func:`seg_loss`; ``focus`` and ``paste`` (real
-    frames only): see :func:`real_seg_crops`."""
+    frames only): see :func:`real_seg_crops`. ``box_zoom``: the smallest box-labelled crop, a share of the
+    frame's width: the windowed sign gate shows the segmenter a quarter to a third of a frame around a
+    far sign, so crops that small teach it signs at the scale it is asked about (CamVid's crops keep 0.6:
+    smaller ones cost its whole frames' IoU)."""
 
     epochs: int = 12
     batch: int = 16
@@ -163,6 +166,7 @@ class SegmenterRecipe:
     focus: float = 0.0
     paste: float = 0.0
     lr: float = 3e-3
+    box_zoom: float = 0.6
 
 
 def train_segmenter(worlds, recipe=SegmenterRecipe(), out=None, progress=None, real=None, boxes=None, start=None):
@@ -190,14 +194,15 @@ def train_segmenter(worlds, recipe=SegmenterRecipe(), out=None, progress=None, r
     weight = torch.tensor(((counts.sum() + 1) / (counts + 1)) ** weight_power, dtype=torch.float32)
     weight = weight / weight.mean()
     # box-labelled frames are labelled only around their signs: every crop of them is centred on one
-    sets = [(s, share, f, rare_pixels(s[1]) if f else None, p, cutouts(s[1]) if p else None)
-            for s, share, f, p in ((real, real_share, focus, paste), (boxes, box_share, 1.0, 0.0)) if s is not None]
+    sets = [(s, share, f, rare_pixels(s[1]) if f else None, p, cutouts(s[1]) if p else None, z)
+            for s, share, f, p, z in ((real, real_share, focus, paste, 0.6), (boxes, box_share, 1.0, 0.0, r.box_zoom))
+            if s is not None]
 
     def batch_fn(xb, yb):
-        for (fx, fy), share, f, rare, p, objects in sets:
+        for (fx, fy), share, f, rare, p, objects, z in sets:
             n = int(round(share * len(xb)))
             if n:
-                rx, ry = real_seg_crops(rng, fx, fy, n, f, rare, p, objects)
+                rx, ry = real_seg_crops(rng, fx, fy, n, f, rare, p, objects, z)
                 xb, yb = np.concatenate([xb[:len(xb) - n], rx]), np.concatenate([yb[:len(yb) - n], ry])
         xt, yt = to_tensor(augment_frames(rng, xb)), torch.from_numpy(yb)
         if rng.random() < 0.5:  # a mirrored street is still a street (sign faces are not mirrored classes here)
@@ -219,6 +224,7 @@ def train_segmenter(worlds, recipe=SegmenterRecipe(), out=None, progress=None, r
                               paste=paste if real is not None else 0,
                               box_frames=0 if boxes is None else len(boxes[0]),
                               box_share=box_share if boxes is not None else 0,
+                              box_zoom=r.box_zoom if boxes is not None else None,
                               # at 0 the worlds only set an epoch's length and add to the class counts
                               synthetic_share=round(1 - (real_share if real is not None else 0)
                                                     - (box_share if boxes is not None else 0), 6),
@@ -394,7 +400,7 @@ class TrainOptions:
     numbered within ``gtsdb_range``), ``gtsrb`` (a GTSRB folder), ``coco`` (COCO files) and ``mtsd`` (MTSD
     folders) add real frames and crops. Segmenter: ``camvid`` (its ``train`` split) adds real frames,
     ``real_share`` of each batch; ``gtsdb`` adds box-labelled frames (:func:`sign_box_labels`), ``box_share``;
-    ``loss``, ``focus``, ``paste``: see :class:`SegmenterRecipe`; ``start``: a segmenter to fine-tune (a
+    ``loss``, ``focus``, ``paste``, ``box_zoom``: see :class:`SegmenterRecipe`; ``start``: a segmenter to fine-tune (a
     shipped name or a path), ``lr``: the peak rate (default 3e-3, 1e-3 when fine-tuning)."""
 
     out: Path | None = None
@@ -415,6 +421,7 @@ class TrainOptions:
     real_share: float = 0.6
     focus: float = 0.0
     box_share: float = 0.25
+    box_zoom: float = 0.6
     paste: float = 0.0
     start: str | None = None
     lr: float | None = None
@@ -439,10 +446,21 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
         start = seg_weights_path(o.start) if o.start else None
         lr = o.lr or (1e-3 if start else 3e-3)
         recipe = SegmenterRecipe(epochs=epochs or 12, seed=seed, real_share=o.real_share, box_share=o.box_share,
-                                 loss=o.loss, focus=o.focus, paste=o.paste, lr=lr)
+                                 loss=o.loss, focus=o.focus, paste=o.paste, lr=lr, box_zoom=o.box_zoom)
         net, card = train_segmenter(worlds, recipe, progress=progress, real=real, boxes=boxes, start=start)
         card["training"]["camvid"] = str(camvid) if camvid else None
-        card["training"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None
+        entry = card["training"]
+    elif kind == "detector" and o.start:
+        # the start's spotter and classifier are kept: the sets only they learn from would be ignored
+        ignored = [flag for flag, given in (("--coco", coco), ("--mtsd", mtsd), ("--gtsrb", gtsrb)) if given]
+        if ignored:
+            raise BadInput(f"--start {o.start} keeps that detector's classifier and trains only its box refiner, "
+                           f"which learns from --gtsdb and the worlds: leave out {', '.join(ignored)}, or train a "
+                           f"whole detector without --start")
+        frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
+        recipe = DetectorRecipe(seed=seed, refine_epochs=epochs or 10, spot_paste=o.spot_paste)
+        net, card = add_refiner(o.start, worlds, frames, recipe, progress=progress)
+        entry = card["refiner"]   # --epochs are the refiner's
     elif kind == "detector":
         extra_x, extra_n, skipped = [], [], 0
         for c in coco:
@@ -455,28 +473,19 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
             skipped += k
         extra = (np.concatenate(extra_x), extra_n) if extra_x else None
         frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
-        if o.start:   # keep the start's spotter and classifier; --epochs are the refiner's
-            recipe = DetectorRecipe(seed=seed, refine_epochs=epochs or 10, spot_paste=o.spot_paste)
-            net, card = add_refiner(o.start, worlds, frames, recipe, progress=progress)
-            card["refiner"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None
-            card["refiner"]["seconds"] = round(time.perf_counter() - t0, 1)
-            card["refiner"]["threads"] = torch.get_num_threads()
-            card["refiner"]["command"] = o.command
-            card["licences"] = DATA_LICENCES
-            save_model(net, out, card)
-            return card, out
         recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, spot_steps=o.spot_steps,
                                 spot_real_share=o.spot_real_share, spot_paste=o.spot_paste,
                                 spot_paste_photos=o.spot_paste_photos)
         net, card = train_detector(worlds, recipe, progress=progress, extra=extra, gtsdb=frames, gtsrb=gtsrb)
         card["training"]["real_skipped_labels"] = skipped
-        card["training"]["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None
+        entry = card["training"]
     else:
         raise BadInput(f"unknown model {kind!r}; train detector or segmenter")
-    card["training"]["seconds"] = round(time.perf_counter() - t0, 1)
-    card["training"]["threads"] = torch.get_num_threads()
+    entry["gtsdb"] = dict(folder=str(gtsdb), frames=list(gtsdb_range)) if gtsdb else None
+    entry["seconds"] = round(time.perf_counter() - t0, 1)
+    entry["threads"] = torch.get_num_threads()
     if o.command:
-        card["training"]["command"] = o.command
+        entry["command"] = o.command
     card["licences"] = DATA_LICENCES
     save_model(net, out, card)
     return card, out

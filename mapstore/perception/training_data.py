@@ -82,9 +82,9 @@ def paste_objects(rng, img, lab, frames, labels, objects, count):
     return img, lab
 
 
-def real_seg_crops(rng, frames, labels, n, focus=0.0, rare=None, paste=0.0, objects=None):
+def real_seg_crops(rng, frames, labels, n, focus=0.0, rare=None, paste=0.0, objects=None, zoom=0.6):
     """``n`` random crops of real frames at SEG_INPUT's aspect (16:9, scale-jittered), resized to SEG_INPUT
-    with labels at half that (255 unlabelled).
+    with labels at half that (255 unlabelled). A crop is ``zoom`` to 1.0 of the frame's largest 16:9 crop.
 
     ``focus``: the share of crops centred (with jitter) on a random pixel of a ``rare`` class (a list, per
     frame, of the (row, col) of its pole and sign pixels): they are half a percent of CamVid's pixels, so
@@ -98,7 +98,7 @@ def real_seg_crops(rng, frames, labels, n, focus=0.0, rare=None, paste=0.0, obje
         if paste and objects and rng.random() < paste:
             img, lab = paste_objects(rng, img, lab, frames, labels, objects, int(rng.integers(1, 4)))
         fh, fw = img.shape[:2]
-        cw = int(min(fw, fh * W / H) * rng.uniform(0.6, 1.0))
+        cw = int(min(fw, fh * W / H) * rng.uniform(zoom, 1.0))
         ch = int(cw * H / W)
         x0, y0 = int(rng.integers(0, fw - cw + 1)), int(rng.integers(0, fh - ch + 1))
         if focus and rare is not None and len(rare[k]) and rng.random() < focus:
