@@ -16,7 +16,7 @@ from mapstore.perception import detector as detector_mod
 from mapstore.perception.datasets import video_frame_list
 from mapstore.perception.nets import SPOT_WIDTH
 from mapstore.perception.spotting import scaled
-from mapstore.perception.training_data import _blend, _warp_sign, jitter_box
+from mapstore.perception.training_data import jitter_box, paste_sign
 from mapstore.synth.signs import draw_sign
 from mapstore.taxonomy import SIGN_CLASSES
 
@@ -27,11 +27,7 @@ def pasted(rng, frame, cls):
     H, W = img.shape[:2]
     s = int(rng.integers(14, 56))
     x, y = int(rng.integers(0, W - s)), int(rng.integers(0, int(0.6 * H) - s))
-    sign = _warp_sign(rng, draw_sign(cls, 64), s)
-    a = sign[..., 3:].astype(np.float32) / 255.0
-    _blend(img[y:y + s, x:x + s], sign, a)
-    ys, xs = np.nonzero(a[..., 0] > 0.5)
-    return img, (float(x + xs.min()), float(y + ys.min()), float(x + xs.max() + 1), float(y + ys.max() + 1))
+    return img, paste_sign(rng, img, draw_sign(cls, 64), x, y, s)
 
 
 def main():
@@ -52,6 +48,8 @@ def main():
     for cls in SIGN_CLASSES:
         for _ in range(a.per_class):
             img, truth = pasted(rng, frames[int(rng.integers(len(frames)))], cls)
+            if truth is None:   # warped out of sight
+                continue
             box = jitter_box(rng, truth)
             moved.setdefault(cls, []).append(detector_mod.box_iou(truth, box))
             for d, out in zip(dets, redrawn):

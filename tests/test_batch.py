@@ -15,8 +15,9 @@ from mapstore.stages import update
 from mapstore.store import folders
 from mapstore.store.store import Store
 
-# five frames a second of the small world's day 2: four drives of it are a batch the suite can afford
-DRIVES = [("a", "v2", "2026-03-02"), ("b", "v3", "2026-03-02"), ("c", "v2", "2026-03-03"), ("d", "v4", "2026-03-03")]
+# five frames a second of the small world's day 2: three drives of it, two vehicles on two days, are a batch
+# the suite can afford that a worker can be killed in with drives still to come
+DRIVES = [("a", "v2", "2026-03-02"), ("b", "v3", "2026-03-02"), ("c", "v2", "2026-03-03")]
 
 
 def _manifest(path, world, rows, bad=None):
@@ -92,7 +93,7 @@ def cluster():
 
 def test_a_batch_on_two_worker_processes_equals_the_serial_run_though_a_worker_is_killed_mid_drive(
         trained, small_world, tmp_path, cluster, run_cli):
-    """Four drives, two vehicles a day: perceived in two worker processes, one of them SIGKILLed after it has
+    """Three drives, two vehicles on two days: perceived in two worker processes, one of them SIGKILLed after it has
     staged and perceived its drive. The drive runs again on another worker; the store gets each drive's five
     versions once, in the manifest's order, and the same changes, signs and belief as the serial run."""
     manifest = _manifest(tmp_path / "night.csv", small_world, DRIVES)
@@ -109,7 +110,7 @@ def test_a_batch_on_two_worker_processes_equals_the_serial_run_though_a_worker_i
         done = update.run_manifest(s, manifest, engine="dask", scheduler=c.scheduler_address)
     killer.join(timeout=5)
     assert killed, "no worker reached the pause point"
-    assert [r["drive"] for r, _ in done] == ["a", "b", "c", "d"]
+    assert [r["drive"] for r, _ in done] == [d for d, _, _ in DRIVES]
     workers = {rep["observe"]["worker"] for _, rep in done}
     assert all(rep["observe"]["worker_peak_mb"] > 0 for _, rep in done)
     assert all(not w.endswith(f":{killed[0]}") for w in workers)   # the killed worker's drive was done again

@@ -347,13 +347,22 @@ def paste_signs(rng, img, boxes, count, size=(10, 56), photos=None, n_photos=0):
             picture = draw_sign(SIGN_CLASSES[int(rng.integers(len(SIGN_CLASSES)))], 64)
         else:
             picture = photos[int(rng.integers(len(photos)))]
-        sign = _warp_sign(rng, picture, s)
-        a = sign[..., 3:].astype(np.float32) / 255.0
-        _blend(img[y:y + s, x:x + s], sign, a)
-        ys, xs = np.nonzero(a[..., 0] > 0.5)
-        if len(xs):   # the plate's own extent (a plate is wider than tall)
-            boxes.append((float(x + xs.min()), float(y + ys.min()), float(x + xs.max() + 1), float(y + ys.max() + 1)))
+        box = paste_sign(rng, img, picture, x, y, s)
+        if box is not None:
+            boxes.append(box)
     return boxes
+
+
+def paste_sign(rng, img, picture, x, y, size):
+    """``picture`` (64x64 BGRA) warped (:func:`_warp_sign`) into the ``size``-pixel square of ``img`` at
+    (``x``, ``y``), in place; returns the plate's own box (a plate is wider than tall), None if none shows."""
+    sign = _warp_sign(rng, picture, size)
+    a = sign[..., 3:].astype(np.float32) / 255.0
+    _blend(img[y:y + size, x:x + size], sign, a)
+    ys, xs = np.nonzero(a[..., 0] > 0.5)
+    if not len(xs):
+        return None
+    return float(x + xs.min()), float(y + ys.min()), float(x + xs.max() + 1), float(y + ys.max() + 1)
 
 
 def spot_frames(real=(), worlds=(), every=3, width=SPOT_WIDTH, paste=0.0, seed=0, photos=None, photo_share=0.0):
