@@ -57,6 +57,9 @@ def _train_cmd(kind):
     @click.option("--spot-paste-photos", type=click.FloatRange(0, 1), default=0.0, show_default=True,
                   help="Detector only, with --gtsrb and --spot-paste: the share of the frames given drawn signs "
                        "that also get 1-2 GTSRB photographs of signs (masked by their plate's outline).")
+    @click.option("--photo-copies", type=click.IntRange(0, 20), default=0, show_default=True,
+                  help="Detector only, with --gtsrb: the classifier also learns each GTSRB photograph (masked by "
+                       "its plate's outline) pasted this many times on synthetic streets at dashcam sizes.")
     @click.option("--camvid", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
                   help="Segmenter only: CamVid as SegNet splits it (its train split is used).")
     @click.option("--loss", type=click.Choice(training_mod.SEG_LOSSES), default="ce", show_default=True,
@@ -81,15 +84,15 @@ def _train_cmd(kind):
                   help="Segmenter only: the peak learning rate.  [default: 3e-3; 1e-3 with --start]")
     @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, spot_real_share,
-            spot_paste, spot_paste_photos, camvid, loss, real_share, box_share, box_zoom, focus, paste, start, lr,
-            quiet):
+            spot_paste, spot_paste_photos, photo_copies, camvid, loss, real_share, box_share, box_zoom, focus, paste,
+            start, lr, quiet):
         rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
             options = training_mod.TrainOptions(
                 out=output, epochs=epochs, worlds=tuple(worlds), seed=seed, coco=tuple(coco), mtsd=tuple(mtsd),
                 gtsdb=gtsdb, gtsdb_range=rng, gtsrb=gtsrb, camvid=camvid, spot_steps=spot_steps,
                 spot_real_share=spot_real_share, spot_paste=spot_paste,
-                spot_paste_photos=spot_paste_photos, loss=loss,
+                spot_paste_photos=spot_paste_photos, photo_copies=photo_copies, loss=loss,
                 real_share=real_share, focus=focus, box_share=box_share, box_zoom=box_zoom, paste=paste, start=start,
                 lr=lr,
                 command=shlex.join(["mapstore", *sys.argv[1:]]))

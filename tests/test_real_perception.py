@@ -92,6 +92,24 @@ def test_gtsrb_and_camvid_readers():
     assert np.all(mapped[raw == 11] == 255) and set(np.unique(mapped)) <= set(range(8)) | {255}
 
 
+def test_gtsrb_photographs_are_pasted_on_other_streets_for_the_classifier():
+    """``train detector --photo-copies``: each photograph, with its class, pasted on background crops at a
+    dashcam's sizes, boxed as the spotter boxes: a classifier crop that shows the photographed face and
+    the street it was pasted on, not the crop it came in."""
+    need_realdata()
+    photos, names = datasets.read_gtsrb_photos(GTSRB_CROPS, min_px=24, with_classes=True)
+    assert len(names) == len(photos) and set(names) <= set(DET_CLASSES)
+    street = np.zeros((360, 640, 3), np.uint8)
+    street[:, :, 1] = 200                                          # a green street: what is not green is sign
+    pick = [names.index("regulatory--yield--g1"), names.index("regulatory--stop--g1")]
+    x, n = training_data.photo_composites(np.random.default_rng(0), [street], photos[pick], [names[i] for i in pick], 3)
+    assert x.shape == (6, 32, 32, 3) and n == ["regulatory--yield--g1"] * 3 + ["regulatory--stop--g1"] * 3
+    for crop in x:
+        green = (crop[..., 1] > 150) & (crop[..., 0] < 60) & (crop[..., 2] < 60)
+        assert 0.02 < green.mean() < 0.9   # the face with some street around it
+    assert len({c.tobytes() for c in x}) == 6
+
+
 def test_gtsrb_photographs_are_cut_to_their_plate_and_pasted_as_signs_for_the_spotter(tmp_path):
     """``train detector --spot-paste-photos``: GTSRB crops, cut to their region of interest and masked by
     their plate's outline (a yield is a point-down triangle, a limit a disc), pasted into spotter frames
@@ -596,4 +614,6 @@ def test_a_box_refiner_is_trained_for_a_kept_spotter_and_classifier(tmp_path, ru
     res = run_cli("train", "detector", "--start", "real", "--world", world, "--gtsrb", GTSRB_CROPS,
                   "-o", tmp_path / "no")
     assert res.exit_code == 8 and "leave out --gtsrb" in res.output, res.output
+    res = run_cli("train", "detector", "--photo-copies", "2", "--world", world, "-o", tmp_path / "no")
+    assert res.exit_code == 8 and "give --gtsrb DIR" in res.output, res.output
     assert not (tmp_path / "no.safetensors").exists()

@@ -210,11 +210,12 @@ def plate_mask(outline, size):
     return m
 
 
-def read_gtsrb_photos(root, size=64, min_px=24):
+def read_gtsrb_photos(root, size=64, min_px=24, with_classes=False):
     """The sign photographs of a GTSRB-layout folder as (N, size, size, 4) BGRA: each crop at least
     ``min_px`` wide, cut to its region of interest and masked by its plate's outline (GTSRB_OUTLINES), so
-    that it can be pasted into a frame as a sign and not as a square of another street."""
-    out = []
+    that it can be pasted into a frame as a sign and not as a square of another street. ``with_classes``:
+    (photos, map class names)."""
+    out, names = [], []
     for path, (x0, y0, x1, y1), cid in _gtsrb_rows(root):
         if x1 - x0 + 1 < min_px:
             continue
@@ -222,9 +223,10 @@ def read_gtsrb_photos(root, size=64, min_px=24):
         bgra = np.dstack([cv2.resize(face, (size, size), interpolation=cv2.INTER_AREA),
                           plate_mask(GTSRB_OUTLINES.get(cid, "round"), size)])
         out.append(bgra)
+        names.append(map_class(cid))
     if not out:
         raise BadInput(f"{root}: no GTSRB crop of at least {min_px} px to paste")
-    return np.stack(out)
+    return (np.stack(out), names) if with_classes else np.stack(out)
 
 
 def read_coco_frames(json_path, images_dir=None):

@@ -56,6 +56,7 @@ from mapstore.perception.training_data import (
     background_frames,
     composites,
     cutouts,
+    photo_composites,
     rare_pixels,
     real_negatives,
     real_seg_crops,
@@ -254,6 +255,7 @@ class DetectorRecipe:
     spot_paste_photos: float = 0.0   # the share of those frames also given 1-2 GTSRB photographs (with gtsrb)
     refine_epochs: int = 10   # the box refiner's (0: none)
     refine_copies: int = 40   # jittered copies of each real box the refiner learns from
+    photo_copies: int = 0   # composites of each GTSRB photograph the classifier learns (with gtsrb)
     refine_copies_synthetic: int = 6   # ... of each synthetic box (every third frame of the worlds)
     refine_shift: float = 0.3   # how far the refiner's training boxes are moved (a share of their size)
     refine_scale: float = 0.3   # ... and resized (the sigma of a log-normal factor)
@@ -347,7 +349,8 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
     net.spot.load_state_dict(spot.state_dict())
     miner = for_inference(spot)   # the spotter alone, to mine its false alarms
 
-    x, y = composites(rng, background_frames(worlds), n_per_class=n_per_class)
+    backgrounds = background_frames(worlds)
+    x, y = composites(rng, backgrounds, n_per_class=n_per_class)
     hard = []
     for w in worlds:
         for bp in sorted(Path(w).glob("truth/boxes_day*.json")):
@@ -362,6 +365,10 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
     rx, rn = real_training_crops(rng, gtsdb, gtsrb)
     if extra is not None and len(extra[0]):
         rx, rn = np.concatenate([rx, extra[0]]), list(rn) + list(extra[1])
+    n_photo = 0
+    if gtsrb is not None and recipe.photo_copies:
+        px, pn = photo_composites(rng, backgrounds, *read_gtsrb_photos(gtsrb, with_classes=True), recipe.photo_copies)
+        rx, rn, n_photo = np.concatenate([rx, px]), list(rn) + pn, len(px)
     parts_x = [x] + ([np.stack(hard)] if hard else []) + ([rx] if len(rx) else [])
     parts_y = [y] + ([np.full(len(hard), bg, np.int64)] if hard else []) + \
         ([np.array([DET_CLASSES.index(n) for n in rn], np.int64)] if len(rx) else [])
@@ -384,7 +391,8 @@ def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, ext
                 **(dict(refiner=refiner) if refiner else {}),
                 training=dict(worlds=[str(w) for w in worlds], gtsdb_frames=len(gtsdb),
                               gtsdb_boxes=sum(len(b) for _, b in gtsdb), gtsrb=str(gtsrb) if gtsrb else None,
-                              samples=len(x), hard_negatives=len(hard), real_samples=len(rx), epochs=epochs,
+                              samples=len(x), hard_negatives=len(hard), real_samples=len(rx),
+                              photo_composites=n_photo, epochs=epochs,
                               batch=batch, seed=seed, n_per_class=n_per_class))
     if out:
         save_model(net, out, card)
@@ -417,6 +425,7 @@ class TrainOptions:
     spot_real_share: float | None = None
     spot_paste: float = 0.0
     spot_paste_photos: float = 0.0
+    photo_copies: int = 0
     loss: str = "ce"
     real_share: float = 0.6
     focus: float = 0.0
@@ -432,6 +441,9 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
     """``mapstore train detector|segmenter``: train on training worlds and the real labelled sets of
     ``options``, save safetensors + card; returns (card, weights path)."""
     o = options
+    if kind == "detector" and o.photo_copies and not o.gtsrb:
+        raise BadInput("--photo-copies pastes the GTSRB photographs of --gtsrb on synthetic streets for the "
+                       "classifier: give --gtsrb DIR too")
     if kind == "detector" and o.spot_paste_photos and not (o.gtsrb and o.spot_paste):
         raise BadInput("--spot-paste-photos pastes GTSRB photographs into the frames that --spot-paste gives drawn "
                        "signs: give --gtsrb DIR and --spot-paste P too")
@@ -452,7 +464,8 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
         entry = card["training"]
     elif kind == "detector" and o.start:
         # the start's spotter and classifier are kept: the sets only they learn from would be ignored
-        ignored = [flag for flag, given in (("--coco", coco), ("--mtsd", mtsd), ("--gtsrb", gtsrb)) if given]
+        ignored = [flag for flag, given in (("--coco", coco), ("--mtsd", mtsd), ("--gtsrb", gtsrb),
+                                            ("--photo-copies", o.photo_copies)) if given]
         if ignored:
             raise BadInput(f"--start {o.start} keeps that detector's classifier and trains only its box refiner, "
                            f"which learns from --gtsdb and the worlds: leave out {', '.join(ignored)}, or train a "
@@ -475,7 +488,7 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
         frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
         recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, spot_steps=o.spot_steps,
                                 spot_real_share=o.spot_real_share, spot_paste=o.spot_paste,
-                                spot_paste_photos=o.spot_paste_photos)
+                                spot_paste_photos=o.spot_paste_photos, photo_copies=o.photo_copies)
         net, card = train_detector(worlds, recipe, progress=progress, extra=extra, gtsdb=frames, gtsrb=gtsrb)
         card["training"]["real_skipped_labels"] = skipped
         entry = card["training"]

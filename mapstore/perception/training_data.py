@@ -149,23 +149,7 @@ def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
     bg_list = list(backgrounds)
     for k, cls in enumerate(SIGN_CLASSES):
         for _ in range(n_per_class):
-            bg = bg_list[rng.integers(len(bg_list))]
-            size = int(rng.integers(10, 70))
-            H, W = bg.shape[:2]
-            y, x = int(rng.integers(0, H - size - 1)), int(rng.integers(0, W - size - 1))
-            pad = int(size * rng.uniform(0.05, 0.3))
-            patch = bg[max(0, y - pad):y + size + pad, max(0, x - pad):x + size + pad].copy()
-            sign = _warp_sign(rng, draw_sign(cls, 64), size)
-            oy, ox = min(pad, y), min(pad, x)
-            a = sign[..., 3:].astype(np.float32) / 255.0
-            if rng.random() < 0.15:  # occlusion by a pole or a branch
-                c0 = int(rng.integers(0, size))
-                a[:, c0:c0 + max(1, size // 6)] = 0
-            _blend(patch[oy:oy + size, ox:ox + size], sign, a)
-            # the box as the spotter gives it (shifted, resized), with the classifier's context around it
-            jitter = rng.uniform(-0.12, 0.12, 4) * size
-            box = (ox + jitter[0], oy + jitter[1], ox + size + jitter[2], oy + size + jitter[3])
-            xs.append(crop_box(patch, pad_box(box)))
+            xs.append(_composite_crop(rng, bg_list, draw_sign(cls, 64)))
             ys.append(k)
     n_neg = int(neg_per_class * n_per_class * len(SIGN_CLASSES) / 4)
     for _ in range(n_neg):
@@ -176,6 +160,38 @@ def composites(rng, backgrounds, n_per_class=120, neg_per_class=1.5):
         xs.append(crop_box(bg, (x, y, x + size, y + size)))
         ys.append(DET_CLASSES.index(BACKGROUND))
     return np.stack(xs), np.array(ys, np.int64)
+
+
+def photo_composites(rng, backgrounds, photos, names, copies):
+    """Classifier crops of sign photographs (:func:`datasets.read_gtsrb_photos` with its class names), each
+    pasted ``copies`` times on background crops as :func:`composites` pastes drawn signs: the classifier
+    must read a photographed face at a dashcam's sizes on another street, not only its own crop with the
+    sky or the wall it was photographed against (a backlit yield is a dark triangle on white)."""
+    bg_list = list(backgrounds)
+    xs = [_composite_crop(rng, bg_list, photo) for photo in photos for _ in range(copies)]
+    return (np.stack(xs) if xs else np.zeros((0, CROP, CROP, 3), np.uint8)), [n for n in names for _ in range(copies)]
+
+
+def _composite_crop(rng, bg_list, picture, size_range=(10, 70), occlude=0.15):
+    """One classifier crop: ``picture`` (64x64 BGRA) warped and pasted on a random place of a random
+    background, sometimes cut by a pole or a branch, boxed as the spotter gives boxes."""
+    bg = bg_list[rng.integers(len(bg_list))]
+    size = int(rng.integers(*size_range))
+    H, W = bg.shape[:2]
+    y, x = int(rng.integers(0, H - size - 1)), int(rng.integers(0, W - size - 1))
+    pad = int(size * rng.uniform(0.05, 0.3))
+    patch = bg[max(0, y - pad):y + size + pad, max(0, x - pad):x + size + pad].copy()
+    sign = _warp_sign(rng, picture, size)
+    oy, ox = min(pad, y), min(pad, x)
+    a = sign[..., 3:].astype(np.float32) / 255.0
+    if rng.random() < occlude:  # occlusion by a pole or a branch
+        c0 = int(rng.integers(0, size))
+        a[:, c0:c0 + max(1, size // 6)] = 0
+    _blend(patch[oy:oy + size, ox:ox + size], sign, a)
+    # the box as the spotter gives it (shifted, resized), with the classifier's context around it
+    jitter = rng.uniform(-0.12, 0.12, 4) * size
+    box = (ox + jitter[0], oy + jitter[1], ox + size + jitter[2], oy + size + jitter[3])
+    return crop_box(patch, pad_box(box))
 
 
 def background_frames(worlds, every=7, max_frames=200):
