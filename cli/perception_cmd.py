@@ -79,13 +79,17 @@ def _train_cmd(kind):
     @click.option("--start", default=None, metavar="MODEL",
                   help="Segmenter: fine-tune these weights (a shipped name such as 'real', or a path without "
                        "suffix) instead of a fresh net. Detector: keep this detector's spotter and classifier and "
-                       "train only its box refiner (--epochs are the refiner's, default 10).")
+                       "train only its box refiner (--epochs are the refiner's, default 10), or with --stage "
+                       "classifier only its classifier, keeping its refiner.")
+    @click.option("--stage", type=click.Choice(["refiner", "classifier"]), default="refiner", show_default=True,
+                  help="Detector only, with --start: the part trained again. The classifier learns from the same "
+                       "sets as in a whole detector's training (--gtsdb, --gtsrb, --photo-copies, --coco, --mtsd).")
     @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
                   help="Segmenter only: the peak learning rate.  [default: 3e-3; 1e-3 with --start]")
     @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, spot_real_share,
             spot_paste, spot_paste_photos, photo_copies, camvid, loss, real_share, box_share, box_zoom, focus, paste,
-            start, lr, quiet):
+            start, stage, lr, quiet):
         rng = _frame_range(gtsdb_frames)
         with progress_bar(quiet) as cb:
             options = training_mod.TrainOptions(
@@ -94,12 +98,12 @@ def _train_cmd(kind):
                 spot_real_share=spot_real_share, spot_paste=spot_paste,
                 spot_paste_photos=spot_paste_photos, photo_copies=photo_copies, loss=loss,
                 real_share=real_share, focus=focus, box_share=box_share, box_zoom=box_zoom, paste=paste, start=start,
-                lr=lr,
+                stage=stage, lr=lr,
                 command=shlex.join(["mapstore", *sys.argv[1:]]))
             card, out = training_mod.train(kind, work, options, progress=cb)
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
-        # with --start a detector keeps its spotter and classifier: what was trained is the refiner
-        t = card["refiner"] if kind == "detector" and start else card["training"]
+        # with --start a detector keeps its spotter: what was trained is the refiner or the classifier
+        t = card["refiner"] if kind == "detector" and start and stage == "refiner" else card["training"]
         click.echo(f"trained the {kind} on {t.get('frames', t.get('samples'))} samples in {t['seconds']:.0f} s "
                    f"({t['threads']} threads); weights in {weights_file(out, '.safetensors')}, card beside them")
         for label, r in held.items():

@@ -245,21 +245,26 @@ def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
 
 
 def test_detector_training_on_real_and_synthetic_data_tiny(tmp_path):
-    """The box classifier trained on a few real frames and a tiny world (CI-sized), behind the shipped
-    spotter: its weights load, and its best detection of a real frame is a labelled sign."""
+    """`train detector --start real --stage classifier`, CI-sized: a box classifier trained on a few real
+    frames, the GTSRB crops and photographs and a tiny world, behind the shipped spotter and refiner, both
+    kept: its weights load, its card keeps the start's training, and its best detection of a real frame is
+    a labelled sign."""
     need_realdata()
     world = tmp_path / "w"
     synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
     frames = datasets.read_gtsdb(GTSDB, 100, 107)
     shipped = detector_mod.Detector("real")
-    recipe = training.DetectorRecipe(epochs=1, n_per_class=4, refine_epochs=0)   # the classifier alone
-    net, card = training.train_detector([world], recipe, out=tmp_path / "det", gtsdb=frames, gtsrb=None,
-                                        spotter=shipped.net.spot)
-    assert card["training"]["gtsdb_frames"] == 8 and card["training"]["real_samples"] > 0
+    recipe = training.DetectorRecipe(epochs=1, n_per_class=4, photo_copies=1)
+    net, card = training.retrain_classifier("real", [world], frames, GTSRB_CROPS, recipe=recipe)
+    t = card["training"]
+    assert t["gtsdb_frames"] == 8 and t["real_samples"] > t["photo_composites"] > 900
+    assert t["start"] == "real" and t["start_training"] == shipped.card["training"] and "evaluation" not in card
+    save_model(net, tmp_path / "det", card)
     det = detector_mod.Detector(tmp_path / "det")
-    assert det.two_stage and det.classes == DET_CLASSES
-    assert all(torch.equal(a, b) for a, b in zip(det.net.spot.state_dict().values(),
-                                                  shipped.net.spot.state_dict().values()))   # the spotter kept
+    assert det.two_stage and det.classes == DET_CLASSES and det.card["refiner"] == shipped.card["refiner"]
+    for part, kept in (("spot", True), ("box", True), ("cls", False)):
+        same = zip(getattr(det.net, part).state_dict().values(), getattr(shipped.net, part).state_dict().values())
+        assert all(torch.equal(a, b) for a, b in same) == kept, part
     hits = 0
     for path, boxes in frames:
         out = det.detect(cv2.imread(str(path)))
@@ -616,4 +621,10 @@ def test_a_box_refiner_is_trained_for_a_kept_spotter_and_classifier(tmp_path, ru
     assert res.exit_code == 8 and "leave out --gtsrb" in res.output, res.output
     res = run_cli("train", "detector", "--photo-copies", "2", "--world", world, "-o", tmp_path / "no")
     assert res.exit_code == 8 and "give --gtsrb DIR" in res.output, res.output
+    # a classifier trained again keeps the start's spotter: what only the spotter learns by is refused
+    res = run_cli("train", "detector", "--start", "real", "--stage", "classifier", "--spot-paste", "0.5",
+                  "--world", world, "-o", tmp_path / "no")
+    assert res.exit_code == 8 and "leave out --spot-paste" in res.output, res.output
+    res = run_cli("train", "detector", "--stage", "classifier", "--world", world, "-o", tmp_path / "no")
+    assert res.exit_code == 8 and "give --start MODEL" in res.output, res.output
     assert not (tmp_path / "no.safetensors").exists()

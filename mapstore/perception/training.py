@@ -4,7 +4,7 @@
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -316,6 +316,31 @@ def add_refiner(start, worlds, gtsdb=(), recipe=DetectorRecipe(), progress=None)
     return net, card
 
 
+def retrain_classifier(start, worlds, gtsdb=(), gtsrb=None, extra=None, recipe=DetectorRecipe(), progress=None):
+    """A detector's spotter and box refiner (weights ``start``) with a new classifier trained for that spotter
+    as :func:`train_detector` trains one (its step 2, the same sets); returns (DetectorNet, card): the start's
+    card whose ``training`` entry is the new classifier's, the start's own kept in it as ``start_training``."""
+    path = det_weights_path(start)
+    card = read_card(path)
+    if "spotter" not in card:
+        raise BadInput(f"{path.name} is not a two-stage detector (no spotter): there is no spotter to keep")
+    refined = "refiner" in card
+    old = DetectorNet(len(card["classes"]), refiner=refined)
+    load_weights(old, path)
+    new, new_card = train_detector(worlds, replace(recipe, refine_epochs=0), progress=progress, extra=extra,
+                                   gtsdb=gtsdb, gtsrb=gtsrb, spotter=old.spot)
+    net = DetectorNet(len(new_card["classes"]), refiner=refined)
+    net.spot.load_state_dict(old.spot.state_dict())
+    net.cls.load_state_dict(new.cls.state_dict())
+    if refined:   # the refiner learnt the spotter's boxes, not the classifier's answers: it still fits
+        net.box.load_state_dict(old.box.state_dict())
+    net.eval()
+    card = {k: v for k, v in card.items() if k != "evaluation"}   # the evaluation was of the old classifier
+    card["classes"] = new_card["classes"]
+    card["training"] = dict(new_card["training"], start=str(start), start_training=card.get("training"))
+    return net, card
+
+
 def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, extra=None, gtsdb=(), gtsrb=None,
                    spotter=None):
     """Train the two-stage detector; returns (DetectorNet, card).
@@ -409,7 +434,9 @@ class TrainOptions:
     folders) add real frames and crops. Segmenter: ``camvid`` (its ``train`` split) adds real frames,
     ``real_share`` of each batch; ``gtsdb`` adds box-labelled frames (:func:`sign_box_labels`), ``box_share``;
     ``loss``, ``focus``, ``paste``, ``box_zoom``: see :class:`SegmenterRecipe`; ``start``: a segmenter to fine-tune (a
-    shipped name or a path), ``lr``: the peak rate (default 3e-3, 1e-3 when fine-tuning)."""
+    shipped name or a path), ``lr``: the peak rate (default 3e-3, 1e-3 when fine-tuning). A detector ``start`` keeps
+    that detector's spotter and trains its ``stage``: the box refiner (:func:`add_refiner`) or the classifier
+    (:func:`retrain_classifier`)."""
 
     out: Path | None = None
     epochs: int | None = None
@@ -433,6 +460,7 @@ class TrainOptions:
     box_zoom: float = 0.6
     paste: float = 0.0
     start: str | None = None
+    stage: str = "refiner"
     lr: float | None = None
     command: str | None = None   # the command line, written into the card so that it can be run again
 
@@ -447,6 +475,9 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
     if kind == "detector" and o.spot_paste_photos and not (o.gtsrb and o.spot_paste):
         raise BadInput("--spot-paste-photos pastes GTSRB photographs into the frames that --spot-paste gives drawn "
                        "signs: give --gtsrb DIR and --spot-paste P too")
+    if o.stage != "refiner" and not (kind == "detector" and o.start):
+        raise BadInput(f"--stage {o.stage} is the part of a detector to train again: give --start MODEL, the detector "
+                       f"whose spotter is kept")
     worlds, out, epochs, seed, coco, mtsd = o.worlds, o.out, o.epochs, o.seed, o.coco, o.mtsd
     gtsdb, gtsdb_range, gtsrb, camvid = o.gtsdb, o.gtsdb_range, o.gtsrb, o.camvid
     worlds = [Path(w) for w in worlds] if worlds else training_worlds(workdir, progress=progress)
@@ -462,6 +493,19 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
         net, card = train_segmenter(worlds, recipe, progress=progress, real=real, boxes=boxes, start=start)
         card["training"]["camvid"] = str(camvid) if camvid else None
         entry = card["training"]
+    elif kind == "detector" and o.start and o.stage == "classifier":
+        # the start's spotter (and refiner) are kept: the settings only the spotter learns by would be ignored
+        ignored = [flag for flag, given in (("--spot-real-share", o.spot_real_share), ("--spot-paste", o.spot_paste),
+                                            ("--spot-paste-photos", o.spot_paste_photos)) if given]
+        if ignored:
+            raise BadInput(f"--start {o.start} --stage classifier keeps that detector's spotter and trains only its "
+                           f"classifier: leave out {', '.join(ignored)}, or train a whole detector without --start")
+        extra, skipped = _extra_crops(coco, mtsd)
+        frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
+        recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, photo_copies=o.photo_copies)
+        net, card = retrain_classifier(o.start, worlds, frames, gtsrb, extra, recipe, progress=progress)
+        card["training"]["real_skipped_labels"] = skipped
+        entry = card["training"]
     elif kind == "detector" and o.start:
         # the start's spotter and classifier are kept: the sets only they learn from would be ignored
         ignored = [flag for flag, given in (("--coco", coco), ("--mtsd", mtsd), ("--gtsrb", gtsrb),
@@ -475,16 +519,7 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
         net, card = add_refiner(o.start, worlds, frames, recipe, progress=progress)
         entry = card["refiner"]   # --epochs are the refiner's
     elif kind == "detector":
-        extra_x, extra_n, skipped = [], [], 0
-        for c in coco:
-            x, n, k = crops_from_coco(c)
-            extra_x.append(x), extra_n.extend(n)
-            skipped += k
-        for m in mtsd:
-            x, n, k = crops_from_mtsd(m)
-            extra_x.append(x), extra_n.extend(n)
-            skipped += k
-        extra = (np.concatenate(extra_x), extra_n) if extra_x else None
+        extra, skipped = _extra_crops(coco, mtsd)
         frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
         recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, spot_steps=o.spot_steps,
                                 spot_real_share=o.spot_real_share, spot_paste=o.spot_paste,
@@ -502,6 +537,17 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
     card["licences"] = DATA_LICENCES
     save_model(net, out, card)
     return card, out
+
+
+def _extra_crops(coco, mtsd):
+    """The classifier's crops of COCO files and MTSD folders: ((crops, class names) or None, labels skipped)."""
+    xs, names, skipped = [], [], 0
+    for read, sources in ((crops_from_coco, coco), (crops_from_mtsd, mtsd)):
+        for source in sources:
+            x, n, k = read(source)
+            xs.append(x), names.extend(n)
+            skipped += k
+    return ((np.concatenate(xs), names) if xs else None), skipped
 
 
 # what each real set allows (their READMEs), written into the cards of models trained on them

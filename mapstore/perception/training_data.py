@@ -168,7 +168,10 @@ def photo_composites(rng, backgrounds, photos, names, copies):
     must read a photographed face at a dashcam's sizes on another street, not only its own crop with the
     sky or the wall it was photographed against (a backlit yield is a dark triangle on white)."""
     bg_list = list(backgrounds)
-    xs = [_composite_crop(rng, bg_list, photo) for photo in photos for _ in range(copies)]
+    # no pole or branch drawn across: a photograph brings its own (twigs, stickers, shadows); and small to
+    # middling sizes, where a dark or washed-out face is hardest to read (GTSRB crops are themselves small)
+    xs = [_composite_crop(rng, bg_list, photo, size_range=(10, 60), occlude=0.0)
+          for photo in photos for _ in range(copies)]
     return (np.stack(xs) if xs else np.zeros((0, CROP, CROP, 3), np.uint8)), [n for n in names for _ in range(copies)]
 
 
@@ -184,7 +187,7 @@ def _composite_crop(rng, bg_list, picture, size_range=(10, 70), occlude=0.15):
     sign = _warp_sign(rng, picture, size)
     oy, ox = min(pad, y), min(pad, x)
     a = sign[..., 3:].astype(np.float32) / 255.0
-    if rng.random() < occlude:  # occlusion by a pole or a branch
+    if occlude and rng.random() < occlude:  # occlusion by a pole or a branch
         c0 = int(rng.integers(0, size))
         a[:, c0:c0 + max(1, size // 6)] = 0
     _blend(patch[oy:oy + size, ox:ox + size], sign, a)
