@@ -137,18 +137,20 @@ def test_a_store_another_process_writes_exits_6(cmd, tmp_path, run_cli, monkeypa
         assert s.head() == 1 and s.count("semantic_signs") == 1
 
 
-@pytest.mark.parametrize("point", ["filling", "stage"])
-def test_ctrl_c_mid_stage_exits_130_and_keeps_the_previous_version(tmp_path, tmp_path_factory, point):
+@pytest.mark.parametrize("point,ignored", [("filling", False), ("stage", False), ("stage", True)])
+def test_ctrl_c_mid_stage_exits_130_and_keeps_the_previous_version(tmp_path, tmp_path_factory, point, ignored):
     """Ctrl-C while ingest decodes frames into its folder (``filling``) and inside its write transaction
     (``stage``). The stage waits at that step (folders.pause_point) until the signal comes, so the
-    signal cannot land before or after the step however busy the cores are."""
+    signal cannot land before or after the step however busy the cores are; also where the test itself
+    runs with SIGINT ignored (``ignored``: a background job), which the process would inherit."""
     p = tmp_path / "map.gpkg"
     Store.create(p).close()
     before = file_digest(p)
     flag = tmp_path_factory.mktemp("pause") / "paused"
     env = dict(os.environ, MAPSTORE_PAUSE_AT=f"{point}:{flag}")
+    ignore = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if ignored else None
     proc = subprocess.Popen([mapstore_exe(), "ingest", str(p), *WRITERS["ingest"]],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, preexec_fn=ignore)
     deadline = time.time() + 300   # only a bound on a broken run: the wait ends when the stage says it waits
     while not flag.exists() or not flag.read_text():
         assert proc.poll() is None and time.time() < deadline, proc.communicate()

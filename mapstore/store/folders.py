@@ -36,6 +36,10 @@ def pause_point(name):
             f.write(str(os.getpid()))
     except FileExistsError:
         return
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        # started with SIGINT ignored (nohup, a shell's background job): Python then installs no handler, and
+        # the test's Ctrl-C, the one signal it waits for, would never end the wait
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     while True:
         signal.pause()   # SIGINT's handler raises KeyboardInterrupt here, as in any step of the stage
 
