@@ -2,6 +2,7 @@
 
 import csv
 import datetime as dt
+import subprocess
 import sys
 from pathlib import Path
 
@@ -12,7 +13,7 @@ from conftest import REALDATA, need, need_realdata
 
 from mapstore.errors import BadInput
 from mapstore.geo import distance_m
-from mapstore.io import embedded, gps
+from mapstore.io import embedded, gps, lens
 from mapstore.io import video as video_mod
 from mapstore.stages import ingest
 from mapstore.store.store import Store
@@ -71,6 +72,30 @@ def test_video_with_a_camm_track_ingests_without_gps_as_with_the_track_file(tiny
     assert own["frames"] == given["frames"] and list(a["time"]) == list(b["time"])
     err = distance_m(a.geometry.x.to_numpy(), a.geometry.y.to_numpy(), b.geometry.x.to_numpy(), b.geometry.y.to_numpy())
     assert err.max() < 0.1, err.max()
+
+
+def test_one_exiftool_run_gives_a_videos_track_and_its_lens(tiny_world, tmp_path, monkeypatch):
+    """Ingest reads a video's embedded GPS and then the focal its metadata gives: ExifTool runs once, and
+    again once the file changes."""
+    video = tmp_path / "camm.mp4"
+    WRITERS["camm"](tiny_world / "day1" / "video.mp4", video, _fixes(tiny_world))
+    subprocess.run(["exiftool", "-q", "-XMP-exif:FocalLengthIn35mmFormat=28", "-XMP-tiff:Model=Dash 1",
+                    "-overwrite_original", str(video)], check=True)
+    runs = []
+    real_run = subprocess.run
+
+    def counting(args, *a, **k):
+        runs.append(args)
+        return real_run(args, *a, **k)
+
+    monkeypatch.setattr(subprocess, "run", counting)
+    with Store.create(tmp_path / "m.gpkg") as s:
+        r = ingest.run(s, video, "d", "v")
+    assert r["gps_source"] == "embedded:camm.mp4" and r["lens"]["source"] == "FocalLengthIn35mmFormat 28 mm, Dash 1"
+    assert len([a for a in runs if a[0] == embedded.exiftool()]) == 1, runs
+    real_run(["exiftool", "-q", "-XMP-exif:FocalLengthIn35mmFormat=35", "-overwrite_original", str(video)], check=True)
+    assert embedded.cached_record(video) is None and embedded.read_embedded(video) is not None
+    assert lens.read_lens(video, 640, 360)["focal_35mm"] == 35.0
 
 
 def test_gps_given_comes_before_the_embedded_track(tiny_world, tmp_path):

@@ -13,6 +13,7 @@ import json
 import logging
 import shutil
 import subprocess
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -58,12 +59,28 @@ def read_clock(path):
         return None
 
 
-def read_exiftool(path):
-    """The GPS fixes ExifTool finds embedded in ``path`` as a Track, or None if there are none."""
+# the last few files' ExifTool records, by (path, inode, size, modification time): ingest reads a video's GPS and
+# then its lens from the same record, and reading a long video takes ExifTool seconds
+_RECORDS = OrderedDict()
+_KEEP_RECORDS = 4
+
+
+def _record_key(path):
+    st = path.stat()
+    return str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def exiftool_record(path):
+    """ExifTool's ``-ee -n -json -G3`` record of ``path``: every tag, the file's own in the ``Main:`` group and
+    each embedded sample in its own ``DocN:`` group; {} if it reads nothing, None when ExifTool is missing.
+    The record is kept while the file is unchanged (:func:`cached_record`)."""
     exe = exiftool()
     if exe is None:
         return None
     path = Path(path)
+    key = _record_key(path)
+    if key in _RECORDS:
+        return _RECORDS[key]
     try:
         # -n: numbers, not degrees-minutes strings; -G3: each sample its own "DocN:" group
         run = subprocess.run([exe, "-ee", "-n", "-json", "-G3", "-api", "LargeFileSupport=1", str(path)],
@@ -77,8 +94,26 @@ def read_exiftool(path):
         meta = {}
     if not meta:
         log.debug("exiftool read nothing of %s: %s", path, run.stderr.strip())
+    _RECORDS[key] = meta
+    while len(_RECORDS) > _KEEP_RECORDS:
+        _RECORDS.popitem(last=False)
+    return meta
+
+
+def cached_record(path):
+    """The record :func:`exiftool_record` already read of ``path`` as it is now, else None (nothing is run)."""
+    try:
+        return _RECORDS.get(_record_key(Path(path)))
+    except OSError:
         return None
-    return track_from_exiftool(meta, path.name)
+
+
+def read_exiftool(path):
+    """The GPS fixes ExifTool finds embedded in ``path`` as a Track, or None if there are none."""
+    meta = exiftool_record(path)
+    if not meta:
+        return None
+    return track_from_exiftool(meta, Path(path).name)
 
 
 def track_from_exiftool(meta, name):

@@ -12,7 +12,7 @@ import math
 import subprocess
 from pathlib import Path
 
-from mapstore.io.embedded import _number, exiftool
+from mapstore.io.embedded import _number, cached_record, exiftool
 
 log = logging.getLogger(__name__)
 
@@ -34,12 +34,16 @@ def read_lens(path, width, height):
         return None
     path = Path(path)
     tags = ["FocalLengthIn35mmFormat", "FocalLength", "ScaleFactor35efl", "Make", "Model"]
-    try:
-        run = subprocess.run([exe, "-n", "-json", "-api", "LargeFileSupport=1", *(f"-{t}" for t in tags),
-                              str(path)], capture_output=True, text=True, timeout=120, check=False)
-        meta = json.loads(run.stdout)[0] if run.stdout.strip() else {}
-    except (subprocess.TimeoutExpired, json.JSONDecodeError, IndexError):
-        meta = {}
+    record = cached_record(path)   # the GPS reader's, when it ran ExifTool on this file: no second run
+    if record is not None:
+        meta = {t: record[f"Main:{t}"] for t in tags if f"Main:{t}" in record}
+    else:   # only these tags: quicker than the whole record with its embedded samples
+        try:
+            run = subprocess.run([exe, "-n", "-json", "-api", "LargeFileSupport=1", *(f"-{t}" for t in tags),
+                                  str(path)], capture_output=True, text=True, timeout=120, check=False)
+            meta = json.loads(run.stdout)[0] if run.stdout.strip() else {}
+        except (subprocess.TimeoutExpired, json.JSONDecodeError, IndexError):
+            meta = {}
     f35, how = _number(meta.get("FocalLengthIn35mmFormat")), "FocalLengthIn35mmFormat"
     if not f35 and _number(meta.get("FocalLength")) and _number(meta.get("ScaleFactor35efl")):
         f35, how = meta["FocalLength"] * meta["ScaleFactor35efl"], "FocalLength x ScaleFactor35efl"
