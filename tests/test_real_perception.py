@@ -92,6 +92,24 @@ def test_gtsrb_and_camvid_readers():
     assert np.all(mapped[raw == 11] == 255) and set(np.unique(mapped)) <= set(range(8)) | {255}
 
 
+def test_a_gtsrb_table_with_a_damaged_row_is_named(tmp_path):
+    """One reader of the GTSRB layout for training and for ``synth --real-faces``: a row it cannot read is
+    named with its table, and a folder without tables is refused, before any crop is read."""
+    from mapstore.io import gtsrb
+    from mapstore.synth import faces
+
+    stop = tmp_path / "stop"
+    stop.mkdir()
+    (stop / "GT-00014.csv").write_text("Filename;Width;Height;Roi.X1;Roi.Y1;Roi.X2;Roi.Y2;ClassId\n"
+                                       "a.ppm;30;30;5;5;25;25;14\nb.ppm;30;30;5;5;25;;14\n")
+    rows = gtsrb.rows(tmp_path)
+    assert next(rows) == (stop / "a.ppm", (5.0, 5.0, 25.0, 25.0), 14)
+    with pytest.raises(BadInput, match="GT-00014.csv: a row without"):
+        next(rows)
+    with pytest.raises(BadInput, match="holds no GTSRB-layout folders"):
+        faces.read_faces(stop)
+
+
 def test_gtsrb_photographs_are_pasted_on_other_streets_for_the_classifier():
     """``train detector --photo-copies``: each photograph, with its class, pasted on background crops at a
     dashcam's sizes, boxed as the spotter boxes: a classifier crop that shows the photographed face and

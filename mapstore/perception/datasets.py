@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from mapstore.errors import BadInput
+from mapstore.io import gtsrb
 from mapstore.perception.detector import crop_box
 from mapstore.perception.nets import CROP, SEG_INPUT
 from mapstore.taxonomy import SEG_CLASSES, SIGN_CLASSES, map_class
@@ -159,19 +160,6 @@ def read_gtsdb(root, first=None, last=None):
     return out
 
 
-def _gtsrb_rows(root):
-    """(crop path, region of interest, class id) of every row of a GTSRB-layout folder's GT-NNNNN.csv files."""
-    root = Path(root)
-    csvs = sorted(root.glob("*/GT-*.csv"))
-    if not csvs:
-        raise BadInput(f"{root}: no */GT-*.csv; the GTSRB layout is one folder a class with its GT-NNNNN.csv")
-    for c in csvs:
-        for line in c.read_text().splitlines()[1:]:
-            p = line.strip().split(";")
-            if len(p) >= 8:
-                yield c.parent / p[0], tuple(float(v) for v in p[3:7]), int(p[7])
-
-
 def _read_crop(path):
     img = cv2.imread(str(path))
     if img is None:
@@ -183,7 +171,7 @@ def read_gtsrb(root):
     """Sign crops of a folder in the GTSRB training layout: one folder a class, each with GT-NNNNN.csv
     (``Filename;Width;Height;Roi.X1;Roi.Y1;Roi.X2;Roi.Y2;ClassId``). Returns (crops, map class names)."""
     crops, names = [], []
-    for path, roi, cid in _gtsrb_rows(root):
+    for path, roi, cid in gtsrb.rows(root):
         crops.append(crop_box(_read_crop(path), roi))
         names.append(map_class(cid))
     return np.array(crops).reshape(-1, CROP, CROP, 3), names
@@ -216,7 +204,7 @@ def read_gtsrb_photos(root, size=64, min_px=24, with_classes=False):
     that it can be pasted into a frame as a sign and not as a square of another street. ``with_classes``:
     (photos, map class names)."""
     out, names = [], []
-    for path, (x0, y0, x1, y1), cid in _gtsrb_rows(root):
+    for path, (x0, y0, x1, y1), cid in gtsrb.rows(root):
         if x1 - x0 + 1 < min_px:
             continue
         face = _read_crop(path)[int(y0):int(y1) + 1, int(x0):int(x1) + 1]
