@@ -79,13 +79,18 @@ def _train_cmd(kind):
     @click.option("--start", default=None, metavar="MODEL",
                   help="Segmenter: fine-tune these weights (a shipped name such as 'real', or a path without "
                        "suffix) instead of a fresh net. Detector: keep this detector's spotter and classifier and "
-                       "train only its box refiner (--epochs are the refiner's, default 10), or with --stage "
-                       "classifier only its classifier, keeping its refiner.")
-    @click.option("--stage", type=click.Choice(["refiner", "classifier"]), default="refiner", show_default=True,
+                       "train only its box refiner (--epochs are the refiner's, default 10); with --stage "
+                       "classifier only its classifier, keeping its refiner; with --stage spotter its spotter "
+                       "further, keeping the rest.")
+    @click.option("--stage", type=click.Choice(["refiner", "classifier", "spotter"]), default="refiner",
+                  show_default=True,
                   help="Detector only, with --start: the part trained again. The classifier learns from the same "
-                       "sets as in a whole detector's training (--gtsdb, --gtsrb, --photo-copies, --coco, --mtsd).")
+                       "sets as in a whole detector's training (--gtsdb, --gtsrb, --photo-copies, --coco, --mtsd); "
+                       "the spotter goes on from its weights for --spot-steps, with the --spot-* settings, "
+                       "--gtsdb and --gtsrb.")
     @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
-                  help="Segmenter only: the peak learning rate.  [default: 3e-3; 1e-3 with --start]")
+                  help="The peak learning rate of a segmenter, or of a spotter trained further (--stage "
+                       "spotter).  [default: segmenter 3e-3, 1e-3 with --start; spotter 1e-3]")
     @quiet_opt
     def cmd(work, worlds, output, epochs, seed, coco, mtsd, gtsdb, gtsdb_frames, gtsrb, spot_steps, spot_real_share,
             spot_paste, spot_paste_photos, photo_copies, camvid, loss, real_share, box_share, box_zoom, focus, paste,
@@ -102,8 +107,10 @@ def _train_cmd(kind):
                 command=shlex.join(["mapstore", *sys.argv[1:]]))
             card, out = training_mod.train(kind, work, options, progress=cb)
         held = eval_perception.held_out(kind, out, gtsdb=gtsdb, gtsdb_range=rng, camvid=camvid)
-        # with --start a detector keeps its spotter: what was trained is the refiner or the classifier
-        t = card["refiner"] if kind == "detector" and start and stage == "refiner" else card["training"]
+        # with --start a detector keeps all but one part: say what that part learned
+        t = card["training"]
+        if kind == "detector" and start:
+            t = dict(refiner=card.get("refiner"), spotter=card["spotter"].get("fine_tune"), classifier=t)[stage]
         click.echo(f"trained the {kind} on {t.get('frames', t.get('samples'))} samples in {t['seconds']:.0f} s "
                    f"({t['threads']} threads); weights in {weights_file(out, '.safetensors')}, card beside them")
         for label, r in held.items():

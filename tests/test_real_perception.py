@@ -262,6 +262,28 @@ def test_a_real_photo_end_to_end_finds_its_stop_sign(tmp_path, run_cli):
     assert again[cols].reset_index(drop=True).equals(d[cols].reset_index(drop=True))
 
 
+def test_a_spotter_is_trained_further_behind_a_kept_classifier_and_refiner(tmp_path):
+    """`train detector --start real --stage spotter`, CI-sized: the spotter goes on from the shipped one on
+    GTSDB frames and a tiny world's frames given drawn signs and GTSRB photographs; the classifier and refiner
+    are the shipped ones, and the card says how the spotter was trained further, twice over."""
+    need_realdata()
+    world = tmp_path / "w"
+    synth(world, seed=5, length_m=60, days=1, width=320, height=180, fps=5, labels_every=5)
+    frames = datasets.read_gtsdb(GTSDB, 100, 103)
+    recipe = training.DetectorRecipe(spot_steps=2, spot_real_share=0.5, spot_paste=1.0, spot_paste_photos=1.0)
+    net, card = training.fine_tune_spotter("real", [world], frames, GTSRB_CROPS, recipe, lr=1e-4)
+    shipped = detector_mod.Detector("real")
+    t = card["spotter"]["fine_tune"]
+    assert t["start"] == "real" and t["steps"] == 2 and t["real_frames"] == 4 and t["frames"] > 5
+    assert t["paste_photos"] == 1.0 and "evaluation" not in card and card["refiner"] == shipped.card["refiner"]
+    for part, kept in (("spot", False), ("box", True), ("cls", True)):
+        same = zip(getattr(net, part).state_dict().values(), getattr(shipped.net, part).state_dict().values())
+        assert all(torch.equal(a, b) for a, b in same) == kept, part
+    save_model(net, tmp_path / "det", card)
+    _, again = training.fine_tune_spotter(tmp_path / "det", [world], frames, None, recipe, lr=1e-4)
+    assert again["spotter"]["fine_tune"]["start_fine_tune"] == t and again["spotter"]["fine_tune"]["gtsrb"] is None
+
+
 def test_detector_training_on_real_and_synthetic_data_tiny(tmp_path):
     """`train detector --start real --stage classifier`, CI-sized: a box classifier trained on a few real
     frames, the GTSRB crops and photographs and a tiny world, behind the shipped spotter and refiner, both
@@ -645,4 +667,7 @@ def test_a_box_refiner_is_trained_for_a_kept_spotter_and_classifier(tmp_path, ru
     assert res.exit_code == 8 and "leave out --spot-paste" in res.output, res.output
     res = run_cli("train", "detector", "--stage", "classifier", "--world", world, "-o", tmp_path / "no")
     assert res.exit_code == 8 and "give --start MODEL" in res.output, res.output
+    res = run_cli("train", "detector", "--start", "real", "--stage", "spotter", "--epochs", "3", "--world", world,
+                  "-o", tmp_path / "no")
+    assert res.exit_code == 8 and "leave out --epochs" in res.output, res.output
     assert not (tmp_path / "no.safetensors").exists()

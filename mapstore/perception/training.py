@@ -2,6 +2,7 @@
 (the data they are made of: :mod:`mapstore.perception.training_data`).
 """
 
+import copy
 import math
 import time
 from dataclasses import dataclass, replace
@@ -341,6 +342,47 @@ def retrain_classifier(start, worlds, gtsdb=(), gtsrb=None, extra=None, recipe=D
     return net, card
 
 
+# a spotter trained further needs no long warm-up: its weights are good already
+FINE_TUNE_WARMUP = 0.1
+
+
+def fine_tune_spotter(start, worlds, gtsdb=(), gtsrb=None, recipe=DetectorRecipe(), lr=1e-3, progress=None):
+    """A detector's classifier and box refiner (weights ``start``) behind its spotter trained further for
+    ``recipe.spot_steps`` steps, as :func:`train_detector` trains one: the ``worlds``' frames, ``spot_paste`` of
+    them given drawn signs and ``spot_paste_photos`` of those also GTSRB photographs of ``gtsrb``, and the GTSDB
+    frames ``gtsdb``, ``spot_real_share`` of every batch. Returns (DetectorNet, card): the start's card, its
+    ``spotter`` entry with a ``fine_tune`` entry (an earlier one kept in it as ``start_fine_tune``)."""
+    path = det_weights_path(start)
+    card = read_card(path)
+    if "spotter" not in card:
+        raise BadInput(f"{path.name} is not a two-stage detector (no spotter): there is no spotter to train further")
+    net = DetectorNet(len(card["classes"]), refiner="refiner" in card)
+    load_weights(net, path)
+    gtsdb = list(gtsdb)
+    share = recipe.spot_real_share if gtsdb else None
+    photo_share = recipe.spot_paste_photos if gtsrb is not None else 0.0
+    paste = dict(paste=recipe.spot_paste, photo_share=photo_share,
+                 photos=read_gtsrb_photos(gtsrb) if photo_share else None)
+    if share is None:
+        frames, real = spot_frames(gtsdb, worlds, seed=recipe.seed, **paste), None
+    else:
+        frames, real = spot_frames((), worlds, seed=recipe.seed, **paste), spot_frames(gtsdb, ())
+    spot = train_spotter(frames, steps=recipe.spot_steps, lr=lr, seed=recipe.seed, progress=progress, real=real,
+                         real_share=share or 0.5, start=net.spot, warmup=FINE_TUNE_WARMUP)
+    net.spot.load_state_dict(spot.state_dict())
+    net.eval()
+    card = {k: v for k, v in card.items() if k != "evaluation"}   # the evaluation was of the start's spotter
+    spotter = dict(card["spotter"])
+    earlier = spotter.pop("fine_tune", None)
+    spotter["fine_tune"] = dict(start=str(start), steps=recipe.spot_steps, lr=lr, warmup=FINE_TUNE_WARMUP,
+                                real_share=share, paste=recipe.spot_paste, paste_photos=photo_share,
+                                frames=len(frames), real_frames=len(real or ()), gtsdb_frames=len(gtsdb),
+                                worlds=[str(w) for w in worlds], gtsrb=str(gtsrb) if gtsrb else None,
+                                seed=recipe.seed, **(dict(start_fine_tune=earlier) if earlier else {}))
+    card["spotter"] = spotter
+    return net, card
+
+
 def train_detector(worlds, recipe=DetectorRecipe(), out=None, progress=None, extra=None, gtsdb=(), gtsrb=None,
                    spotter=None):
     """Train the two-stage detector; returns (DetectorNet, card).
@@ -436,7 +478,8 @@ class TrainOptions:
     ``loss``, ``focus``, ``paste``, ``box_zoom``: see :class:`SegmenterRecipe`; ``start``: a segmenter to fine-tune (a
     shipped name or a path), ``lr``: the peak rate (default 3e-3, 1e-3 when fine-tuning). A detector ``start`` keeps
     that detector's spotter and trains its ``stage``: the box refiner (:func:`add_refiner`) or the classifier
-    (:func:`retrain_classifier`)."""
+    (:func:`retrain_classifier`); or ``stage`` spotter trains that spotter further (:func:`fine_tune_spotter`,
+    ``lr`` its peak rate, default 1e-3)."""
 
     out: Path | None = None
     epochs: int | None = None
@@ -493,6 +536,18 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
         net, card = train_segmenter(worlds, recipe, progress=progress, real=real, boxes=boxes, start=start)
         card["training"]["camvid"] = str(camvid) if camvid else None
         entry = card["training"]
+    elif kind == "detector" and o.start and o.stage == "spotter":
+        # the start's classifier and refiner are kept: what only they learn from would be ignored
+        ignored = [flag for flag, given in (("--coco", coco), ("--mtsd", mtsd), ("--photo-copies", o.photo_copies),
+                                            ("--epochs", epochs)) if given]
+        if ignored:
+            raise BadInput(f"--start {o.start} --stage spotter keeps that detector's classifier and refiner and "
+                           f"trains its spotter further (for --spot-steps): leave out {', '.join(ignored)}")
+        frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
+        recipe = DetectorRecipe(seed=seed, spot_steps=o.spot_steps, spot_real_share=o.spot_real_share,
+                                spot_paste=o.spot_paste, spot_paste_photos=o.spot_paste_photos)
+        net, card = fine_tune_spotter(o.start, worlds, frames, gtsrb, recipe, lr=o.lr or 1e-3, progress=progress)
+        entry = card["spotter"]["fine_tune"]
     elif kind == "detector" and o.start and o.stage == "classifier":
         # the start's spotter (and refiner) are kept: the settings only the spotter learns by would be ignored
         ignored = [flag for flag, given in (("--spot-real-share", o.spot_real_share), ("--spot-paste", o.spot_paste),
@@ -559,14 +614,16 @@ DATA_LICENCES = {
 }
 
 
-def train_spotter(frames, steps=3000, batch=16, lr=3e-3, seed=0, progress=None, real=None, real_share=0.5):
-    """Train the sign spotter on :func:`spot_frames` crops (AdamW, one-cycle); returns the net. ``real``:
-    more spotter frames, ``real_share`` of every batch drawn from them."""
+def train_spotter(frames, steps=3000, batch=16, lr=3e-3, seed=0, progress=None, real=None, real_share=0.5,
+                  start=None, warmup=0.3):
+    """Train the sign spotter on :func:`spot_frames` crops (AdamW, one-cycle, ``warmup`` of the steps rising);
+    returns the net. ``real``: more spotter frames, ``real_share`` of every batch drawn from them; ``start``: a
+    trained SpotNet to go on from (a copy is trained)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    net = SpotNet()
+    net = SpotNet() if start is None else copy.deepcopy(start)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=warmup)
     net.train()
     n_real = int(round(real_share * batch)) if real else 0
     for step in range(steps):
