@@ -93,7 +93,7 @@ def test_gtsrb_and_camvid_readers():
 
 
 def test_a_gtsrb_table_with_a_damaged_row_is_named(tmp_path):
-    """One reader of the GTSRB layout for training and for ``synth --real-faces``: a row it cannot read is
+    """The training's reader of the GTSRB layout, and ``synth --real-faces``'s: a row it cannot read is
     named with its table, and a folder without tables is refused, before any crop is read."""
     from mapstore.io import gtsrb
     from mapstore.synth import faces

@@ -1,7 +1,6 @@
 """The GTSRB training layout (Stallkamp et al., IJCNN 2011): one folder a class, each with its GT-NNNNN.csv
-(``Filename;Width;Height;Roi.X1;Roi.Y1;Roi.X2;Roi.Y2;ClassId``) beside the crops it names. One reader for the
-detector's training sets (:mod:`mapstore.perception.datasets`) and the synthetic worlds' photographed faces
-(:mod:`mapstore.synth.faces`); it needs neither torch nor OpenCV, so ``mapstore synth`` stays light."""
+(``Filename;Width;Height;Roi.X1;Roi.Y1;Roi.X2;Roi.Y2;ClassId``) beside the crops it names: the tables of the
+detector's training sets (:mod:`mapstore.perception.datasets`), read by column name."""
 
 import csv
 from pathlib import Path

@@ -7,26 +7,37 @@ every class of the map that GTSRB has, the largest crop of its track, cut to its
 masked by the drawn sign's own shape. Classes GTSRB lacks keep their drawn faces.
 """
 
+import csv
+from pathlib import Path
+
 import cv2
 import numpy as np
 
 from mapstore.errors import BadInput
-from mapstore.io import gtsrb
 from mapstore.synth.signs import draw_sign
 from mapstore.taxonomy import GTSRB_CLASSES, SIGN_CLASSES
 
 
 def read_faces(folder):
     """{map class: BGR face photograph} of every class of the synthetic worlds that ``folder`` has."""
+    # its own reading of the GTSRB tables, not mapstore.io.gtsrb's: synth imports nothing of the pipeline
+    # (tests/test_layout.py): the worlds that test the pipeline are made apart from it
+    folder = Path(folder)
+    tables = sorted(folder.glob("*/GT-*.csv"))
+    if not tables:
+        raise BadInput(f"{folder} holds no GTSRB-layout folders (CLASS/GT-NNNNN.csv beside the crops); give the "
+                       f"folder of a GTSRB training set")
     best = {}
-    for path, roi, cid in gtsrb.rows(folder):
-        cls = GTSRB_CLASSES.get(cid)
-        if cls not in SIGN_CLASSES:
-            continue
-        x0, y0, x1, y1 = (int(v) for v in roi)
-        area = (x1 - x0) * (y1 - y0)
-        if area > best.get(cls, (0, None, None))[0]:
-            best[cls] = (area, path, (x0, y0, x1, y1))
+    for table in tables:
+        with open(table, newline="", encoding="utf-8") as f:
+            for row in csv.DictReader(f, delimiter=";"):
+                cls = GTSRB_CLASSES.get(int(row["ClassId"]))
+                if cls not in SIGN_CLASSES:
+                    continue
+                x0, y0, x1, y1 = (int(row[k]) for k in ("Roi.X1", "Roi.Y1", "Roi.X2", "Roi.Y2"))
+                area = (x1 - x0) * (y1 - y0)
+                if area > best.get(cls, (0, None, None))[0]:
+                    best[cls] = (area, table.parent / row["Filename"], (x0, y0, x1, y1))
     faces = {}
     for cls, (_, path, (x0, y0, x1, y1)) in sorted(best.items()):
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
