@@ -296,15 +296,22 @@ def train_refiner(gtsdb, worlds, recipe=DetectorRecipe(), progress=None):
     return net, entry
 
 
-def add_refiner(start, worlds, gtsdb=(), recipe=DetectorRecipe(), progress=None):
-    """A detector's spotter and classifier (weights ``start``) with a box refiner trained for them;
-    returns (DetectorNet, card): the start's card with a ``refiner`` entry."""
+def _two_stage_start(start, why):
+    """(DetectorNet with the weights ``start``, its card) of a two-stage detector that a stage starts from;
+    ``why``: what the stage needs the spotter for, said when ``start`` has none."""
     path = det_weights_path(start)
     card = read_card(path)
     if "spotter" not in card:
-        raise BadInput(f"{path.name} is not a two-stage detector (no spotter): a box refiner needs one")
-    old = DetectorNet(len(card["classes"]), refiner="refiner" in card)
-    load_weights(old, path)
+        raise BadInput(f"{path.name} is not a two-stage detector (no spotter): {why}")
+    net = DetectorNet(len(card["classes"]), refiner="refiner" in card)
+    load_weights(net, path)
+    return net, card
+
+
+def add_refiner(start, worlds, gtsdb=(), recipe=DetectorRecipe(), progress=None):
+    """A detector's spotter and classifier (weights ``start``) with a box refiner trained for them;
+    returns (DetectorNet, card): the start's card with a ``refiner`` entry."""
+    old, card = _two_stage_start(start, "a box refiner needs one")
     box, entry = train_refiner(gtsdb, worlds, recipe, progress)
     net = DetectorNet(len(card["classes"]), refiner=True)
     net.spot.load_state_dict(old.spot.state_dict())
@@ -321,13 +328,8 @@ def retrain_classifier(start, worlds, gtsdb=(), gtsrb=None, extra=None, recipe=D
     """A detector's spotter and box refiner (weights ``start``) with a new classifier trained for that spotter
     as :func:`train_detector` trains one (its step 2, the same sets); returns (DetectorNet, card): the start's
     card whose ``training`` entry is the new classifier's, the start's own kept in it as ``start_training``."""
-    path = det_weights_path(start)
-    card = read_card(path)
-    if "spotter" not in card:
-        raise BadInput(f"{path.name} is not a two-stage detector (no spotter): there is no spotter to keep")
+    old, card = _two_stage_start(start, "there is no spotter to keep")
     refined = "refiner" in card
-    old = DetectorNet(len(card["classes"]), refiner=refined)
-    load_weights(old, path)
     new, new_card = train_detector(worlds, replace(recipe, refine_epochs=0), progress=progress, extra=extra,
                                    gtsdb=gtsdb, gtsrb=gtsrb, spotter=old.spot)
     net = DetectorNet(len(new_card["classes"]), refiner=refined)
@@ -352,12 +354,7 @@ def fine_tune_spotter(start, worlds, gtsdb=(), gtsrb=None, recipe=DetectorRecipe
     them given drawn signs and ``spot_paste_photos`` of those also GTSRB photographs of ``gtsrb``, and the GTSDB
     frames ``gtsdb``, ``spot_real_share`` of every batch. Returns (DetectorNet, card): the start's card, its
     ``spotter`` entry with a ``fine_tune`` entry (an earlier one kept in it as ``start_fine_tune``)."""
-    path = det_weights_path(start)
-    card = read_card(path)
-    if "spotter" not in card:
-        raise BadInput(f"{path.name} is not a two-stage detector (no spotter): there is no spotter to train further")
-    net = DetectorNet(len(card["classes"]), refiner="refiner" in card)
-    load_weights(net, path)
+    net, card = _two_stage_start(start, "there is no spotter to train further")
     gtsdb = list(gtsdb)
     share = recipe.spot_real_share if gtsdb else None
     photo_share = recipe.spot_paste_photos if gtsrb is not None else 0.0
