@@ -148,9 +148,16 @@ def _echo_frames_result(label, r):
             click.echo(f"  the card's windowed gate (window {g['window_factor']:g} x the box, at least "
                        f"{g['window_min_share']:g} of the frame), both stages: accepts {r['accepted_windowed']:.3f}; "
                        f"{_share(r['false_accepted_windowed'])} of the boxes without a sign")
+        if "accepted_with_classifier" in r:
+            click.echo(f"  as the pipeline applies it (the default detector's classifier gives a box at least "
+                       f"{r['classifier_least_sign_probability']:.2f} sign, as a detection needs, and the segmenter "
+                       f"accepts it): accepts {r['accepted_with_classifier']:.3f}; "
+                       f"{_share(r['false_accepted_with_classifier'])} of the boxes without a sign")
         for w, v in r["by_width"].items():
             if v["boxes"]:
                 win = f", windowed {v['accepted_windowed']:.2f}" if "accepted_windowed" in v else ""
+                if "accepted_with_classifier" in v:
+                    win += f", with classifier {v['accepted_with_classifier']:.2f}"
                 click.echo(f"  {w:<12} {v['boxes']:>5} signs: accepted {v['accepted']:.2f} "
                            f"(observe {v['accepted_observe']:.2f}{win})")
     elif "ap_any" in r:

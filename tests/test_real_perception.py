@@ -212,6 +212,9 @@ def test_the_shipped_real_segmenter_sees_real_street_frames(run_cli):
     # more of the real signs, few more empty places
     assert gate["windowed_gate"]["chosen_on"] == "gtsdb 500-699", gate
     assert gate["accepted_windowed"] > gate["accepted"] + 0.2 and gate["false_accepted_windowed"] < 0.1, gate
+    # as the pipeline applies it, with the default detector's classifier: the same real signs, few empty places
+    assert gate["accepted_with_classifier"] > gate["accepted_windowed"] - 0.05, gate
+    assert gate["false_accepted_with_classifier"] < 0.05, gate
     from mapstore.perception.segmenter import Segmenter
 
     synthetic = eval_perception.eval_sign_gate(Segmenter("synthetic"), datasets.read_gtsdb(GTSDB, 750, 799))
@@ -459,6 +462,21 @@ def test_the_sign_gate_accepts_a_box_the_segmenter_calls_sign_and_not_one_beside
     assert r["boxes"] == 1 and r["accepted"] == 1.0 and r["accepted_observe"] == 1.0
     assert r["false_boxes"] == 1 and r["false_accepted"] == 0.0
     assert r["by_width"]["80+ px"] == dict(boxes=1, accepted=1.0, accepted_observe=1.0)
+
+    class KnownClassifier:   # the pipeline's gate: a box the classifier calls background is no detection
+        least_sign_probability = 0.16
+
+        def __init__(self, p):
+            self.p = p
+
+        def sign_probability(self, frame, boxes):
+            return np.full(len(boxes), self.p)
+
+    for p, accepted in ((0.9, 1.0), (0.1, 0.0)):
+        r = eval_perception.eval_sign_gate(KnownSegmentation(), [(frame, [(box, "regulatory--stop--g1")])],
+                                           detector=KnownClassifier(p))
+        assert r["accepted"] == 1.0 and r["accepted_with_classifier"] == accepted, (p, r)
+        assert r["false_accepted_with_classifier"] == 0.0 and r["classifier_least_sign_probability"] == 0.16
 
 
 class _RedIsSign(torch.nn.Module):

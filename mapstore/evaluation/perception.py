@@ -113,12 +113,13 @@ def eval_detector(detector, world, day=2, min_box_px=10, every=1, segmenter=None
 
 
 def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=(700, 799), coco=None, images=None,
-             plot=None, camvid=None, split="val", calibrate_gate=None):
+             plot=None, camvid=None, split="val", calibrate_gate=None, detector=None):
     """``mapstore eval detector|segmenter`` on held-out synthetic worlds and real labelled frames (GTSDB,
     COCO, CamVid); ``gtsdb_frames`` is the (first, last) GTSDB frame number; with ``record`` the figures go
     into the model card, with ``plot`` a precision-recall PNG. ``calibrate_gate`` (first, last): the
     segmenter's windowed sign gate chosen on those GTSDB frames (or, a path, on that synthetic world's day 1)
-    and written into its card first."""
+    and written into its card first. ``detector``: the weights whose classifier joins the segmenter's sign
+    gate on GTSDB (the default's)."""
     results = {}
     if kind == "segmenter":
         seg = Segmenter(weights)
@@ -134,7 +135,8 @@ def evaluate(kind, worlds, weights=None, record=False, gtsdb=None, gtsdb_frames=
             results[f"camvid {split}"] = eval_segmenter_frames(seg, x, y)
         if gtsdb:
             a, b = gtsdb_frames
-            results[f"sign gate, gtsdb {a}-{b}"] = eval_sign_gate(seg, read_gtsdb(gtsdb, a, b))
+            results[f"sign gate, gtsdb {a}-{b}"] = eval_sign_gate(seg, read_gtsdb(gtsdb, a, b),
+                                                                  detector=load_detector(detector))
         path = seg_weights_path(weights)
     elif kind == "detector":
         seg = Segmenter() if (MODELS_DIR / "segmenter.safetensors").exists() else None
@@ -197,7 +199,7 @@ def _full_supports(p, boxes, W, H):
     return [[box_support(m, b, W, H) for m in masks] for b in boxes]
 
 
-def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0):
+def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0, detector=None):
     """How the sign gate of build-map and observe treats real boxed signs ([(image path, [(box, class)])]).
 
     The gate keeps a detection track when its boxes are at least MIN_BOX_SUPPORT sign by the segmenter
@@ -206,6 +208,11 @@ def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0):
     Returns the share of true boxes each rule accepts, by box width in the frame's pixels, and the share of
     boxes of the same size at a random place of the same frame, touching no true box, that it accepts
     (false acceptances).
+
+    With a ``detector``, ``accepted_with_classifier`` is the gate as the pipeline applies it: a box reaches
+    the segmenter only as a detection, so it must also hold the least sign probability a detection can have
+    by the detector's classifier (:attr:`Detector.least_sign_probability`), and the segmenter's rule
+    (windowed where calibrated) must accept it.
     """
     gate = getattr(segmenter, "sign_gate", None)
     true, false, width = [], [], []
@@ -215,6 +222,11 @@ def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0):
         if gate:
             for r, s in zip(rows, segmenter.box_supports(img, p, boxes + free)):
                 r.append(s)
+        if detector is not None:
+            # the classifier's verdict as a support: the segmenter's own (last column) where it says sign
+            least = detector.least_sign_probability
+            for r, q in zip(rows, detector.sign_probability(img, boxes + free)):
+                r.append(r[-1] if q >= least else 0.0)
         true += rows[:len(boxes)]
         false += rows[len(boxes):]
         width += [b[2] - b[0] for b in boxes]
@@ -222,6 +234,8 @@ def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0):
     if not len(true):
         raise BadInput("no boxed sign in these frames to test the sign gate on")
     rules = dict(accepted=0, accepted_observe=1, **({"accepted_windowed": 2} if gate else {}))
+    if detector is not None:
+        rules["accepted_with_classifier"] = len(rules)
     edges = (0,) + tuple(widths) + (np.inf,)
     by_width = {}
     for a, b in zip(edges[:-1], edges[1:]):
@@ -230,6 +244,8 @@ def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0):
             boxes=int(m.sum()), **{k: float(true[m, i].mean()) if m.any() else None for k, i in rules.items()})
     out = dict(frames=len(frames), boxes=len(true), gate=MIN_BOX_SUPPORT, false_boxes=len(false), by_width=by_width,
                windowed_gate=dict(gate) if gate else None)
+    if detector is not None:
+        out["classifier_least_sign_probability"] = detector.least_sign_probability
     for k, i in rules.items():
         out[k] = float(true[:, i].mean())
         out["false_" + k] = float(false[:, i].mean()) if len(false) else None
@@ -401,6 +417,6 @@ def held_out(kind, weights, gtsdb=None, gtsdb_range=(100, 699), camvid=None):
         if camvid and (Path(camvid) / "val").is_dir():
             res["camvid val"] = eval_segmenter_frames(seg, *read_camvid(camvid, "val"))
         if held:
-            res[f"sign gate, gtsdb held out {span}"] = eval_sign_gate(seg, held)
+            res[f"sign gate, gtsdb held out {span}"] = eval_sign_gate(seg, held, detector=load_detector())
     _record(weights, res)
     return res

@@ -242,6 +242,24 @@ class Detector:
         ok = (boxes[:, 2] - boxes[:, 0] >= 2) & (boxes[:, 3] - boxes[:, 1] >= 2)
         return [tuple(float(v) for v in b) for b in boxes[ok]], heat[ok]
 
+    @property
+    def least_sign_probability(self):
+        """The least classifier probability of a sign that a detection can have: two-stage, the score is
+        sqrt(heat x sign probability) with heat at most 1; otherwise the class's own probability."""
+        return self.threshold ** 2 if self.two_stage else self.threshold
+
+    @torch.no_grad()
+    def sign_probability(self, frame_bgr, boxes):
+        """The classifier's probability that each box (frame pixels) holds a sign of any class, from the crop
+        :meth:`detect` gives it."""
+        if not len(boxes):
+            return np.zeros(0)
+        crops = [crop_box(frame_bgr, pad_box(b) if self.two_stage else b) for b in boxes]
+        x = to_tensor(crops).contiguous(memory_format=torch.channels_last)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+            logits = self.infer_net(x)
+        return 1.0 - torch.softmax(logits.float(), 1).numpy()[:, self.classes.index(BACKGROUND)]
+
     @torch.no_grad()
     def detect(self, frame_bgr, sign_prob=None):
         if self.two_stage:
