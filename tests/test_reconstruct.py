@@ -497,3 +497,43 @@ def test_key_frames_in_a_turn_are_a_few_degrees_apart_and_small_frames_keep_ever
     # every frame of the corner and near it stays a key frame of small frames
     corner = slice(int(60 / 0.8), int(60 / 0.8) + int(np.pi / 2 * 15 / 0.8))
     assert set(frames["image"][corner]) <= set(every["image"])
+
+
+def test_the_same_frames_give_the_same_matches(small_world, tmp_path):
+    """Matching (its CPU matcher on one thread, its geometric verification seeded) is a function of the
+    frames: run twice on a drive's frames, every pair has the same matches and the same inliers. On two
+    threads COLMAP's matcher gave a few pairs of such a drive other matches from run to run."""
+    import cv2
+
+    from mapstore.perception.datasets import video_frames
+
+    root = tmp_path / "frames"
+    root.mkdir()
+    names = []
+    for i, img in video_frames(small_world / "day1" / "video.mp4"):
+        if i % 2 == 0 and len(names) < 80:
+            names.append(f"{i:05d}.jpg")
+            cv2.imwrite(str(root / names[-1]), img)
+
+    def matched(tag):
+        db = tmp_path / f"{tag}.db"
+        sfm.extract(db, root, names, "SIMPLE_RADIAL", 1200, None, -1)
+        sfm.match_pairs(db, "sequential", pd.DataFrame(dict(image=names)), None, tmp_path)
+        con = sqlite3.connect(db)
+        try:
+            name = dict(con.execute("SELECT image_id, name FROM images"))
+            out = {}
+            for table in ("matches", "two_view_geometries"):
+                for pair, blob in con.execute(f"SELECT pair_id, data FROM {table}"):
+                    a, b = divmod(pair, 2147483647)
+                    m = np.frombuffer(blob or b"", np.uint32).reshape(-1, 2)
+                    if name[a] > name[b]:   # the same pair whichever image COLMAP numbered first
+                        a, b, m = b, a, m[:, ::-1]
+                    out[table, name[a], name[b]] = sorted(map(tuple, m.tolist()))
+            return out
+        finally:
+            con.close()
+
+    first, second = matched("a"), matched("b")
+    assert len(first) > 100 and first.keys() == second.keys()
+    assert [k for k in first if first[k] != second[k]] == []

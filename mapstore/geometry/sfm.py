@@ -227,17 +227,35 @@ def copy_database(db, dst):
 SEQUENTIAL_OVERLAP = 5
 
 
+# The same frames must give the same model. COLMAP's two-view RANSAC (the matchers' geometric verification)
+# draws from a random seed unless given one, and its CPU matcher, on more than one thread, matched a few
+# pairs of a drive differently from run to run (a pair's 252 matches became 24): one matching thread costs
+# little (the verification keeps its threads), and with both the same frames give the same matches
+VERIFICATION_SEED = 0
+MATCHING_THREADS = 1
+
+
+def verification_options(seed=VERIFICATION_SEED):
+    """COLMAP's two-view geometric verification, seeded so that the same frames give the same matches."""
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.ransac.random_seed = seed
+    return vo
+
+
 def match_pairs(db, matching, frames, enu, workdir):
     mo = pycolmap.FeatureMatchingOptions()
-    mo.num_threads = -1
+    mo.num_threads = MATCHING_THREADS
+    vo = verification_options()
     if matching == "sequential":
         po = pycolmap.SequentialPairingOptions()
         po.overlap = SEQUENTIAL_OVERLAP
         # loop detection would fetch a vocabulary tree and abort the process offline
         po.loop_detection = False
-        pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, verification_options=vo,
+                                  device=pycolmap.Device.cpu)
     elif matching == "exhaustive":
-        pycolmap.match_exhaustive(db, matching_options=mo, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(db, matching_options=mo, verification_options=vo,
+                                  device=pycolmap.Device.cpu)
     elif matching == "spatial":
         d = pycolmap.Database.open(str(db))
         try:
@@ -255,14 +273,16 @@ def match_pairs(db, matching, frames, enu, workdir):
         po.max_distance = 30.0
         po.max_num_neighbors = 20
         po.ignore_z = True
-        pycolmap.match_spatial(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
+        pycolmap.match_spatial(db, matching_options=mo, pairing_options=po, verification_options=vo,
+                                  device=pycolmap.Device.cpu)
     elif matching == "custom":
         pairs = _gps_pairs(frames, enu)
         path = Path(workdir) / "pairs.txt"
         path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
         po = pycolmap.ImportedPairingOptions()
         po.match_list_path = str(path)
-        pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
+        pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, verification_options=vo,
+                                  device=pycolmap.Device.cpu)
     else:
         check_matching(matching)
 
@@ -296,7 +316,8 @@ def mapping_options(refine_distortion, names=None, photos=False, seed=0, refine_
         opts.ba_global_max_num_iterations = 20
         opts.ba_global_max_refinements = 2
     opts.num_threads = -1
-    opts.random_seed = seed
+    # the pipeline's seed does not reach the mapper's own RANSAC (absolute pose) nor the triangulator's
+    opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = seed
     if names is not None:
         opts.image_names = list(names)
     return opts
