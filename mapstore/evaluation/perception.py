@@ -223,10 +223,11 @@ def eval_sign_gate(segmenter, frames, widths=(30, 50, 80), seed=0, detector=None
             for r, s in zip(rows, segmenter.box_supports(img, p, boxes + free)):
                 r.append(s)
         if detector is not None:
-            # the classifier's verdict as a support: the segmenter's own (last column) where it says sign
-            least = detector.least_sign_probability
+            # the segmenter's support (windowed where calibrated, else build-map's) where the classifier says
+            # sign, none where it says background
+            least, own = detector.least_sign_probability, 2 if gate else 0
             for r, q in zip(rows, detector.sign_probability(img, boxes + free)):
-                r.append(r[-1] if q >= least else 0.0)
+                r.append(r[own] if q >= least else 0.0)
         true += rows[:len(boxes)]
         false += rows[len(boxes):]
         width += [b[2] - b[0] for b in boxes]

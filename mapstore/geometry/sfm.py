@@ -254,8 +254,7 @@ def match_pairs(db, matching, frames, enu, workdir):
         pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, verification_options=vo,
                                   device=pycolmap.Device.cpu)
     elif matching == "exhaustive":
-        pycolmap.match_exhaustive(db, matching_options=mo, verification_options=vo,
-                                  device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(db, matching_options=mo, verification_options=vo, device=pycolmap.Device.cpu)
     elif matching == "spatial":
         d = pycolmap.Database.open(str(db))
         try:
@@ -274,7 +273,7 @@ def match_pairs(db, matching, frames, enu, workdir):
         po.max_num_neighbors = 20
         po.ignore_z = True
         pycolmap.match_spatial(db, matching_options=mo, pairing_options=po, verification_options=vo,
-                                  device=pycolmap.Device.cpu)
+                               device=pycolmap.Device.cpu)
     elif matching == "custom":
         pairs = _gps_pairs(frames, enu)
         path = Path(workdir) / "pairs.txt"
@@ -282,7 +281,7 @@ def match_pairs(db, matching, frames, enu, workdir):
         po = pycolmap.ImportedPairingOptions()
         po.match_list_path = str(path)
         pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, verification_options=vo,
-                                  device=pycolmap.Device.cpu)
+                                   device=pycolmap.Device.cpu)
     else:
         check_matching(matching)
 
