@@ -523,8 +523,10 @@ def test_the_same_frames_give_the_same_matches(small_world, tmp_path):
         try:
             name = dict(con.execute("SELECT image_id, name FROM images"))
             out = {}
-            for table in ("matches", "two_view_geometries"):
-                for pair, blob in con.execute(f"SELECT pair_id, data FROM {table}"):
+            queries = {"matches": "SELECT pair_id, data FROM matches",
+                       "two_view_geometries": "SELECT pair_id, data FROM two_view_geometries"}
+            for table, query in queries.items():
+                for pair, blob in con.execute(query):
                     a, b = divmod(pair, 2147483647)
                     m = np.frombuffer(blob or b"", np.uint32).reshape(-1, 2)
                     if name[a] > name[b]:   # the same pair whichever image COLMAP numbered first
