@@ -255,10 +255,14 @@ class Detector:
         if not len(boxes):
             return np.zeros(0)
         crops = [crop_box(frame_bgr, pad_box(b) if self.two_stage else b) for b in boxes]
+        return 1.0 - self._class_probabilities(crops)[:, self.classes.index(BACKGROUND)]
+
+    def _class_probabilities(self, crops):
+        """The classifier's class probabilities (N, classes) of box crops."""
         x = to_tensor(crops).contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             logits = self.infer_net(x)
-        return 1.0 - torch.softmax(logits.float(), 1).numpy()[:, self.classes.index(BACKGROUND)]
+        return torch.softmax(logits.float(), 1).numpy()
 
     @torch.no_grad()
     def detect(self, frame_bgr, sign_prob=None):
@@ -272,10 +276,7 @@ class Detector:
             crops = [crop_box(frame_bgr, b) for b in boxes]
         if not boxes:
             return []
-        x = to_tensor(crops).contiguous(memory_format=torch.channels_last)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            logits = self.infer_net(x)
-        p = torch.softmax(logits.float(), 1).numpy()
+        p = self._class_probabilities(crops)
         out = []
         for i, (b, row) in enumerate(zip(boxes, p)):
             if self.two_stage:
