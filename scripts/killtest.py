@@ -169,6 +169,9 @@ def kill_once(args, path, world, when, in_tx, window):
     return not finished, p.returncode
 
 
+# starts of one kill that may end before it: each retry kills at most half as late as the last try did
+RETRIES = 3
+
 # stages whose full runs differ in their rows from run to run (COLMAP's threads): after a kill, the next
 # version must hold rows in the same tables as a full run, not the same number of them
 NONDETERMINISTIC = {"reconstruct"}
@@ -189,12 +192,19 @@ def run_stage(name, args, snap, work, world, kills, rng):
     failures = []
     for k in range(kills):
         in_tx = k % 2 == 1
-        when = rng.uniform(0.0, window[1] if in_tx else total)
-        killed, rc = kill_once(args, path, world, when, in_tx, window)
-        if not killed:                 # it ran to the end first: the next start has nothing left to do
+        bound = window[1] if in_tx else total
+        for _ in range(RETRIES + 1):
+            when = rng.uniform(0.0, bound)
+            killed, rc = kill_once(args, path, world, when, in_tx, window)
+            if killed:
+                break
+            # it ran to the end first (a less loaded core than the reference run's): the next start has
+            # nothing left to do, so start again from the snapshot and kill earlier
             if rc != 0:
                 failures.append(f"kill {k}: ended with exit {rc} before the kill")
             path = copy_store(snap, work / f"{name}-kill")
+            bound = when / 2
+        if not killed:
             continue
         tried += 1
         problems = integrity(path)
