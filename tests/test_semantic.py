@@ -224,6 +224,35 @@ def test_two_signs_one_behind_the_other_are_two_though_their_far_boxes_overlap()
     assert len(build_map.sign_clusters(X[:8], one, np.ones(8, bool), 3.0, 3, 2)) == 1
 
 
+def test_a_group_no_frame_sees_with_a_sign_of_its_class_near_it_is_that_sign():
+    """A group of 3 points 5 m along the road from a sign of its class, seen in 9 far frames none of which
+    sees the sign (rays placed them metres off): that sign, not a second one. Seen in one frame with it, or
+    beyond 2 T_D, it stays a sign of its own."""
+    rng = np.random.default_rng(4)
+    X = np.vstack([rng.normal([0, 0, 2], 0.1, (6, 3)), rng.normal([5.3, 0, 2.5], 0.3, (3, 3))])
+    def votes_for(far_images):
+        votes = [(i, k, "s", 0.9, f"near{k}") for k in range(12) for i in range(6)]
+        return votes + [(i, 100 + k, "s", 0.9, image) for k, image in enumerate(far_images) for i in range(6, 9)]
+    far = [f"far{k}" for k in range(9)]
+    signs = build_map.sign_clusters(X, votes_for(far), np.ones(len(X), bool), td=3.0, min_points=3, min_images=2)
+    assert len(signs) == 1 and signs[0]["n_images"] == 12 and abs(signs[0]["centre"][0]) < 0.3
+    assert len(build_map.sign_clusters(X, votes_for(far[:8] + ["near0"]), np.ones(len(X), bool), 3.0, 3, 2)) == 2
+    X[6:, 0] += 2.0
+    assert len(build_map.sign_clusters(X, votes_for(far), np.ones(len(X), bool), 3.0, 3, 2)) == 2
+
+
+def test_a_track_beside_a_point_sign_of_its_class_seen_with_it_is_a_sign_of_its_own():
+    """A triangulated track 4 m from a point-cluster sign of its class is that sign unless an image saw both
+    (two keep-left signs either side of an island); within T_D of any sign it is always that sign."""
+    sign = dict(sign_class="regulatory--keep-left--g1", centre=np.zeros(3), images={"f1", "f2", "f3"})
+    at = np.array([4.0, 0.0, 0.0])
+    assert build_map._explained("regulatory--keep-left--g1", at, {"f7", "f8"}, [sign], td=3.0)
+    assert not build_map._explained("regulatory--keep-left--g1", at, {"f3", "f4"}, [sign], td=3.0)
+    assert not build_map._explained("regulatory--stop--g1", at, {"f7"}, [sign], td=3.0)
+    assert build_map._explained("regulatory--stop--g1", at / 2, {"f3"}, [sign], td=3.0)
+    assert not build_map._explained("regulatory--keep-left--g1", 2 * at, {"f7"}, [sign], td=3.0)
+
+
 def test_an_other_sign_on_a_named_signs_face_is_that_sign_and_one_beside_it_stays():
     """A few points of a named sign whose boxes the classifier could not name in some frames group as an
     other-sign at the named sign's place (0.1 m off): no sign of its own. An other-sign a face away stays."""

@@ -188,7 +188,7 @@ def sign_clusters(X, votes, is_sign, td, min_points, min_images):
             signs.append(dict(sign_class=cls, centre=centres[c], members=m, n_images=len(imgs),
                               confidence=_confidence(all_votes, cls), radius=radius, images=imgs,
                               votes=all_votes))
-    return _merge_passes(X, _box_owners(signs, votes, min_images), td)
+    return _seen_apart(_merge_passes(X, _box_owners(signs, votes, min_images), td), td)
 
 
 # the points a box must hold of a group to count as framing a sign of its own in that image
@@ -249,6 +249,19 @@ def _confidence(votes, cls):
     times the mean score of those votes."""
     mine = [v for c, v in votes if c == cls]
     return float(sum(mine) / max(sum(v for _, v in votes), 1e-9) * np.mean(mine))
+
+
+def _seen_apart(signs, td):
+    """The signs without the groups that a group of their class with more images explains: within 2 T_D of
+    it and seen in none of its images. Two signs of one class that near are in view together (the camera
+    sees tens of metres ahead); two groups that never are, are one sign whose far rays placed some points
+    metres off along the line of sight. The triangulated path holds its tracks to the same rule."""
+    keep = []
+    for s in sorted(signs, key=lambda s: -s["n_images"]):
+        if not any(k["sign_class"] == s["sign_class"] and not k["images"] & s["images"]
+                   and np.linalg.norm(k["centre"] - s["centre"]) < 2 * td for k in keep):
+            keep.append(s)
+    return [s for s in signs if any(s is k for k in keep)]
 
 
 def _merge_passes(X, signs, td):
@@ -329,11 +342,8 @@ def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=
         # exact next to the boxes' pixels, so the pixel error alone decides
         if triangulation_error(xyz, centres, inl, focal=ims[0].camera.mean_focal_length(), angle_sigma_deg=0.0) > td:
             continue
-        # a sign of its class within 2 T_D is a duplicate of it, unless both tracks saw them in the same
-        # frames: two signs side by side (a pair of delineators either side of an island)
-        frames = {d["frame_index"] for d in t.items}
-        near = [(s["sign_class"], np.linalg.norm(s["centre"] - xyz), s.get("frames", set())) for s in signs + out]
-        if any(d < td or (c == t.sign_class and d < 2 * td and not frames & f) for c, d, f in near):
+        seen_in = {d["image"] for d in t.items}
+        if _explained(t.sign_class, xyz, seen_in, signs + out, td):
             continue
         size = _size(t.items, ims, xyz)
         if size[0] < MIN_SIGN_SIZE_M:     # boxes that small at that depth are no sign: a wrong triangulation
@@ -346,8 +356,19 @@ def triangulated_signs(store, rec, signs, td, min_images, supports, max_range_m=
         scores = [d["score"] for d in t.items]
         out.append(dict(sign_class=t.sign_class, centre=xyz, members=np.zeros(0, int), n_images=int(inl.sum()),
                         confidence=float(np.mean(scores)) * float(inl.mean()), radius=0.0, method="triangulated",
-                        frames=frames))
+                        images=seen_in))
     return out
+
+
+def _explained(sign_class, xyz, images, signs, td):
+    """Whether a sign of ``signs`` explains a triangulated track at ``xyz`` seen in ``images``: one within T_D
+    (a class confusion or a duplicate), or one of its class within 2 T_D that no image saw with it (two
+    signs side by side, a pair of delineators either side of an island, are seen in the same images)."""
+    for s in signs:
+        d = np.linalg.norm(s["centre"] - xyz)
+        if d < td or (s["sign_class"] == sign_class and d < 2 * td and not images & s["images"]):
+            return True
+    return False
 
 
 def _size(items, ims, xyz):
