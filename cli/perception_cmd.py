@@ -46,8 +46,9 @@ def _train_cmd(kind):
                   help="The GTSDB frame numbers to train on (hold the rest out).")
     @click.option("--gtsrb", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
                   help="Detector only: real sign crops in the GTSRB training layout.")
-    @click.option("--spot-steps", type=click.IntRange(min=1), default=3000, show_default=True,
-                  help="Detector only: training steps of the sign spotter.")
+    @click.option("--spot-steps", type=click.IntRange(min=1), default=None,
+                  help="Detector only: training steps of the sign spotter (not with --stage classifier or "
+                       "refiner, which keep it).  [default: 3000]")
     @click.option("--spot-real-share", type=click.FloatRange(0, 1, min_open=True), default=None,
                   help="Detector only, with --gtsdb: the share of each spotter batch cut from the GTSDB frames "
                        "(default: as many as their count among all frames).")

@@ -683,6 +683,12 @@ def test_a_box_refiner_is_trained_for_a_kept_spotter_and_classifier(tmp_path, ru
     res = run_cli("train", "detector", "--start", "real", "--stage", "classifier", "--spot-paste", "0.5",
                   "--world", world, "-o", tmp_path / "no")
     assert res.exit_code == 8 and "leave out --spot-paste" in res.output, res.output
+    res = run_cli("train", "detector", "--start", "real", "--stage", "classifier", "--spot-steps", "800",
+                  "--world", world, "-o", tmp_path / "no")
+    assert res.exit_code == 8 and "leave out --spot-steps" in res.output, res.output
+    res = run_cli("train", "detector", "--start", "real", "--spot-steps", "800", "--world", world,
+                  "-o", tmp_path / "no")
+    assert res.exit_code == 8 and "leave out --spot-steps" in res.output, res.output
     res = run_cli("train", "detector", "--stage", "classifier", "--world", world, "-o", tmp_path / "no")
     assert res.exit_code == 8 and "give --start MODEL" in res.output, res.output
     res = run_cli("train", "detector", "--start", "real", "--stage", "spotter", "--epochs", "3", "--world", world,

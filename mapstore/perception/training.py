@@ -488,7 +488,7 @@ class TrainOptions:
     gtsdb_range: tuple = (100, 699)
     gtsrb: Path | None = None
     camvid: Path | None = None
-    spot_steps: int = 3000
+    spot_steps: int | None = None    # None: DetectorRecipe's (a stage that keeps the spotter refuses a number)
     spot_real_share: float | None = None
     spot_paste: float = 0.0
     spot_paste_photos: float = 0.0
@@ -541,13 +541,15 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
             raise BadInput(f"--start {o.start} --stage spotter keeps that detector's classifier and refiner and "
                            f"trains its spotter further (for --spot-steps): leave out {', '.join(ignored)}")
         frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
-        recipe = DetectorRecipe(seed=seed, spot_steps=o.spot_steps, spot_real_share=o.spot_real_share,
-                                spot_paste=o.spot_paste, spot_paste_photos=o.spot_paste_photos)
+        recipe = DetectorRecipe(seed=seed, spot_steps=o.spot_steps or DetectorRecipe.spot_steps,
+                                spot_real_share=o.spot_real_share, spot_paste=o.spot_paste,
+                                spot_paste_photos=o.spot_paste_photos)
         net, card = fine_tune_spotter(o.start, worlds, frames, gtsrb, recipe, lr=o.lr or 1e-3, progress=progress)
         entry = card["spotter"]["fine_tune"]
     elif kind == "detector" and o.start and o.stage == "classifier":
         # the start's spotter (and refiner) are kept: the settings only the spotter learns by would be ignored
-        ignored = [flag for flag, given in (("--spot-real-share", o.spot_real_share), ("--spot-paste", o.spot_paste),
+        ignored = [flag for flag, given in (("--spot-steps", o.spot_steps), ("--spot-real-share", o.spot_real_share),
+                                            ("--spot-paste", o.spot_paste),
                                             ("--spot-paste-photos", o.spot_paste_photos)) if given]
         if ignored:
             raise BadInput(f"--start {o.start} --stage classifier keeps that detector's spotter and trains only its "
@@ -561,7 +563,9 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
     elif kind == "detector" and o.start:
         # the start's spotter and classifier are kept: the sets only they learn from would be ignored
         ignored = [flag for flag, given in (("--coco", coco), ("--mtsd", mtsd), ("--gtsrb", gtsrb),
-                                            ("--photo-copies", o.photo_copies)) if given]
+                                            ("--photo-copies", o.photo_copies), ("--spot-steps", o.spot_steps),
+                                            ("--spot-real-share", o.spot_real_share),
+                                            ("--spot-paste-photos", o.spot_paste_photos)) if given]
         if ignored:
             raise BadInput(f"--start {o.start} keeps that detector's classifier and trains only its box refiner, "
                            f"which learns from --gtsdb and the worlds: leave out {', '.join(ignored)}, or train a "
@@ -573,7 +577,7 @@ def train(kind, workdir, options=TrainOptions(), progress=None):
     elif kind == "detector":
         extra, skipped = _extra_crops(coco, mtsd)
         frames = read_gtsdb(gtsdb, *gtsdb_range) if gtsdb else []
-        recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, spot_steps=o.spot_steps,
+        recipe = DetectorRecipe(epochs=epochs or 14, seed=seed, spot_steps=o.spot_steps or DetectorRecipe.spot_steps,
                                 spot_real_share=o.spot_real_share, spot_paste=o.spot_paste,
                                 spot_paste_photos=o.spot_paste_photos, photo_copies=o.photo_copies)
         net, card = train_detector(worlds, recipe, progress=progress, extra=extra, gtsdb=frames, gtsrb=gtsrb)
