@@ -24,6 +24,18 @@ def test_kmeans_takes_the_smallest_k_with_every_radius_under_td():
     assert r < 6.0
 
 
+def test_kmeans_asked_for_two_signs_does_not_spend_a_cluster_on_a_stray_point():
+    """Two keep-left signs 3.5 m apart (their boxes say two signs: min_k 2) and one point 25 m off along a
+    ray: two clusters of the signs' points, not one of both and one of the stray point."""
+    rng = np.random.default_rng(5)
+    X = np.vstack([rng.normal([0, 0, 2], 0.2, (20, 3)), rng.normal([3.5, 0, 2], 0.2, (12, 3)), [[-25, 5, 3]]])
+    labels, centres = build_map.kmeans_td(X, td=3.0, min_k=2)
+    assert sorted(np.bincount(labels).tolist()) == [1, 32]        # without min_size: the signs stay one
+    labels, centres = build_map.kmeans_td(X, td=3.0, min_k=2, min_size=3)
+    big = np.sort(centres[np.bincount(labels) >= 3][:, 0])
+    assert len(big) == 2 and np.allclose(big, [0.0, 3.5], atol=0.3)
+
+
 def test_tracks_follow_boxes_of_one_class():
     dets = []
     for f in range(6):  # two signs of one type, side by side, both growing as the car nears

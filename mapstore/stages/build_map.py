@@ -29,11 +29,12 @@ from mapstore.store.colmap import load_model
 from mapstore.taxonomy import OTHER_SIGN, SEG_CLASSES, SEG_SIGN, SIGN_COLORS
 
 
-def kmeans_td(X, td, max_k=None, seed=0, min_k=1):
+def kmeans_td(X, td, max_k=None, seed=0, min_k=1, min_size=1):
     """K-means with the smallest k (at least ``min_k``) whose every cluster radius (centre to furthest point)
-    is under ``td``.
+    is under ``td`` and that has at least ``min_k`` clusters of ``min_size`` points or more.
 
-    Returns (labels, centres). The paper's Eq. 1: max_i D_i < T_D.
+    Returns (labels, centres). The paper's Eq. 1: max_i D_i < T_D. ``min_size``: K-means asked for two
+    clusters of two signs and one stray point far off gives the point a cluster and keeps the signs in one.
     """
     X = np.asarray(X, float)
     n = len(X)
@@ -47,7 +48,7 @@ def kmeans_td(X, td, max_k=None, seed=0, min_k=1):
             km = KMeans(n_clusters=k, n_init=4, random_state=seed).fit(X)
             labels, centres = km.labels_, km.cluster_centers_
         radius = np.linalg.norm(X - centres[labels], axis=1)
-        if radius.max() < td:
+        if radius.max() < td and (np.bincount(labels, minlength=k) >= min_size).sum() >= min(min_k, n // min_size):
             return labels, centres
     return labels, centres
 
@@ -177,7 +178,7 @@ def sign_clusters(X, votes, is_sign, td, min_points, min_images):
     apart = _signs_apart(groups, by_box, members, votes)
     for (cls, root), pts in sorted(groups.items(), key=lambda kv: (kv[0][0], min(kv[1]))):
         pts = np.array(pts)
-        labels, centres = kmeans_td(X[pts], td, min_k=apart[(cls, root)])
+        labels, centres = kmeans_td(X[pts], td, min_k=apart[(cls, root)], min_size=min_points)
         for c in range(len(centres)):
             m = pts[labels == c]
             imgs = set().union(*(images_of[i] for i in m))
