@@ -34,6 +34,10 @@ def test_kmeans_asked_for_two_signs_does_not_spend_a_cluster_on_a_stray_point():
     labels, centres = build_map.kmeans_td(X, td=3.0, min_k=2, min_size=3)
     big = np.sort(centres[np.bincount(labels) >= 3][:, 0])
     assert len(big) == 2 and np.allclose(big, [0.0, 3.5], atol=0.3)
+    # one sign of 5 points and two stray points: no k gives two clusters of 3, so the paper's k stands
+    X = np.vstack([rng.normal([0, 0, 2], 0.1, (5, 3)), [[10, 0, 2]], [[-10, 5, 2]]])
+    labels, _ = build_map.kmeans_td(X, td=3.0, min_k=2, min_size=3)
+    assert sorted(np.bincount(labels).tolist()) == [1, 1, 5]
 
 
 def test_tracks_follow_boxes_of_one_class():

@@ -31,7 +31,8 @@ from mapstore.taxonomy import OTHER_SIGN, SEG_CLASSES, SEG_SIGN, SIGN_COLORS
 
 def kmeans_td(X, td, max_k=None, seed=0, min_k=1, min_size=1):
     """K-means with the smallest k (at least ``min_k``) whose every cluster radius (centre to furthest point)
-    is under ``td`` and that has at least ``min_k`` clusters of ``min_size`` points or more.
+    is under ``td``; with ``min_size``, the smallest such k that also has ``min_k`` clusters of at least
+    ``min_size`` points, where one does within as many more clusters as the first k had smaller ones.
 
     Returns (labels, centres). The paper's Eq. 1: max_i D_i < T_D. ``min_size``: K-means asked for two
     clusters of two signs and one stray point far off gives the point a cluster and keeps the signs in one.
@@ -41,16 +42,23 @@ def kmeans_td(X, td, max_k=None, seed=0, min_k=1, min_size=1):
     if n == 0:
         return np.zeros(0, int), np.zeros((0, X.shape[1] if X.ndim == 2 else 3))
     max_k = min(n, max_k or n)
+    first, last_k = None, max_k
     for k in range(min(max(1, min_k), max_k), max_k + 1):
+        if k > last_k:
+            break
         if k == 1:
             labels, centres = np.zeros(n, int), X.mean(axis=0, keepdims=True)
         else:
             km = KMeans(n_clusters=k, n_init=4, random_state=seed).fit(X)
             labels, centres = km.labels_, km.cluster_centers_
-        radius = np.linalg.norm(X - centres[labels], axis=1)
-        if radius.max() < td and (np.bincount(labels, minlength=k) >= min_size).sum() >= min(min_k, n // min_size):
+        if np.linalg.norm(X - centres[labels], axis=1).max() >= td:
+            continue
+        big = int((np.bincount(labels, minlength=k) >= min_size).sum())
+        if big >= min_k:
             return labels, centres
-    return labels, centres
+        if first is None:      # the paper's k; the stray points' clusters are tried away after it
+            first, last_k = (labels, centres), k + (k - big) + (min_k - big)
+    return first if first is not None else (labels, centres)
 
 
 class _UnionFind:
