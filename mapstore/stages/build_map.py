@@ -267,10 +267,17 @@ def _seen_apart(signs, td):
     metres off along the line of sight. The triangulated path holds its tracks to the same rule."""
     keep = []
     for s in sorted(signs, key=lambda s: -s["n_images"]):
-        if not any(k["sign_class"] == s["sign_class"] and not k["images"] & s["images"]
-                   and np.linalg.norm(k["centre"] - s["centre"]) < 2 * td for k in keep):
+        if not any(_apart_twin(s["sign_class"], s["centre"], s["images"], k, td) for k in keep):
             keep.append(s)
-    return [s for s in signs if any(s is k for k in keep)]
+    kept = {id(s) for s in keep}
+    return [s for s in signs if id(s) in kept]
+
+
+def _apart_twin(sign_class, xyz, images, sign, td):
+    """Whether ``sign`` is of ``sign_class``, within 2 T_D of ``xyz`` and seen in none of ``images``: the same
+    sign, as two signs of one class that near are seen together (a pair either side of an island)."""
+    return (sign["sign_class"] == sign_class and not images & sign["images"]
+            and np.linalg.norm(sign["centre"] - xyz) < 2 * td)
 
 
 def _merge_passes(X, signs, td):
@@ -373,11 +380,7 @@ def _explained(sign_class, xyz, images, signs, td):
     """Whether a sign of ``signs`` explains a triangulated track at ``xyz`` seen in ``images``: one within T_D
     (a class confusion or a duplicate), or one of its class within 2 T_D that no image saw with it (two
     signs side by side, a pair of delineators either side of an island, are seen in the same images)."""
-    for s in signs:
-        d = np.linalg.norm(s["centre"] - xyz)
-        if d < td or (s["sign_class"] == sign_class and d < 2 * td and not images & s["images"]):
-            return True
-    return False
+    return any(np.linalg.norm(s["centre"] - xyz) < td or _apart_twin(sign_class, xyz, images, s, td) for s in signs)
 
 
 def _size(items, ims, xyz):
